@@ -1,0 +1,59 @@
+"""Pure kinematics: the arrive controller and the integrator of eq. 4-5.
+
+No tasks, no rewards. All functions are batched over any leading shape ``[..., 2]``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def clip_norm(x: torch.Tensor, limit: float) -> torch.Tensor:
+    """Scale vectors ``[..., 2]`` whose magnitude exceeds ``limit`` back onto it."""
+    norm = torch.linalg.vector_norm(x, dim=-1, keepdim=True)
+    return x * torch.clamp(limit / norm.clamp_min(1e-12), max=1.0)
+
+
+def arrive_control(
+    pos: torch.Tensor, vel: torch.Tensor, goal: torch.Tensor, v_max: float, a_max: float,
+    dt: float,
+) -> torch.Tensor:
+    """Low-level control u (eq. 5's input) steering toward ``goal``.
+
+    Desired velocity points at the goal with speed min(v_max, sqrt(2*a_max*d)) (the speed
+    from which a full brake stops at the goal); u = (v_des - v)/dt, clipped to |u| <= a_max.
+    """
+    delta = goal - pos  # [..., 2]
+    dist = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
+    speed = torch.minimum(torch.sqrt(2.0 * a_max * dist), torch.full_like(dist, v_max))
+    v_des = delta * (speed / dist.clamp_min(1e-9))
+    return clip_norm((v_des - vel) / dt, a_max)
+
+
+def integrate(
+    pos: torch.Tensor, vel: torch.Tensor, goal: torch.Tensor, v_max: float, a_max: float,
+    dt: float, arrival_radius: float, world_size: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of eq. 4-5 toward ``goal``; returns ``(pos, vel, arrived)``.
+
+    eq. 4: p(t+1) = p(t) + v(t) dt (explicit Euler, as written);
+    eq. 5: v(t+1) = clip(v(t) + u dt) with the clip on |v| <= v_max (the paper clips each
+    component; see docs/paper-notes.md). An agent that starts within ``arrival_radius`` of
+    its goal, or whose straight path this step passes within it, is placed on the goal
+    with zero velocity (``arrived``). Positions are kept inside the world.
+    """
+    delta = goal - pos  # [..., 2]
+    disp = vel * dt  # eq. 4
+    # closest approach of the segment pos -> pos + disp to the goal
+    seg2 = (disp * disp).sum(-1)
+    s = ((delta * disp).sum(-1) / seg2.clamp_min(1e-12)).clamp(0.0, 1.0)
+    miss = delta - s.unsqueeze(-1) * disp
+    arrived = (miss * miss).sum(-1) <= arrival_radius**2  # [...]
+
+    u = arrive_control(pos, vel, goal, v_max, a_max, dt)
+    new_vel = clip_norm(vel + u * dt, v_max)  # eq. 5
+    new_pos = (pos + disp).clamp(0.0, world_size)
+    a = arrived.unsqueeze(-1)
+    new_pos = torch.where(a, goal, new_pos)
+    new_vel = torch.where(a, torch.zeros_like(new_vel), new_vel)
+    return new_pos, new_vel, arrived

@@ -1,0 +1,84 @@
+"""TCR / ART / ACR accumulators (exact definitions in docs/scenario.md).
+
+Per episode:
+
+- **TCR** = completed / (completed + expired), in %. Tasks still open at the horizon
+  (arrived, neither completed nor expired) are reported as ``open``, not counted.
+- **ART** = mean over completed tasks of (service start - arrival), in s. ``latency`` is the
+  mean of (completion - arrival).
+- **ACR** = of agent-steps in which an agent is travelling to a target task, the % whose
+  target is shared with another agent. ``conflict_steps`` = % of steps with any conflict.
+
+Aggregation over episodes (:func:`summarize`) is the mean with a 95% Student-t CI.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+METRICS = ("tcr", "art", "acr", "latency", "conflict_steps", "completed", "expired", "open",
+           "arrived", "return")
+
+
+@dataclass
+class MetricAccumulator:
+    """Running per-env sums over one batch of episodes."""
+
+    num_envs: int
+    sums: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for key in ("completed", "expired", "response", "latency", "targeting", "shared",
+                    "conflict_steps", "steps", "dropped", "return"):
+            self.sums[key] = torch.zeros(self.num_envs, dtype=torch.float64)
+
+    def add(self, key: str, value: torch.Tensor) -> None:
+        self.sums[key] += value.to(torch.float64)
+
+    def episode(self, open_tasks: torch.Tensor, arrived: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-env episode metrics ``[E]`` (float64; NaN where undefined)."""
+        s = self.sums
+        nan = torch.full_like(s["completed"], math.nan)
+        resolved = s["completed"] + s["expired"]
+        return {
+            "tcr": torch.where(resolved > 0, 100.0 * s["completed"] / resolved, nan),
+            "art": torch.where(s["completed"] > 0, s["response"] / s["completed"], nan),
+            "latency": torch.where(s["completed"] > 0, s["latency"] / s["completed"], nan),
+            "acr": torch.where(s["targeting"] > 0, 100.0 * s["shared"] / s["targeting"],
+                               torch.zeros_like(nan)),
+            "conflict_steps": 100.0 * s["conflict_steps"] / s["steps"].clamp_min(1),
+            "completed": s["completed"].clone(),
+            "expired": s["expired"].clone(),
+            "open": open_tasks.to(torch.float64),
+            "arrived": arrived.to(torch.float64),
+            "dropped_obs": s["dropped"].clone(),
+            "return": s["return"].clone(),
+        }
+
+
+def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, int]:
+    """Mean, half-width of the Student-t CI, and count of the finite values."""
+    from scipy import stats
+
+    x = np.asarray(values, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    n = len(x)
+    if n == 0:
+        return math.nan, math.nan, 0
+    if n == 1:
+        return float(x[0]), math.nan, 1
+    half = stats.t.ppf(0.5 + level / 2, n - 1) * x.std(ddof=1) / math.sqrt(n)
+    return float(x.mean()), float(half), n
+
+
+def summarize(per_episode: dict[str, np.ndarray]) -> dict[str, dict[str, float]]:
+    """``{metric: {"mean", "ci95", "n"}}`` from per-episode arrays."""
+    out = {}
+    for key, values in per_episode.items():
+        mean, half, n = mean_ci(values)
+        out[key] = {"mean": mean, "ci95": half, "n": n}
+    return out

@@ -1,0 +1,64 @@
+"""Local star graphs (eq. 2, 11, 12) and the global graph for critics.
+
+Everything is padded tensors plus boolean masks. Normalisation: positions by the world
+side, velocities by v_max, heading by pi, energy by capacity, times by ``time_scale``
+(the larger of deadline_max and service_max), distances in edge features by R_obs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+AGENT_FEATURES = 6  # [x, y, vx, vy, psi, e]                      (s_i^a, section 2.1)
+TASK_FEATURES = 5  # [x, y, tau_req, tau_rem, tau_rem/tau_req]     (eq. 11)
+EDGE_FEATURES = 3  # [unit(p_i - p_k) (2), |p_i - p_k|]             (eq. 12)
+GLOBAL_TASK_FEATURES = 6  # eq. 11 features + [in_service]
+
+
+def compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices of the True entries of ``mask [E, M]``, left-aligned in index order.
+
+    Returns ``(idx [E, A], valid [E, A])`` with A the largest row count; padding has
+    ``idx = 0`` and ``valid = False``.
+    """
+    e, m = mask.shape
+    counts = mask.sum(1)  # [E]
+    width = int(counts.max()) if e else 0
+    pos = mask.long().cumsum(1) - 1  # [E, M]
+    pos = torch.where(mask, pos, torch.full_like(pos, width))
+    out = torch.zeros((e, width + 1), dtype=torch.long)
+    src = torch.arange(m).expand(e, m)
+    out.scatter_(1, pos, src)
+    idx = out[:, :width]
+    valid = torch.arange(width).unsqueeze(0) < counts.unsqueeze(1)
+    return torch.where(valid, idx, torch.zeros_like(idx)), valid
+
+
+def agent_features(
+    pos: torch.Tensor, vel: torch.Tensor, heading: torch.Tensor, energy: torch.Tensor,
+    world_size: float, v_max: float, energy_capacity: float,
+) -> torch.Tensor:
+    """``[E, N, 6]`` normalised agent state."""
+    return torch.cat(
+        [pos / world_size, vel / v_max, (heading / math.pi).unsqueeze(-1),
+         (energy / energy_capacity).unsqueeze(-1)], dim=-1,
+    )
+
+
+def task_features(
+    pos: torch.Tensor, service: torch.Tensor, remaining: torch.Tensor, world_size: float,
+    time_scale: float,
+) -> torch.Tensor:
+    """``[..., 5]`` eq. 11 node features from task position, tau_req and tau_rem."""
+    return torch.cat(
+        [pos / world_size, (service / time_scale).unsqueeze(-1),
+         (remaining / time_scale).unsqueeze(-1), (remaining / service).unsqueeze(-1)], dim=-1,
+    )
+
+
+def edge_features(delta: torch.Tensor, dist: torch.Tensor, obs_radius: float) -> torch.Tensor:
+    """``[..., 3]`` eq. 12 edge features; ``delta = p_i - p_k``, ``dist = |delta|``."""
+    unit = delta / (dist.unsqueeze(-1) + 1e-6)
+    return torch.cat([unit, (dist / obs_radius).unsqueeze(-1)], dim=-1)

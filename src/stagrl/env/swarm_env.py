@@ -1,0 +1,371 @@
+"""SwarmEnv: the batched UAV-swarm dynamic task allocation simulator (paper sections 2, 4.1).
+
+Batch-first torch tensors; E envs, N agents, K observed-task slots, A global task slots.
+
+Observation (dict returned by ``reset``/``step``):
+
+============================  ===============  ==============================================
+key                           shape            meaning
+============================  ===============  ==============================================
+``agent``                     [E, N, 6]  f32   s_i^a = [x, y, vx, vy, psi, e] normalised
+``tasks``                     [E, N, K, 5] f32 eq. 11 node features of observed tasks
+``edges``                     [E, N, K, 3] f32 eq. 12 edge features [unit(p_i-p_k), d/R_obs]
+``task_mask``                 [E, N, K] bool   slot holds an observed task
+``task_id``                   [E, N, K] long   episode-unique task id (-1 in padding)
+``action_mask``               [E, N, K+1] bool index 0 (idle) always valid
+``free``                      [E, N] bool      agent may choose this step (no committed task)
+``target``                    [E, N] long      current target task id (-1 none)
+``in_service``                [E, N] bool      agent is serving its target
+``global_tasks``              [E, A, 6] f32    all arrived open tasks: eq. 11 + [in_service]
+``global_task_mask``          [E, A] bool
+``global_task_id``            [E, A] long      (-1 in padding)
+``global_target``             [E, N] long      column of ``global_tasks`` targeted (-1 none)
+``time``                      [E] f32          simulation time t (s)
+============================  ===============  ==============================================
+
+Observed tasks (eq. 2) are the arrived tasks that nobody serves with
+``|p_i - p_k| <= R_obs``, nearest first. K is the largest count in the batch (or
+``max_obs_tasks`` if set; what the cap drops is counted in ``info["dropped_obs_tasks"]``).
+
+Actions (eq. 3, :meth:`SwarmEnv.step`): ``LongTensor [E, N]``; a free agent's ``0`` = idle
+(fly home: the patrol behaviour), ``k >= 1`` = commit to slot k-1 of its last observation.
+A committed agent keeps its task until it completes it or the task disappears; its action
+is ignored. Centralised allocators use :meth:`SwarmEnv.step_global` instead.
+
+Order of operations in one step from time t to t + dt (docs/scenario.md):
+arrivals (tasks with arrival <= t are in the observation the actions refer to) ->
+decisions -> motion -> arrival / service start -> service progress / completion ->
+expiry -> metrics (and the observation at t + dt).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from stagrl.config import ScenarioConfig
+from stagrl.env import observation as ob
+from stagrl.env.dynamics import integrate
+from stagrl.env.metrics import MetricAccumulator
+from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, sample_episode
+
+KEEP = -2  # step_global: leave the agent as it is
+RELEASE = -1  # step_global: drop any travelling target and idle
+
+
+class SwarmEnv:
+    """Batched simulator. Episode ``e`` of a batch reset with seed ``s`` is a pure function of
+    ``s + e`` (same whatever ``num_envs`` and slot). Each later ``reset()`` without a seed
+    moves on to the next ``num_envs`` seeds."""
+
+    def __init__(self, config: ScenarioConfig | None = None, num_envs: int = 1, seed: int = 0,
+                 record_events: bool = False) -> None:
+        if not isinstance(num_envs, int) or num_envs <= 0:
+            raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
+        self.cfg = config if config is not None else ScenarioConfig()
+        if not isinstance(self.cfg, ScenarioConfig):
+            raise ValueError(f"config must be a ScenarioConfig, got {type(config).__name__}")
+        self.num_envs = num_envs
+        self.num_agents = self.cfg.num_agents
+        self._next_seed = int(seed)
+        self.record_events = record_events
+        self.events: list[dict] = []
+        self.time_scale = max(self.cfg.deadline_max, self.cfg.service_max)
+        self.seeds: list[int] = []
+        self._obs: dict[str, torch.Tensor] | None = None
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, seed: int | None = None, seeds: list[int] | None = None
+              ) -> dict[str, torch.Tensor]:
+        """Start E new episodes: seeds ``seed + e`` (or the explicit list ``seeds``)."""
+        if seeds is None:
+            base = self._next_seed if seed is None else int(seed)
+            seeds = [base + e for e in range(self.num_envs)]
+        elif len(seeds) != self.num_envs:
+            raise ValueError(f"expected {self.num_envs} seeds, got {len(seeds)}")
+        self.seeds = [int(s) for s in seeds]
+        self._next_seed = self.seeds[-1] + 1
+        cfg, e, n = self.cfg, self.num_envs, self.num_agents
+        episodes = [sample_episode(cfg, s) for s in self.seeds]
+        self.tasks = TaskTable.from_episodes(episodes)
+        m = self.tasks.arrival.shape[1]
+        self.num_task_slots = m
+        self.home = torch.from_numpy(np.stack([ep.home for ep in episodes]).astype(np.float32))
+        self.pos = self.home.clone()  # [E, N, 2]
+        self.vel = torch.zeros(e, n, 2)  # [E, N, 2]
+        self.heading = torch.zeros(e, n)  # [E, N]
+        self.energy = torch.full((e, n), float(cfg.energy_capacity))  # [E, N]
+        self.target = torch.full((e, n), -1, dtype=torch.long)  # [E, N] task id
+        self.in_service = torch.zeros(e, n, dtype=torch.bool)  # [E, N]
+        self.status = torch.full((e, m), ACTIVE, dtype=torch.int8)  # [E, M]
+        self.start_time = torch.full((e, m), math.nan)  # [E, M]
+        self.end_time = torch.full((e, m), math.nan)  # [E, M] completion or expiry
+        self.server = torch.full((e, m), -1, dtype=torch.long)  # [E, M]
+        self.t = 0.0
+        self.steps = 0
+        self.metrics = MetricAccumulator(e)
+        self.events = []
+        self._obs = self._observe()
+        return self._obs
+
+    # ------------------------------------------------------------------ actions
+    def step(self, actions: torch.Tensor):
+        """Advance one step with local actions (eq. 3). Returns ``(obs, reward [E, N],
+        done [E], info)``."""
+        obs = self._require_obs()
+        actions = self._check_actions(actions)
+        free = obs["free"]
+        count = obs["task_mask"].sum(-1)  # [E, N]
+        bad = free & ((actions < 0) | (actions > count))
+        if bool(bad.any()):
+            ei, ai = (int(v) for v in bad.nonzero()[0])
+            raise ValueError(
+                f"action {int(actions[ei, ai])} out of range for env {ei} agent {ai}: "
+                f"valid are 0..{int(count[ei, ai])}"
+            )
+        choose = free & (actions > 0)
+        slot = (actions - 1).clamp_min(0).unsqueeze(-1)  # [E, N, 1]
+        picked = obs["task_id"].gather(-1, slot).squeeze(-1) if obs["task_id"].shape[-1] \
+            else torch.full_like(actions, -1)
+        new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
+        return self._advance(new_target)
+
+    def step_global(self, assignment: torch.Tensor):
+        """Advance one step with a centralised assignment ``[E, N]``: ``j >= 0`` sends the
+        agent to column j of ``obs["global_tasks"]`` (re-targeting a travelling agent is
+        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is. Agents
+        in service are never changed."""
+        obs = self._require_obs()
+        assignment = self._check_actions(assignment)
+        width = obs["global_task_id"].shape[1]
+        bad = (assignment < KEEP) | (assignment >= width)
+        col = assignment.clamp(0, max(width - 1, 0))
+        if width:
+            gid = obs["global_task_id"].gather(1, col)  # [E, N]
+            taken = obs["global_tasks"][..., 5].gather(1, col) > 0
+            bad |= (assignment >= 0) & ((gid < 0) | taken)
+        else:
+            gid = torch.full_like(assignment, -1)
+        bad &= ~self.in_service
+        if bool(bad.any()):
+            ei, ai = (int(v) for v in bad.nonzero()[0])
+            raise ValueError(
+                f"global assignment {int(assignment[ei, ai])} invalid for env {ei} agent {ai}:"
+                f" expected -2, -1 or a column of an unserved task in 0..{width - 1}"
+            )
+        new_target = torch.where(assignment >= 0, gid,
+                                 torch.where(assignment == RELEASE, -1, self.target))
+        new_target = torch.where(self.in_service, self.target, new_target)
+        return self._advance(new_target)
+
+    def _require_obs(self) -> dict[str, torch.Tensor]:
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        if self.steps >= self.cfg.horizon:
+            raise RuntimeError("episode is over (done); call reset()")
+        return self._obs
+
+    def _check_actions(self, actions) -> torch.Tensor:
+        actions = torch.as_tensor(actions)
+        shape = (self.num_envs, self.num_agents)
+        if tuple(actions.shape) != shape:
+            raise ValueError(f"actions must have shape {list(shape)}, got {list(actions.shape)}")
+        if actions.dtype.is_floating_point or actions.dtype == torch.bool:
+            raise ValueError(f"actions must be integers, got {actions.dtype}")
+        return actions.long()
+
+    # ------------------------------------------------------------------ dynamics
+    def _advance(self, target: torch.Tensor):
+        cfg, tk = self.cfg, self.tasks
+        e, n, m = self.num_envs, self.num_agents, self.num_task_slots
+        t_new = self.t + cfg.dt
+        rows = torch.arange(e).unsqueeze(1)  # [E, 1]
+        agent_idx = torch.arange(n).expand(e, n)  # [E, N]
+        if cfg.ground_when_empty:
+            grounded = self.energy <= 0
+            target = torch.where(grounded & ~self.in_service, -1, target)
+        self.target = target
+
+        # -- conflicts on the targets that drive this step's motion (ACR)
+        travelling = (target >= 0) & ~self.in_service  # [E, N]
+        tslot = torch.where(travelling, target, m)  # dummy column m
+        per_task = torch.zeros(e, m + 1).scatter_add_(1, tslot, travelling.float())
+        shared = travelling & (per_task.gather(1, tslot) >= 2)  # [E, N]
+        self.metrics.add("targeting", travelling.sum(1))
+        self.metrics.add("shared", shared.sum(1))
+        self.metrics.add("conflict_steps", shared.any(1))
+        self.metrics.add("steps", torch.ones(e))
+
+        # -- motion (eq. 4-5) toward the target task, or home when idle
+        has = target >= 0
+        tgt = target.clamp_min(0)
+        task_pos = tk.pos[rows, tgt]  # [E, N, 2]
+        goal = torch.where(has.unsqueeze(-1), task_pos, self.home)
+        if cfg.ground_when_empty:
+            goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
+        old_pos = self.pos
+        self.pos, self.vel, arrived = integrate(
+            self.pos, self.vel, goal, cfg.v_max, cfg.a_max, cfg.dt, cfg.arrival_radius,
+            cfg.world_size,
+        )
+        flown = torch.linalg.vector_norm(self.pos - old_pos, dim=-1)  # [E, N]
+        speed = torch.linalg.vector_norm(self.vel, dim=-1)
+        self.heading = torch.where(speed > 1e-6, torch.atan2(self.vel[..., 1], self.vel[..., 0]),
+                                   self.heading)
+        self.energy = (self.energy - cfg.energy_per_metre * flown).clamp_min(0.0)
+        reward = -cfg.w_dist * flown  # eq. 9
+
+        # -- arrival / service start: lowest-index arriving agent wins a task
+        status = self.status
+        cand = has & ~self.in_service & arrived
+        cand &= (status.gather(1, tgt) == ACTIVE) & (tk.deadline.gather(1, tgt) >= t_new)
+        cslot = torch.where(cand, tgt, m)
+        first = torch.full((e, m + 1), n, dtype=torch.long).scatter_reduce_(
+            1, cslot, torch.where(cand, agent_idx, n), reduce="amin")
+        starts = cand & (first.gather(1, cslot) == agent_idx)  # [E, N]
+        sslot = torch.where(starts, tgt, m)
+        started = torch.zeros(e, m + 1, dtype=torch.bool).scatter_(1, sslot, starts)[:, :m]
+        status = torch.where(started, IN_SERVICE, status).to(torch.int8)
+        self.start_time = torch.where(started, t_new, self.start_time)
+        self.server = torch.where(
+            started,
+            torch.full((e, m + 1), -1, dtype=torch.long).scatter_(1, sslot, agent_idx)[:, :m],
+            self.server,
+        )
+        self.in_service = self.in_service | starts
+        response = torch.where(started, t_new - tk.arrival, 0.0).sum(1)
+
+        # -- service progress / completion (eq. 8): on site for tau_req
+        done_srv = self.in_service & ~starts
+        elapsed = t_new - self.start_time.gather(1, tgt)
+        done_srv &= elapsed >= tk.service.gather(1, tgt) - 1e-4
+        dslot = torch.where(done_srv, tgt, m)
+        completed = torch.zeros(e, m + 1, dtype=torch.bool).scatter_(1, dslot, done_srv)[:, :m]
+        status = torch.where(completed, COMPLETED, status).to(torch.int8)
+        self.end_time = torch.where(completed, t_new, self.end_time)
+        margin = (tk.deadline - self.start_time) / tk.service  # tau_rem at start / tau_req
+        r_comp = torch.where(done_srv, 1.0 + margin.gather(1, tgt), 0.0)
+        reward = reward + cfg.w_comp * r_comp
+        self.in_service = self.in_service & ~done_srv
+        latency = torch.where(completed, t_new - tk.arrival, 0.0).sum(1)
+
+        # -- expiry (eq. 6): unstarted tasks past their deadline leave; eq. 10 penalty
+        expired = (status == ACTIVE) & (tk.arrival <= self.t) & (tk.deadline < t_new)  # [E, M]
+        status = torch.where(expired, EXPIRED, status).to(torch.int8)
+        self.end_time = torch.where(expired, t_new, self.end_time)
+        n_exp = expired.sum(1)
+        if bool(n_exp.any()):
+            eidx, eval_ = ob.compact(expired)  # [E, X]
+            epos = tk.pos[rows, eidx]  # [E, X, 2]
+            d2 = ((self.pos.unsqueeze(2) - epos.unsqueeze(1)) ** 2).sum(-1)  # [E, N, X]
+            seen = (d2 <= cfg.obs_radius**2) & eval_.unsqueeze(1)
+            reward = reward - cfg.w_exp * seen.sum(-1)  # eq. 10
+        self.status = status
+
+        # -- targets that disappeared (served by another agent, expired, done) free agents
+        keep = self.in_service | ((self.target >= 0) & (status.gather(1, tgt) == ACTIVE))
+        self.target = torch.where(keep, self.target, -1)
+
+        # -- metrics
+        self.metrics.add("completed", completed.sum(1))
+        self.metrics.add("expired", n_exp)
+        self.metrics.add("response", response)
+        self.metrics.add("latency", latency)
+        self.metrics.add("return", reward.sum(1))
+        if self.record_events:
+            self._log(started, completed, expired, t_new, target, travelling)
+        self.t = t_new
+        self.steps += 1
+        self._obs = self._observe()
+        info: dict = {"dropped_obs_tasks": self._dropped}
+        done = torch.full((e,), self.steps >= cfg.horizon)
+        if self.steps >= cfg.horizon:
+            info["episode"] = self.episode_metrics()
+        return self._obs, reward, done, info
+
+    def episode_metrics(self) -> dict[str, torch.Tensor]:
+        """Per-env metrics of the current episodes so far (``[E]`` float64 each)."""
+        arrived_mask = self.tasks.arrival <= self.t
+        open_tasks = (arrived_mask & ((self.status == ACTIVE) | (self.status == IN_SERVICE))).sum(1)
+        return self.metrics.episode(open_tasks, arrived_mask.sum(1))
+
+    def _log(self, started, completed, expired, t_new, decided, travelling) -> None:
+        for kind, mask in (("start", started), ("complete", completed), ("expire", expired)):
+            for ei, j in mask.nonzero().tolist():
+                self.events.append({"t": t_new, "env": ei, "kind": kind, "task": j,
+                                    "agent": int(self.server[ei, j]),
+                                    "arrival": float(self.tasks.arrival[ei, j])})
+        self.events.append({"t": self.t, "kind": "targets", "target": decided.clone(),
+                            "travelling": travelling.clone()})
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self) -> dict[str, torch.Tensor]:
+        cfg, tk = self.cfg, self.tasks
+        e, n = self.num_envs, self.num_agents
+        rows = torch.arange(e).unsqueeze(1)
+        arrived = tk.arrival <= self.t
+        open_ = arrived & ((self.status == ACTIVE) | (self.status == IN_SERVICE))  # [E, M]
+        gidx, gvalid = ob.compact(open_)  # [E, A]
+        gpos = tk.pos[rows, gidx]  # [E, A, 2]
+        gserv = tk.service.gather(1, gidx)
+        grem = tk.deadline.gather(1, gidx) - self.t
+        gbusy = self.status.gather(1, gidx) == IN_SERVICE  # [E, A]
+        gfeat = ob.task_features(gpos, gserv, grem, cfg.world_size, self.time_scale)
+        gfeat = torch.cat([gfeat, gbusy.unsqueeze(-1).float()], -1) * gvalid.unsqueeze(-1)
+
+        # local star graphs (eq. 2): open, unserved tasks within R_obs, nearest first
+        delta = self.pos.unsqueeze(2) - gpos.unsqueeze(1)  # [E, N, A, 2]  p_i - p_k
+        dist = torch.linalg.vector_norm(delta, dim=-1)  # [E, N, A]
+        seen = (dist <= cfg.obs_radius) & (gvalid & ~gbusy).unsqueeze(1)  # [E, N, A]
+        counts = seen.sum(-1)  # [E, N]
+        k = int(counts.max()) if counts.numel() else 0
+        if cfg.max_obs_tasks is not None:
+            k = min(k, cfg.max_obs_tasks)
+        self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
+        self.metrics.add("dropped", self._dropped)
+        key = torch.where(seen, dist, torch.full_like(dist, math.inf))
+        near_d, near = torch.topk(key, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
+        mask = torch.isfinite(near_d)
+        flat = near.reshape(e, n * k)
+        lid = torch.where(mask, gidx.gather(1, flat).reshape(e, n, k), -1)
+        ldelta = delta.gather(2, near.unsqueeze(-1).expand(e, n, k, 2))
+        lfeat = gfeat[..., :5].gather(1, flat.unsqueeze(-1).expand(e, n * k, 5)).reshape(e, n, k, 5)
+        edges = ob.edge_features(ldelta, near_d.masked_fill(~mask, 0.0), cfg.obs_radius)
+        zero = ~mask.unsqueeze(-1)
+
+        # where each agent's target sits in the global list
+        col = torch.full((e, self.num_task_slots + 1), -1, dtype=torch.long)
+        col.scatter_(1, torch.where(gvalid, gidx, self.num_task_slots),
+                     torch.arange(gidx.shape[1]).expand_as(gidx))
+        gtarget = torch.where(self.target >= 0, col.gather(1, self.target.clamp_min(0)), -1)
+
+        free = self.target < 0
+        if cfg.ground_when_empty:
+            free &= self.energy > 0
+        return {
+            "agent": ob.agent_features(self.pos, self.vel, self.heading, self.energy,
+                                       cfg.world_size, cfg.v_max, cfg.energy_capacity),
+            "tasks": lfeat.masked_fill(zero, 0.0),
+            "edges": edges.masked_fill(zero, 0.0),
+            "task_mask": mask,
+            "task_id": lid,
+            "action_mask": torch.cat([torch.ones(e, n, 1, dtype=torch.bool), mask], -1),
+            "free": free,
+            "target": self.target.clone(),
+            "in_service": self.in_service.clone(),
+            "global_tasks": gfeat,
+            "global_task_mask": gvalid,
+            "global_task_id": torch.where(gvalid, gidx, -1),
+            "global_target": gtarget,
+            "time": torch.full((e,), self.t),
+        }
+
+    # ------------------------------------------------------------------ raw state
+    def task_positions(self, task_id: torch.Tensor) -> torch.Tensor:
+        """World positions (m) of task ids ``[E, ...]`` (padding ids give (0, 0))."""
+        e = task_id.shape[0]
+        flat = task_id.reshape(e, -1).clamp_min(0)
+        out = self.tasks.pos[torch.arange(e).unsqueeze(1), flat]
+        return out.reshape(*task_id.shape, 2)

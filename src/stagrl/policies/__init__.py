@@ -1,0 +1,21 @@
+"""Allocators with one interface (``act(obs) -> actions``) and the name registry."""
+
+from __future__ import annotations
+
+from stagrl.config import ScenarioConfig
+from stagrl.policies.base import Policy, apply
+from stagrl.policies.greedy import GreedyPolicy
+
+POLICIES: dict[str, type[Policy]] = {
+    cls.name: cls for cls in (GreedyPolicy,)
+}
+
+
+def make_policy(name: str, config: ScenarioConfig, **kwargs) -> Policy:
+    """Instantiate the allocator registered as ``name`` (``ValueError`` if unknown)."""
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; known: {', '.join(sorted(POLICIES))}")
+    return POLICIES[name](config, **kwargs)
+
+
+__all__ = ["POLICIES", "Policy", "apply", "make_policy"]

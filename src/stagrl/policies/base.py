@@ -1,0 +1,44 @@
+"""The one allocator interface: ``act(obs) -> actions``, batched.
+
+Every allocator, heuristic or learned, is a :class:`Policy`. ``mode`` says which env entry
+point its actions are for:
+
+- ``"local"``: actions in eq. 3's space (0 = idle, k = k-th observed task) for
+  :meth:`SwarmEnv.step`; decentralised allocators use only the agent's own observation.
+- ``"global"``: a centralised assignment for :meth:`SwarmEnv.step_global` (column of
+  ``obs["global_tasks"]``, ``RELEASE`` or ``KEEP``).
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import torch
+
+from stagrl.config import ScenarioConfig
+
+
+class Policy:
+    """Base class. Subclasses set ``name`` and ``mode`` and implement :meth:`act`."""
+
+    name: ClassVar[str] = ""
+    mode: ClassVar[str] = "local"
+    description: ClassVar[str] = ""
+
+    def __init__(self, config: ScenarioConfig) -> None:
+        self.cfg = config
+
+    def reset(self, num_envs: int) -> None:
+        """Called after each ``env.reset()``; clears any per-episode state."""
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``LongTensor [E, N]`` of actions for the observation ``obs``."""
+        raise NotImplementedError
+
+
+def apply(env, policy: Policy, obs: dict[str, torch.Tensor]):
+    """Ask ``policy`` for actions and step ``env`` through the matching entry point."""
+    actions = policy.act(obs)
+    if policy.mode == "global":
+        return env.step_global(actions)
+    return env.step(actions)
