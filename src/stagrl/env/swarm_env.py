@@ -51,6 +51,7 @@ from stagrl.env.dynamics import integrate
 from stagrl.env.metrics import MetricAccumulator
 from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, sample_episode
 
+_FAR = 1e9  # position of padding tasks: never within any sensing radius
 KEEP = -2  # step_global: leave the agent as it is
 RELEASE = -1  # step_global: drop any travelling target and idle
 
@@ -91,7 +92,7 @@ class SwarmEnv:
         episodes = [sample_episode(cfg, s) for s in self.seeds]
         self.tasks = TaskTable.from_episodes(episodes)
         m = self.tasks.arrival.shape[1]
-        self.num_task_slots = m
+        self.num_task_slots = m  # real tasks + one padding sink column
         self.home = torch.from_numpy(np.stack([ep.home for ep in episodes]).astype(np.float32))
         self.pos = self.home.clone()  # [E, N, 2]
         self.vel = torch.zeros(e, n, 2)  # [E, N, 2]
@@ -103,6 +104,9 @@ class SwarmEnv:
         self.start_time = torch.full((e, m), math.nan)  # [E, M]
         self.end_time = torch.full((e, m), math.nan)  # [E, M] completion or expiry
         self.server = torch.full((e, m), -1, dtype=torch.long)  # [E, M]
+        self._rows = torch.arange(e).unsqueeze(1)  # [E, 1]
+        self._agent_idx = torch.arange(n).expand(e, n)  # [E, N]
+        self._ones = torch.ones(e)
         self.t = 0.0
         self.steps = 0
         self.metrics = MetricAccumulator(e)
@@ -126,7 +130,7 @@ class SwarmEnv:
                 f"valid are 0..{int(count[ei, ai])}"
             )
         choose = free & (actions > 0)
-        slot = (actions - 1).clamp_min(0).unsqueeze(-1)  # [E, N, 1]
+        slot = torch.where(choose, actions - 1, 0).unsqueeze(-1)  # [E, N, 1]
         picked = obs["task_id"].gather(-1, slot).squeeze(-1) if obs["task_id"].shape[-1] \
             else torch.full_like(actions, -1)
         new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
@@ -179,30 +183,29 @@ class SwarmEnv:
     # ------------------------------------------------------------------ dynamics
     def _advance(self, target: torch.Tensor):
         cfg, tk = self.cfg, self.tasks
-        e, n, m = self.num_envs, self.num_agents, self.num_task_slots
+        e, n = self.num_envs, self.num_agents
+        sink = self.num_task_slots - 1  # padding column that absorbs masked scatters
         t_new = self.t + cfg.dt
-        rows = torch.arange(e).unsqueeze(1)  # [E, 1]
-        agent_idx = torch.arange(n).expand(e, n)  # [E, N]
+        agent_idx = self._agent_idx  # [E, N]
         if cfg.ground_when_empty:
             grounded = self.energy <= 0
             target = torch.where(grounded & ~self.in_service, -1, target)
         self.target = target
+        has = target >= 0
+        tgt = torch.where(has, target, sink)  # [E, N] task slot (sink when none)
 
         # -- conflicts on the targets that drive this step's motion (ACR)
-        travelling = (target >= 0) & ~self.in_service  # [E, N]
-        tslot = torch.where(travelling, target, m)  # dummy column m
-        per_task = torch.zeros(e, m + 1).scatter_add_(1, tslot, travelling.float())
+        travelling = has & ~self.in_service  # [E, N]
+        tslot = torch.where(travelling, tgt, sink)
+        per_task = torch.zeros(e, sink + 1).scatter_add_(1, tslot, travelling.float())
         shared = travelling & (per_task.gather(1, tslot) >= 2)  # [E, N]
         self.metrics.add("targeting", travelling.sum(1))
         self.metrics.add("shared", shared.sum(1))
         self.metrics.add("conflict_steps", shared.any(1))
-        self.metrics.add("steps", torch.ones(e))
+        self.metrics.add("steps", self._ones)
 
         # -- motion (eq. 4-5) toward the target task, or home when idle
-        has = target >= 0
-        tgt = target.clamp_min(0)
-        task_pos = tk.pos[rows, tgt]  # [E, N, 2]
-        goal = torch.where(has.unsqueeze(-1), task_pos, self.home)
+        goal = torch.where(has.unsqueeze(-1), tk.pos[self._rows, tgt], self.home)  # [E, N, 2]
         if cfg.ground_when_empty:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
         old_pos = self.pos
@@ -211,71 +214,65 @@ class SwarmEnv:
             cfg.world_size,
         )
         flown = torch.linalg.vector_norm(self.pos - old_pos, dim=-1)  # [E, N]
-        speed = torch.linalg.vector_norm(self.vel, dim=-1)
-        self.heading = torch.where(speed > 1e-6, torch.atan2(self.vel[..., 1], self.vel[..., 0]),
-                                   self.heading)
+        moving = torch.linalg.vector_norm(self.vel, dim=-1) > 1e-6
+        self.heading = torch.where(
+            moving, torch.atan2(self.vel[..., 1], self.vel[..., 0]), self.heading)
         self.energy = (self.energy - cfg.energy_per_metre * flown).clamp_min(0.0)
         reward = -cfg.w_dist * flown  # eq. 9
 
-        # -- arrival / service start: lowest-index arriving agent wins a task
-        status = self.status
-        cand = has & ~self.in_service & arrived
-        cand &= (status.gather(1, tgt) == ACTIVE) & (tk.deadline.gather(1, tgt) >= t_new)
-        cslot = torch.where(cand, tgt, m)
-        first = torch.full((e, m + 1), n, dtype=torch.long).scatter_reduce_(
+        # -- arrival / service start: the lowest-index arriving agent wins a task
+        t_status = self.status.gather(1, tgt)  # [E, N]
+        t_deadline = tk.deadline.gather(1, tgt)
+        t_arrival = tk.arrival.gather(1, tgt)
+        t_service = tk.service.gather(1, tgt)
+        cand = travelling & arrived & (t_status == ACTIVE) & (t_deadline >= t_new)
+        cslot = torch.where(cand, tgt, sink)
+        first = torch.full((e, sink + 1), n, dtype=torch.long).scatter_reduce_(
             1, cslot, torch.where(cand, agent_idx, n), reduce="amin")
         starts = cand & (first.gather(1, cslot) == agent_idx)  # [E, N]
-        sslot = torch.where(starts, tgt, m)
-        started = torch.zeros(e, m + 1, dtype=torch.bool).scatter_(1, sslot, starts)[:, :m]
-        status = torch.where(started, IN_SERVICE, status).to(torch.int8)
-        self.start_time = torch.where(started, t_new, self.start_time)
-        self.server = torch.where(
-            started,
-            torch.full((e, m + 1), -1, dtype=torch.long).scatter_(1, sslot, agent_idx)[:, :m],
-            self.server,
-        )
+        sslot = torch.where(starts, tgt, sink)
+        self.status.scatter_(1, sslot, IN_SERVICE)
+        self.start_time.scatter_(1, sslot, t_new)
+        self.server.scatter_(1, sslot, agent_idx)
         self.in_service = self.in_service | starts
-        response = torch.where(started, t_new - tk.arrival, 0.0).sum(1)
 
         # -- service progress / completion (eq. 8): on site for tau_req
-        done_srv = self.in_service & ~starts
-        elapsed = t_new - self.start_time.gather(1, tgt)
-        done_srv &= elapsed >= tk.service.gather(1, tgt) - 1e-4
-        dslot = torch.where(done_srv, tgt, m)
-        completed = torch.zeros(e, m + 1, dtype=torch.bool).scatter_(1, dslot, done_srv)[:, :m]
-        status = torch.where(completed, COMPLETED, status).to(torch.int8)
-        self.end_time = torch.where(completed, t_new, self.end_time)
-        margin = (tk.deadline - self.start_time) / tk.service  # tau_rem at start / tau_req
-        r_comp = torch.where(done_srv, 1.0 + margin.gather(1, tgt), 0.0)
-        reward = reward + cfg.w_comp * r_comp
+        t_start = self.start_time.gather(1, tgt)
+        done_srv = self.in_service & ~starts & (t_new - t_start >= t_service - 1e-4)
+        dslot = torch.where(done_srv, tgt, sink)
+        self.status.scatter_(1, dslot, COMPLETED)
+        self.end_time.scatter_(1, dslot, t_new)
+        margin = (t_deadline - t_start) / t_service  # tau_rem at service start / tau_req
+        reward = reward + cfg.w_comp * torch.where(done_srv, 1.0 + margin, 0.0)
         self.in_service = self.in_service & ~done_srv
-        latency = torch.where(completed, t_new - tk.arrival, 0.0).sum(1)
+        latency = torch.where(done_srv, t_new - t_arrival, 0.0).sum(1)
+        response = torch.where(done_srv, t_start - t_arrival, 0.0).sum(1)  # ART
+        n_done = done_srv.sum(1)
 
         # -- expiry (eq. 6): unstarted tasks past their deadline leave; eq. 10 penalty
-        expired = (status == ACTIVE) & (tk.arrival <= self.t) & (tk.deadline < t_new)  # [E, M]
-        status = torch.where(expired, EXPIRED, status).to(torch.int8)
-        self.end_time = torch.where(expired, t_new, self.end_time)
-        n_exp = expired.sum(1)
+        expired = (self.status == ACTIVE) & (tk.deadline < t_new) & (tk.arrival <= self.t)
+        n_exp = expired.sum(1)  # [E]
         if bool(n_exp.any()):
-            eidx, eval_ = ob.compact(expired)  # [E, X]
-            epos = tk.pos[rows, eidx]  # [E, X, 2]
+            self.status.masked_fill_(expired, EXPIRED)
+            self.end_time.masked_fill_(expired, t_new)
+            eidx, evalid = ob.compact(expired)  # [E, X]
+            epos = tk.pos[self._rows, eidx]  # [E, X, 2]
             d2 = ((self.pos.unsqueeze(2) - epos.unsqueeze(1)) ** 2).sum(-1)  # [E, N, X]
-            seen = (d2 <= cfg.obs_radius**2) & eval_.unsqueeze(1)
+            seen = (d2 <= cfg.obs_radius**2) & evalid.unsqueeze(1)
             reward = reward - cfg.w_exp * seen.sum(-1)  # eq. 10
-        self.status = status
 
         # -- targets that disappeared (served by another agent, expired, done) free agents
-        keep = self.in_service | ((self.target >= 0) & (status.gather(1, tgt) == ACTIVE))
-        self.target = torch.where(keep, self.target, -1)
+        keep = self.in_service | (has & (self.status.gather(1, tgt) == ACTIVE))
+        self.target = torch.where(keep, target, -1)
 
         # -- metrics
-        self.metrics.add("completed", completed.sum(1))
+        self.metrics.add("completed", n_done)
         self.metrics.add("expired", n_exp)
         self.metrics.add("response", response)
         self.metrics.add("latency", latency)
         self.metrics.add("return", reward.sum(1))
         if self.record_events:
-            self._log(started, completed, expired, t_new, target, travelling)
+            self._log(sslot, dslot, expired, t_new, target, travelling)
         self.t = t_new
         self.steps += 1
         self._obs = self._observe()
@@ -291,12 +288,19 @@ class SwarmEnv:
         open_tasks = (arrived_mask & ((self.status == ACTIVE) | (self.status == IN_SERVICE))).sum(1)
         return self.metrics.episode(open_tasks, arrived_mask.sum(1))
 
-    def _log(self, started, completed, expired, t_new, decided, travelling) -> None:
-        for kind, mask in (("start", started), ("complete", completed), ("expire", expired)):
-            for ei, j in mask.nonzero().tolist():
-                self.events.append({"t": t_new, "env": ei, "kind": kind, "task": j,
-                                    "agent": int(self.server[ei, j]),
-                                    "arrival": float(self.tasks.arrival[ei, j])})
+    def _log(self, sslot, dslot, expired, t_new, decided, travelling) -> None:
+        """Event log for tests and figures (slow; only with ``record_events=True``)."""
+        sink = self.num_task_slots - 1
+        rows = []
+        for kind, slots in (("start", sslot), ("complete", dslot)):
+            for ei, ai in (slots != sink).nonzero().tolist():
+                rows.append((kind, ei, int(slots[ei, ai]), ai))
+        rows += [("expire", ei, j, -1) for ei, j in expired.nonzero().tolist()]
+        for kind, ei, j, ai in rows:
+            self.events.append({"t": t_new, "env": ei, "kind": kind, "task": j, "agent": ai,
+                                "arrival": float(self.tasks.arrival[ei, j]),
+                                "deadline": float(self.tasks.deadline[ei, j]),
+                                "service": float(self.tasks.service[ei, j])})
         self.events.append({"t": self.t, "kind": "targets", "target": decided.clone(),
                             "travelling": travelling.clone()})
 
@@ -304,42 +308,45 @@ class SwarmEnv:
     def _observe(self) -> dict[str, torch.Tensor]:
         cfg, tk = self.cfg, self.tasks
         e, n = self.num_envs, self.num_agents
-        rows = torch.arange(e).unsqueeze(1)
-        arrived = tk.arrival <= self.t
-        open_ = arrived & ((self.status == ACTIVE) | (self.status == IN_SERVICE))  # [E, M]
+        rows = self._rows
+        # global list: every arrived task that is open (unstarted or in service)
+        open_ = (self.status <= IN_SERVICE) & (tk.arrival <= self.t)  # [E, M]
         gidx, gvalid = ob.compact(open_)  # [E, A]
         gpos = tk.pos[rows, gidx]  # [E, A, 2]
-        gserv = tk.service.gather(1, gidx)
+        gbusy = (self.status.gather(1, gidx) == IN_SERVICE) & gvalid  # [E, A]
         grem = tk.deadline.gather(1, gidx) - self.t
-        gbusy = self.status.gather(1, gidx) == IN_SERVICE  # [E, A]
-        gfeat = ob.task_features(gpos, gserv, grem, cfg.world_size, self.time_scale)
+        gfeat = ob.task_features(gpos, tk.service.gather(1, gidx), grem, cfg.world_size,
+                                 self.time_scale)
         gfeat = torch.cat([gfeat, gbusy.unsqueeze(-1).float()], -1) * gvalid.unsqueeze(-1)
 
-        # local star graphs (eq. 2): open, unserved tasks within R_obs, nearest first
-        delta = self.pos.unsqueeze(2) - gpos.unsqueeze(1)  # [E, N, A, 2]  p_i - p_k
-        dist = torch.linalg.vector_norm(delta, dim=-1)  # [E, N, A]
-        seen = (dist <= cfg.obs_radius) & (gvalid & ~gbusy).unsqueeze(1)  # [E, N, A]
+        # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first
+        ucol, uvalid = ob.compact(gvalid & ~gbusy)  # [E, U] columns of the global list
+        upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
+        upos = upos.masked_fill(~uvalid.unsqueeze(-1), _FAR)
+        dist = torch.cdist(self.pos, upos, compute_mode="donot_use_mm_for_euclid_dist")
+        seen = dist <= cfg.obs_radius  # [E, N, U]
         counts = seen.sum(-1)  # [E, N]
         k = int(counts.max()) if counts.numel() else 0
         if cfg.max_obs_tasks is not None:
             k = min(k, cfg.max_obs_tasks)
         self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
         self.metrics.add("dropped", self._dropped)
-        key = torch.where(seen, dist, torch.full_like(dist, math.inf))
-        near_d, near = torch.topk(key, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
-        mask = torch.isfinite(near_d)
-        flat = near.reshape(e, n * k)
-        lid = torch.where(mask, gidx.gather(1, flat).reshape(e, n, k), -1)
-        ldelta = delta.gather(2, near.unsqueeze(-1).expand(e, n, k, 2))
-        lfeat = gfeat[..., :5].gather(1, flat.unsqueeze(-1).expand(e, n * k, 5)).reshape(e, n, k, 5)
-        edges = ob.edge_features(ldelta, near_d.masked_fill(~mask, 0.0), cfg.obs_radius)
-        zero = ~mask.unsqueeze(-1)
+        near_d, near = torch.topk(dist, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
+        mask = near_d <= cfg.obs_radius
+        col = ucol.gather(1, near.reshape(e, n * k))  # [E, N*K] global-list columns
+        lid = torch.where(mask, gidx.gather(1, col).reshape(e, n, k), -1)
+        lfeat = gfeat.gather(1, col.unsqueeze(-1).expand(-1, -1, 6))[..., :5].reshape(e, n, k, 5)
+        ldelta = self.pos.unsqueeze(2) - gpos.gather(1, col.unsqueeze(-1).expand(-1, -1, 2)
+                                                    ).reshape(e, n, k, 2)  # p_i - p_k
+        edges = ob.edge_features(ldelta, near_d, cfg.obs_radius)
+        keep = mask.unsqueeze(-1)
 
         # where each agent's target sits in the global list
-        col = torch.full((e, self.num_task_slots + 1), -1, dtype=torch.long)
-        col.scatter_(1, torch.where(gvalid, gidx, self.num_task_slots),
-                     torch.arange(gidx.shape[1]).expand_as(gidx))
-        gtarget = torch.where(self.target >= 0, col.gather(1, self.target.clamp_min(0)), -1)
+        where = torch.full((e, self.num_task_slots), -1, dtype=torch.long)
+        where.scatter_(1, torch.where(gvalid, gidx, self.num_task_slots - 1),
+                       self._arange(gidx.shape[1]).expand_as(gidx))
+        where[:, -1] = -1
+        gtarget = torch.where(self.target >= 0, where.gather(1, self.target.clamp_min(0)), -1)
 
         free = self.target < 0
         if cfg.ground_when_empty:
@@ -347,8 +354,8 @@ class SwarmEnv:
         return {
             "agent": ob.agent_features(self.pos, self.vel, self.heading, self.energy,
                                        cfg.world_size, cfg.v_max, cfg.energy_capacity),
-            "tasks": lfeat.masked_fill(zero, 0.0),
-            "edges": edges.masked_fill(zero, 0.0),
+            "tasks": lfeat * keep,
+            "edges": edges * keep,
             "task_mask": mask,
             "task_id": lid,
             "action_mask": torch.cat([torch.ones(e, n, 1, dtype=torch.bool), mask], -1),
@@ -361,6 +368,9 @@ class SwarmEnv:
             "global_target": gtarget,
             "time": torch.full((e,), self.t),
         }
+
+    def _arange(self, k: int) -> torch.Tensor:
+        return torch.arange(k).unsqueeze(0)
 
     # ------------------------------------------------------------------ raw state
     def task_positions(self, task_id: torch.Tensor) -> torch.Tensor:

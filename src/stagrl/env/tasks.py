@@ -68,7 +68,8 @@ def sample_episode(cfg: ScenarioConfig, seed: int) -> Episode:
 @dataclass
 class TaskTable:
     """A batch of episodes' tasks as padded tensors. Slot j of env e is the j-th task to
-    arrive in that episode (its id); padding slots have ``arrival = inf``."""
+    arrive in that episode (its id); padding slots have ``arrival = inf``. There is always
+    at least one padding slot at the end (column ``M``), used as a scatter sink."""
 
     arrival: torch.Tensor  # [E, M] float32 (s)
     pos: torch.Tensor  # [E, M, 2] float32 (m)
@@ -79,7 +80,7 @@ class TaskTable:
     @staticmethod
     def from_episodes(episodes: list[Episode]) -> TaskTable:
         e = len(episodes)
-        m = max(1, max(len(ep.arrival) for ep in episodes))
+        m = max(len(ep.arrival) for ep in episodes) + 1
         arrival = np.full((e, m), NEVER, dtype=np.float32)
         pos = np.zeros((e, m, 2), dtype=np.float32)
         deadline = np.full((e, m), NEVER, dtype=np.float32)
