@@ -1,0 +1,326 @@
+"""STGGA actor: spatiotemporal gated graph attention + GRU + pointer policy (eq. 11-21).
+
+One shared network runs every agent's local star graph (agent node i, its K observed task
+nodes, one edge each). Agents share parameters; the B envs and N agents are flattened to
+B*N rows internally.
+
+Inputs (the ``SwarmEnv`` observation, see ``stagrl.env.swarm_env``):
+
+=================  ==================  ================================================
+key                shape               use
+=================  ==================  ================================================
+``agent``          [B, N, 6]  f32      h_i^a, agent node features
+``tasks``          [B, N, K, 5] f32    h_k^m, eq. 11 task node features
+``edges``          [B, N, K, 3] f32    E_ik, eq. 12 edge features
+``task_mask``      [B, N, K] bool      slot holds an observed task
+``task_id``        [B, N, K] long      episode-unique id (-1 padding): follows the gate
+``action_mask``    [B, N, K+1] bool    legal actions; index 0 = idle
+=================  ==================  ================================================
+
+Recurrent state (``initial_state``): ``gru`` [B, N, H] GRU hidden (eq. 18-21), ``gate``
+[B, N, K', d'] the temporal gates g_k^{t-1} of the previous step's slots (eq. 14) and
+``gate_ids`` [B, N, K'] their task ids (-1 = nothing). K' may differ from this step's K.
+
+Outputs of ``forward``: logits [B, N, K+1] over {0 = idle} U observed slots, masked by
+``action_mask`` (illegal = ``MASKED_LOGIT``, so ``Categorical(logits=...)`` gives them
+probability exactly 0), the new state, and extras: ``attention`` alpha [B, N, heads, K]
+(eq. 16), ``gate`` g [B, N, K, d'] (eq. 14; zeros when the gate is ablated) and
+``gate_scale`` [B, N, heads, K], the factor that multiplies e_spa in eq. 15 (ones when
+ablated). Design choices are written up in docs/models-notes.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from stagrl.config import ScenarioConfig
+from stagrl.env.observation import AGENT_FEATURES, EDGE_FEATURES, TASK_FEATURES
+
+MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
+
+
+def _doc(text: str, **kw: Any) -> Any:
+    return field(metadata={"doc": text}, **kw)
+
+
+def _is_int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """Hyper-parameters and ablation switches of :class:`STGGAActor`."""
+
+    hidden: int = _doc("d': width of agent/task/edge embeddings and of the gate g", default=64)
+    heads: int = _doc("M_head: attention heads (eq. 17)", default=4)
+    head_dim: int = _doc("d'': message width per head (eq. 17)", default=16)
+    gru_hidden: int = _doc("d_h: GRU hidden width (eq. 18-21)", default=64)
+    negative_slope: float = _doc("LeakyReLU slope in eq. 13", default=0.2)
+    gate: bool = _doc("temporal gate (eq. 14-15); False = static GAT, e_hat = e_spa", default=True)
+    edge_features: bool = _doc(
+        "use E_ik (eq. 12-13); False = distance-blind attention, edges unused", default=True
+    )
+    masking: bool = _doc(
+        "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
+        default=True,
+    )
+    pad_width: int = _doc(
+        "slots of the zero-padding ablation (masking=False); farther tasks are dropped",
+        default=32,
+    )
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"invalid ActorConfig: {msg}")
+
+        for name in ("hidden", "heads", "head_dim", "gru_hidden", "pad_width"):
+            value = getattr(self, name)
+            need(_is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
+        for name in ("gate", "edge_features", "masking"):
+            value = getattr(self, name)
+            need(isinstance(value, bool), f"{name} must be a bool, got {value!r}")
+        slope = self.negative_slope
+        need(
+            isinstance(slope, int | float) and not isinstance(slope, bool) and 0 <= slope < 1,
+            f"negative_slope must be a number in [0, 1), got {slope!r}",
+        )
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ActorConfig:
+        """Build from a mapping; unknown keys are a ``ValueError``."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"invalid ActorConfig: unknown field(s) {unknown}; known: {known}")
+        return cls(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _check_shape(name: str, tensor: Tensor, expected: tuple[int, ...]) -> None:
+    if tuple(tensor.shape) != expected:
+        raise ValueError(f"{name}: expected shape {list(expected)}, got {list(tensor.shape)}")
+
+
+class STGGAActor(nn.Module):
+    """Shared decentralised actor (paper section 3.2-3.3). See the module docstring."""
+
+    def __init__(self, config: ActorConfig | None = None) -> None:
+        super().__init__()
+        cfg = config if config is not None else ActorConfig()
+        if not isinstance(cfg, ActorConfig):
+            raise ValueError(f"config must be an ActorConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        d, heads = cfg.hidden, cfg.heads
+        # eq. 13: W_a, W_m, W_e and a_spa = [a_a || a_m || a_e] per head (a linear score
+        # of a concatenation is the sum of the three partial scores)
+        self.w_a = nn.Linear(AGENT_FEATURES, d, bias=False)
+        self.w_m = nn.Linear(TASK_FEATURES, d, bias=False)
+        self.att_a = nn.Linear(d, heads, bias=False)
+        self.att_m = nn.Linear(d, heads, bias=False)
+        if cfg.edge_features:
+            self.w_e = nn.Linear(EDGE_FEATURES, d, bias=False)
+            self.att_e = nn.Linear(d, heads, bias=False)
+        if cfg.gate:
+            # eq. 14: g = sigmoid(W_g h_k + U_g g_prev + b_g) (the bias of w_g is b_g)
+            self.w_g = nn.Linear(TASK_FEATURES, d)
+            self.u_g = nn.Linear(d, d, bias=False)
+            # eq. 15 read-out a_g^m: e_hat^m = e_spa^m * (a_g^m . g); 1/d' starts at mean(g)
+            self.a_g = nn.Parameter(torch.full((heads, d), 1.0 / d))
+        # eq. 17: W^m in R^{d'' x d'} for every head, stacked
+        self.w_msg = nn.Linear(d, heads * cfg.head_dim, bias=False)
+        # eq. 18-21, input [z || W_a h_a]
+        self.gru = nn.GRUCell(heads * cfg.head_dim + d, cfg.gru_hidden)
+        # policy head: pointer over slots + idle score
+        key_in = d + (d if cfg.edge_features else 0) + heads
+        self.key = nn.Sequential(nn.Linear(key_in, d), nn.ReLU(), nn.Linear(d, d))
+        self.query = nn.Linear(cfg.gru_hidden, d)
+        self.idle = nn.Sequential(
+            nn.Linear(cfg.gru_hidden, cfg.gru_hidden), nn.ReLU(), nn.Linear(cfg.gru_hidden, 1)
+        )
+        # start near the uniform policy over legal actions
+        for layer in (self.query, self.idle[-1]):
+            nn.init.normal_(layer.weight, std=0.01)
+            nn.init.zeros_(layer.bias)
+
+    # ------------------------------------------------------------------ state
+    def initial_state(self, batch: int, num_agents: int) -> dict[str, Tensor]:
+        """Zero state for ``batch`` envs of ``num_agents`` agents (no gates remembered)."""
+        p = next(self.parameters())
+        return {
+            "gru": p.new_zeros(batch, num_agents, self.cfg.gru_hidden),
+            "gate": p.new_zeros(batch, num_agents, 0, self.cfg.hidden),
+            "gate_ids": torch.full((batch, num_agents, 0), -1, dtype=torch.long, device=p.device),
+        }
+
+    def _reset(
+        self, state: dict[str, Tensor], reset: Tensor | None, b: int, n: int
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        gru, gate, ids = state["gru"], state["gate"], state["gate_ids"]
+        _check_shape("state['gru']", gru, (b, n, self.cfg.gru_hidden))
+        kp = ids.shape[-1] if ids.dim() == 3 else -1
+        _check_shape("state['gate_ids']", ids, (b, n, kp))
+        _check_shape("state['gate']", gate, (b, n, kp, self.cfg.hidden))
+        if reset is None:
+            return gru, gate, ids
+        if reset.dim() == 1:
+            _check_shape("reset", reset, (b,))
+            reset = reset.unsqueeze(1).expand(b, n)
+        _check_shape("reset", reset, (b, n))
+        reset = reset.bool()
+        keep = (~reset).to(gru.dtype)  # [B, N]
+        return (
+            gru * keep.unsqueeze(-1),
+            gate * keep[..., None, None],
+            ids.masked_fill(reset.unsqueeze(-1), -1),
+        )
+
+    # ------------------------------------------------------------------ forward
+    def forward(
+        self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        """One decision step for every agent. ``reset`` ([B] or [B, N] bool) zeroes the
+        state of those rows first (episode starts). Returns ``(logits [B, N, K+1],
+        new_state, extras)``."""
+        cfg = self.cfg
+        agent = obs["agent"]
+        if agent.dim() != 3 or agent.shape[-1] != AGENT_FEATURES:
+            raise ValueError(
+                f"obs['agent']: expected shape [B, N, {AGENT_FEATURES}], got {list(agent.shape)}"
+            )
+        b, n, _ = agent.shape
+        mask = obs["task_mask"]
+        k = mask.shape[-1] if mask.dim() == 3 else -1
+        _check_shape("obs['task_mask']", mask, (b, n, k))
+        _check_shape("obs['tasks']", obs["tasks"], (b, n, k, TASK_FEATURES))
+        _check_shape("obs['edges']", obs["edges"], (b, n, k, EDGE_FEATURES))
+        _check_shape("obs['task_id']", obs["task_id"], (b, n, k))
+        _check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
+        gru, gate, gate_ids = self._reset(state, reset, b, n)
+
+        bn, kp = b * n, gate_ids.shape[-1]
+        b_mask = mask.reshape(bn, k)  # [BN, K]
+        b_valid = b_mask.unsqueeze(-1)
+        b_tasks = obs["tasks"].reshape(bn, k, TASK_FEATURES).masked_fill(~b_valid, 0.0)
+        b_edges = obs["edges"].reshape(bn, k, EDGE_FEATURES).masked_fill(~b_valid, 0.0)
+        b_ids = obs["task_id"].reshape(bn, k).masked_fill(~b_mask, -1)  # [BN, K]
+        b_amask = obs["action_mask"].reshape(bn, k + 1).clone()  # [BN, K+1]
+        b_amask[:, 1:] &= b_mask
+        b_agent = agent.reshape(bn, AGENT_FEATURES)
+
+        if cfg.masking:
+            attn_mask = b_mask
+            s_tasks, s_edges, s_ids, s_amask = b_tasks, b_edges, b_ids, b_amask
+        else:
+            # zero-padding ablation: the first pad_width observed slots (nearest first by
+            # the env contract) are packed into pad_width zero-padded slots; the softmax
+            # sees every one of them
+            p = cfg.pad_width
+            rank = b_mask.long().cumsum(-1) - 1  # [BN, K] position among observed slots
+            kept = b_mask & (rank < p)  # [BN, K]
+            dest = torch.where(kept, rank, p)  # [BN, K]; p = sink column, dropped later
+
+            def pack(x: Tensor, fill: float | int | bool) -> Tensor:
+                out = x.new_full((bn, p + 1, *x.shape[2:]), fill)
+                index = dest.view(bn, k, *([1] * (x.dim() - 2))).expand_as(x)
+                return out.scatter(1, index, x)[:, :p]
+
+            s_tasks = pack(b_tasks, 0.0)  # [BN, P, 5]
+            s_edges = pack(b_edges, 0.0)  # [BN, P, 3]
+            s_ids = pack(b_ids, -1)  # [BN, P]
+            s_amask = torch.cat([b_amask[:, :1], pack(b_amask[:, 1:] & kept, False)], -1)
+            attn_mask = torch.ones_like(s_ids, dtype=torch.bool)  # [BN, P]
+
+        s = s_ids.shape[1]
+        b_gru = gru.reshape(bn, cfg.gru_hidden)
+        b_gate_prev = gate.reshape(bn, kp, cfg.hidden)
+        b_ids_prev = gate_ids.reshape(bn, kp)
+
+        # eq. 13: spatial attention logits per head
+        a_emb = self.w_a(b_agent)  # [BN, d']
+        m_emb = self.w_m(s_tasks)  # [BN, S, d']
+        score = self.att_a(a_emb).unsqueeze(1) + self.att_m(m_emb)  # [BN, S, heads]
+        if cfg.edge_features:
+            e_emb = self.w_e(s_edges)  # [BN, S, d']
+            score = score + self.att_e(e_emb)
+        e_spa = F.leaky_relu(score, cfg.negative_slope).transpose(1, 2)  # [BN, heads, S]
+
+        if cfg.gate:
+            # eq. 14: previous gate of the same task id (new tasks / padding: zeros)
+            known = (s_ids >= 0).unsqueeze(-1)  # [BN, S, 1]
+            match = (s_ids.unsqueeze(-1) == b_ids_prev.unsqueeze(-2)) & known  # [BN, S, K']
+            g_prev = torch.bmm(match.to(m_emb.dtype), b_gate_prev)  # [BN, S, d']
+            g = torch.sigmoid(self.w_g(s_tasks) + self.u_g(g_prev))  # [BN, S, d']
+            g = g * known.to(g.dtype) if cfg.masking else g
+            # eq. 15: scalar e_spa^m times the head's read-out of g
+            scale = torch.einsum("bsd,hd->bhs", g, self.a_g)  # [BN, heads, S]
+            e_hat = e_spa * scale  # [BN, heads, S]
+        else:
+            g = m_emb.new_zeros(bn, s, cfg.hidden)  # [BN, S, d']
+            scale = torch.ones_like(e_spa)  # [BN, heads, S]
+            e_hat = e_spa
+
+        # eq. 16: softmax over the attended slots; an agent that sees nothing gets alpha = 0
+        att = attn_mask.unsqueeze(1)  # [BN, 1, S]
+        alpha = torch.softmax(e_hat.masked_fill(~att, MASKED_LOGIT), -1) * att  # [BN, heads, S]
+
+        # eq. 17: z = ||_m sum_k alpha^m_k W^m (W_m h_k)
+        msg = self.w_msg(m_emb).view(bn, s, cfg.heads, cfg.head_dim)  # [BN, S, heads, d'']
+        z = torch.einsum("bhs,bshd->bhd", alpha, msg).reshape(bn, -1)  # [BN, heads*d'']
+
+        # eq. 18-21: GRU on [z || W_a h_a]
+        h = self.gru(torch.cat([z, a_emb], -1), b_gru)  # [BN, H]
+
+        # policy head: idle score + scaled dot-product pointer over slots
+        parts = [m_emb, e_emb] if cfg.edge_features else [m_emb]
+        key = self.key(torch.cat([*parts, e_hat.transpose(1, 2)], -1))  # [BN, S, d']
+        query = self.query(h)  # [BN, d']
+        pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
+        s_logits = torch.cat([self.idle(h), pointer], -1)  # [BN, S+1]
+        s_logits = s_logits.masked_fill(~s_amask, MASKED_LOGIT)
+
+        if cfg.masking:
+            logits, attention, gate_out, scale_out = s_logits, alpha, g, scale
+        else:
+            # map the packed slots back to the env's K slots; dropped slots are masked
+            src = rank.clamp(0, max(s - 1, 0))  # [BN, K]
+            slot_logits = s_logits[:, 1:].gather(1, src).masked_fill(~kept, MASKED_LOGIT)
+            logits = torch.cat([s_logits[:, :1], slot_logits], -1)  # [BN, K+1]
+            heads_src = src.unsqueeze(1).expand(bn, cfg.heads, k)  # [BN, heads, K]
+            kept_h = kept.unsqueeze(1)
+            attention = alpha.gather(2, heads_src) * kept_h
+            scale_out = scale.gather(2, heads_src) * kept_h
+            gate_src = src.unsqueeze(-1).expand(bn, k, cfg.hidden)
+            gate_out = g.gather(1, gate_src) * kept.unsqueeze(-1)  # [BN, K, d']
+
+        if cfg.gate:
+            new_gate, new_ids = g.view(b, n, s, cfg.hidden), s_ids.view(b, n, s)
+        else:
+            new_gate, new_ids = gate[:, :, :0], gate_ids[:, :, :0]
+        new_state = {"gru": h.view(b, n, cfg.gru_hidden), "gate": new_gate, "gate_ids": new_ids}
+        extras = {
+            "attention": attention.view(b, n, cfg.heads, k),
+            "gate": gate_out.reshape(b, n, k, cfg.hidden),
+            "gate_scale": scale_out.reshape(b, n, cfg.heads, k),
+        }
+        return logits.view(b, n, k + 1), new_state, extras
+
+
+def make_actor(
+    config: ActorConfig | None = None, scenario: ScenarioConfig | None = None
+) -> STGGAActor:
+    """Factory for trainers. ``scenario`` is accepted so that every model factory has one
+    signature; the actor needs nothing from it (observations are already normalised and
+    the network is independent of N and K)."""
+    if scenario is not None and not isinstance(scenario, ScenarioConfig):
+        raise ValueError(f"scenario must be a ScenarioConfig, got {type(scenario).__name__}")
+    return STGGAActor(config if config is not None else ActorConfig())

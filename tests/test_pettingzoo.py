@@ -1,0 +1,184 @@
+"""PettingZoo conformance of the ParallelEnv adapter (stagrl.env.pettingzoo)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import data_equivalence
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+from stagrl.config import ScenarioConfig
+from stagrl.env.pettingzoo import parallel_env
+
+SMALL = ScenarioConfig(num_agents=4, arrival_rate=0.3, horizon=40)
+# dense: every agent sees most of the world, so a small cap drops tasks
+DENSE = ScenarioConfig(num_agents=5, arrival_rate=1.5, horizon=30, obs_radius=1500.0)
+
+
+def masked_random(env, obs, rng: np.random.Generator) -> dict[str, int]:
+    """A uniformly random allowed action per live agent."""
+    return {a: int(rng.choice(np.flatnonzero(obs[a]["action_mask"]))) for a in env.agents}
+
+
+def rollout(env, seed: int, action_seed: int) -> list:
+    rng = np.random.default_rng(action_seed)
+    obs, infos = env.reset(seed=seed)
+    trace = [(obs, infos)]
+    while env.agents:
+        step = env.step(masked_random(env, obs, rng))
+        obs = step[0]
+        trace.append(step)
+    return trace
+
+
+def test_parallel_api() -> None:
+    parallel_api_test(parallel_env(SMALL, max_obs_tasks=8, seed=0), num_cycles=SMALL.horizon + 5)
+
+
+def test_parallel_seed() -> None:
+    parallel_seed_test(lambda: parallel_env(SMALL, max_obs_tasks=8))
+    parallel_seed_test(lambda: parallel_env(max_obs_tasks=16))  # default scenario
+
+
+def test_same_seed_same_episode_over_the_whole_horizon() -> None:
+    # parallel_seed_test stops after one step; compare full episodes here
+    first = rollout(parallel_env(SMALL, max_obs_tasks=8, seed=5), seed=11, action_seed=0)
+    again = rollout(parallel_env(SMALL, max_obs_tasks=8, seed=99), seed=11, action_seed=0)
+    assert len(first) == len(again) == SMALL.horizon + 1
+    for a, b in zip(first[:-1], again[:-1], strict=True):
+        assert data_equivalence(a, b, exact=True)
+    other = rollout(parallel_env(SMALL, max_obs_tasks=8), seed=12, action_seed=0)
+    assert not data_equivalence(first[0][0], other[0][0])
+
+
+def test_reset_without_seed_moves_on_and_reseeding_repeats() -> None:
+    env = parallel_env(SMALL, max_obs_tasks=8, seed=3)
+    obs3, _ = env.reset()
+    obs4, _ = env.reset()
+    again3, _ = env.reset(seed=3)
+    assert data_equivalence(obs3, again3, exact=True)
+    assert not data_equivalence(obs3, obs4)
+
+
+def test_observations_stay_in_their_spaces_over_a_rollout() -> None:
+    env = parallel_env(DENSE, max_obs_tasks=6, seed=0)
+    trace = rollout(env, seed=1, action_seed=1)
+    steps = 0
+    for step in trace:
+        obs, infos = step[0], step[-1]
+        for agent, o in obs.items():
+            assert env.observation_space(agent).contains(o), agent
+            assert o["action_mask"][0] == 1
+            present = o["observation"][-env.max_obs_tasks :]
+            # a free agent may pick exactly the observed slots; a committed one only idles
+            expected = present.astype(np.int8) if infos[agent]["free"] else 0
+            assert np.array_equal(o["action_mask"][1:], np.broadcast_to(expected, present.shape))
+        steps += 1
+    assert steps == DENSE.horizon + 1
+    rewards, terminations, truncations, infos = trace[-1][1:]
+    assert set(truncations) == set(env.possible_agents) and all(truncations.values())
+    assert not any(terminations.values())
+    assert all(isinstance(r, float) for r in rewards.values())
+    assert env.agents == []
+    assert isinstance(infos["uav_0"]["episode"]["tcr"], float)
+    env.reset(seed=1)
+    assert env.state_space.contains(env.state())
+    assert env.state().shape == (DENSE.num_agents * env.obs_dim,)
+
+
+def test_dropped_counter_under_a_tiny_cap() -> None:
+    # idle everywhere: trajectories do not depend on the cap, so the uncapped env's counts
+    # tell how many tasks the cap of 1 must drop
+    capped = parallel_env(DENSE, max_obs_tasks=1, seed=0)
+    wide = parallel_env(DENSE, max_obs_tasks=256, seed=0)
+    assert capped.env.cfg.max_obs_tasks == 1
+    (obs_c, info_c), (obs_w, info_w) = capped.reset(seed=2), wide.reset(seed=2)
+    total = 0
+    while True:  # every observation, the one at the horizon included
+        seen = np.array([obs_w[a]["observation"][-256:].sum() for a in obs_w])
+        expect = int(np.clip(seen - 1, 0, None).sum())
+        assert all(info_c[a]["dropped_obs_tasks"] == expect for a in info_c)
+        assert all(info_w[a]["dropped_obs_tasks"] == 0 for a in info_w)
+        for a in obs_c:  # the kept slot is the nearest one
+            np.testing.assert_array_equal(
+                obs_c[a]["observation"][:14], obs_w[a]["observation"][:14]
+            )
+        total += expect
+        if not capped.agents:
+            break
+        idle = dict.fromkeys(capped.agents, 0)
+        obs_c, _, _, _, info_c = capped.step(idle)
+        obs_w, _, _, _, info_w = wide.step(idle)
+    assert total > 0
+    assert capped.env.metrics.sums["dropped"][0] == total
+
+
+def test_masked_out_actions_raise() -> None:
+    env = parallel_env(DENSE, max_obs_tasks=4, seed=0)
+    obs, _ = env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    found = False
+    while env.agents and not found:
+        for agent in env.agents:
+            banned = np.flatnonzero(obs[agent]["action_mask"] == 0)
+            if len(banned):
+                actions = dict.fromkeys(env.agents, 0)
+                actions[agent] = int(banned[-1])
+                with pytest.raises(ValueError, match="masked out"):
+                    env.step(actions)
+                found = True
+                break
+        obs = env.step(masked_random(env, obs, rng))[0]
+    assert found
+    env.reset(seed=0)
+    idle = dict.fromkeys(env.agents, 0)
+    for bad in (-1, 5, 2.0, True, np.zeros(2, dtype=int)):
+        with pytest.raises(ValueError):
+            env.step({**idle, "uav_0": bad})
+    with pytest.raises(ValueError, match="missing"):
+        env.step({a: 0 for a in env.agents[1:]})
+    with pytest.raises(ValueError, match="unexpected"):
+        env.step({**idle, "uav_99": 0})
+
+
+def test_committed_agent_may_only_idle() -> None:
+    env = parallel_env(DENSE, max_obs_tasks=4, seed=0)
+    obs, infos = env.reset(seed=0)
+    while env.agents:
+        busy = [a for a in env.agents if not infos[a]["free"]]
+        if busy:
+            break
+        actions = {a: 1 if obs[a]["action_mask"][1] else 0 for a in env.agents}
+        obs, _, _, _, infos = env.step(actions)
+    assert busy, "no agent committed in the rollout"
+    agent = busy[0]
+    assert obs[agent]["action_mask"].tolist() == [1, 0, 0, 0, 0]
+    assert infos[agent]["target"] >= 0
+    with pytest.raises(ValueError, match="committed"):
+        env.step({**dict.fromkeys(env.agents, 0), agent: 1})
+
+
+def test_unmasked_space_sampling_is_legal() -> None:
+    env = parallel_env(DENSE, max_obs_tasks=8, seed=0)
+    obs, _ = env.reset(seed=4)
+    for agent in env.agents:
+        env.action_space(agent).seed(0)
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        assert all(obs[a]["action_mask"][actions[a]] for a in env.agents)
+        obs = env.step(actions)[0]
+
+
+def test_bad_arguments_and_render() -> None:
+    with pytest.raises(ValueError, match="max_obs_tasks"):
+        parallel_env(SMALL, max_obs_tasks=0)
+    with pytest.raises(ValueError, match="render_mode"):
+        parallel_env(SMALL, render_mode="human")
+    env = parallel_env(SMALL, max_obs_tasks=4, seed=0, render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step(dict.fromkeys(env.agents, 0))
+    image = env.render()
+    assert image.ndim == 3 and image.shape[2] == 3 and image.dtype == np.uint8
+    env.close()
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert parallel_env(SMALL, max_obs_tasks=4).render() is None
