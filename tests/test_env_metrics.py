@@ -75,7 +75,9 @@ def test_reward_completion_and_expiry_terms():
             if v.get("t") != t or v["kind"] == "targets":
                 continue
             if v["kind"] == "complete":
-                start = next(s for s in env.events if s["kind"] == "start" and s["task"] == v["task"])
+                start = next(
+                    s for s in env.events if s["kind"] == "start" and s["task"] == v["task"]
+                )
                 want[v["agent"]] += 1 + (v["deadline"] - start["t"]) / v["service"]
             elif v["kind"] == "expire":
                 p = env.tasks.pos[0, v["task"]]

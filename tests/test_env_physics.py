@@ -84,7 +84,7 @@ def test_expiry_exactly_at_deadline_and_service_duration(small_rollout):
 
 def test_agent_stays_on_site_during_service(small_rollout):
     env, trace, _ = small_rollout
-    for pos0, _, pos1, vel1, obs, _ in trace:
+    for _, _, pos1, vel1, obs, _ in trace:
         serving = obs["in_service"]
         tp = env.task_positions(obs["target"])
         assert torch.allclose(pos1[serving], tp[serving], atol=1e-3)
@@ -94,7 +94,7 @@ def test_agent_stays_on_site_during_service(small_rollout):
 def test_observation_contract(small_rollout):
     env, trace, _ = small_rollout
     r = env.cfg.obs_radius
-    for pos0, _, pos1, _, obs, _ in trace:
+    for _, _, pos1, _, obs, _ in trace:
         mask, ids = obs["task_mask"], obs["task_id"]
         k = mask.shape[-1]
         assert obs["action_mask"].shape[-1] == k + 1 and bool(obs["action_mask"][..., 0].all())
@@ -177,12 +177,13 @@ def test_arrive_controller_stops_on_goal():
     pos = torch.tensor([[0.0, 0.0]])
     vel = torch.zeros(1, 2)
     goal = torch.tensor([[300.0, 400.0]])
-    for step in range(100):
+    steps = 0
+    for steps in range(1, 101):  # noqa: B007
         pos, vel, arrived = integrate(pos, vel, goal, 25.0, 5.0, 1.0, 5.0, 2000.0)
         if bool(arrived.all()):
             break
     assert bool(arrived.all()) and torch.equal(pos, goal) and float(vel.abs().max()) == 0
-    assert 20 <= step <= 30  # 500 m at <= 25 m/s with 5 m/s^2 ramps
+    assert 20 <= steps <= 31  # 500 m at <= 25 m/s with 5 m/s^2 ramps
 
 
 def test_arrival_process_rate_and_ramp():

@@ -65,32 +65,64 @@ class ScenarioConfig:
         def is_num(x: Any) -> bool:
             return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
-        need(is_int(self.num_agents) and self.num_agents > 0,
-             f"num_agents must be a positive integer, got {self.num_agents!r}")
-        need(is_int(self.horizon) and self.horizon > 0,
-             f"horizon must be a positive integer, got {self.horizon!r}")
-        for name in ("arrival_rate", "world_size", "dt", "v_max", "a_max", "arrival_radius",
-                     "obs_radius", "deadline_min", "deadline_max", "service_min",
-                     "service_max", "energy_capacity", "energy_per_metre",
-                     "w_comp", "w_dist", "w_exp"):
-            need(is_num(getattr(self, name)),
-                 f"{name} must be a finite number, got {getattr(self, name)!r}")
+        need(
+            is_int(self.num_agents) and self.num_agents > 0,
+            f"num_agents must be a positive integer, got {self.num_agents!r}",
+        )
+        need(
+            is_int(self.horizon) and self.horizon > 0,
+            f"horizon must be a positive integer, got {self.horizon!r}",
+        )
+        for name in (
+            "arrival_rate",
+            "world_size",
+            "dt",
+            "v_max",
+            "a_max",
+            "arrival_radius",
+            "obs_radius",
+            "deadline_min",
+            "deadline_max",
+            "service_min",
+            "service_max",
+            "energy_capacity",
+            "energy_per_metre",
+            "w_comp",
+            "w_dist",
+            "w_exp",
+        ):
+            need(
+                is_num(getattr(self, name)),
+                f"{name} must be a finite number, got {getattr(self, name)!r}",
+            )
         need(self.arrival_rate >= 0, f"arrival_rate must be >= 0, got {self.arrival_rate}")
-        need(self.rate_profile in RATE_PROFILES,
-             f"rate_profile must be one of {RATE_PROFILES}, got {self.rate_profile!r}")
+        need(
+            self.rate_profile in RATE_PROFILES,
+            f"rate_profile must be one of {RATE_PROFILES}, got {self.rate_profile!r}",
+        )
         for name in ("world_size", "dt", "v_max", "a_max", "obs_radius", "energy_capacity"):
             need(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
         need(self.arrival_radius >= 0, f"arrival_radius must be >= 0, got {self.arrival_radius}")
-        need(self.energy_per_metre >= 0,
-             f"energy_per_metre must be >= 0, got {self.energy_per_metre}")
-        need(0 < self.deadline_min <= self.deadline_max,
-             f"deadline range [{self.deadline_min}, {self.deadline_max}] is empty or not > 0")
-        need(0 < self.service_min <= self.service_max,
-             f"service range [{self.service_min}, {self.service_max}] is empty or not > 0")
-        need(isinstance(self.ground_when_empty, bool),
-             f"ground_when_empty must be a bool, got {self.ground_when_empty!r}")
-        need(self.max_obs_tasks is None or (is_int(self.max_obs_tasks) and self.max_obs_tasks > 0),
-             f"max_obs_tasks must be None or a positive integer, got {self.max_obs_tasks!r}")
+        need(
+            self.energy_per_metre >= 0,
+            f"energy_per_metre must be >= 0, got {self.energy_per_metre}",
+        )
+        need(
+            0 < self.deadline_min <= self.deadline_max,
+            f"deadline range [{self.deadline_min}, {self.deadline_max}] is empty or not > 0",
+        )
+        need(
+            0 < self.service_min <= self.service_max,
+            f"service range [{self.service_min}, {self.service_max}] is empty or not > 0",
+        )
+        need(
+            isinstance(self.ground_when_empty, bool),
+            f"ground_when_empty must be a bool, got {self.ground_when_empty!r}",
+        )
+        need(
+            self.max_obs_tasks is None or (is_int(self.max_obs_tasks) and self.max_obs_tasks > 0),
+            f"max_obs_tasks must be None or a positive integer, got {self.max_obs_tasks!r}",
+        )
 
     # -- construction helpers -------------------------------------------------------
     @classmethod
@@ -103,8 +135,7 @@ class ScenarioConfig:
         unknown = sorted(set(data) - set(cls.field_names()))
         if unknown:
             raise ValueError(
-                f"invalid ScenarioConfig: unknown field(s) {unknown}; "
-                f"known: {cls.field_names()}"
+                f"invalid ScenarioConfig: unknown field(s) {unknown}; known: {cls.field_names()}"
             )
         return cls(**data)
 

@@ -15,7 +15,11 @@ def clip_norm(x: torch.Tensor, limit: float) -> torch.Tensor:
 
 
 def arrive_control(
-    pos: torch.Tensor, vel: torch.Tensor, goal: torch.Tensor, v_max: float, a_max: float,
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    goal: torch.Tensor,
+    v_max: float,
+    a_max: float,
     dt: float,
 ) -> torch.Tensor:
     """Low-level control u (eq. 5's input) steering toward ``goal``.
@@ -31,8 +35,14 @@ def arrive_control(
 
 
 def integrate(
-    pos: torch.Tensor, vel: torch.Tensor, goal: torch.Tensor, v_max: float, a_max: float,
-    dt: float, arrival_radius: float, world_size: float,
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    goal: torch.Tensor,
+    v_max: float,
+    a_max: float,
+    dt: float,
+    arrival_radius: float,
+    world_size: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One step of eq. 4-5 toward ``goal``; returns ``(pos, vel, arrived)``.
 

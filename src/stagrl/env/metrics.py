@@ -20,8 +20,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-METRICS = ("tcr", "art", "acr", "latency", "conflict_steps", "completed", "expired", "open",
-           "arrived", "return")
+METRICS = (
+    "tcr",
+    "art",
+    "acr",
+    "latency",
+    "conflict_steps",
+    "completed",
+    "expired",
+    "open",
+    "arrived",
+    "return",
+)
 
 
 @dataclass
@@ -32,8 +42,18 @@ class MetricAccumulator:
     sums: dict[str, torch.Tensor] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        for key in ("completed", "expired", "response", "latency", "targeting", "shared",
-                    "conflict_steps", "steps", "dropped", "return"):
+        for key in (
+            "completed",
+            "expired",
+            "response",
+            "latency",
+            "targeting",
+            "shared",
+            "conflict_steps",
+            "steps",
+            "dropped",
+            "return",
+        ):
             self.sums[key] = torch.zeros(self.num_envs, dtype=torch.float64)
 
     def add(self, key: str, value: torch.Tensor) -> None:
@@ -48,8 +68,9 @@ class MetricAccumulator:
             "tcr": torch.where(resolved > 0, 100.0 * s["completed"] / resolved, nan),
             "art": torch.where(s["completed"] > 0, s["response"] / s["completed"], nan),
             "latency": torch.where(s["completed"] > 0, s["latency"] / s["completed"], nan),
-            "acr": torch.where(s["targeting"] > 0, 100.0 * s["shared"] / s["targeting"],
-                               torch.zeros_like(nan)),
+            "acr": torch.where(
+                s["targeting"] > 0, 100.0 * s["shared"] / s["targeting"], torch.zeros_like(nan)
+            ),
             "conflict_steps": 100.0 * s["conflict_steps"] / s["steps"].clamp_min(1),
             "completed": s["completed"].clone(),
             "expired": s["expired"].clone(),

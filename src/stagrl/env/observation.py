@@ -37,24 +37,42 @@ def compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def agent_features(
-    pos: torch.Tensor, vel: torch.Tensor, heading: torch.Tensor, energy: torch.Tensor,
-    world_size: float, v_max: float, energy_capacity: float,
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    heading: torch.Tensor,
+    energy: torch.Tensor,
+    world_size: float,
+    v_max: float,
+    energy_capacity: float,
 ) -> torch.Tensor:
     """``[E, N, 6]`` normalised agent state."""
     return torch.cat(
-        [pos / world_size, vel / v_max, (heading / math.pi).unsqueeze(-1),
-         (energy / energy_capacity).unsqueeze(-1)], dim=-1,
+        [
+            pos / world_size,
+            vel / v_max,
+            (heading / math.pi).unsqueeze(-1),
+            (energy / energy_capacity).unsqueeze(-1),
+        ],
+        dim=-1,
     )
 
 
 def task_features(
-    pos: torch.Tensor, service: torch.Tensor, remaining: torch.Tensor, world_size: float,
+    pos: torch.Tensor,
+    service: torch.Tensor,
+    remaining: torch.Tensor,
+    world_size: float,
     time_scale: float,
 ) -> torch.Tensor:
     """``[..., 5]`` eq. 11 node features from task position, tau_req and tau_rem."""
     return torch.cat(
-        [pos / world_size, (service / time_scale).unsqueeze(-1),
-         (remaining / time_scale).unsqueeze(-1), (remaining / service).unsqueeze(-1)], dim=-1,
+        [
+            pos / world_size,
+            (service / time_scale).unsqueeze(-1),
+            (remaining / time_scale).unsqueeze(-1),
+            (remaining / service).unsqueeze(-1),
+        ],
+        dim=-1,
     )
 
 

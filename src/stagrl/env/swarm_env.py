@@ -61,8 +61,13 @@ class SwarmEnv:
     ``s + e`` (same whatever ``num_envs`` and slot). Each later ``reset()`` without a seed
     moves on to the next ``num_envs`` seeds."""
 
-    def __init__(self, config: ScenarioConfig | None = None, num_envs: int = 1, seed: int = 0,
-                 record_events: bool = False) -> None:
+    def __init__(
+        self,
+        config: ScenarioConfig | None = None,
+        num_envs: int = 1,
+        seed: int = 0,
+        record_events: bool = False,
+    ) -> None:
         if not isinstance(num_envs, int) or num_envs <= 0:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
         self.cfg = config if config is not None else ScenarioConfig()
@@ -78,8 +83,9 @@ class SwarmEnv:
         self._obs: dict[str, torch.Tensor] | None = None
 
     # ------------------------------------------------------------------ reset
-    def reset(self, seed: int | None = None, seeds: list[int] | None = None
-              ) -> dict[str, torch.Tensor]:
+    def reset(
+        self, seed: int | None = None, seeds: list[int] | None = None
+    ) -> dict[str, torch.Tensor]:
         """Start E new episodes: seeds ``seed + e`` (or the explicit list ``seeds``)."""
         if seeds is None:
             base = self._next_seed if seed is None else int(seed)
@@ -131,8 +137,11 @@ class SwarmEnv:
             )
         choose = free & (actions > 0)
         slot = torch.where(choose, actions - 1, 0).unsqueeze(-1)  # [E, N, 1]
-        picked = obs["task_id"].gather(-1, slot).squeeze(-1) if obs["task_id"].shape[-1] \
+        picked = (
+            obs["task_id"].gather(-1, slot).squeeze(-1)
+            if obs["task_id"].shape[-1]
             else torch.full_like(actions, -1)
+        )
         new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
         return self._advance(new_target)
 
@@ -159,8 +168,9 @@ class SwarmEnv:
                 f"global assignment {int(assignment[ei, ai])} invalid for env {ei} agent {ai}:"
                 f" expected -2, -1 or a column of an unserved task in 0..{width - 1}"
             )
-        new_target = torch.where(assignment >= 0, gid,
-                                 torch.where(assignment == RELEASE, -1, self.target))
+        new_target = torch.where(
+            assignment >= 0, gid, torch.where(assignment == RELEASE, -1, self.target)
+        )
         new_target = torch.where(self.in_service, self.target, new_target)
         return self._advance(new_target)
 
@@ -210,13 +220,20 @@ class SwarmEnv:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
         old_pos = self.pos
         self.pos, self.vel, arrived = integrate(
-            self.pos, self.vel, goal, cfg.v_max, cfg.a_max, cfg.dt, cfg.arrival_radius,
+            self.pos,
+            self.vel,
+            goal,
+            cfg.v_max,
+            cfg.a_max,
+            cfg.dt,
+            cfg.arrival_radius,
             cfg.world_size,
         )
         flown = torch.linalg.vector_norm(self.pos - old_pos, dim=-1)  # [E, N]
         moving = torch.linalg.vector_norm(self.vel, dim=-1) > 1e-6
         self.heading = torch.where(
-            moving, torch.atan2(self.vel[..., 1], self.vel[..., 0]), self.heading)
+            moving, torch.atan2(self.vel[..., 1], self.vel[..., 0]), self.heading
+        )
         self.energy = (self.energy - cfg.energy_per_metre * flown).clamp_min(0.0)
         reward = -cfg.w_dist * flown  # eq. 9
 
@@ -228,7 +245,8 @@ class SwarmEnv:
         cand = travelling & arrived & (t_status == ACTIVE) & (t_deadline >= t_new)
         cslot = torch.where(cand, tgt, sink)
         first = torch.full((e, sink + 1), n, dtype=torch.long).scatter_reduce_(
-            1, cslot, torch.where(cand, agent_idx, n), reduce="amin")
+            1, cslot, torch.where(cand, agent_idx, n), reduce="amin"
+        )
         starts = cand & (first.gather(1, cslot) == agent_idx)  # [E, N]
         sslot = torch.where(starts, tgt, sink)
         self.status.scatter_(1, sslot, IN_SERVICE)
@@ -297,12 +315,26 @@ class SwarmEnv:
                 rows.append((kind, ei, int(slots[ei, ai]), ai))
         rows += [("expire", ei, j, -1) for ei, j in expired.nonzero().tolist()]
         for kind, ei, j, ai in rows:
-            self.events.append({"t": t_new, "env": ei, "kind": kind, "task": j, "agent": ai,
-                                "arrival": float(self.tasks.arrival[ei, j]),
-                                "deadline": float(self.tasks.deadline[ei, j]),
-                                "service": float(self.tasks.service[ei, j])})
-        self.events.append({"t": self.t, "kind": "targets", "target": decided.clone(),
-                            "travelling": travelling.clone()})
+            self.events.append(
+                {
+                    "t": t_new,
+                    "env": ei,
+                    "kind": kind,
+                    "task": j,
+                    "agent": ai,
+                    "arrival": float(self.tasks.arrival[ei, j]),
+                    "deadline": float(self.tasks.deadline[ei, j]),
+                    "service": float(self.tasks.service[ei, j]),
+                }
+            )
+        self.events.append(
+            {
+                "t": self.t,
+                "kind": "targets",
+                "target": decided.clone(),
+                "travelling": travelling.clone(),
+            }
+        )
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> dict[str, torch.Tensor]:
@@ -315,8 +347,9 @@ class SwarmEnv:
         gpos = tk.pos[rows, gidx]  # [E, A, 2]
         gbusy = (self.status.gather(1, gidx) == IN_SERVICE) & gvalid  # [E, A]
         grem = tk.deadline.gather(1, gidx) - self.t
-        gfeat = ob.task_features(gpos, tk.service.gather(1, gidx), grem, cfg.world_size,
-                                 self.time_scale)
+        gfeat = ob.task_features(
+            gpos, tk.service.gather(1, gidx), grem, cfg.world_size, self.time_scale
+        )
         gfeat = torch.cat([gfeat, gbusy.unsqueeze(-1).float()], -1) * gvalid.unsqueeze(-1)
 
         # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first
@@ -336,15 +369,19 @@ class SwarmEnv:
         col = ucol.gather(1, near.reshape(e, n * k))  # [E, N*K] global-list columns
         lid = torch.where(mask, gidx.gather(1, col).reshape(e, n, k), -1)
         lfeat = gfeat.gather(1, col.unsqueeze(-1).expand(-1, -1, 6))[..., :5].reshape(e, n, k, 5)
-        ldelta = self.pos.unsqueeze(2) - gpos.gather(1, col.unsqueeze(-1).expand(-1, -1, 2)
-                                                    ).reshape(e, n, k, 2)  # p_i - p_k
+        ldelta = self.pos.unsqueeze(2) - gpos.gather(
+            1, col.unsqueeze(-1).expand(-1, -1, 2)
+        ).reshape(e, n, k, 2)  # p_i - p_k
         edges = ob.edge_features(ldelta, near_d, cfg.obs_radius)
         keep = mask.unsqueeze(-1)
 
         # where each agent's target sits in the global list
         where = torch.full((e, self.num_task_slots), -1, dtype=torch.long)
-        where.scatter_(1, torch.where(gvalid, gidx, self.num_task_slots - 1),
-                       self._arange(gidx.shape[1]).expand_as(gidx))
+        where.scatter_(
+            1,
+            torch.where(gvalid, gidx, self.num_task_slots - 1),
+            self._arange(gidx.shape[1]).expand_as(gidx),
+        )
         where[:, -1] = -1
         gtarget = torch.where(self.target >= 0, where.gather(1, self.target.clamp_min(0)), -1)
 
@@ -352,8 +389,15 @@ class SwarmEnv:
         if cfg.ground_when_empty:
             free &= self.energy > 0
         return {
-            "agent": ob.agent_features(self.pos, self.vel, self.heading, self.energy,
-                                       cfg.world_size, cfg.v_max, cfg.energy_capacity),
+            "agent": ob.agent_features(
+                self.pos,
+                self.vel,
+                self.heading,
+                self.energy,
+                cfg.world_size,
+                cfg.v_max,
+                cfg.energy_capacity,
+            ),
             "tasks": lfeat * keep,
             "edges": edges * keep,
             "task_mask": mask,

@@ -93,6 +93,9 @@ class TaskTable:
             service[i, :k] = ep.service
         count = torch.tensor([len(ep.arrival) for ep in episodes], dtype=torch.long)
         return TaskTable(
-            torch.from_numpy(arrival), torch.from_numpy(pos), torch.from_numpy(deadline),
-            torch.from_numpy(service), count,
+            torch.from_numpy(arrival),
+            torch.from_numpy(pos),
+            torch.from_numpy(deadline),
+            torch.from_numpy(service),
+            count,
         )

@@ -5,9 +5,10 @@ from __future__ import annotations
 from stagrl.config import ScenarioConfig
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.greedy import GreedyPolicy
+from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
 
 POLICIES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (GreedyPolicy,)
+    cls.name: cls for cls in (GreedyPolicy, HungarianPolicy, DeadlineHungarianPolicy)
 }
 
 

@@ -1,0 +1,334 @@
+"""The ``stagrl`` command.
+
+::
+
+    stagrl evaluate [--policy NAME ...] [--agents N] [--rate L] [--episodes K] [--seed S]
+                    [--num-envs E] [--json PATH] [--set key=value ...]
+    stagrl render --policy NAME --out episode.gif [--agents N] [--rate L] [--seed S]
+                  [--steps K] [--fps F]
+    stagrl bench env [--num-envs E ...] [--steps K]
+
+Bad input of any kind ends with one line ``stagrl: error: <message>`` on stderr and exit
+status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from stagrl import __version__
+from stagrl.config import ScenarioConfig
+from stagrl.experiments.evaluate import (
+    EVAL_SEED,
+    evaluate,
+    format_table,
+    results_payload,
+    write_json,
+)
+from stagrl.policies import POLICIES, make_policy
+
+PROG = "stagrl"
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad command-line input; reported as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    # argparse would print the usage block and exit; we want one line and to return.
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(message)
+
+
+# ---------------------------------------------------------------------- --set key=value
+def parse_value(text: str) -> Any:
+    """``None``/``null`` -> None, ``true``/``false`` -> bool, then int, float, else str."""
+    low = text.strip().lower()
+    if low in ("none", "null"):
+        return None
+    if low in ("true", "false"):
+        return low == "true"
+    for convert in (int, float):
+        try:
+            return convert(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_set(items: Sequence[str]) -> dict[str, Any]:
+    """``["key=value", ...]`` -> ``{key: parsed value}`` (``ValueError`` on bad items)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        if key in out:
+            raise ValueError(f"--set {key} given twice")
+        out[key] = parse_value(value.strip())
+    return out
+
+
+def build_config(args: argparse.Namespace) -> ScenarioConfig:
+    """ScenarioConfig defaults, then ``--agents`` / ``--rate``, then ``--set``."""
+    overrides = parse_set(args.set or [])
+    for flag, key in (("--agents", "num_agents"), ("--rate", "arrival_rate")):
+        value = getattr(args, key)
+        if value is None:
+            continue
+        if key in overrides and overrides[key] != value:
+            raise ValueError(f"{flag} {value} conflicts with --set {key}={overrides[key]}")
+        overrides[key] = value
+    return ScenarioConfig.from_dict(overrides)
+
+
+def _fields_epilog() -> str:
+    lines = ["ScenarioConfig fields for --set key=value (default in brackets):"]
+    for f in fields(ScenarioConfig):
+        lines.append(f"  {f.name:<18} {f.metadata.get('doc', '')} [{f.default!r}]")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- parser
+def _add_scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--agents",
+        dest="num_agents",
+        type=int,
+        default=None,
+        metavar="N",
+        help="number of UAVs N (default 30)",
+    )
+    p.add_argument(
+        "--rate",
+        dest="arrival_rate",
+        type=float,
+        default=None,
+        metavar="L",
+        help="mean task arrival rate lambda, tasks/s (default 0.6)",
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any ScenarioConfig field (repeatable; list below)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="STA-GRL UAV-swarm task allocation simulator")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="rank allocators on held-out episodes beside the paper's numbers",
+        description="Evaluate allocators on episodes seed, seed+1, ... and print TCR / ART / "
+        "ACR with 95%% CIs beside the paper's Table 2 / Table 3 numbers where they exist.",
+        epilog=_fields_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ev.add_argument(
+        "--policy",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"allocator (repeatable; default: all of {', '.join(POLICIES)})",
+    )
+    _add_scenario_args(ev)
+    ev.add_argument(
+        "--episodes",
+        type=int,
+        default=500,
+        metavar="K",
+        help="episodes per policy (default 500, as in the paper)",
+    )
+    ev.add_argument(
+        "--seed",
+        type=int,
+        default=EVAL_SEED,
+        metavar="S",
+        help=f"first episode seed (default {EVAL_SEED}; training uses seeds below)",
+    )
+    ev.add_argument(
+        "--num-envs",
+        type=int,
+        default=250,
+        metavar="E",
+        help="episodes run side by side (default 250)",
+    )
+    ev.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write per-episode and aggregate metrics here (atomically)",
+    )
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    rd = sub.add_parser(
+        "render",
+        help="write a GIF of one episode",
+        epilog=_fields_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    rd.add_argument(
+        "--policy", required=True, metavar="NAME", help=f"allocator: one of {', '.join(POLICIES)}"
+    )
+    rd.add_argument("--out", required=True, type=Path, metavar="PATH", help="output GIF")
+    _add_scenario_args(rd)
+    rd.add_argument(
+        "--seed",
+        type=int,
+        default=EVAL_SEED,
+        metavar="S",
+        help=f"episode seed (default {EVAL_SEED})",
+    )
+    rd.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        metavar="K",
+        help="stop after K steps (default: the whole horizon)",
+    )
+    rd.add_argument("--fps", type=int, default=8, metavar="F", help="frames per second")
+    rd.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    bn = sub.add_parser("bench", help="benchmarks")
+    bsub = bn.add_subparsers(dest="target", required=True, metavar="TARGET")
+    be = bsub.add_parser("env", help="simulator agent-steps/s with greedy actions")
+    be.add_argument(
+        "--num-envs",
+        type=int,
+        nargs="+",
+        default=[1, 64, 256],
+        metavar="E",
+        help="batch sizes to time (default 1 64 256)",
+    )
+    be.add_argument("--steps", type=int, default=300, metavar="K", help="steps per size")
+    be.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
+    be.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    return parser
+
+
+# ---------------------------------------------------------------------- commands
+def _check_out_path(path: Path, flag: str) -> None:
+    """Fail before a long run, not after it, when the output cannot be written there."""
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory; expected a file path")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{flag} {path}: folder {parent} does not exist")
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    config = build_config(args)
+    names = args.policy if args.policy else list(POLICIES)
+    unknown = [n for n in names if n not in POLICIES]
+    if unknown:
+        raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
+    if args.json is not None:
+        _check_out_path(args.json, "--json")
+    progress = not args.no_progress and sys.stderr.isatty()
+    t0 = time.perf_counter()
+    results = evaluate(names, config, args.episodes, args.seed, args.num_envs, progress)
+    wall = time.perf_counter() - t0
+    print(format_table(results, config, args.episodes, args.seed))
+    times = ", ".join(f"{name} {r['seconds']:.1f} s" for name, r in results.items())
+    print(f"wall time: {times}; total {wall:.1f} s")
+    if args.json is not None:
+        payload = results_payload(
+            results,
+            config,
+            args.episodes,
+            args.seed,
+            args.num_envs,
+            extra={"argv": list(args.argv)},
+        )
+        try:
+            write_json(args.json, payload)
+        except OSError as exc:
+            raise ValueError(f"cannot write --json {args.json}: {exc}") from exc
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    config = build_config(args)
+    policy = make_policy(args.policy, config)
+    if args.steps is not None and args.steps <= 0:
+        raise ValueError(f"--steps must be a positive integer, got {args.steps}")
+    if args.fps <= 0:
+        raise ValueError(f"--fps must be a positive integer, got {args.fps}")
+    _check_out_path(args.out, "--out")
+    try:
+        from stagrl.env.render import render_episode
+    except ImportError as exc:
+        raise ValueError(f"rendering is unavailable: {exc}") from exc
+    progress = not args.no_progress and sys.stderr.isatty()
+    try:
+        info = render_episode(
+            config,
+            policy,
+            args.seed,
+            args.out,
+            max_steps=args.steps,
+            fps=args.fps,
+            progress=progress,
+        )
+    except OSError as exc:
+        raise ValueError(f"cannot write --out {args.out}: {exc}") from exc
+    print(f"wrote {args.out}")
+    for key, value in (info or {}).items():
+        if isinstance(value, float):
+            print(f"  {key}: {value:.2f}")
+        elif isinstance(value, int | str | bool):
+            print(f"  {key}: {value}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from stagrl.experiments.bench import bench_env
+
+    bench_env(
+        num_envs=args.num_envs, steps=args.steps, num_agents=args.agents, arrival_rate=args.rate
+    )
+    return 0
+
+
+COMMANDS = {"evaluate": cmd_evaluate, "render": cmd_render, "bench": cmd_bench}
+
+
+def _one_line(message: str) -> str:
+    return re.sub(r"\s*\n\s*", " ", str(message)).strip()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``stagrl`` command; returns the exit status (2 for bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser().parse_args(argv)
+        args.argv = argv
+        return COMMANDS[args.command](args)
+    except SystemExit as exc:  # --help / --version
+        return exc.code if isinstance(exc.code, int) else 0
+    except (UsageError, ValueError) as exc:
+        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Experiment drivers: evaluation against the paper's tables and benchmarks."""

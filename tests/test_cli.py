@@ -1,0 +1,191 @@
+"""The ``stagrl`` command: one-line errors with exit status 2, a small real run, --json."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from stagrl import cli
+from stagrl.experiments import evaluate as ev
+from stagrl.policies import POLICIES
+
+TINY = ["--episodes", "4", "--agents", "5", "--set", "horizon=30", "--no-progress"]
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    rc = cli.main(list(argv))
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def assert_one_line_error(rc: int, err: str, *needles: str) -> None:
+    assert rc == 2
+    assert "Traceback" not in err
+    lines = err.strip("\n").split("\n")
+    assert len(lines) == 1, err
+    assert lines[0].startswith("stagrl: error: ")
+    for needle in needles:
+        assert needle in lines[0]
+
+
+@pytest.mark.parametrize(
+    ("argv", "needles"),
+    [
+        (["evaluate", "--policy", "nope"], ["unknown policy 'nope'", "greedy"]),
+        (["evaluate", "--agents", "0"], ["num_agents must be a positive integer, got 0"]),
+        (["evaluate", "--rate", "-1"], ["arrival_rate must be >= 0, got -1.0"]),
+        (["evaluate", "--set", "obs_radius=0"], ["obs_radius must be > 0, got 0"]),
+        (["evaluate", "--set", "nosuchfield=1"], ["unknown field(s) ['nosuchfield']"]),
+        (["evaluate", "--set", "horizon"], ["--set expects key=value, got 'horizon'"]),
+        (["evaluate", "--set", "horizon=1.5"], ["horizon must be a positive integer"]),
+        (["evaluate", "--set", "horizon=5", "--set", "horizon=6"], ["given twice"]),
+        (["evaluate", "--agents", "4", "--set", "num_agents=5"], ["conflicts"]),
+        (["evaluate", "--agents", "x"], ["--agents: invalid int value: 'x'"]),
+        (["evaluate", "--episodes", "0"], ["episodes must be a positive integer, got 0"]),
+        (["evaluate", "--num-envs", "0"], ["num_envs must be a positive integer, got 0"]),
+        (["evaluate", "--json", "no/such/dir/out.json"], ["does not exist"]),
+        (["evaluate", "--bogus"], ["unrecognized arguments: --bogus"]),
+        (["frobnicate"], ["invalid choice: 'frobnicate'"]),
+        ([], ["required"]),
+        (["bench"], ["required"]),
+        (["render", "--policy", "nope", "--out", "x.gif"], ["unknown policy 'nope'"]),
+        (["render", "--policy", "greedy"], ["--out"]),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(
+    capsys: pytest.CaptureFixture[str], argv: list[str], needles: list[str]
+) -> None:
+    rc, out, err = run(capsys, *argv)
+    assert out == ""
+    assert_one_line_error(rc, err, *needles)
+
+
+def test_help_exits_0(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, _ = run(capsys, "evaluate", "--help")
+    assert rc == 0
+    assert "--set" in out and "obs_radius" in out  # field docs double as help
+
+
+def test_parse_value() -> None:
+    assert cli.parse_value("None") is None
+    assert cli.parse_value("null") is None
+    assert cli.parse_value("true") is True
+    assert cli.parse_value("False") is False
+    assert cli.parse_value("30") == 30 and isinstance(cli.parse_value("30"), int)
+    assert cli.parse_value("1e-4") == 1e-4
+    assert cli.parse_value("constant") == "constant"
+    assert cli.parse_set(["max_obs_tasks=none", "rate_profile=constant"]) == {
+        "max_obs_tasks": None,
+        "rate_profile": "constant",
+    }
+
+
+def test_tiny_evaluate_writes_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    path = tmp_path / "out.json"
+    rc, out, err = run(capsys, "evaluate", "--policy", "greedy", *TINY, "--json", str(path))
+    assert rc == 0, err
+    assert "| greedy " in out and "TCR (%)" in out and f"wrote {path}" in out
+    data = json.loads(path.read_text())
+    for key in ("stagrl_version", "config", "seed", "episodes", "num_envs", "policies"):
+        assert key in data
+    assert data["episodes"] == 4 and data["seed"] == ev.EVAL_SEED
+    assert data["config"]["num_agents"] == 5 and data["config"]["horizon"] == 30
+    assert list(data["policies"]) == ["greedy"]
+    greedy = data["policies"]["greedy"]
+    assert {"tcr", "art", "acr", "latency", "conflict_steps"} <= set(greedy["per_episode"])
+    assert all(len(v) == 4 for v in greedy["per_episode"].values())
+    assert greedy["summary"]["acr"]["n"] == 4
+    assert greedy["paper"] is None  # N = 5 is not in the paper
+    assert not [p for p in tmp_path.iterdir() if p.name != "out.json"]  # no temp file left
+
+
+def test_default_is_every_registered_policy(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    path = tmp_path / "all.json"
+    rc, _, err = run(
+        capsys,
+        "evaluate",
+        "--episodes",
+        "2",
+        "--agents",
+        "3",
+        "--set",
+        "horizon=5",
+        "--no-progress",
+        "--json",
+        str(path),
+    )
+    assert rc == 0, err
+    assert list(json.loads(path.read_text())["policies"]) == list(POLICIES)
+
+
+def test_failed_run_keeps_existing_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    path = tmp_path / "out.json"
+    path.write_text("old\n")
+    rc, _, err = run(capsys, "evaluate", *TINY, "--agents", "0", "--json", str(path))
+    assert_one_line_error(rc, err)
+    rc, _, err = run(capsys, "evaluate", "--policy", "nope", *TINY, "--json", str(path))
+    assert_one_line_error(rc, err)
+    assert path.read_text() == "old\n"
+
+
+def test_write_failure_keeps_existing_json(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "out.json"
+    path.write_text("old\n")
+
+    def broken_replace(src: str, dst: str) -> None:
+        raise OSError("disk full")
+
+    monkeypatch.setattr(os, "replace", broken_replace)
+    rc, _, err = run(capsys, "evaluate", "--policy", "greedy", *TINY, "--json", str(path))
+    assert_one_line_error(rc, err, "cannot write --json", "disk full")
+    assert path.read_text() == "old\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]  # temp file removed
+
+
+def test_bench_env_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = run(
+        capsys, "bench", "env", "--num-envs", "1", "2", "--steps", "3", "--agents", "3"
+    )
+    assert rc == 0, err
+    assert "agent-steps/s" in out and len(out.strip().splitlines()) == 4
+
+
+def test_console_script_error_is_one_line() -> None:
+    exe = shutil.which("stagrl", path=str(Path(sys.executable).parent)) or shutil.which("stagrl")
+    if exe is None:
+        pytest.skip("stagrl console script not installed")
+    proc = subprocess.run(
+        [exe, "evaluate", "--policy", "nope"], capture_output=True, text=True, timeout=120
+    )
+    assert proc.stdout == ""
+    assert_one_line_error(proc.returncode, proc.stderr, "unknown policy 'nope'")
+
+
+def test_render_writes_gif(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    pytest.importorskip("stagrl.env.render")
+    out_path = tmp_path / "episode.gif"
+    rc, out, err = run(
+        capsys,
+        "render",
+        "--policy",
+        "greedy",
+        "--out",
+        str(out_path),
+        "--agents",
+        "3",
+        "--steps",
+        "3",
+        "--no-progress",
+    )
+    assert rc == 0, err
+    assert out_path.stat().st_size > 0 and f"wrote {out_path}" in out

@@ -1,0 +1,219 @@
+"""Allocators: the matching core vs brute force, deadline exclusion, rollout invariants."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from stagrl.config import ScenarioConfig
+from stagrl.env import KEEP, RELEASE, SwarmEnv
+from stagrl.policies import POLICIES, apply, make_policy
+from stagrl.policies.hungarian import (
+    DeadlineHungarianPolicy,
+    HungarianPolicy,
+    assign,
+    assign_batch,
+    travel_time,
+)
+
+CFG = ScenarioConfig()  # L = 2000 m, v_max = 25 m/s, a_max = 5 m/s^2
+TIME_SCALE = max(CFG.deadline_max, CFG.service_max)
+
+
+# ----------------------------------------------------------------- assign vs brute force
+def brute_force(cost: np.ndarray) -> tuple[int, float]:
+    """Most allowed (finite) pairs, then least cost, over every partial injective map."""
+    rows, cols = cost.shape
+    best = (0, 0.0)
+    for image in itertools.product(range(-1, cols), repeat=rows):
+        used = [c for c in image if c >= 0]
+        if len(used) != len(set(used)):
+            continue
+        pairs = [(r, c) for r, c in enumerate(image) if c >= 0]
+        if any(not math.isfinite(cost[r, c]) for r, c in pairs):
+            continue
+        total = sum(cost[r, c] for r, c in pairs)
+        if len(pairs) > best[0] or (len(pairs) == best[0] and total < best[1]):
+            best = (len(pairs), total)
+    return best
+
+
+def check_matching(cost: np.ndarray, pick: np.ndarray) -> tuple[int, float]:
+    assert pick.shape == (cost.shape[0],) and pick.dtype == np.int64
+    used = pick[pick >= 0]
+    assert len(used) == len(set(used.tolist())), "a column used twice"
+    assert ((pick >= -1) & (pick < cost.shape[1])).all()
+    pairs = [(r, int(c)) for r, c in enumerate(pick) if c >= 0]
+    assert all(math.isfinite(cost[r, c]) for r, c in pairs), "a forbidden pair was used"
+    return len(pairs), float(sum(cost[r, c] for r, c in pairs))
+
+
+@pytest.mark.parametrize("forbid", [0.0, 0.4])
+def test_assign_matches_brute_force(forbid):
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        rows, cols = int(rng.integers(1, 5)), int(rng.integers(0, 6))
+        cost = rng.uniform(-5.0, 100.0, (rows, cols)).round(1)
+        cost[rng.random((rows, cols)) < forbid] = np.inf
+        count, total = check_matching(cost, assign(cost))
+        best_count, best_total = brute_force(cost)
+        assert count == best_count, cost
+        assert total == pytest.approx(best_total, abs=1e-9), cost
+
+
+def test_assign_prefers_more_pairs_over_less_cost():
+    # row 1 can only take column 0; the cheap matching {0: 0} leaves row 1 unmatched
+    cost = np.array([[1.0, 1000.0], [50.0, np.inf]])
+    assert assign(cost).tolist() == [1, 0]
+    assert assign(np.full((2, 3), np.inf)).tolist() == [-1, -1]
+
+
+def test_assign_batch_matches_per_matrix_assign():
+    rng = np.random.default_rng(11)
+    cost = rng.uniform(0.0, 3000.0, (6, 5, 7))
+    cost[rng.random(cost.shape) < 0.5] = np.inf
+    cost[2] = np.inf  # an env with nothing allowed
+    batch = assign_batch(cost)
+    for e in range(6):
+        assert check_matching(cost[e], batch[e]) == check_matching(cost[e], assign(cost[e]))
+    part = assign_batch(cost, np.array([1, 4]))
+    assert (part[[0, 2, 3, 5]] == -1).all()
+    assert (part[[1, 4]] == batch[[1, 4]]).all()
+
+
+@pytest.mark.parametrize("bad", [np.zeros(3), np.array([[np.nan]]), np.array([[-np.inf]])])
+def test_assign_rejects_bad_costs(bad):
+    with pytest.raises(ValueError):
+        assign(bad)
+
+
+# ----------------------------------------------------------------- hand-made observations
+def make_obs(agents, tasks, in_service=None, time=0.0) -> dict[str, torch.Tensor]:
+    """One-env observation with agents at ``agents [(x, y)]`` (m) and tasks
+    ``[(x, y, tau_rem, served)]``; only the keys the global allocators read."""
+    n, a = len(agents), len(tasks)
+    agent = torch.zeros(1, n, 6)
+    agent[0, :, :2] = torch.tensor(agents, dtype=torch.float32) / CFG.world_size
+    agent[0, :, 5] = 1.0
+    feats = torch.zeros(1, a, 6)
+    for j, (x, y, rem, served) in enumerate(tasks):
+        feats[0, j] = torch.tensor(
+            [
+                x / CFG.world_size,
+                y / CFG.world_size,
+                60 / TIME_SCALE,
+                rem / TIME_SCALE,
+                rem / 60,
+                float(served),
+            ]
+        )
+    busy = torch.zeros(1, n, dtype=torch.bool) if in_service is None else torch.tensor([in_service])
+    return {
+        "agent": agent,
+        "global_tasks": feats,
+        "global_task_mask": torch.ones(1, a, dtype=bool),
+        "in_service": busy,
+        "time": torch.tensor([time]),
+    }
+
+
+def test_travel_time_includes_ramp_allowance():
+    assert travel_time(np.array(500.0), 25.0, 5.0) == pytest.approx(500 / 25 + 5)
+
+
+def test_deadline_policy_skips_unreachable_nearest_task():
+    # nearest task: 100 m -> 100/25 + 25/5 = 9 s needed, only 8.5 s left; other: 500 m, 60 s
+    obs = make_obs([(1000, 1000)], [(1100, 1000, 8.5, 0), (1500, 1000, 60.0, 0)])
+    assert HungarianPolicy(CFG).act(obs).tolist() == [[0]]
+    assert DeadlineHungarianPolicy(CFG).act(obs).tolist() == [[1]]
+    # with 9.5 s left the nearest one is reachable again
+    obs = make_obs([(1000, 1000)], [(1100, 1000, 9.5, 0), (1500, 1000, 60.0, 0)])
+    assert DeadlineHungarianPolicy(CFG).act(obs).tolist() == [[0]]
+
+
+def test_deadline_policy_maximises_feasible_pairs_and_releases_the_rest():
+    # min distance pairs 0-0 (50 m) and 1-1 (461 m), but agent 1 needs 461/25 + 5 = 23.4 s
+    # for task 1 (22 s left); agent 0 can make task 1 (21 s) and agent 1 task 0 (17 s).
+    # Agent 2 can make neither and is released.
+    obs = make_obs(
+        [(1000, 1000), (1050, 1300), (0, 0)], [(1050, 1000, 30.0, 0), (1400, 1000, 22.0, 0)]
+    )
+    assert HungarianPolicy(CFG).act(obs).tolist() == [[0, 1, RELEASE]]
+    assert DeadlineHungarianPolicy(CFG).act(obs).tolist() == [[1, 0, RELEASE]]
+
+
+def test_served_tasks_and_agents_in_service_are_left_alone():
+    obs = make_obs(
+        [(1000, 1000), (1200, 1200)],
+        [(1000, 1000, 60.0, 1), (1500, 1000, 60, 0)],
+        in_service=[True, False],
+    )
+    for policy in (HungarianPolicy(CFG), DeadlineHungarianPolicy(CFG)):
+        assert policy.act(obs).tolist() == [[KEEP, 1]]
+
+
+def test_hungarian_recomputes_only_every_interval():
+    obs = make_obs([(1000, 1000)], [(1100, 1000, 60.0, 0)], time=3.0)
+    assert HungarianPolicy(CFG).act(obs).tolist() == [[KEEP]]
+    assert HungarianPolicy(CFG, interval=3).act(obs).tolist() == [[0]]
+    assert DeadlineHungarianPolicy(CFG).act(obs).tolist() == [[0]]
+
+
+# ----------------------------------------------------------------- rollouts
+SMALL = ScenarioConfig(num_agents=5, arrival_rate=0.3, horizon=60)
+
+
+def rollout(name: str, num_envs: int = 4):
+    """Yield ``(obs, next_obs, info)`` for every step of one batch of episodes."""
+    env = SwarmEnv(SMALL, num_envs=num_envs, seed=3)
+    policy = make_policy(name, SMALL)
+    obs = env.reset()
+    policy.reset(num_envs)
+    done = torch.zeros(num_envs, dtype=torch.bool)
+    while not bool(done.all()):
+        next_obs, _, done, info = apply(env, policy, obs)
+        yield obs, next_obs, info
+        obs = next_obs
+
+
+@pytest.mark.parametrize("name", ["hungarian", "hungarian-dl"])
+def test_centralised_allocators_have_no_conflicts(name):
+    steps = list(rollout(name))
+    episode = steps[-1][2]["episode"]
+    assert torch.equal(episode["acr"], torch.zeros(4, dtype=torch.float64))
+    assert any(bool(next_obs["in_service"].any()) for _, next_obs, _ in steps)
+
+
+def test_hungarian_changes_targets_only_on_recomputation_steps():
+    retargeted = 0
+    for obs, next_obs, _ in rollout("hungarian"):
+        before, after = obs["target"], next_obs["target"]
+        changed = after != before
+        if round(float(obs["time"][0]) / SMALL.dt) % 10 == 0:
+            retargeted += int((changed & (after >= 0)).sum())
+        else:
+            # between recomputations a target can only vanish (task served, done or expired)
+            assert not bool((changed & (after >= 0)).any())
+    assert retargeted > 0
+
+
+# ----------------------------------------------------------------- registry and validation
+def test_registry():
+    assert POLICIES["hungarian"] is HungarianPolicy
+    assert POLICIES["hungarian-dl"] is DeadlineHungarianPolicy
+    assert make_policy("hungarian", SMALL).interval == 10
+    assert make_policy("hungarian-dl", SMALL).interval == 1
+    assert make_policy("hungarian", SMALL, interval=5).interval == 5
+    with pytest.raises(ValueError, match="unknown policy"):
+        make_policy("nope", SMALL)
+
+
+@pytest.mark.parametrize("cls", [HungarianPolicy, DeadlineHungarianPolicy])
+@pytest.mark.parametrize("interval", [0, -3, 2.0, True, None])
+def test_invalid_interval(cls, interval):
+    with pytest.raises(ValueError, match="interval"):
+        cls(SMALL, interval=interval)
