@@ -63,20 +63,25 @@ def task_features(
     remaining: torch.Tensor,
     world_size: float,
     time_scale: float,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``[..., 5]`` eq. 11 node features from task position, tau_req and tau_rem."""
-    return torch.cat(
-        [
-            pos / world_size,
-            (service / time_scale).unsqueeze(-1),
-            (remaining / time_scale).unsqueeze(-1),
-            (remaining / service).unsqueeze(-1),
-        ],
-        dim=-1,
-    )
+    """``[..., 5]`` eq. 11 node features from task position (m), tau_req and tau_rem (s),
+    written into ``out`` when given."""
+    if out is None:
+        out = torch.empty(*service.shape, TASK_FEATURES)
+    torch.div(pos, world_size, out=out[..., 0:2])
+    torch.div(service, time_scale, out=out[..., 2])
+    torch.div(remaining, time_scale, out=out[..., 3])
+    torch.div(remaining, service, out=out[..., 4])
+    return out
 
 
 def edge_features(delta: torch.Tensor, dist: torch.Tensor, obs_radius: float) -> torch.Tensor:
-    """``[..., 3]`` eq. 12 edge features; ``delta = p_i - p_k``, ``dist = |delta|``."""
-    unit = delta / (dist.unsqueeze(-1) + 1e-6)
-    return torch.cat([unit, (dist / obs_radius).unsqueeze(-1)], dim=-1)
+    """``[..., 3]`` eq. 12 edge features; ``delta = p_i - p_k``, ``dist = |delta|``.
+
+    A slot with ``dist = inf`` (padding) gets all-zero features."""
+    out = torch.empty(*dist.shape, EDGE_FEATURES)
+    torch.div(delta, dist.unsqueeze(-1) + 1e-6, out=out[..., 0:2])
+    torch.div(dist, obs_radius, out=out[..., 2])
+    out[..., 2].nan_to_num_(posinf=0.0)
+    return out

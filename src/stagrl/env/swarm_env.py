@@ -344,18 +344,24 @@ class SwarmEnv:
         # global list: every arrived task that is open (unstarted or in service)
         open_ = (self.status <= IN_SERVICE) & (tk.arrival <= self.t)  # [E, M]
         gidx, gvalid = ob.compact(open_)  # [E, A]
-        gpos = tk.pos[rows, gidx]  # [E, A, 2]
-        gbusy = (self.status.gather(1, gidx) == IN_SERVICE) & gvalid  # [E, A]
-        grem = tk.deadline.gather(1, gidx) - self.t
-        gfeat = ob.task_features(
-            gpos, tk.service.gather(1, gidx), grem, cfg.world_size, self.time_scale
-        )
-        gfeat = torch.cat([gfeat, gbusy.unsqueeze(-1).float()], -1) * gvalid.unsqueeze(-1)
+        width = gidx.shape[1]
+        # one padding row at column A (zero features, id -1) that padded slots point to
+        gidx_p = torch.cat([gidx, torch.zeros(e, 1, dtype=torch.long)], 1)  # [E, A+1]
+        gvalid_p = torch.cat([gvalid, torch.zeros(e, 1, dtype=torch.bool)], 1)
+        gpos = tk.pos[rows, gidx_p] * gvalid_p.unsqueeze(-1)  # [E, A+1, 2] metres
+        gbusy = (self.status.gather(1, gidx_p) == IN_SERVICE) & gvalid_p  # [E, A+1]
+        gserv = tk.service.gather(1, gidx_p)
+        grem = tk.deadline.gather(1, gidx_p) - self.t
+        gfeat = torch.empty(e, width + 1, ob.GLOBAL_TASK_FEATURES)  # [E, A+1, 6]
+        ob.task_features(gpos, gserv, grem, cfg.world_size, self.time_scale, out=gfeat[..., :5])
+        gfeat[..., 5] = gbusy
+        gfeat.mul_(gvalid_p.unsqueeze(-1))
+        gid_p = torch.where(gvalid_p, gidx_p, -1)  # [E, A+1]
 
         # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first
-        ucol, uvalid = ob.compact(gvalid & ~gbusy)  # [E, U] columns of the global list
+        ucol, uvalid = ob.compact(gvalid & ~gbusy[:, :width])  # [E, U] global-list columns
         upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
-        upos = upos.masked_fill(~uvalid.unsqueeze(-1), _FAR)
+        upos.masked_fill_(~uvalid.unsqueeze(-1), _FAR)
         dist = torch.cdist(self.pos, upos, compute_mode="donot_use_mm_for_euclid_dist")
         seen = dist <= cfg.obs_radius  # [E, N, U]
         counts = seen.sum(-1)  # [E, N]
@@ -366,21 +372,20 @@ class SwarmEnv:
         self.metrics.add("dropped", self._dropped)
         near_d, near = torch.topk(dist, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
         mask = near_d <= cfg.obs_radius
-        col = ucol.gather(1, near.reshape(e, n * k))  # [E, N*K] global-list columns
-        lid = torch.where(mask, gidx.gather(1, col).reshape(e, n, k), -1)
-        lfeat = gfeat.gather(1, col.unsqueeze(-1).expand(-1, -1, 6))[..., :5].reshape(e, n, k, 5)
-        ldelta = self.pos.unsqueeze(2) - gpos.gather(
-            1, col.unsqueeze(-1).expand(-1, -1, 2)
-        ).reshape(e, n, k, 2)  # p_i - p_k
-        edges = ob.edge_features(ldelta, near_d, cfg.obs_radius)
-        keep = mask.unsqueeze(-1)
+        col = torch.where(mask, ucol.gather(1, near.reshape(e, n * k)).reshape(e, n, k), width)
+        col = col.reshape(e, n * k)  # [E, N*K] global-list column (A = padding row)
+        lid = gid_p.gather(1, col).reshape(e, n, k)
+        lfeat = gfeat[..., :5].gather(1, col.unsqueeze(-1).expand(-1, -1, 5)).reshape(e, n, k, 5)
+        lpos = gpos.gather(1, col.unsqueeze(-1).expand(-1, -1, 2)).reshape(e, n, k, 2)
+        near_d = torch.where(mask, near_d, math.inf)  # padding: unit vector 0, distance 0
+        edges = ob.edge_features(self.pos.unsqueeze(2) - lpos, near_d, cfg.obs_radius)
 
         # where each agent's target sits in the global list
         where = torch.full((e, self.num_task_slots), -1, dtype=torch.long)
         where.scatter_(
             1,
             torch.where(gvalid, gidx, self.num_task_slots - 1),
-            self._arange(gidx.shape[1]).expand_as(gidx),
+            self._arange(width).expand_as(gidx),
         )
         where[:, -1] = -1
         gtarget = torch.where(self.target >= 0, where.gather(1, self.target.clamp_min(0)), -1)
@@ -398,17 +403,17 @@ class SwarmEnv:
                 cfg.v_max,
                 cfg.energy_capacity,
             ),
-            "tasks": lfeat * keep,
-            "edges": edges * keep,
+            "tasks": lfeat,
+            "edges": edges,
             "task_mask": mask,
             "task_id": lid,
             "action_mask": torch.cat([torch.ones(e, n, 1, dtype=torch.bool), mask], -1),
             "free": free,
             "target": self.target.clone(),
             "in_service": self.in_service.clone(),
-            "global_tasks": gfeat,
+            "global_tasks": gfeat[:, :width],
             "global_task_mask": gvalid,
-            "global_task_id": torch.where(gvalid, gidx, -1),
+            "global_task_id": gid_p[:, :width],
             "global_target": gtarget,
             "time": torch.full((e,), self.t),
         }
