@@ -34,7 +34,7 @@ from stagrl.experiments.evaluate import (
     results_payload,
     write_json,
 )
-from stagrl.policies import POLICIES, make_policy
+from stagrl.policies import POLICIES, default_policies, make_policy
 
 PROG = "stagrl"
 EXIT_USAGE = 2
@@ -153,7 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         metavar="NAME",
-        help=f"allocator (repeatable; default: all of {', '.join(POLICIES)})",
+        help=f"allocator (repeatable; default: every available one of {', '.join(POLICIES)})",
     )
     _add_scenario_args(ev)
     ev.add_argument(
@@ -243,7 +243,7 @@ def _check_out_path(path: Path, flag: str) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     config = build_config(args)
-    names = args.policy if args.policy else list(POLICIES)
+    names = args.policy if args.policy else default_policies()
     unknown = [n for n in names if n not in POLICIES]
     if unknown:
         raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")

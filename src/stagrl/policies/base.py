@@ -28,6 +28,12 @@ class Policy:
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config
 
+    @classmethod
+    def available(cls) -> bool:
+        """Whether the policy can be built with its defaults (a learned policy needs its
+        default checkpoint); the CLI's default comparison lists only available ones."""
+        return True
+
     def reset(self, num_envs: int) -> None:
         """Called after each ``env.reset()``; clears any per-episode state."""
 
