@@ -12,6 +12,11 @@ POLICIES: dict[str, type[Policy]] = {
 }
 
 
+def default_policies() -> list[str]:
+    """Registered policies that can run with their defaults, in registry order."""
+    return [name for name, cls in POLICIES.items() if cls.available()]
+
+
 def make_policy(name: str, config: ScenarioConfig, **kwargs) -> Policy:
     """Instantiate the allocator registered as ``name`` (``ValueError`` if unknown)."""
     if name not in POLICIES:
@@ -19,4 +24,4 @@ def make_policy(name: str, config: ScenarioConfig, **kwargs) -> Policy:
     return POLICIES[name](config, **kwargs)
 
 
-__all__ = ["POLICIES", "Policy", "apply", "make_policy"]
+__all__ = ["POLICIES", "Policy", "apply", "default_policies", "make_policy"]
