@@ -13,7 +13,7 @@ import pytest
 
 from stagrl import cli
 from stagrl.experiments import evaluate as ev
-from stagrl.policies import POLICIES
+from stagrl.policies import default_policies
 
 TINY = ["--episodes", "4", "--agents", "5", "--set", "horizon=30", "--no-progress"]
 
@@ -123,7 +123,7 @@ def test_default_is_every_registered_policy(
         str(path),
     )
     assert rc == 0, err
-    assert list(json.loads(path.read_text())["policies"]) == list(POLICIES)
+    assert list(json.loads(path.read_text())["policies"]) == default_policies()
 
 
 def test_failed_run_keeps_existing_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ from stagrl.experiments.evaluate import (
     results_payload,
     run_episodes,
 )
-from stagrl.policies import POLICIES
+from stagrl.policies import default_policies
 
 # Short episodes with short services, so tasks do complete and every metric is defined.
 SMALL = ScenarioConfig(
@@ -32,7 +32,7 @@ SMALL = ScenarioConfig(
 )
 
 
-@pytest.mark.parametrize("name", list(POLICIES))
+@pytest.mark.parametrize("name", default_policies())
 def test_episode_metrics_do_not_depend_on_batching(name: str) -> None:
     one = run_episodes(name, SMALL, episodes=5, seed=11, num_envs=1, progress=False)
     three = run_episodes(name, SMALL, episodes=5, seed=11, num_envs=3, progress=False)

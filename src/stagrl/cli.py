@@ -7,6 +7,8 @@
     stagrl render --policy NAME --out episode.gif [--agents N] [--rate L] [--seed S]
                   [--steps K] [--fps F]
     stagrl bench env [--num-envs E ...] [--steps K]
+    stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
+                 [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
 
 Bad input of any kind ends with one line ``stagrl: error: <message>`` on stderr and exit
 status 2.
@@ -228,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--steps", type=int, default=300, metavar="K", help="steps per size")
     be.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
     be.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    _add_train_parser(sub)
     return parser
 
 
@@ -316,7 +319,129 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"evaluate": cmd_evaluate, "render": cmd_render, "bench": cmd_bench}
+def _add_train_parser(sub: Any) -> None:
+    from stagrl.algorithms import ALGORITHMS
+    from stagrl.algorithms.ppo import PPOConfig
+    from stagrl.experiments.train import ABLATIONS
+
+    ppo_help = ["PPOConfig fields for --ppo key=value (default in brackets):"]
+    for f in fields(PPOConfig):
+        ppo_help.append(f"  {f.name:<18} {f.metadata.get('doc', '')} [{f.default!r}]")
+    tr = sub.add_parser(
+        "train",
+        help="train a learned allocator with PPO (checkpoint, progress.csv, TensorBoard)",
+        description="Train ALGO on batched episodes; writes DIR/checkpoint.pt (atomically, "
+        "every few minutes and at the end), DIR/progress.csv and DIR/tb. --minutes and "
+        "--iterations count the whole run, including what ran before a --resume.",
+        epilog="\n".join(ppo_help) + "\n\n" + _fields_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    tr.add_argument("algo", metavar="ALGO", help=f"algorithm: one of {', '.join(ALGORITHMS)}")
+    tr.add_argument("--out", required=True, type=Path, metavar="DIR", help="run folder")
+    _add_scenario_args(tr)
+    budget = tr.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--minutes", type=float, default=None, metavar="M", help="train for M minutes in all"
+    )
+    budget.add_argument(
+        "--iterations", type=int, default=None, metavar="K", help="train K iterations in all"
+    )
+    tr.add_argument(
+        "--ablation",
+        default=None,
+        metavar="NAME",
+        help=f"train an ablated model: one of {', '.join(ABLATIONS)}",
+    )
+    tr.add_argument(
+        "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (8)"
+    )
+    tr.add_argument("--seed", type=int, default=0, metavar="S", help="training seed (default 0)")
+    tr.add_argument(
+        "--ppo",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any PPOConfig field (repeatable; list below)",
+    )
+    tr.add_argument(
+        "--eval-every", type=int, default=10, metavar="K", help="evaluate every K iterations"
+    )
+    tr.add_argument(
+        "--eval-episodes", type=int, default=16, metavar="K", help="episodes per evaluation"
+    )
+    tr.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=5.0,
+        metavar="M",
+        help="write the checkpoint at least every M minutes (default 5)",
+    )
+    tr.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in DIR; omitted scenario/PPO/ablation options are taken from "
+        "its checkpoint, given ones must match it",
+    )
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from stagrl.algorithms import get_algorithm
+    from stagrl.algorithms.ppo import PPOConfig
+    from stagrl.experiments.train import apply_ablation, train
+
+    get_algorithm(args.algo)
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file; expected a folder")
+    # on --resume, what is not given comes from the checkpoint (None)
+    scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
+    scenario = build_config(args) if scenario_given or not args.resume else None
+    ppo_changes = parse_set(args.ppo or [])
+    if args.num_envs is not None:
+        if "num_envs" in ppo_changes and ppo_changes["num_envs"] != args.num_envs:
+            raise ValueError(f"--num-envs {args.num_envs} conflicts with --ppo num_envs=...")
+        ppo_changes["num_envs"] = args.num_envs
+    ppo = PPOConfig.from_dict(ppo_changes) if ppo_changes or not args.resume else None
+    actor_cfg = critic_cfg = None
+    if args.ablation is not None or not args.resume:
+        actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
+    if args.checkpoint_minutes <= 0:
+        raise ValueError(f"--checkpoint-minutes must be > 0, got {args.checkpoint_minutes}")
+    progress = not args.no_progress and sys.stderr.isatty()
+    result = train(
+        args.algo,
+        scenario,
+        ppo,
+        actor_cfg,
+        critic_cfg,
+        args.out,
+        minutes=args.minutes,
+        iterations=args.iterations,
+        seed=args.seed,
+        resume=args.resume,
+        progress=progress,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        checkpoint_every_s=60.0 * args.checkpoint_minutes,
+    )
+    last = result["last"]
+    line = f"iteration {result['iteration']}, {result['env_steps']} env-steps, "
+    line += f"{result['wall_s'] / 60:.1f} min"
+    if "tcr" in last:
+        line += f"; train TCR {last['tcr']:.1f}%"
+    if "eval/tcr" in last:
+        line += f"; eval TCR {last['eval/tcr']:.1f}%"
+    print(line)
+    print(f"wrote {result['checkpoint']}")
+    return 0
+
+
+COMMANDS = {
+    "evaluate": cmd_evaluate,
+    "render": cmd_render,
+    "bench": cmd_bench,
+    "train": cmd_train,
+}
 
 
 def _one_line(message: str) -> str:

@@ -6,10 +6,10 @@ from stagrl.config import ScenarioConfig
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.greedy import GreedyPolicy
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
+from stagrl.policies.learned import LearnedPolicy
 
-POLICIES: dict[str, type[Policy]] = {
-    cls.name: cls for cls in (GreedyPolicy, HungarianPolicy, DeadlineHungarianPolicy)
-}
+_CLASSES = (GreedyPolicy, HungarianPolicy, DeadlineHungarianPolicy, LearnedPolicy)
+POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 
 
 def default_policies() -> list[str]:

@@ -1,0 +1,330 @@
+"""PPO for a shared recurrent actor and a centralised per-agent critic (paper eq. 25-30).
+
+The losses are pure tensor functions returning dicts of ``loss_*`` terms and diagnostics;
+:func:`ppo_update` runs the epochs and minibatches over a :class:`~.buffers.Rollout`.
+Nothing here knows which networks it trains: the actor is any module with
+``forward(obs, state, reset) -> (logits [B, N, K+1], state, extras)`` and the critic any
+module with ``forward(obs) -> values [B, N]`` (STA-GRL and MAPPO differ only in the models
+passed in). Choices and differences from MAPPO's defaults: docs/training-notes.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from stagrl.algorithms.buffers import Rollout
+from stagrl.algorithms.gae import gae
+
+
+def _doc(text: str, **kw: Any) -> Any:
+    return field(metadata={"doc": text}, **kw)
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters; defaults start from official MAPPO (changes are listed in
+    docs/training-notes.md)."""
+
+    num_envs: int = _doc("envs E rolled out side by side; one iteration = E episodes", default=8)
+    lr: float = _doc("actor Adam learning rate", default=5e-4)
+    critic_lr: float = _doc("critic Adam learning rate", default=5e-4)
+    adam_eps: float = _doc("Adam epsilon", default=1e-5)
+    clip: float = _doc("surrogate clip epsilon (eq. 25)", default=0.2)
+    entropy_coef: float = _doc("entropy bonus c1 (eq. 29)", default=0.01)
+    grad_penalty_coef: float = _doc(
+        "critic gradient penalty c2 (eq. 30); 0 disables it", default=1e-4
+    )
+    gamma: float = _doc("discount gamma", default=0.99)
+    gae_lambda: float = _doc("GAE lambda (eq. 26)", default=0.95)
+    epochs: int = _doc("passes over each rollout", default=5)
+    num_minibatches: int = _doc("minibatches per epoch (of data chunks)", default=2)
+    chunk_length: int = _doc("recurrent data chunk length L (steps)", default=10)
+    max_grad_norm: float = _doc("gradient-norm clip per network; 0 disables it", default=10.0)
+    value_norm: bool = _doc("normalise value targets by running return mean/std", default=True)
+    advantage_norm: bool = _doc("normalise advantages over the decision steps", default=True)
+
+    def __post_init__(self) -> None:
+        def need(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ValueError(f"invalid PPOConfig: {msg}")
+
+        def is_int(x: Any) -> bool:
+            return isinstance(x, int) and not isinstance(x, bool)
+
+        def is_num(x: Any) -> bool:
+            return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+        for name in ("num_envs", "epochs", "num_minibatches", "chunk_length"):
+            value = getattr(self, name)
+            need(is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
+        for name in ("lr", "critic_lr", "adam_eps", "clip"):
+            value = getattr(self, name)
+            need(is_num(value) and value > 0, f"{name} must be a number > 0, got {value!r}")
+        for name in ("entropy_coef", "grad_penalty_coef", "max_grad_norm"):
+            value = getattr(self, name)
+            need(is_num(value) and value >= 0, f"{name} must be a number >= 0, got {value!r}")
+        need(
+            is_num(self.gamma) and 0 <= self.gamma <= 1,
+            f"gamma must be in [0, 1], got {self.gamma!r}",
+        )
+        need(
+            is_num(self.gae_lambda) and 0 <= self.gae_lambda <= 1,
+            f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}",
+        )
+        for name in ("value_norm", "advantage_norm"):
+            value = getattr(self, name)
+            need(isinstance(value, bool), f"{name} must be a bool, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
+        """Build from a mapping; unknown keys are a ``ValueError``."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"invalid PPOConfig: unknown field(s) {unknown}; known: {known}")
+        return cls(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> PPOConfig:
+        return self.from_dict({**self.to_dict(), **changes})
+
+
+class NonFiniteError(ValueError):
+    """A loss or a parameter became NaN or infinite: training cannot go on."""
+
+
+# ---------------------------------------------------------------------- pure loss functions
+def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    """Mean of ``x`` over the entries where ``mask`` (broadcast to ``x``) is true; 0 if none."""
+    mask = mask.to(x.dtype).expand_as(x)
+    return (x * mask).sum() / mask.sum().clamp_min(1.0)
+
+
+def log_prob_entropy(logits: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
+    """Log-probability of ``actions [...]`` and entropy (eq. 28) of the categorical with
+    ``logits [..., K+1]``. Masked logits (a large negative finite value) have probability 0
+    and add nothing to the entropy."""
+    logp_all = torch.log_softmax(logits, -1)  # [..., K+1]
+    logp = logp_all.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # [...]
+    entropy = -(logp_all.exp() * logp_all).sum(-1)  # [...]
+    return logp, entropy
+
+
+def policy_loss(
+    logp: Tensor,
+    old_logp: Tensor,
+    advantages: Tensor,
+    entropy: Tensor,
+    mask: Tensor,
+    clip: float,
+    entropy_coef: float,
+) -> dict[str, Tensor]:
+    """Actor loss of eq. 29 (to minimise) over the steps where ``mask`` is true.
+
+    ``loss_policy`` = -E[min(r A, clip(r, 1-eps, 1+eps) A)] (eq. 25, r = pi/pi_old) and
+    ``loss_entropy`` = -c1 E[H] (eq. 28); diagnostics ``entropy``, ``approx_kl``
+    (E[(r - 1) - log r]) and ``clip_fraction`` (share of steps with |r - 1| > eps)."""
+    log_ratio = logp - old_logp
+    ratio = log_ratio.exp()
+    surr = torch.min(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
+    ent = masked_mean(entropy, mask)
+    with torch.no_grad():
+        approx_kl = masked_mean((ratio - 1.0) - log_ratio, mask)
+        clip_fraction = masked_mean(((ratio - 1.0).abs() > clip).to(ratio.dtype), mask)
+    return {
+        "loss_policy": -masked_mean(surr, mask),  # eq. 25
+        "loss_entropy": -entropy_coef * ent,  # eq. 29
+        "entropy": ent.detach(),
+        "approx_kl": approx_kl,
+        "clip_fraction": clip_fraction,
+    }
+
+
+def value_loss(values: Tensor, targets: Tensor, mask: Tensor) -> dict[str, Tensor]:
+    """First term of eq. 30: ``loss_value`` = E[(V - R)^2] over ``mask``."""
+    return {"loss_value": masked_mean((values - targets) ** 2, mask)}
+
+
+def gradient_penalty(mean_value: Tensor, params: Iterable[nn.Parameter], coef: float) -> Tensor:
+    """Second term of eq. 30: ``coef * ||grad_phi mean V_phi||^2``, the squared norm of the
+    gradient of the minibatch-mean value with respect to the critic parameters phi, kept
+    differentiable (``create_graph``) so that it is minimised as well."""
+    params = [p for p in params if p.requires_grad]
+    if coef == 0 or not params:
+        return mean_value.new_zeros(())
+    grads = torch.autograd.grad(mean_value, params, create_graph=True, allow_unused=True)
+    sq = [g.pow(2).sum() for g in grads if g is not None]
+    return coef * torch.stack(sq).sum()
+
+
+def explained_variance(pred: Tensor, target: Tensor, mask: Tensor | None = None) -> float:
+    """1 - Var[target - pred] / Var[target] over ``mask`` (NaN when Var[target] is 0)."""
+    if mask is not None:
+        m = mask.expand_as(target)
+        pred, target = pred[m], target[m]
+    var = target.double().var(unbiased=False) if target.numel() else torch.tensor(0.0)
+    if target.numel() == 0 or float(var) == 0.0:
+        return math.nan
+    return float(1.0 - (target - pred).double().var(unbiased=False) / var)
+
+
+# ---------------------------------------------------------------------- value normaliser
+class ValueNormalizer:
+    """Running mean and variance of the returns (all seen so far, parallel-merge formula).
+    The critic learns ``(R - mean) / std``; rollout values are mapped back with
+    :meth:`denormalize` before GAE."""
+
+    def __init__(self, enabled: bool = True, eps: float = 1e-5) -> None:
+        self.enabled = enabled
+        self.eps = eps
+        self.mean = 0.0
+        self.var = 1.0
+        self.count = 0.0
+
+    def update(self, x: Tensor) -> None:
+        if not self.enabled or x.numel() == 0:
+            return
+        x = x.detach().double()
+        n, mean, var = float(x.numel()), float(x.mean()), float(x.var(unbiased=False))
+        total = self.count + n
+        delta = mean - self.mean
+        m2 = self.var * self.count + var * n + delta**2 * self.count * n / total
+        self.mean += delta * n / total
+        self.var = m2 / total
+        self.count = total
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(self.var + self.eps) if self.enabled and self.count else 1.0
+
+    def normalize(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.std if self.enabled and self.count else x
+
+    def denormalize(self, x: Tensor) -> Tensor:
+        return x * self.std + self.mean if self.enabled and self.count else x
+
+    def state_dict(self) -> dict[str, float | bool]:
+        return {"enabled": self.enabled, "mean": self.mean, "var": self.var, "count": self.count}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.enabled = bool(state["enabled"])
+        self.mean, self.var, self.count = (float(state[k]) for k in ("mean", "var", "count"))
+
+
+# ---------------------------------------------------------------------- the update
+def _check_finite(stats: dict[str, Tensor], where: str) -> None:
+    for key, value in stats.items():
+        if not bool(torch.isfinite(value).all()):
+            name = key.replace("loss_", "loss/")
+            raise NonFiniteError(f"{name} is {float(value.detach())} {where}")
+
+
+def check_parameters(modules: dict[str, nn.Module], where: str = "") -> None:
+    """``NonFiniteError`` naming the first parameter that holds a NaN or an infinity."""
+    for name, module in modules.items():
+        for pname, p in module.named_parameters():
+            if not bool(torch.isfinite(p).all()):
+                raise NonFiniteError(f"parameter {name}.{pname} is not finite{where}")
+
+
+def ppo_update(
+    rollout: Rollout,
+    actor: nn.Module,
+    critic: nn.Module,
+    actor_optim: torch.optim.Optimizer,
+    critic_optim: torch.optim.Optimizer,
+    value_norm: ValueNormalizer,
+    generator: torch.Generator,
+    cfg: PPOConfig,
+) -> dict[str, float]:
+    """``cfg.epochs`` passes over the rollout in ``cfg.num_minibatches`` minibatches of data
+    chunks. Needs ``rollout.advantages`` and ``rollout.returns`` (see :func:`prepare`).
+    Each chunk is replayed from its stored actor state, with ``reset`` at episode starts.
+    Returns the minibatch means of the loss terms and diagnostics. Raises
+    :class:`NonFiniteError` before any optimiser step that would use a non-finite loss."""
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    actor.train()
+    critic.train()
+    for epoch in range(cfg.epochs):
+        for mb in rollout.minibatches(cfg.num_minibatches, generator):
+            # -- actor: replay each deciding agent's chunk from its start state (eq. 25, 28, 29)
+            rows = mb.actor_rows()
+            state = rows.states
+            logps, ents = [], []
+            for t in range(rows.actions.shape[0]):
+                obs_t = {k: v[t] for k, v in rows.obs.items()}  # [R, 1, ...]
+                logits, state, _ = actor(obs_t, state, rows.resets[t])  # [R, 1, K+1]
+                logp_t, ent_t = log_prob_entropy(logits, rows.actions[t])  # [R, 1]
+                logps.append(logp_t)
+                ents.append(ent_t)
+            decides = bool(rows.decision.any())
+            if decides:
+                logp, ent = torch.stack(logps), torch.stack(ents)  # [L', R, 1]
+            else:  # no decision in this minibatch: no actor terms, no actor step
+                logp = ent = rows.logp
+            actor_terms = policy_loss(
+                logp, rows.logp, rows.advantages, ent, rows.decision, cfg.clip, cfg.entropy_coef
+            )
+
+            # -- critic: every valid step of every agent, targets normalised (eq. 30)
+            length, b = mb.actions.shape[:2]
+            values = critic(mb.critic_obs()).reshape(length, b, -1)  # [L, B, N]
+            valid = mb.valid.unsqueeze(-1)  # [L, B, 1]
+            critic_terms = value_loss(values, value_norm.normalize(mb.returns), valid)
+            critic_terms["loss_grad_penalty"] = gradient_penalty(
+                masked_mean(values, valid), critic.parameters(), cfg.grad_penalty_coef
+            )
+            terms = {**actor_terms, **critic_terms}
+            _check_finite(terms, f"in epoch {epoch + 1}")
+
+            steps = [(critic, critic_optim, "critic")]
+            critic_optim.zero_grad(set_to_none=True)
+            (critic_terms["loss_value"] + critic_terms["loss_grad_penalty"]).backward()
+            if decides:
+                steps.append((actor, actor_optim, "actor"))
+                actor_optim.zero_grad(set_to_none=True)
+                (actor_terms["loss_policy"] + actor_terms["loss_entropy"]).backward()
+            if cfg.max_grad_norm > 0:
+                norms = {
+                    f"grad_norm_{name}": nn.utils.clip_grad_norm_(
+                        net.parameters(), cfg.max_grad_norm
+                    )
+                    for net, _, name in steps
+                }
+                _check_finite(norms, f"in epoch {epoch + 1}")
+                terms.update(norms)
+            for _, optim, _ in steps:
+                optim.step()
+            for key, value in terms.items():
+                sums[key] = sums.get(key, 0.0) + float(value.detach())
+                counts[key] = counts.get(key, 0) + 1
+    return {key: value / counts[key] for key, value in sums.items()}
+
+
+def prepare(rollout: Rollout, value_norm: ValueNormalizer, cfg: PPOConfig) -> dict[str, float]:
+    """GAE (eq. 26-27) per agent over all steps, then value-normaliser update and advantage
+    normalisation over the decision steps. Fills ``rollout.advantages`` / ``returns``."""
+    advantages, returns = gae(
+        rollout.rewards, rollout.values, rollout.dones, cfg.gamma, cfg.gae_lambda
+    )  # [T, E, N] each
+    value_norm.update(returns)
+    decision = rollout.decision
+    if cfg.advantage_norm and bool(decision.any()):
+        mean = advantages[decision].mean()
+        std = advantages[decision].std(unbiased=False)
+        advantages = (advantages - mean) / (std + 1e-8)
+    rollout.advantages, rollout.returns = advantages, returns
+    return {
+        "explained_variance": explained_variance(rollout.values[:-1], returns),
+        "decision_fraction": float(decision.float().mean()),
+    }

@@ -1,0 +1,169 @@
+"""A trained actor as an allocator, and the checkpoint format it reads.
+
+:class:`LearnedPolicy` (registered as ``"stagrl"``) loads a checkpoint written by
+``stagrl train`` (``stagrl.experiments.train``), rebuilds the actor with the factory
+registered for the checkpoint's algorithm, and acts on the local observation only. The
+actor is independent of N and K, so a checkpoint trained at N = 30, lambda = 0.6 runs
+zero-shot on any other scenario.
+
+Checkpoint (``torch.save`` of a dict; read with ``weights_only=True``): ``format``,
+``format_version``, ``stagrl_version``, ``algo``, ``obs_layout`` (feature widths), the
+configs as dicts (``scenario``, ``ppo``, ``actor_config``, ``critic_config``), the state
+dicts ``actor``, ``critic``, ``actor_optim``, ``critic_optim``, ``value_norm``, and the run
+position ``iteration``, ``env_steps``, ``wall_s``, ``seed``, ``rng``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from stagrl.algorithms import get_algorithm
+from stagrl.config import ScenarioConfig
+from stagrl.env.observation import (
+    AGENT_FEATURES,
+    EDGE_FEATURES,
+    GLOBAL_TASK_FEATURES,
+    TASK_FEATURES,
+)
+from stagrl.policies.base import Policy
+
+CHECKPOINT_FORMAT = "stagrl-checkpoint"
+CHECKPOINT_VERSION = 1
+DEFAULT_CHECKPOINT = "checkpoints/stagrl-n30-l0.6.pt"
+
+
+def obs_layout() -> dict[str, int]:
+    """Feature widths of the observation the networks were built for."""
+    return {
+        "agent": AGENT_FEATURES,
+        "tasks": TASK_FEATURES,
+        "edges": EDGE_FEATURES,
+        "global_tasks": GLOBAL_TASK_FEATURES,
+    }
+
+
+def repo_root() -> Path:
+    """The repository root (the package is installed editable from ``src/``); the current
+    directory when this file is not inside a checkout."""
+    root = Path(__file__).resolve().parents[3]
+    return root if (root / "pyproject.toml").is_file() else Path.cwd()
+
+
+def resolve_checkpoint(path: str | Path | None) -> Path:
+    """``None``: :data:`DEFAULT_CHECKPOINT` under the repository root. Otherwise ``path``
+    as given when it is absolute or exists from the current directory, else relative to the
+    repository root."""
+    if path is None:
+        return repo_root() / DEFAULT_CHECKPOINT
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    return repo_root() / p
+
+
+def read_checkpoint(path: str | Path, algo: str | None = None) -> dict[str, Any]:
+    """Load and check a checkpoint: ``ValueError`` (one line) when it is missing, corrupt,
+    of another format, algorithm (when ``algo`` is given) or observation layout."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"checkpoint {p} not found (train one with `stagrl train`)")
+    try:
+        data = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as exc:  # any unpickling / zip / EOF error means a corrupt file
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ValueError(f"checkpoint {p} is unreadable ({type(exc).__name__}: {first})") from exc
+    if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint {p} is not a {CHECKPOINT_FORMAT} file")
+    if data.get("format_version") != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"checkpoint {p} has format version {data.get('format_version')!r}, "
+            f"expected {CHECKPOINT_VERSION}"
+        )
+    if algo is not None and data.get("algo") != algo:
+        raise ValueError(f"checkpoint {p} is for algorithm {data.get('algo')!r}, not {algo!r}")
+    if data.get("obs_layout") != obs_layout():
+        raise ValueError(
+            f"checkpoint {p} was built for observation layout {data.get('obs_layout')}, "
+            f"this version has {obs_layout()}"
+        )
+    return data
+
+
+def build_actor(data: dict[str, Any], source: str = "checkpoint") -> nn.Module:
+    """The actor of a checkpoint dict, weights loaded, in eval mode."""
+    spec = get_algorithm(data["algo"])
+    try:
+        actor_cfg = spec.actor_config.from_dict(data["actor_config"])
+        actor = spec.make_actor(actor_cfg, ScenarioConfig.from_dict(data["scenario"]))
+        actor.load_state_dict(data["actor"])
+    except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ValueError(f"{source} does not match its actor: {text}") from exc
+    return actor.eval()
+
+
+class LearnedPolicy(Policy):
+    """Decentralised trained allocator: the actor's greedy (or sampled) action per agent.
+
+    ``checkpoint`` defaults to :data:`DEFAULT_CHECKPOINT`, resolved against the repository
+    root. The recurrent state is kept across :meth:`act` calls and cleared by
+    :meth:`reset`; it is rebuilt whenever the batch shape changes."""
+
+    name = "stagrl"
+    mode = "local"
+    algo = "stagrl"
+    description = "STA-GRL: trained STGGA actor (decentralised, local observations)"
+
+    def __init__(
+        self,
+        config: ScenarioConfig,
+        checkpoint: str | Path | None = None,
+        deterministic: bool = True,
+    ) -> None:
+        super().__init__(config)
+        path = resolve_checkpoint(checkpoint)
+        data = read_checkpoint(path, algo=self.algo)
+        self.checkpoint = path
+        self._setup(build_actor(data, f"checkpoint {path}"), deterministic)
+
+    @classmethod
+    def available(cls) -> bool:
+        """True when the default checkpoint exists."""
+        return resolve_checkpoint(None).is_file()
+
+    @classmethod
+    def from_actor(
+        cls, config: ScenarioConfig, actor: nn.Module, deterministic: bool = True
+    ) -> LearnedPolicy:
+        """Wrap a live actor (used for evaluation during training)."""
+        policy = cls.__new__(cls)
+        Policy.__init__(policy, config)
+        policy.checkpoint = None
+        policy._setup(actor, deterministic)
+        return policy
+
+    def _setup(self, actor: nn.Module, deterministic: bool) -> None:
+        if not isinstance(deterministic, bool):
+            raise ValueError(f"deterministic must be a bool, got {deterministic!r}")
+        self.actor = actor
+        self.deterministic = deterministic
+        self._state: dict[str, torch.Tensor] | None = None
+        self._shape: tuple[int, int] | None = None
+
+    def reset(self, num_envs: int) -> None:
+        self._state = None
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        e, n = obs["agent"].shape[:2]
+        if self._state is None or self._shape != (e, n):
+            self._state, self._shape = self.actor.initial_state(e, n), (e, n)
+        with torch.no_grad():
+            logits, self._state, _ = self.actor(obs, self._state)  # [E, N, K+1]
+        if self.deterministic:
+            return logits.argmax(-1)  # [E, N]
+        probs = torch.softmax(logits, -1).reshape(e * n, -1)
+        return torch.multinomial(probs, 1).reshape(e, n)

@@ -1,0 +1,325 @@
+"""Training loop: checkpoints, resume, NaN guard, the learned policy, the CLI, and a probe
+task that PPO must learn."""
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stagrl import ScenarioConfig, SwarmEnv
+from stagrl.algorithms import NonFiniteError, PPOConfig
+from stagrl.cli import main
+from stagrl.env import swarm_env
+from stagrl.env.tasks import Episode
+from stagrl.experiments import train as train_mod
+from stagrl.experiments.train import (
+    ABLATIONS,
+    COLUMNS,
+    Learner,
+    apply_ablation,
+    checkpoint_payload,
+    save_checkpoint,
+    train,
+    train_seeds,
+)
+from stagrl.models import ActorConfig, CriticConfig, make_actor, make_critic
+from stagrl.policies import POLICIES
+from stagrl.policies.learned import (
+    DEFAULT_CHECKPOINT,
+    LearnedPolicy,
+    repo_root,
+    resolve_checkpoint,
+)
+
+TINY = ScenarioConfig(
+    num_agents=3, arrival_rate=1.0, horizon=20, service_min=3.0, service_max=6.0,
+    deadline_min=8.0, deadline_max=16.0, rate_profile="constant", world_size=800.0,
+)  # fmt: skip
+TINY_PPO = PPOConfig(num_envs=2, epochs=2, num_minibatches=2, chunk_length=5)
+
+
+def fit(out: Path, iterations: int, resume: bool = False, **kw):
+    return train(
+        scenario=TINY, ppo_config=TINY_PPO, out_dir=out, iterations=iterations, resume=resume,
+        progress=False, eval_every=2, eval_episodes=2, **kw,
+    )  # fmt: skip
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def load(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+# ----------------------------------------------------------------- checkpoints and resume
+def test_run_writes_checkpoint_and_csv(tmp_path: Path) -> None:
+    result = fit(tmp_path, 3)
+    assert result["iteration"] == 3 and result["env_steps"] == 3 * 2 * TINY.horizon
+    data = load(tmp_path / "checkpoint.pt")
+    assert data["iteration"] == 3 and data["algo"] == "stagrl" and data["seed"] == 0
+    assert data["scenario"] == TINY.to_dict() and data["ppo"] == TINY_PPO.to_dict()
+    assert data["actor_config"] == ActorConfig().to_dict()
+    assert data["stagrl_version"] and data["value_norm"]["count"] > 0
+    assert {"actor", "critic", "actor_optim", "critic_optim", "rng", "wall_s"} <= set(data)
+    table = rows(tmp_path / "progress.csv")
+    assert [r["iteration"] for r in table] == ["1", "2", "3"]
+    assert set(COLUMNS) <= set(table[0])
+    assert table[0]["eval/tcr"] == "" and table[1]["eval/acr"] != ""  # every 2 and at the end
+    assert table[2]["eval/acr"] != ""
+    assert all(math.isfinite(float(r["loss/value"])) for r in table)
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_resume_continues_exactly(tmp_path: Path) -> None:
+    fit(tmp_path / "a", 2)
+    fit(tmp_path / "a", 3, resume=True)
+    fit(tmp_path / "b", 3)
+    a, b = load(tmp_path / "a" / "checkpoint.pt"), load(tmp_path / "b" / "checkpoint.pt")
+    assert a["iteration"] == b["iteration"] == 3
+    assert a["env_steps"] == b["env_steps"]
+    for key in ("actor", "critic"):
+        for name, tensor in a[key].items():
+            assert torch.equal(tensor, b[key][name]), f"{key}.{name}"
+    steps = [s["step"] for s in a["actor_optim"]["state"].values()]
+    assert steps and all(float(s) == 3 * TINY_PPO.epochs * TINY_PPO.num_minibatches for s in steps)
+    assert a["value_norm"] == b["value_norm"]
+    ra, rb = rows(tmp_path / "a" / "progress.csv"), rows(tmp_path / "b" / "progress.csv")
+    assert [r["iteration"] for r in ra] == ["1", "2", "3"]
+    for key in ("loss/policy", "loss/value", "approx_kl", "tcr"):
+        assert [r[key] for r in ra] == [r[key] for r in rb], key
+
+
+def test_resume_drops_csv_rows_past_the_checkpoint(tmp_path: Path) -> None:
+    fit(tmp_path, 1)
+    with (tmp_path / "progress.csv").open("a", newline="") as fh:
+        fh.write("2," + ",".join("0" for _ in COLUMNS[1:]) + "\n")  # written, never saved
+    fit(tmp_path, 2, resume=True)
+    assert [r["iteration"] for r in rows(tmp_path / "progress.csv")] == ["1", "2"]
+
+
+def test_resume_and_fresh_start_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="checkpoint .* not found"):
+        fit(tmp_path, 1, resume=True)
+    fit(tmp_path, 1)
+    with pytest.raises(ValueError, match="already holds a run"):
+        fit(tmp_path, 2)
+    with pytest.raises(ValueError, match="another scenario: num_agents=4"):
+        train(scenario=TINY.replace(num_agents=4), ppo_config=TINY_PPO, out_dir=tmp_path,
+              iterations=2, resume=True, progress=False)  # fmt: skip
+    with pytest.raises(ValueError, match="seed 0, got seed 1"):
+        fit(tmp_path, 2, resume=True, seed=1)
+    with pytest.raises(ValueError, match="iterations must be a positive integer"):
+        fit(tmp_path, 0, resume=True)
+
+
+def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch) -> None:
+    fit(tmp_path, 1)
+    real_update = train_mod.ppo_update
+
+    def poisoned(*args, **kwargs):
+        stats = real_update(*args, **kwargs)
+        actor = args[1]
+        with torch.no_grad():
+            actor.w_a.weight[0, 0] = math.nan
+        return stats
+
+    monkeypatch.setattr(train_mod, "ppo_update", poisoned)
+    with pytest.raises(NonFiniteError, match=r"parameter actor\.w_a\.weight") as err:
+        fit(tmp_path, 3, resume=True)
+    assert isinstance(err.value, ValueError) and "\n" not in str(err.value)
+    data = load(tmp_path / "checkpoint.pt")
+    assert data["iteration"] == 1
+    assert all(torch.isfinite(t).all() for t in data["actor"].values())
+    assert [r["iteration"] for r in rows(tmp_path / "progress.csv")] == ["1"]
+    LearnedPolicy(TINY, checkpoint=tmp_path / "checkpoint.pt")  # still loadable
+
+
+# ----------------------------------------------------------------- the learned policy
+def _saved_actor(path: Path, **actor_kw) -> torch.nn.Module:
+    torch.manual_seed(3)
+    actor, critic = make_actor(ActorConfig(**actor_kw)), make_critic(None, TINY)
+    for p in actor.parameters():  # move away from the near-uniform initial policy
+        p.data.add_(torch.randn_like(p) * 0.3)
+    learner = Learner(
+        actor, critic, torch.optim.Adam(actor.parameters()), torch.optim.Adam(critic.parameters()),
+        train_mod.ValueNormalizer(), torch.Generator(),
+    )  # fmt: skip
+    configs = {
+        "algo": "stagrl", "seed": 0, "scenario": TINY.to_dict(), "ppo": TINY_PPO.to_dict(),
+        "actor_config": actor.cfg.to_dict(), "critic_config": CriticConfig().to_dict(),
+    }  # fmt: skip
+    save_checkpoint(checkpoint_payload(configs, learner, 0, 0, 0.0), path)
+    return actor
+
+
+def _episode_actions(policy, config: ScenarioConfig, seed: int = 4) -> list[torch.Tensor]:
+    env = SwarmEnv(config, num_envs=3)
+    obs = env.reset(seed=seed)
+    policy.reset(3)
+    out = []
+    for _ in range(config.horizon):
+        out.append(policy.act(obs))
+        obs, _, _, _ = env.step(out[-1])
+    return out
+
+
+def test_checkpoint_round_trip_gives_same_actions(tmp_path: Path) -> None:
+    path = tmp_path / "model.pt"
+    actor = _saved_actor(path)
+    loaded = LearnedPolicy(TINY, checkpoint=str(path))
+    live = LearnedPolicy.from_actor(TINY, actor)
+    a, b = _episode_actions(loaded, TINY), _episode_actions(live, TINY)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    assert sum(int((x > 0).sum()) for x in a) > 0  # it does take tasks
+    # the recurrent state matters: a fresh state every step gives other actions somewhere
+    forgetful = LearnedPolicy(TINY, checkpoint=path)
+    forgetful_actions = []
+    env = SwarmEnv(TINY, num_envs=3)
+    obs = env.reset(seed=4)
+    for x in a:
+        forgetful.reset(3)
+        forgetful_actions.append(forgetful.act(obs))
+        obs, _, _, _ = env.step(x)
+    assert any(not torch.equal(x, y) for x, y in zip(a, forgetful_actions, strict=True))
+
+
+def test_learned_policy_is_zero_shot_for_other_sizes(tmp_path: Path) -> None:
+    path = tmp_path / "model.pt"
+    _saved_actor(path)
+    policy = LearnedPolicy(TINY, checkpoint=path)
+    for config in (TINY.replace(num_agents=7), TINY.replace(arrival_rate=3.0)):
+        policy.cfg = config
+        actions = _episode_actions(policy, config)
+        assert actions[0].shape == (3, config.num_agents)
+
+
+def test_learned_policy_rejects_bad_checkpoints(tmp_path: Path) -> None:
+    def fails(path, match):
+        with pytest.raises(ValueError, match=match) as err:
+            LearnedPolicy(TINY, checkpoint=path)
+        assert "\n" not in str(err.value)
+
+    fails(tmp_path / "missing.pt", "not found")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint at all")
+    fails(garbage, "unreadable")
+    good = tmp_path / "good.pt"
+    _saved_actor(good)
+    data = load(good)
+    for change, match in (
+        ({"algo": "mappo"}, "for algorithm 'mappo', not 'stagrl'"),
+        ({"obs_layout": {**data["obs_layout"], "tasks": 4}}, "observation layout"),
+        ({"format": "other"}, "not a stagrl-checkpoint"),
+        ({"actor_config": {**data["actor_config"], "gate": False}}, "does not match its actor"),
+    ):
+        bad = tmp_path / "bad.pt"
+        torch.save({**data, **change}, bad)
+        fails(bad, match)
+
+
+def test_default_checkpoint_resolves_against_repo_root() -> None:
+    assert (repo_root() / "pyproject.toml").is_file()
+    assert resolve_checkpoint(None) == repo_root() / DEFAULT_CHECKPOINT
+    assert POLICIES["stagrl"] is LearnedPolicy and LearnedPolicy.mode == "local"
+    assert LearnedPolicy.available() == (repo_root() / DEFAULT_CHECKPOINT).is_file()
+
+
+# ----------------------------------------------------------------- configuration helpers
+def test_ablations_and_seeds() -> None:
+    assert apply_ablation("stagrl", "no-gate")[0].gate is False
+    assert apply_ablation("stagrl", "standard-gcn")[1].beta == 0.0
+    assert apply_ablation("stagrl", "no-edges")[0].edge_features is False
+    assert apply_ablation("stagrl", "zero-padding")[0].masking is False
+    assert apply_ablation("stagrl", None) == (ActorConfig(), CriticConfig())
+    assert set(ABLATIONS) == {"no-gate", "standard-gcn", "no-edges", "zero-padding"}
+    with pytest.raises(ValueError, match="unknown ablation 'nope'"):
+        apply_ablation("stagrl", "nope")
+    with pytest.raises(ValueError, match="unknown algorithm 'nope'"):
+        apply_ablation("nope", None)
+    assert train_seeds(0, 0, 4) == [0, 1, 2, 3] and train_seeds(2, 3, 4)[0] == 20_012
+    assert max(train_seeds(99, 10**6, 8)) < 1_000_000
+
+
+# ----------------------------------------------------------------- CLI
+def test_cli_train_and_resume(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    base = ["train", "stagrl", "--agents", "3", "--set", "horizon=10", "--num-envs", "2",
+            "--ppo", "epochs=1", "--eval-every", "1", "--eval-episodes", "2", "--no-progress",
+            "--out", str(out)]  # fmt: skip
+    assert main([*base, "--iterations", "1"]) == 0
+    assert "iteration 1" in capsys.readouterr().out
+    # resume without repeating the options: they come from the checkpoint
+    assert main(["train", "stagrl", "--out", str(out), "--iterations", "2", "--resume",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert load(out / "checkpoint.pt")["iteration"] == 2
+    capsys.readouterr()
+    for argv, match in (
+        ([*base, "--iterations", "3", "--resume", "--agents", "4"], "another scenario"),
+        ([*base, "--iterations", "3"], "already holds a run"),
+        ([*base, "--iterations", "0", "--resume"], "iterations must be a positive"),
+        ([*base, "--ablation", "nope"], "unknown ablation"),
+        (["train", "nope", "--out", str(out)], "unknown algorithm"),
+        ([*base, "--minutes", "1", "--iterations", "2"], "not allowed with argument"),
+        ([*base, "--ppo", "lr=-1"], "lr must be a number > 0"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("stagrl: error:") and match in err and err.count("\n") == 1
+
+
+# ----------------------------------------------------------------- a probe task to learn
+# One agent, two tasks in view at t = 0: the urgent one (task id 0) expires unless it is
+# served first; the other can wait. Which one is nearer changes from episode to episode, so
+# the policy has to read the deadlines.
+PROBE = ScenarioConfig(
+    num_agents=1, arrival_rate=0.0, rate_profile="constant", horizon=50, world_size=1000.0,
+    obs_radius=400.0, deadline_min=14.0, deadline_max=45.0, service_min=10.0,
+    service_max=10.0, w_exp=5.0,
+)  # fmt: skip
+
+
+def probe_episode(cfg: ScenarioConfig, seed: int) -> Episode:
+    rng = np.random.default_rng(seed)
+    home = np.array([[500.0, 500.0]])
+    angle = rng.uniform(0, 2 * np.pi) + np.array([0.0, rng.uniform(0.5 * np.pi, 1.5 * np.pi)])
+    dist = rng.uniform(120.0, 180.0, 2)
+    pos = home + dist[:, None] * np.stack([np.cos(angle), np.sin(angle)], 1)
+    deadline = np.array([cfg.deadline_min, cfg.deadline_max])  # task 0 is the urgent one
+    return Episode(seed, home, np.zeros(2), pos, deadline, np.full(2, cfg.service_min))
+
+
+def p_urgent(actor: torch.nn.Module, episodes: int = 64) -> float:
+    """Mean probability of choosing the urgent task at t = 0 on held-out episodes."""
+    env = SwarmEnv(PROBE, num_envs=episodes)
+    obs = env.reset(seed=1_000_000)
+    with torch.no_grad():
+        logits, _, _ = actor(obs, actor.initial_state(episodes, 1))
+    probs = torch.softmax(logits, -1)[:, 0, 1:]  # [E, K]
+    return float((probs * (obs["task_id"][:, 0] == 0)).sum(-1).mean())
+
+
+def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(swarm_env, "sample_episode", probe_episode)
+    # the probe is as intended: urgent first completes both tasks, the other order one
+    env = SwarmEnv(PROBE, num_envs=2)
+    obs = env.reset(seed=1)
+    first = torch.stack([(obs["task_id"][e, 0] == e).nonzero()[0, 0] + 1 for e in range(2)])
+    actions = first.view(2, 1)
+    for _ in range(PROBE.horizon):
+        obs, _, _, info = env.step(actions)
+        mask = obs["task_mask"]  # [E, 1, K]; then take whatever is left
+        actions = mask[..., 0].long() if mask.shape[-1] else torch.zeros(2, 1, dtype=torch.long)
+    assert info["episode"]["completed"].tolist() == [2.0, 1.0]
+
+    torch.manual_seed(0)
+    assert p_urgent(make_actor()) < 0.6  # untrained: about 1/3
+    train(scenario=PROBE, ppo_config=PPOConfig(num_envs=32, epochs=4), out_dir=tmp_path,
+          iterations=50, eval_every=0, progress=False)  # fmt: skip
+    learned = LearnedPolicy(PROBE, checkpoint=tmp_path / "checkpoint.pt")
+    assert p_urgent(learned.actor) > 0.9
