@@ -8,63 +8,53 @@ docstrings double as CLI help (``stagrl evaluate --help``).
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass
+
+from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
 
 
-def _doc(text: str, **kw: Any) -> Any:
-    return field(metadata={"doc": text}, **kw)
-
-
 @dataclass(frozen=True)
-class ScenarioConfig:
+class ScenarioConfig(ConfigBase):
     """The swarm scenario. Units: metres, seconds, tasks per second."""
 
-    num_agents: int = _doc("number of UAVs N", default=30)
-    arrival_rate: float = _doc("mean task arrival rate lambda (tasks/s)", default=0.6)
-    rate_profile: str = _doc(
+    num_agents: int = doc_field("number of UAVs N", default=30)
+    arrival_rate: float = doc_field("mean task arrival rate lambda (tasks/s)", default=0.6)
+    rate_profile: str = doc_field(
         "'ramp': lambda(t) = lambda*(0.5 + t/T) (mean lambda, increasing); 'constant'",
         default="ramp",
     )
-    world_size: float = _doc("side of the square world [0, L]^2 (m)", default=2000.0)
-    dt: float = _doc("control step (s)", default=1.0)
-    horizon: int = _doc("steps per episode T", default=300)
-    v_max: float = _doc("speed limit on |v| (m/s)", default=25.0)
-    a_max: float = _doc("acceleration limit on |u| (m/s^2)", default=5.0)
-    arrival_radius: float = _doc("an agent this close to its goal is placed on it (m)", default=5.0)
-    obs_radius: float = _doc("sensing radius R_obs (m)", default=400.0)
-    deadline_min: float = _doc("deadline after arrival, lower bound (s)", default=40.0)
-    deadline_max: float = _doc("deadline after arrival, upper bound (s)", default=120.0)
-    service_min: float = _doc("service duration tau_req, lower bound (s)", default=40.0)
-    service_max: float = _doc("service duration tau_req, upper bound (s)", default=80.0)
-    energy_capacity: float = _doc("energy at start (arbitrary units)", default=1.0)
-    energy_per_metre: float = _doc("energy spent per metre flown", default=1e-4)
-    ground_when_empty: bool = _doc(
+    world_size: float = doc_field("side of the square world [0, L]^2 (m)", default=2000.0)
+    dt: float = doc_field("control step (s)", default=1.0)
+    horizon: int = doc_field("steps per episode T", default=300)
+    v_max: float = doc_field("speed limit on |v| (m/s)", default=25.0)
+    a_max: float = doc_field("acceleration limit on |u| (m/s^2)", default=5.0)
+    arrival_radius: float = doc_field(
+        "an agent this close to its goal is placed on it (m)", default=5.0
+    )
+    obs_radius: float = doc_field("sensing radius R_obs (m)", default=400.0)
+    deadline_min: float = doc_field("deadline after arrival, lower bound (s)", default=40.0)
+    deadline_max: float = doc_field("deadline after arrival, upper bound (s)", default=120.0)
+    service_min: float = doc_field("service duration tau_req, lower bound (s)", default=40.0)
+    service_max: float = doc_field("service duration tau_req, upper bound (s)", default=80.0)
+    energy_capacity: float = doc_field("energy at start (arbitrary units)", default=1.0)
+    energy_per_metre: float = doc_field("energy spent per metre flown", default=1e-4)
+    ground_when_empty: bool = doc_field(
         "an agent with no energy left stops and takes no tasks", default=False
     )
-    w_comp: float = _doc("completion reward weight omega_comp (eq. 7)", default=1.0)
-    w_dist: float = _doc("distance penalty weight omega_dist, per metre (eq. 7)", default=0.001)
-    w_exp: float = _doc("expiration penalty weight omega_exp (eq. 7)", default=0.5)
-    max_obs_tasks: int | None = _doc(
+    w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)
+    w_dist: float = doc_field(
+        "distance penalty weight omega_dist, per metre (eq. 7)", default=0.001
+    )
+    w_exp: float = doc_field("expiration penalty weight omega_exp (eq. 7)", default=0.5)
+    max_obs_tasks: int | None = doc_field(
         "cap on observed tasks per agent (nearest kept, drops counted); None = no cap",
         default=None,
     )
 
     def __post_init__(self) -> None:
-        def need(cond: bool, msg: str) -> None:
-            if not cond:
-                raise ValueError(f"invalid ScenarioConfig: {msg}")
-
-        def is_int(x: Any) -> bool:
-            return isinstance(x, int) and not isinstance(x, bool)
-
-        def is_num(x: Any) -> bool:
-            return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
+        need = self.need
         need(
             is_int(self.num_agents) and self.num_agents > 0,
             f"num_agents must be a positive integer, got {self.num_agents!r}",
@@ -123,27 +113,6 @@ class ScenarioConfig:
             self.max_obs_tasks is None or (is_int(self.max_obs_tasks) and self.max_obs_tasks > 0),
             f"max_obs_tasks must be None or a positive integer, got {self.max_obs_tasks!r}",
         )
-
-    # -- construction helpers -------------------------------------------------------
-    @classmethod
-    def field_names(cls) -> list[str]:
-        return [f.name for f in fields(cls)]
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ScenarioConfig:
-        """Build from a mapping; unknown keys are a ``ValueError`` (not silently ignored)."""
-        unknown = sorted(set(data) - set(cls.field_names()))
-        if unknown:
-            raise ValueError(
-                f"invalid ScenarioConfig: unknown field(s) {unknown}; known: {cls.field_names()}"
-            )
-        return cls(**data)
-
-    def replace(self, **changes: Any) -> ScenarioConfig:
-        return self.from_dict({**self.to_dict(), **changes})
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
 
     # -- derived quantities -------------------------------------------------------------
     def rate_at(self, t: float) -> float:

@@ -10,10 +10,9 @@ passed in). Choices and differences from MAPPO's defaults: docs/training-notes.m
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -21,49 +20,37 @@ from torch import Tensor, nn
 
 from stagrl.algorithms.buffers import Rollout
 from stagrl.algorithms.gae import gae
-
-
-def _doc(text: str, **kw: Any) -> Any:
-    return field(metadata={"doc": text}, **kw)
+from stagrl.utils import ConfigBase, doc_field, is_num
 
 
 @dataclass(frozen=True)
-class PPOConfig:
+class PPOConfig(ConfigBase):
     """PPO hyper-parameters; defaults start from official MAPPO (changes are listed in
     docs/training-notes.md)."""
 
-    num_envs: int = _doc("envs E rolled out side by side; one iteration = E episodes", default=8)
-    lr: float = _doc("actor Adam learning rate", default=5e-4)
-    critic_lr: float = _doc("critic Adam learning rate", default=5e-4)
-    adam_eps: float = _doc("Adam epsilon", default=1e-5)
-    clip: float = _doc("surrogate clip epsilon (eq. 25)", default=0.2)
-    entropy_coef: float = _doc("entropy bonus c1 (eq. 29)", default=0.01)
-    grad_penalty_coef: float = _doc(
+    num_envs: int = doc_field(
+        "envs E rolled out side by side; one iteration = E episodes", default=8
+    )
+    lr: float = doc_field("actor Adam learning rate", default=5e-4)
+    critic_lr: float = doc_field("critic Adam learning rate", default=5e-4)
+    adam_eps: float = doc_field("Adam epsilon", default=1e-5)
+    clip: float = doc_field("surrogate clip epsilon (eq. 25)", default=0.2)
+    entropy_coef: float = doc_field("entropy bonus c1 (eq. 29)", default=0.01)
+    grad_penalty_coef: float = doc_field(
         "critic gradient penalty c2 (eq. 30); 0 disables it", default=1e-4
     )
-    gamma: float = _doc("discount gamma", default=0.99)
-    gae_lambda: float = _doc("GAE lambda (eq. 26)", default=0.95)
-    epochs: int = _doc("passes over each rollout", default=5)
-    num_minibatches: int = _doc("minibatches per epoch (of data chunks)", default=2)
-    chunk_length: int = _doc("recurrent data chunk length L (steps)", default=10)
-    max_grad_norm: float = _doc("gradient-norm clip per network; 0 disables it", default=10.0)
-    value_norm: bool = _doc("normalise value targets by running return mean/std", default=True)
-    advantage_norm: bool = _doc("normalise advantages over the decision steps", default=True)
+    gamma: float = doc_field("discount gamma", default=0.99)
+    gae_lambda: float = doc_field("GAE lambda (eq. 26)", default=0.95)
+    epochs: int = doc_field("passes over each rollout", default=5)
+    num_minibatches: int = doc_field("minibatches per epoch (of data chunks)", default=2)
+    chunk_length: int = doc_field("recurrent data chunk length L (steps)", default=10)
+    max_grad_norm: float = doc_field("gradient-norm clip per network; 0 disables it", default=10.0)
+    value_norm: bool = doc_field("normalise value targets by running return mean/std", default=True)
+    advantage_norm: bool = doc_field("normalise advantages over the decision steps", default=True)
 
     def __post_init__(self) -> None:
-        def need(cond: bool, msg: str) -> None:
-            if not cond:
-                raise ValueError(f"invalid PPOConfig: {msg}")
-
-        def is_int(x: Any) -> bool:
-            return isinstance(x, int) and not isinstance(x, bool)
-
-        def is_num(x: Any) -> bool:
-            return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-        for name in ("num_envs", "epochs", "num_minibatches", "chunk_length"):
-            value = getattr(self, name)
-            need(is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
+        need = self.need
+        self.need_positive_ints("num_envs", "epochs", "num_minibatches", "chunk_length")
         for name in ("lr", "critic_lr", "adam_eps", "clip"):
             value = getattr(self, name)
             need(is_num(value) and value > 0, f"{name} must be a number > 0, got {value!r}")
@@ -78,24 +65,7 @@ class PPOConfig:
             is_num(self.gae_lambda) and 0 <= self.gae_lambda <= 1,
             f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}",
         )
-        for name in ("value_norm", "advantage_norm"):
-            value = getattr(self, name)
-            need(isinstance(value, bool), f"{name} must be a bool, got {value!r}")
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PPOConfig:
-        """Build from a mapping; unknown keys are a ``ValueError``."""
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ValueError(f"invalid PPOConfig: unknown field(s) {unknown}; known: {known}")
-        return cls(**data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def replace(self, **changes: Any) -> PPOConfig:
-        return self.from_dict({**self.to_dict(), **changes})
+        self.need_bools("value_norm", "advantage_norm")
 
 
 class NonFiniteError(ValueError):

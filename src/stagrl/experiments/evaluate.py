@@ -17,7 +17,6 @@ import datetime
 import json
 import math
 import os
-import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from functools import lru_cache
@@ -33,6 +32,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.env.metrics import summarize
 from stagrl.policies import POLICIES, Policy, apply, make_policy
+from stagrl.utils import atomic_write
 
 # Evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...; training uses seeds below
 # EVAL_SEED, so no policy is ever evaluated on an episode it was trained on.
@@ -325,19 +325,5 @@ def results_payload(
 def write_json(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
     """Write ``payload`` to ``path`` via a temporary file in the same folder and an atomic
     rename, so a reader never sees a half-written file and a failure leaves any old one."""
-    path = Path(path)
     text = json.dumps(payload, indent=2, allow_nan=False) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual file mode
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda fh: fh.write(text))

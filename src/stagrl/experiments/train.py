@@ -22,7 +22,6 @@ import math
 import os
 import random
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,6 +53,7 @@ from stagrl.policies.learned import (
     obs_layout,
     read_checkpoint,
 )
+from stagrl.utils import atomic_write, is_int
 
 # ablation name -> (which config, field changes); the paper's Table 4 rows
 ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -335,21 +335,7 @@ def evaluate_actor(
 def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike[str]) -> Path:
     """``torch.save`` to a temporary file in the same folder, then an atomic rename: a
     crash never leaves a half-written checkpoint, and the old one stays until replaced."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual file mode
-        with os.fdopen(fd, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return atomic_write(path, lambda fh: torch.save(payload, fh), binary=True)
 
 
 @dataclass
@@ -520,9 +506,6 @@ def _fmt(value: Any) -> Any:
 
 
 def _check_budget(minutes, iterations, seed, eval_every, eval_episodes, checkpoint_every_s):
-    def is_int(x: Any) -> bool:
-        return isinstance(x, int) and not isinstance(x, bool)
-
     if minutes is not None and not (
         isinstance(minutes, int | float)
         and not isinstance(minutes, bool)

@@ -31,10 +31,8 @@ ablated). Design choices are written up in docs/models-notes.md.
 
 from __future__ import annotations
 
-import dataclasses
 import math
-from dataclasses import dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -42,73 +40,43 @@ from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import AGENT_FEATURES, EDGE_FEATURES, TASK_FEATURES
+from stagrl.utils import ConfigBase, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
 
 
-def _doc(text: str, **kw: Any) -> Any:
-    return field(metadata={"doc": text}, **kw)
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
 @dataclass(frozen=True)
-class ActorConfig:
+class ActorConfig(ConfigBase):
     """Hyper-parameters and ablation switches of :class:`STGGAActor`."""
 
-    hidden: int = _doc("d': width of agent/task/edge embeddings and of the gate g", default=64)
-    heads: int = _doc("M_head: attention heads (eq. 17)", default=4)
-    head_dim: int = _doc("d'': message width per head (eq. 17)", default=16)
-    gru_hidden: int = _doc("d_h: GRU hidden width (eq. 18-21)", default=64)
-    negative_slope: float = _doc("LeakyReLU slope in eq. 13", default=0.2)
-    gate: bool = _doc("temporal gate (eq. 14-15); False = static GAT, e_hat = e_spa", default=True)
-    edge_features: bool = _doc(
+    hidden: int = doc_field("d': width of agent/task/edge embeddings and of the gate g", default=64)
+    heads: int = doc_field("M_head: attention heads (eq. 17)", default=4)
+    head_dim: int = doc_field("d'': message width per head (eq. 17)", default=16)
+    gru_hidden: int = doc_field("d_h: GRU hidden width (eq. 18-21)", default=64)
+    negative_slope: float = doc_field("LeakyReLU slope in eq. 13", default=0.2)
+    gate: bool = doc_field(
+        "temporal gate (eq. 14-15); False = static GAT, e_hat = e_spa", default=True
+    )
+    edge_features: bool = doc_field(
         "use E_ik (eq. 12-13); False = distance-blind attention, edges unused", default=True
     )
-    masking: bool = _doc(
+    masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
     )
-    pad_width: int = _doc(
+    pad_width: int = doc_field(
         "slots of the zero-padding ablation (masking=False); farther tasks are dropped",
         default=32,
     )
 
     def __post_init__(self) -> None:
-        def need(cond: bool, msg: str) -> None:
-            if not cond:
-                raise ValueError(f"invalid ActorConfig: {msg}")
-
-        for name in ("hidden", "heads", "head_dim", "gru_hidden", "pad_width"):
-            value = getattr(self, name)
-            need(_is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
-        for name in ("gate", "edge_features", "masking"):
-            value = getattr(self, name)
-            need(isinstance(value, bool), f"{name} must be a bool, got {value!r}")
+        self.need_positive_ints("hidden", "heads", "head_dim", "gru_hidden", "pad_width")
+        self.need_bools("gate", "edge_features", "masking")
         slope = self.negative_slope
-        need(
+        self.need(
             isinstance(slope, int | float) and not isinstance(slope, bool) and 0 <= slope < 1,
             f"negative_slope must be a number in [0, 1), got {slope!r}",
         )
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> ActorConfig:
-        """Build from a mapping; unknown keys are a ``ValueError``."""
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ValueError(f"invalid ActorConfig: unknown field(s) {unknown}; known: {known}")
-        return cls(**data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _check_shape(name: str, tensor: Tensor, expected: tuple[int, ...]) -> None:
-    if tuple(tensor.shape) != expected:
-        raise ValueError(f"{name}: expected shape {list(expected)}, got {list(tensor.shape)}")
 
 
 class STGGAActor(nn.Module):
@@ -166,16 +134,16 @@ class STGGAActor(nn.Module):
         self, state: dict[str, Tensor], reset: Tensor | None, b: int, n: int
     ) -> tuple[Tensor, Tensor, Tensor]:
         gru, gate, ids = state["gru"], state["gate"], state["gate_ids"]
-        _check_shape("state['gru']", gru, (b, n, self.cfg.gru_hidden))
+        check_shape("state['gru']", gru, (b, n, self.cfg.gru_hidden))
         kp = ids.shape[-1] if ids.dim() == 3 else -1
-        _check_shape("state['gate_ids']", ids, (b, n, kp))
-        _check_shape("state['gate']", gate, (b, n, kp, self.cfg.hidden))
+        check_shape("state['gate_ids']", ids, (b, n, kp))
+        check_shape("state['gate']", gate, (b, n, kp, self.cfg.hidden))
         if reset is None:
             return gru, gate, ids
         if reset.dim() == 1:
-            _check_shape("reset", reset, (b,))
+            check_shape("reset", reset, (b,))
             reset = reset.unsqueeze(1).expand(b, n)
-        _check_shape("reset", reset, (b, n))
+        check_shape("reset", reset, (b, n))
         reset = reset.bool()
         keep = (~reset).to(gru.dtype)  # [B, N]
         return (
@@ -200,11 +168,11 @@ class STGGAActor(nn.Module):
         b, n, _ = agent.shape
         mask = obs["task_mask"]
         k = mask.shape[-1] if mask.dim() == 3 else -1
-        _check_shape("obs['task_mask']", mask, (b, n, k))
-        _check_shape("obs['tasks']", obs["tasks"], (b, n, k, TASK_FEATURES))
-        _check_shape("obs['edges']", obs["edges"], (b, n, k, EDGE_FEATURES))
-        _check_shape("obs['task_id']", obs["task_id"], (b, n, k))
-        _check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
+        check_shape("obs['task_mask']", mask, (b, n, k))
+        check_shape("obs['tasks']", obs["tasks"], (b, n, k, TASK_FEATURES))
+        check_shape("obs['edges']", obs["edges"], (b, n, k, EDGE_FEATURES))
+        check_shape("obs['task_id']", obs["task_id"], (b, n, k))
+        check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
         gru, gate, gate_ids = self._reset(state, reset, b, n)
 
         bn, kp = b * n, gate_ids.shape[-1]

@@ -18,86 +18,47 @@ Output: per-agent values V_i [B, N]. Design choices are in docs/models-notes.md.
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass, field, fields
-from typing import Any
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import AGENT_FEATURES, GLOBAL_TASK_FEATURES
+from stagrl.utils import ConfigBase, check_shape, doc_field, is_num
 
 AGENT_NODE_FEATURES = AGENT_FEATURES + 2  # s_i^a + [has_target, in_service]
 
 
-def _doc(text: str, **kw: Any) -> Any:
-    return field(metadata={"doc": text}, **kw)
-
-
-def _is_int(x: Any) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
-
-
-def _is_num(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-
-
 @dataclass(frozen=True)
-class CriticConfig:
+class CriticConfig(ConfigBase):
     """Hyper-parameters and ablation switches of :class:`TopologyAwareCritic`."""
 
-    hidden: int = _doc("node embedding / GCN width", default=64)
-    layers: int = _doc("GCN layers (eq. 24)", default=2)
-    beta: float = _doc(
+    hidden: int = doc_field("node embedding / GCN width", default=64)
+    layers: int = doc_field("GCN layers (eq. 24)", default=2)
+    beta: float = doc_field(
         "conflict weight beta (eq. 23); 0 = the standard GCN critic ablation", default=1.0
     )
-    sigma_c: float = _doc(
+    sigma_c: float = doc_field(
         "conflict length scale sigma_c (eq. 22), metres, on the two agents' distance",
         default=400.0,
     )
-    global_pool: bool = _doc(
+    global_pool: bool = doc_field(
         "append a masked mean-pool of all nodes to each agent's value input", default=True
     )
 
     def __post_init__(self) -> None:
-        def need(cond: bool, msg: str) -> None:
-            if not cond:
-                raise ValueError(f"invalid CriticConfig: {msg}")
-
-        for name in ("hidden", "layers"):
-            value = getattr(self, name)
-            need(_is_int(value) and value > 0, f"{name} must be a positive integer, got {value!r}")
+        need = self.need
+        self.need_positive_ints("hidden", "layers")
         need(
-            _is_num(self.beta) and self.beta >= 0,
+            is_num(self.beta) and self.beta >= 0,
             f"beta must be a finite number >= 0, got {self.beta!r}",
         )
         need(
-            _is_num(self.sigma_c) and self.sigma_c > 0,
+            is_num(self.sigma_c) and self.sigma_c > 0,
             f"sigma_c must be a finite number > 0, got {self.sigma_c!r}",
         )
-        need(
-            isinstance(self.global_pool, bool),
-            f"global_pool must be a bool, got {self.global_pool!r}",
-        )
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> CriticConfig:
-        """Build from a mapping; unknown keys are a ``ValueError``."""
-        known = [f.name for f in fields(cls)]
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ValueError(f"invalid CriticConfig: unknown field(s) {unknown}; known: {known}")
-        return cls(**data)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _check_shape(name: str, tensor: Tensor, expected: tuple[int, ...]) -> None:
-    if tuple(tensor.shape) != expected:
-        raise ValueError(f"{name}: expected shape {list(expected)}, got {list(tensor.shape)}")
+        self.need_bools("global_pool")
 
 
 class TopologyAwareCritic(nn.Module):
@@ -161,10 +122,10 @@ class TopologyAwareCritic(nn.Module):
         b, n, _ = agent.shape
         tasks = obs["global_tasks"]
         a = tasks.shape[1] if tasks.dim() == 3 else -1
-        _check_shape("obs['global_tasks']", tasks, (b, a, GLOBAL_TASK_FEATURES))
-        _check_shape("obs['global_task_mask']", obs["global_task_mask"], (b, a))
-        _check_shape("obs['global_target']", obs["global_target"], (b, n))
-        _check_shape("obs['in_service']", obs["in_service"], (b, n))
+        check_shape("obs['global_tasks']", tasks, (b, a, GLOBAL_TASK_FEATURES))
+        check_shape("obs['global_task_mask']", obs["global_task_mask"], (b, a))
+        check_shape("obs['global_target']", obs["global_target"], (b, n))
+        check_shape("obs['in_service']", obs["in_service"], (b, n))
         tmask = obs["global_task_mask"].bool()
         target = obs["global_target"]
         target = torch.where((target >= 0) & (target < a), target, -1)
