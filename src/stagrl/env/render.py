@@ -316,7 +316,7 @@ def render_episode(
     try:
         env = SwarmEnv(config, num_envs=1)
         obs = env.reset(seed=seed)
-        policy.reset(1)
+        policy.reset(1, [seed])
         with (
             FrameRenderer(config) as renderer,
             iio.imopen(tmp, "w", extension=".gif") as gif,

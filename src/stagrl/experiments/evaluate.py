@@ -97,8 +97,9 @@ def run_episodes(
         for start in range(0, episodes, num_envs):
             batch = min(num_envs, episodes - start)
             env = SwarmEnv(config, num_envs=batch)
-            obs = env.reset(seeds=[seed + start + e for e in range(batch)])
-            policy.reset(batch)
+            seeds = [seed + start + e for e in range(batch)]
+            obs = env.reset(seeds=seeds)
+            policy.reset(batch, seeds)
             for _ in range(config.horizon):
                 obs, _reward, done, info = apply(env, policy, obs)
                 bar.update(batch)

@@ -34,8 +34,10 @@ class Policy:
         default checkpoint); the CLI's default comparison lists only available ones."""
         return True
 
-    def reset(self, num_envs: int) -> None:
-        """Called after each ``env.reset()``; clears any per-episode state."""
+    def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
+        """Called after each ``env.reset()`` with the episodes' seeds; clears any
+        per-episode state. A stochastic policy seeds its per-episode random streams from
+        ``seeds`` so that an episode is the same whatever batch it runs in."""
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """``LongTensor [E, N]`` of actions for the observation ``obs``."""

@@ -35,6 +35,8 @@ CHECKPOINT_FORMAT = "stagrl-checkpoint"
 CHECKPOINT_VERSION = 1
 DEFAULT_CHECKPOINT = "checkpoints/stagrl-n30-l0.6.pt"
 
+_SAMPLING_SALT = 7_919_000_000  # keeps action streams apart from the env's own seeds
+
 
 def obs_layout() -> dict[str, int]:
     """Feature widths of the observation the networks were built for."""
@@ -154,8 +156,13 @@ class LearnedPolicy(Policy):
         self._state: dict[str, torch.Tensor] | None = None
         self._shape: tuple[int, int] | None = None
 
-    def reset(self, num_envs: int) -> None:
+    def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
         self._state = None
+        seeds = list(range(num_envs)) if seeds is None else list(seeds)
+        if len(seeds) != num_envs:
+            raise ValueError(f"expected {num_envs} seeds, got {len(seeds)}")
+        # one stream per episode, so sampled actions do not depend on the batch
+        self._gens = [torch.Generator().manual_seed(_SAMPLING_SALT + s) for s in seeds]
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         e, n = obs["agent"].shape[:2]
@@ -165,5 +172,12 @@ class LearnedPolicy(Policy):
             logits, self._state, _ = self.actor(obs, self._state)  # [E, N, K+1]
         if self.deterministic:
             return logits.argmax(-1)  # [E, N]
-        probs = torch.softmax(logits, -1).reshape(e * n, -1)
-        return torch.multinomial(probs, 1).reshape(e, n)
+        if len(getattr(self, "_gens", ())) != e:
+            self.reset(e)
+        # inverse-CDF sampling with N uniforms per episode and step: padding slots have
+        # probability 0, so the draw does not depend on the batch's padding width
+        u = torch.stack([torch.rand(n, generator=g) for g in self._gens])  # [E, N]
+        cdf = torch.softmax(logits, -1).cumsum(-1)  # [E, N, K+1]
+        pick = torch.searchsorted(cdf, u.unsqueeze(-1)).squeeze(-1)  # [E, N]
+        last = obs["action_mask"].sum(-1) - 1  # highest legal action (slots are left-aligned)
+        return torch.minimum(pick, last)  # guards u above a cdf that rounds below 1
