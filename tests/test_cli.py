@@ -189,3 +189,15 @@ def test_render_writes_gif(capsys: pytest.CaptureFixture[str], tmp_path: Path) -
     )
     assert rc == 0, err
     assert out_path.stat().st_size > 0 and f"wrote {out_path}" in out
+
+
+def test_checkpoint_options(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    rc, _, err = run(capsys, "evaluate", *TINY, "--policy", "greedy", "--checkpoint", "x.pt")
+    assert rc == 2 and "learned policy" in err and len(err.strip().splitlines()) == 1
+    missing = tmp_path / "none.pt"
+    rc, _, err = run(capsys, "evaluate", *TINY, "--policy", "stagrl", "--checkpoint", str(missing))
+    assert rc == 2 and "not found" in err and len(err.strip().splitlines()) == 1
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    rc, _, err = run(capsys, "evaluate", *TINY, "--policy", "stagrl", "--checkpoint", str(bad))
+    assert rc == 2 and "corrupt" in err and len(err.strip().splitlines()) == 1

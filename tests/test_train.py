@@ -208,7 +208,7 @@ def test_learned_policy_rejects_bad_checkpoints(tmp_path: Path) -> None:
     fails(tmp_path / "missing.pt", "not found")
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"not a checkpoint at all")
-    fails(garbage, "unreadable")
+    fails(garbage, "corrupt")
     good = tmp_path / "good.pt"
     _saved_actor(good)
     data = load(good)

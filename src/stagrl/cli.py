@@ -129,6 +129,32 @@ def _add_scenario_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_learned_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="checkpoint for the learned policy (default: its shipped one in checkpoints/)",
+    )
+    p.add_argument(
+        "--sample",
+        action="store_true",
+        help="learned policy samples its actions (seeded per episode) instead of argmax",
+    )
+
+
+def _learned_kwargs(args: argparse.Namespace, names: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """Constructor options for the learned policies among ``names``."""
+    learned = [n for n in names if POLICIES[n].learned]
+    if (args.checkpoint is not None or args.sample) and not learned:
+        raise ValueError("--checkpoint/--sample apply to a learned policy; none was selected")
+    opts: dict[str, Any] = {"deterministic": not args.sample}
+    if args.checkpoint is not None:
+        opts["checkpoint"] = str(args.checkpoint)
+    return {n: dict(opts) for n in learned}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="STA-GRL UAV-swarm task allocation simulator")
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
@@ -186,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="PATH",
         help="also write per-episode and aggregate metrics here (atomically)",
     )
+    _add_learned_args(ev)
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rd = sub.add_parser(
@@ -198,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy", required=True, metavar="NAME", help=f"allocator: one of {', '.join(POLICIES)}"
     )
     rd.add_argument("--out", required=True, type=Path, metavar="PATH", help="output GIF")
+    _add_learned_args(rd)
     _add_scenario_args(rd)
     rd.add_argument(
         "--seed",
@@ -254,7 +282,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         _check_out_path(args.json, "--json")
     progress = not args.no_progress and sys.stderr.isatty()
     t0 = time.perf_counter()
-    results = evaluate(names, config, args.episodes, args.seed, args.num_envs, progress)
+    kwargs = _learned_kwargs(args, names)
+    results = evaluate(
+        names, config, args.episodes, args.seed, args.num_envs, progress, policy_kwargs=kwargs
+    )
     wall = time.perf_counter() - t0
     print(format_table(results, config, args.episodes, args.seed))
     times = ", ".join(f"{name} {r['seconds']:.1f} s" for name, r in results.items())
@@ -278,7 +309,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 def cmd_render(args: argparse.Namespace) -> int:
     config = build_config(args)
-    policy = make_policy(args.policy, config)
+    if args.policy not in POLICIES:
+        raise ValueError(f"unknown policy {args.policy!r}; known: {', '.join(POLICIES)}")
+    policy = make_policy(
+        args.policy, config, **_learned_kwargs(args, [args.policy]).get(args.policy, {})
+    )
     if args.steps is not None and args.steps <= 0:
         raise ValueError(f"--steps must be a positive integer, got {args.steps}")
     if args.fps <= 0:

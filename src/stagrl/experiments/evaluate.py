@@ -121,8 +121,10 @@ def evaluate(
     seed: int = EVAL_SEED,
     num_envs: int = 250,
     progress: bool = True,
+    policy_kwargs: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Evaluate each named allocator on the same episodes.
+    """Evaluate each named allocator on the same episodes (``policy_kwargs[name]`` is
+    passed to its constructor, e.g. a learned policy's ``checkpoint``).
 
     Returns ``{name: {"per_episode": {metric: ndarray}, "summary": {metric: {"mean",
     "ci95", "n"}}, "seconds": float}}`` in the order given (duplicates dropped). Every name
@@ -134,7 +136,8 @@ def evaluate(
     unknown = [n for n in names if n not in POLICIES]
     if unknown:
         raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
-    policies = {name: make_policy(name, config) for name in names}
+    kwargs = policy_kwargs or {}
+    policies = {name: make_policy(name, config, **kwargs.get(name, {})) for name in names}
     out: dict[str, dict[str, Any]] = {}
     for name, policy in policies.items():
         t0 = time.perf_counter()

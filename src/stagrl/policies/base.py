@@ -24,6 +24,7 @@ class Policy:
     name: ClassVar[str] = ""
     mode: ClassVar[str] = "local"
     description: ClassVar[str] = ""
+    learned: ClassVar[bool] = False  # built from a checkpoint (accepts checkpoint=, deterministic=)
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config

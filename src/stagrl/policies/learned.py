@@ -76,8 +76,9 @@ def read_checkpoint(path: str | Path, algo: str | None = None) -> dict[str, Any]
     try:
         data = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as exc:  # any unpickling / zip / EOF error means a corrupt file
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise ValueError(f"checkpoint {p} is unreadable ({type(exc).__name__}: {first})") from exc
+        raise ValueError(
+            f"checkpoint {p} is corrupt or not a torch file ({type(exc).__name__})"
+        ) from exc
     if not isinstance(data, dict) or data.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint {p} is not a {CHECKPOINT_FORMAT} file")
     if data.get("format_version") != CHECKPOINT_VERSION:
@@ -116,6 +117,7 @@ class LearnedPolicy(Policy):
     :meth:`reset`; it is rebuilt whenever the batch shape changes."""
 
     name = "stagrl"
+    learned = True
     mode = "local"
     algo = "stagrl"
     description = "STA-GRL: trained STGGA actor (decentralised, local observations)"
