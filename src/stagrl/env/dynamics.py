@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import torch
 
+from stagrl.env.observation import _kernels, _use_kernels
+
 
 def clip_norm(x: torch.Tensor, limit: float) -> torch.Tensor:
     """Scale vectors ``[..., 2]`` whose magnitude exceeds ``limit`` back onto it."""
@@ -35,6 +37,41 @@ def arrive_control(
 
 
 def integrate(
+    pos: torch.Tensor,
+    vel: torch.Tensor,
+    goal: torch.Tensor,
+    v_max: float,
+    a_max: float,
+    dt: float,
+    arrival_radius: float,
+    world_size: float,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One step of eq. 4-5 toward ``goal`` (see :func:`integrate_torch`), by the compiled
+    kernel when numba is installed (``backend="auto"``) or by torch."""
+    if not _use_kernels(backend) or pos.dtype != torch.float32:
+        return integrate_torch(pos, vel, goal, v_max, a_max, dt, arrival_radius, world_size)
+    shape = pos.shape
+    p, v, g = (x.reshape(-1, 2).contiguous() for x in (pos, vel, goal))
+    new_pos, new_vel = torch.empty_like(p), torch.empty_like(v)
+    arrived = torch.empty(p.shape[0], dtype=torch.bool)
+    _kernels.integrate(
+        p.numpy(),
+        v.numpy(),
+        g.numpy(),
+        v_max,
+        a_max,
+        dt,
+        arrival_radius,
+        world_size,
+        new_pos.numpy(),
+        new_vel.numpy(),
+        arrived.numpy(),
+    )
+    return new_pos.reshape(shape), new_vel.reshape(shape), arrived.reshape(shape[:-1])
+
+
+def integrate_torch(
     pos: torch.Tensor,
     vel: torch.Tensor,
     goal: torch.Tensor,

@@ -8,8 +8,18 @@ side, velocities by v_max, heading by pi, energy by capacity, times by ``time_sc
 from __future__ import annotations
 
 import math
+import os
 
 import torch
+
+try:  # the compiled kernels are optional: torch computes the same observation
+    if os.environ.get("STAGRL_NO_NUMBA"):
+        raise ImportError("disabled by STAGRL_NO_NUMBA")
+    from stagrl.env import _kernels
+except ImportError:  # pragma: no cover - depends on the installation
+    _kernels = None
+
+FAR = 1e9  # position of padding tasks: never within any sensing radius
 
 AGENT_FEATURES = 6  # [x, y, vx, vy, psi, e]                      (s_i^a, section 2.1)
 TASK_FEATURES = 5  # [x, y, tau_req, tau_rem, tau_rem/tau_req]     (eq. 11)
@@ -17,21 +27,34 @@ EDGE_FEATURES = 3  # [unit(p_i - p_k) (2), |p_i - p_k|]             (eq. 12)
 GLOBAL_TASK_FEATURES = 6  # eq. 11 features + [in_service]
 
 
-def compact(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _use_kernels(backend: str) -> bool:
+    if backend not in ("auto", "numba", "torch"):
+        raise ValueError(f"backend must be 'auto', 'numba' or 'torch', got {backend!r}")
+    if backend == "numba" and _kernels is None:
+        raise ValueError("backend 'numba' needs the numba package")
+    return backend == "numba" or (backend == "auto" and _kernels is not None)
+
+
+def compact(mask: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
     """Indices of the True entries of ``mask [E, M]``, left-aligned in index order.
 
     Returns ``(idx [E, A], valid [E, A])`` with A the largest row count; padding has
     ``idx = 0`` and ``valid = False``.
     """
     e, m = mask.shape
-    counts = mask.sum(1)  # [E]
-    width = int(counts.max()) if e else 0
-    pos = mask.long().cumsum(1) - 1  # [E, M]
-    pos = torch.where(mask, pos, torch.full_like(pos, width))
-    out = torch.zeros((e, width + 1), dtype=torch.long)
-    src = torch.arange(m).expand(e, m)
-    out.scatter_(1, pos, src)
-    idx = out[:, :width]
+    if _use_kernels(backend):
+        idx = torch.zeros(e, m, dtype=torch.long)
+        counts = torch.from_numpy(_kernels.compact_rows(mask.contiguous().numpy(), idx.numpy()))
+        width = int(counts.max()) if e else 0
+        idx = idx[:, :width]
+    else:
+        counts = mask.sum(1)  # [E]
+        width = int(counts.max()) if e else 0
+        pos = mask.long().cumsum(1) - 1  # [E, M]
+        pos = torch.where(mask, pos, torch.full_like(pos, width))
+        out = torch.zeros((e, width + 1), dtype=torch.long)
+        out.scatter_(1, pos, torch.arange(m).expand(e, m))
+        idx = out[:, :width]
     valid = torch.arange(width).unsqueeze(0) < counts.unsqueeze(1)
     return torch.where(valid, idx, torch.zeros_like(idx)), valid
 
@@ -85,3 +108,99 @@ def edge_features(delta: torch.Tensor, dist: torch.Tensor, obs_radius: float) ->
     torch.div(dist, obs_radius, out=out[..., 2])
     out[..., 2].nan_to_num_(posinf=0.0)
     return out
+
+
+def local_graphs(
+    pos: torch.Tensor,
+    upos: torch.Tensor,
+    uvalid: torch.Tensor,
+    ucol: torch.Tensor,
+    gfeat: torch.Tensor,
+    gpos: torch.Tensor,
+    gid: torch.Tensor,
+    obs_radius: float,
+    cap: int | None,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each agent's star graph (eq. 2): the unserved open tasks within R_obs, nearest first.
+
+    Inputs: agent positions ``pos [E, N, 2]`` (m); the unserved tasks as global-list
+    columns ``ucol [E, U]`` (valid where ``uvalid``) with positions ``upos [E, U, 2]``;
+    the global list's eq. 11 features ``gfeat [E, A+1, 6]``, positions ``gpos [E, A+1, 2]``
+    and ids ``gid [E, A+1]`` (row A is padding). Returns ``(tasks [E, N, K, 5],
+    edges [E, N, K, 3], mask [E, N, K], task_id [E, N, K], counts [E, N])`` with K the
+    largest count (at most ``cap``); padding slots are zero with id -1. ``backend`` is
+    ``"numba"``, ``"torch"`` or ``"auto"`` (numba when installed).
+    """
+    if _use_kernels(backend):
+        return _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap)
+    return _local_graphs_torch(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap)
+
+
+def _local_graphs_torch(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap):
+    e, n = pos.shape[:2]
+    width = gfeat.shape[1] - 1  # row A is padding
+    upos = upos.masked_fill(~uvalid.unsqueeze(-1), FAR)
+    dist = torch.cdist(pos, upos, compute_mode="donot_use_mm_for_euclid_dist")  # [E, N, U]
+    counts = (dist <= obs_radius).sum(-1)  # [E, N]
+    k = int(counts.max()) if counts.numel() else 0
+    if cap is not None:
+        k = min(k, cap)
+    near_d, near = torch.topk(dist, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
+    mask = near_d <= obs_radius
+    col = torch.where(mask, ucol.gather(1, near.reshape(e, n * k)).reshape(e, n, k), width)
+    col = col.reshape(e, n * k)  # [E, N*K] global-list column (A = padding row)
+    lid = gid.gather(1, col).reshape(e, n, k)
+    lfeat = gfeat[..., :5].gather(1, col.unsqueeze(-1).expand(-1, -1, 5)).reshape(e, n, k, 5)
+    lpos = gpos.gather(1, col.unsqueeze(-1).expand(-1, -1, 2)).reshape(e, n, k, 2)
+    near_d = torch.where(mask, near_d, math.inf)  # padding: unit vector 0, distance 0
+    edges = edge_features(pos.unsqueeze(2) - lpos, near_d, obs_radius)
+    return lfeat, edges, mask, lid, counts
+
+
+_SCRATCH: dict[str, torch.Tensor] = {}
+
+
+def _scratch(name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """A reusable work buffer (no fresh allocation, and no page faults, every step)."""
+    size = math.prod(shape)
+    buf = _SCRATCH.get(name)
+    if buf is None or buf.numel() < size or buf.dtype != dtype:
+        buf = _SCRATCH[name] = torch.empty(max(size, 1), dtype=dtype)
+    return buf[:size].view(shape)
+
+
+def _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap):
+    e, n = pos.shape[:2]
+    u = max(upos.shape[1], 1)
+    ucount = uvalid.sum(1).numpy()  # valid columns are left-aligned
+    order = _scratch("order", (e, n, u), torch.int32).numpy()
+    dist2 = _scratch("dist2", (e, n, u), torch.float32).numpy()
+    pos_np = pos.contiguous().numpy()
+    counts = _kernels.near_lists(
+        pos_np, upos.contiguous().numpy(), ucount, float(obs_radius), order, dist2
+    )
+    k = int(counts.max()) if counts.size else 0
+    if cap is not None:
+        k = min(k, cap)
+    tasks = torch.empty(e, n, k, TASK_FEATURES)
+    edges = torch.empty(e, n, k, EDGE_FEATURES)
+    mask = torch.empty(e, n, k, dtype=torch.bool)
+    lid = torch.empty(e, n, k, dtype=torch.long)
+    _kernels.fill_slots(
+        pos_np,
+        order,
+        dist2,
+        counts,
+        k,
+        ucol.numpy(),
+        gfeat.contiguous().numpy(),
+        gpos.contiguous().numpy(),
+        gid.numpy(),
+        float(obs_radius),
+        tasks.numpy(),
+        edges.numpy(),
+        mask.numpy(),
+        lid.numpy(),
+    )
+    return tasks, edges, mask, lid, torch.from_numpy(counts)

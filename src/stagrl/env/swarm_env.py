@@ -51,7 +51,6 @@ from stagrl.env.dynamics import integrate
 from stagrl.env.metrics import MetricAccumulator
 from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, sample_episode
 
-_FAR = 1e9  # position of padding tasks: never within any sensing radius
 KEEP = -2  # step_global: leave the agent as it is
 RELEASE = -1  # step_global: drop any travelling target and idle
 
@@ -67,6 +66,7 @@ class SwarmEnv:
         num_envs: int = 1,
         seed: int = 0,
         record_events: bool = False,
+        backend: str = "auto",
     ) -> None:
         if not isinstance(num_envs, int) or num_envs <= 0:
             raise ValueError(f"num_envs must be a positive integer, got {num_envs!r}")
@@ -77,6 +77,11 @@ class SwarmEnv:
         self.num_agents = self.cfg.num_agents
         self._next_seed = int(seed)
         self.record_events = record_events
+        if backend not in ("auto", "numba", "torch"):
+            raise ValueError(f"backend must be 'auto', 'numba' or 'torch', got {backend!r}")
+        # hot loops (motion, local star graphs, compaction): compiled kernels or the torch
+        # reference; "auto" = numba when installed
+        self.backend = backend
         self.events: list[dict] = []
         self.time_scale = max(self.cfg.deadline_max, self.cfg.service_max)
         self.seeds: list[int] = []
@@ -228,6 +233,7 @@ class SwarmEnv:
             cfg.dt,
             cfg.arrival_radius,
             cfg.world_size,
+            self.backend,
         )
         flown = torch.linalg.vector_norm(self.pos - old_pos, dim=-1)  # [E, N]
         moving = torch.linalg.vector_norm(self.vel, dim=-1) > 1e-6
@@ -273,7 +279,7 @@ class SwarmEnv:
         if bool(n_exp.any()):
             self.status.masked_fill_(expired, EXPIRED)
             self.end_time.masked_fill_(expired, t_new)
-            eidx, evalid = ob.compact(expired)  # [E, X]
+            eidx, evalid = ob.compact(expired, self.backend)  # [E, X]
             epos = tk.pos[self._rows, eidx]  # [E, X, 2]
             d2 = ((self.pos.unsqueeze(2) - epos.unsqueeze(1)) ** 2).sum(-1)  # [E, N, X]
             seen = (d2 <= cfg.obs_radius**2) & evalid.unsqueeze(1)
@@ -343,7 +349,7 @@ class SwarmEnv:
         rows = self._rows
         # global list: every arrived task that is open (unstarted or in service)
         open_ = (self.status <= IN_SERVICE) & (tk.arrival <= self.t)  # [E, M]
-        gidx, gvalid = ob.compact(open_)  # [E, A]
+        gidx, gvalid = ob.compact(open_, self.backend)  # [E, A]
         width = gidx.shape[1]
         # one padding row at column A (zero features, id -1) that padded slots point to
         gidx_p = torch.cat([gidx, torch.zeros(e, 1, dtype=torch.long)], 1)  # [E, A+1]
@@ -359,26 +365,25 @@ class SwarmEnv:
         gid_p = torch.where(gvalid_p, gidx_p, -1)  # [E, A+1]
 
         # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first
-        ucol, uvalid = ob.compact(gvalid & ~gbusy[:, :width])  # [E, U] global-list columns
+        ucol, uvalid = ob.compact(
+            gvalid & ~gbusy[:, :width], self.backend
+        )  # [E, U] global-list columns
         upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
-        upos.masked_fill_(~uvalid.unsqueeze(-1), _FAR)
-        dist = torch.cdist(self.pos, upos, compute_mode="donot_use_mm_for_euclid_dist")
-        seen = dist <= cfg.obs_radius  # [E, N, U]
-        counts = seen.sum(-1)  # [E, N]
-        k = int(counts.max()) if counts.numel() else 0
-        if cfg.max_obs_tasks is not None:
-            k = min(k, cfg.max_obs_tasks)
+        lfeat, edges, mask, lid, counts = ob.local_graphs(
+            self.pos,
+            upos,
+            uvalid,
+            ucol,
+            gfeat,
+            gpos,
+            gid_p,
+            cfg.obs_radius,
+            cfg.max_obs_tasks,
+            self.backend,
+        )
+        k = mask.shape[-1]
         self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
         self.metrics.add("dropped", self._dropped)
-        near_d, near = torch.topk(dist, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
-        mask = near_d <= cfg.obs_radius
-        col = torch.where(mask, ucol.gather(1, near.reshape(e, n * k)).reshape(e, n, k), width)
-        col = col.reshape(e, n * k)  # [E, N*K] global-list column (A = padding row)
-        lid = gid_p.gather(1, col).reshape(e, n, k)
-        lfeat = gfeat[..., :5].gather(1, col.unsqueeze(-1).expand(-1, -1, 5)).reshape(e, n, k, 5)
-        lpos = gpos.gather(1, col.unsqueeze(-1).expand(-1, -1, 2)).reshape(e, n, k, 2)
-        near_d = torch.where(mask, near_d, math.inf)  # padding: unit vector 0, distance 0
-        edges = ob.edge_features(self.pos.unsqueeze(2) - lpos, near_d, cfg.obs_radius)
 
         # where each agent's target sits in the global list
         where = torch.full((e, self.num_task_slots), -1, dtype=torch.long)

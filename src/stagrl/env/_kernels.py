@@ -1,0 +1,124 @@
+"""Compiled (numba) kernels for the per-step local star graphs (eq. 2, 11, 12).
+
+One pass over every (env, agent) pair finds the unserved tasks within R_obs, orders them
+nearest first (ties by column) and writes the padded slot tensors; it replaces about
+twenty batched torch ops and a ``topk`` (docs/performance.md). The torch version in
+``observation.local_graphs_torch`` is the reference; tests check that both agree.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def near_lists(pos, upos, ucount, radius, order, dist):  # pragma: no cover - compiled
+    """Per (e, i): columns of the tasks within ``radius`` in ``order[e, i, :c]`` (nearest
+    first) and their distances in ``dist``; returns counts ``[E, N]``."""
+    e_n, n_n = pos.shape[0], pos.shape[1]
+    counts = np.zeros((e_n, n_n), dtype=np.int64)
+    r2 = radius * radius
+    for e in range(e_n):
+        for i in range(n_n):
+            px, py = pos[e, i, 0], pos[e, i, 1]
+            c = 0
+            for u in range(ucount[e]):
+                dx = px - upos[e, u, 0]
+                dy = py - upos[e, u, 1]
+                d2 = dx * dx + dy * dy
+                if d2 <= r2:
+                    # insertion keeps (distance, column) ascending
+                    j = c
+                    while j > 0 and dist[e, i, j - 1] > d2:
+                        dist[e, i, j] = dist[e, i, j - 1]
+                        order[e, i, j] = order[e, i, j - 1]
+                        j -= 1
+                    dist[e, i, j] = d2
+                    order[e, i, j] = u
+                    c += 1
+            counts[e, i] = c
+    return counts
+
+
+@njit(cache=True)
+def fill_slots(
+    pos, order, dist, counts, k, ucol, gfeat, gpos, gid, radius, tasks, edges, mask, task_id
+):  # pragma: no cover - compiled
+    """Write the first ``k`` slots of each agent's list: eq. 11 task features from
+    ``gfeat``, eq. 12 edge features, the mask and the task ids (zeros / -1 in padding)."""
+    e_n, n_n = pos.shape[0], pos.shape[1]
+    for e in range(e_n):
+        for i in range(n_n):
+            c = min(counts[e, i], k)
+            for s in range(k):
+                if s < c:
+                    col = ucol[e, order[e, i, s]]
+                    for f in range(5):
+                        tasks[e, i, s, f] = gfeat[e, col, f]
+                    dx = pos[e, i, 0] - gpos[e, col, 0]
+                    dy = pos[e, i, 1] - gpos[e, col, 1]
+                    d = np.sqrt(dist[e, i, s])
+                    edges[e, i, s, 0] = dx / (d + 1e-6)
+                    edges[e, i, s, 1] = dy / (d + 1e-6)
+                    edges[e, i, s, 2] = d / radius
+                    mask[e, i, s] = True
+                    task_id[e, i, s] = gid[e, col]
+                else:
+                    for f in range(5):
+                        tasks[e, i, s, f] = 0.0
+                    for f in range(3):
+                        edges[e, i, s, f] = 0.0
+                    mask[e, i, s] = False
+                    task_id[e, i, s] = -1
+
+
+@njit(cache=True)
+def compact_rows(mask, idx):  # pragma: no cover - compiled
+    """Column indices of the True entries of each row of ``mask``, left-aligned into
+    ``idx`` (pre-filled with 0); returns the row counts."""
+    e_n, m_n = mask.shape
+    counts = np.zeros(e_n, dtype=np.int64)
+    for e in range(e_n):
+        c = 0
+        for j in range(m_n):
+            if mask[e, j]:
+                idx[e, c] = j
+                c += 1
+        counts[e] = c
+    return counts
+
+
+@njit(cache=True)
+def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel, arrived):
+    """eq. 4-5 with the arrive controller, per agent (rows of ``[R, 2]`` float32 arrays);
+    the same arithmetic as ``dynamics.integrate_torch``, in float32."""  # pragma: no cover
+    f = np.float32
+    v_max, a_max, dt = f(v_max), f(a_max), f(dt)
+    r2, world = f(radius) * f(radius), f(world)
+    for k in range(pos.shape[0]):
+        px, py, vx, vy = pos[k, 0], pos[k, 1], vel[k, 0], vel[k, 1]
+        ddx, ddy = goal[k, 0] - px, goal[k, 1] - py
+        sx, sy = vx * dt, vy * dt  # eq. 4 displacement
+        seg2 = sx * sx + sy * sy
+        s = (ddx * sx + ddy * sy) / max(seg2, f(1e-12))
+        s = min(max(s, f(0.0)), f(1.0))
+        mx, my = ddx - s * sx, ddy - s * sy
+        hit = mx * mx + my * my <= r2
+        dist = np.sqrt(ddx * ddx + ddy * ddy)
+        speed = min(np.sqrt(f(2.0) * a_max * dist), v_max)
+        scale = speed / max(dist, f(1e-9))
+        ux, uy = (ddx * scale - vx) / dt, (ddy * scale - vy) / dt
+        un = np.sqrt(ux * ux + uy * uy)
+        c = min(a_max / max(un, f(1e-12)), f(1.0))
+        nvx, nvy = vx + ux * c * dt, vy + uy * c * dt  # eq. 5
+        vn = np.sqrt(nvx * nvx + nvy * nvy)
+        c = min(v_max / max(vn, f(1e-12)), f(1.0))
+        arrived[k] = hit
+        if hit:
+            new_pos[k, 0], new_pos[k, 1] = goal[k, 0], goal[k, 1]
+            new_vel[k, 0], new_vel[k, 1] = f(0.0), f(0.0)
+        else:
+            new_pos[k, 0] = min(max(px + sx, f(0.0)), world)
+            new_pos[k, 1] = min(max(py + sy, f(0.0)), world)
+            new_vel[k, 0], new_vel[k, 1] = nvx * c, nvy * c

@@ -1,0 +1,58 @@
+"""The compiled kernels and the torch reference give the same simulation."""
+
+import pytest
+import torch
+from conftest import SMALL, random_actions
+
+from stagrl import ScenarioConfig, SwarmEnv
+from stagrl.env import observation as ob
+from stagrl.env.dynamics import integrate
+
+pytest.importorskip("numba")
+
+
+def test_compact_backends_agree():
+    gen = torch.Generator().manual_seed(0)
+    for shape in [(5, 17), (1, 1), (3, 0), (4, 40)]:
+        mask = torch.rand(shape, generator=gen) < 0.3
+        a = ob.compact(mask, "numba")
+        b = ob.compact(mask, "torch")
+        assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_integrate_backends_agree():
+    gen = torch.Generator().manual_seed(1)
+    pos = torch.rand(64, 2, generator=gen) * 2000
+    vel = (torch.rand(64, 2, generator=gen) - 0.5) * 40
+    goal = torch.rand(64, 2, generator=gen) * 2000
+    goal[:8] = pos[:8] + vel[:8] * 0.5  # on the path: these arrive this step
+    for _ in range(30):
+        a = integrate(pos, vel, goal, 25.0, 5.0, 1.0, 5.0, 2000.0, backend="numba")
+        b = integrate(pos, vel, goal, 25.0, 5.0, 1.0, 5.0, 2000.0, backend="torch")
+        assert torch.equal(a[2], b[2])
+        assert torch.allclose(a[0], b[0], atol=1e-3) and torch.allclose(a[1], b[1], atol=1e-4)
+        pos, vel = b[0], b[1]
+
+
+@pytest.mark.parametrize("cfg", [SMALL, SMALL.replace(max_obs_tasks=2, obs_radius=900.0)])
+def test_whole_episodes_agree(cfg: ScenarioConfig):
+    envs = {b: SwarmEnv(cfg, num_envs=3, seed=4, backend=b) for b in ("numba", "torch")}
+    obs = {b: env.reset() for b, env in envs.items()}
+    gen = torch.Generator().manual_seed(2)
+    for _ in range(cfg.horizon):
+        act = random_actions(obs["torch"], gen)
+        out = {b: env.step(act) for b, env in envs.items()}
+        obs = {b: o[0] for b, o in out.items()}
+        for key in ("task_mask", "task_id", "action_mask", "free", "target", "global_task_id"):
+            assert torch.equal(obs["numba"][key], obs["torch"][key]), key
+        for key in ("agent", "tasks", "edges", "global_tasks"):
+            assert torch.allclose(obs["numba"][key], obs["torch"][key], atol=1e-5), key
+        assert torch.allclose(out["numba"][1], out["torch"][1], atol=1e-4)
+        assert torch.equal(
+            out["numba"][3]["dropped_obs_tasks"], out["torch"][3]["dropped_obs_tasks"]
+        )
+
+
+def test_unknown_backend():
+    with pytest.raises(ValueError, match="backend"):
+        SwarmEnv(SMALL, backend="cuda")
