@@ -244,6 +244,20 @@ def build_parser() -> argparse.ArgumentParser:
     rd.add_argument("--fps", type=int, default=8, metavar="F", help="frames per second")
     rd.add_argument("--no-progress", action="store_true", help="no progress bar")
 
+    pl = sub.add_parser("plot", help="figures from training logs")
+    psub = pl.add_subparsers(dest="figure", required=True, metavar="FIGURE")
+    pt = psub.add_parser("training", help="TCR against training wall time")
+    pt.add_argument("runs", nargs="+", metavar="RUN", help="run folders (with progress.csv)")
+    pt.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
+    pt.add_argument("--label", action="append", default=None, help="legend label per run")
+    pt.add_argument(
+        "--reference",
+        action="append",
+        default=[],
+        metavar="NAME=TCR",
+        help="horizontal reference line, e.g. hungarian=70.7 (repeatable)",
+    )
+
     bn = sub.add_parser("bench", help="benchmarks")
     bsub = bn.add_subparsers(dest="target", required=True, metavar="TARGET")
     be = bsub.add_parser("env", help="simulator agent-steps/s with greedy actions")
@@ -471,7 +485,22 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_plot(args: argparse.Namespace) -> int:
+    from stagrl.experiments.plots import training_curve
+
+    refs = {}
+    for item in args.reference:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
+        refs[name] = float(parse_value(value))
+    path = training_curve(args.runs, args.out, labels=args.label, references=refs)
+    print(f"wrote {path}")
+    return 0
+
+
 COMMANDS = {
+    "plot": cmd_plot,
     "evaluate": cmd_evaluate,
     "render": cmd_render,
     "bench": cmd_bench,

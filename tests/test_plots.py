@@ -1,0 +1,42 @@
+"""`stagrl plot training` draws a PNG from a training log; bad input is one line, exit 2."""
+
+from pathlib import Path
+
+import pytest
+
+from stagrl.cli import main
+from stagrl.experiments.plots import read_progress, smooth
+
+CSV = (
+    "iteration,env_steps,wall_s,tcr,eval/tcr\n"
+    "1,100,10,50,\n2,200,20,55,40\n3,300,30,60,\n4,400,40,62,52\n"
+)
+
+
+def test_plot_training_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "progress.csv").write_text(CSV)
+    out = tmp_path / "fig" / "curve.png"
+    rc = main(["plot", "training", str(run), "--out", str(out), "--reference", "ha=55"])
+    assert rc == 0, capsys.readouterr().err
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    log = read_progress(run)
+    assert list(log["eval/tcr"][[1, 3]]) == [40.0, 52.0]
+    assert list(smooth(log["tcr"], 2)) == [50.0, 52.5, 57.5, 61.0]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["plot", "training", "/nonexistent/run", "--out", "x.png"],
+        ["plot", "training", ".", "--out", "x.png", "--reference", "noequals"],
+    ],
+)
+def test_plot_errors(argv: list[str], capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    argv = [a if a != "." else str(tmp_path) for a in argv]
+    if "noequals" in argv:
+        (tmp_path / "progress.csv").write_text(CSV)
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1
