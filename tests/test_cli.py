@@ -201,3 +201,13 @@ def test_checkpoint_options(capsys: pytest.CaptureFixture[str], tmp_path: Path) 
     bad.write_bytes(b"not a checkpoint")
     rc, _, err = run(capsys, "evaluate", *TINY, "--policy", "stagrl", "--checkpoint", str(bad))
     assert rc == 2 and "corrupt" in err and len(err.strip().splitlines()) == 1
+
+
+def test_bench_policy_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = run(
+        capsys, "bench", "policy", "--policy", "greedy", "--agents", "4", "--repeats", "3"
+    )
+    assert rc == 0, err
+    assert "p50" in out
+    rc, _, err = run(capsys, "bench", "policy", "--policy", "nope")
+    assert rc == 2 and len(err.strip().splitlines()) == 1

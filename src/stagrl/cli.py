@@ -272,6 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--steps", type=int, default=300, metavar="K", help="steps per size")
     be.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
     be.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    bp = bsub.add_parser("policy", help="decision latency of one act() for one env")
+    bp.add_argument("--policy", default="stagrl", metavar="NAME", help="allocator (stagrl)")
+    bp.add_argument("--agents", type=int, default=60, metavar="N", help="number of UAVs (60)")
+    bp.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    bp.add_argument("--repeats", type=int, default=200, metavar="K", help="timed calls")
+    bp.add_argument("--checkpoint", default=None, metavar="PATH", help="learned checkpoint")
     _add_train_parser(sub)
     return parser
 
@@ -360,8 +366,15 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from stagrl.experiments.bench import bench_env
+    from stagrl.experiments.bench import bench_env, bench_policy
 
+    if args.target == "policy":
+        if args.policy not in POLICIES:
+            raise ValueError(f"unknown policy {args.policy!r}; known: {', '.join(POLICIES)}")
+        bench_policy(
+            args.policy, args.agents, args.rate, repeats=args.repeats, checkpoint=args.checkpoint
+        )
+        return 0
     bench_env(
         num_envs=args.num_envs, steps=args.steps, num_agents=args.agents, arrival_rate=args.rate
     )

@@ -78,3 +78,48 @@ def bench_env(
             )
             say(f"{e:>6} {t_reset:>9.3f} {total:>9.3f} {rate:>15,.0f}")
     return rows
+
+
+def bench_policy(
+    name: str = "stagrl",
+    num_agents: int = 60,
+    arrival_rate: float = 0.6,
+    warmup_steps: int = 100,
+    repeats: int = 200,
+    checkpoint: str | None = None,
+    seed: int = 0,
+    print_fn: Callable[[str], None] | None = print,
+) -> dict[str, float]:
+    """Decision latency: one ``act`` for ONE env (all its agents), after ``warmup_steps``
+    greedy steps so the observation is realistic. Times ``repeats`` calls on that same
+    observation (the recurrent state advances each call) and reports p50/p90 in ms."""
+    if not isinstance(repeats, int) or isinstance(repeats, bool) or repeats <= 0:
+        raise ValueError(f"repeats must be a positive integer, got {repeats!r}")
+    config = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    kwargs = {"checkpoint": checkpoint} if checkpoint is not None else {}
+    policy = make_policy(name, config, **kwargs)
+    env = SwarmEnv(config, num_envs=1, seed=seed)
+    greedy = make_policy("greedy", config)
+    with torch.inference_mode():
+        obs = env.reset()
+        for _ in range(warmup_steps):
+            obs, *_ = apply(env, greedy, obs)
+        policy.reset(1, [seed])
+        times = []
+        for _ in range(repeats + 10):
+            t0 = time.perf_counter()
+            policy.act(obs)
+            times.append(time.perf_counter() - t0)
+    ms = sorted(1000.0 * t for t in times[10:])  # the first calls warm caches up
+    row = {
+        "p50_ms": ms[len(ms) // 2],
+        "p90_ms": ms[int(0.9 * (len(ms) - 1))],
+        "observed_k": int(obs["task_mask"].shape[-1]),
+    }
+    if print_fn is not None:
+        print_fn(
+            f"{name}: one env, N={num_agents}, lambda={arrival_rate:g}, K={row['observed_k']} "
+            f"observed slots, torch threads={torch.get_num_threads()}: "
+            f"p50 {row['p50_ms']:.2f} ms, p90 {row['p90_ms']:.2f} ms over {repeats} calls"
+        )
+    return row
