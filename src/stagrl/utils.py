@@ -77,6 +77,16 @@ def check_shape(name: str, tensor: torch.Tensor, expected: tuple[int, ...]) -> N
         raise ValueError(f"{name}: expected shape {list(expected)}, got {list(tensor.shape)}")
 
 
+def check_agent_obs(obs: dict[str, torch.Tensor], features: int) -> tuple[int, int]:
+    """``(B, N)`` of ``obs["agent"]``; ``ValueError`` unless it is ``[B, N, features]``."""
+    agent = obs["agent"]
+    if agent.dim() != 3 or agent.shape[-1] != features:
+        raise ValueError(
+            f"obs['agent']: expected shape [B, N, {features}], got {list(agent.shape)}"
+        )
+    return agent.shape[0], agent.shape[1]
+
+
 def atomic_write(
     path: str | os.PathLike[str], write: Callable[[IO[Any]], None], binary: bool = False
 ) -> Path:

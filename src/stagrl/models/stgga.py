@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import AGENT_FEATURES, EDGE_FEATURES, TASK_FEATURES
-from stagrl.utils import ConfigBase, check_shape, doc_field
+from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
 
@@ -161,11 +161,7 @@ class STGGAActor(nn.Module):
         new_state, extras)``."""
         cfg = self.cfg
         agent = obs["agent"]
-        if agent.dim() != 3 or agent.shape[-1] != AGENT_FEATURES:
-            raise ValueError(
-                f"obs['agent']: expected shape [B, N, {AGENT_FEATURES}], got {list(agent.shape)}"
-            )
-        b, n, _ = agent.shape
+        b, n = check_agent_obs(obs, AGENT_FEATURES)
         mask = obs["task_mask"]
         k = mask.shape[-1] if mask.dim() == 3 else -1
         check_shape("obs['task_mask']", mask, (b, n, k))

@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import AGENT_FEATURES, GLOBAL_TASK_FEATURES
-from stagrl.utils import ConfigBase, check_shape, doc_field, is_num
+from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field, is_num
 
 AGENT_NODE_FEATURES = AGENT_FEATURES + 2  # s_i^a + [has_target, in_service]
 
@@ -115,11 +115,7 @@ class TopologyAwareCritic(nn.Module):
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
         """Per-agent values ``[B, N]``."""
         agent = obs["agent"]
-        if agent.dim() != 3 or agent.shape[-1] != AGENT_FEATURES:
-            raise ValueError(
-                f"obs['agent']: expected shape [B, N, {AGENT_FEATURES}], got {list(agent.shape)}"
-            )
-        b, n, _ = agent.shape
+        b, n = check_agent_obs(obs, AGENT_FEATURES)
         tasks = obs["global_tasks"]
         a = tasks.shape[1] if tasks.dim() == 3 else -1
         check_shape("obs['global_tasks']", tasks, (b, a, GLOBAL_TASK_FEATURES))
