@@ -45,7 +45,7 @@ def test_whole_episodes_agree(cfg: ScenarioConfig):
         obs = {b: o[0] for b, o in out.items()}
         for key in ("task_mask", "task_id", "action_mask", "free", "target", "global_task_id"):
             assert torch.equal(obs["numba"][key], obs["torch"][key]), key
-        for key in ("agent", "tasks", "edges", "global_tasks"):
+        for key in ("agent", "tasks", "edges", "claims", "global_tasks"):
             assert torch.allclose(obs["numba"][key], obs["torch"][key], atol=1e-5), key
         assert torch.allclose(out["numba"][1], out["torch"][1], atol=1e-4)
         assert torch.equal(
@@ -56,3 +56,24 @@ def test_whole_episodes_agree(cfg: ScenarioConfig):
 def test_unknown_backend():
     with pytest.raises(ValueError, match="backend"):
         SwarmEnv(SMALL, backend="cuda")
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_claims_hand_made(backend: str):
+    """Agent 0 sees tasks 5 and 7; agent 1 (300 m away) flies to task 5 and is 50 m from
+    it, agent 2 (1 km away, beyond comm_radius) flies to task 7: only task 5 is claimed."""
+    if backend == "numba" and ob._kernels is None:
+        pytest.skip("numba not installed")
+    pos = torch.tensor([[[0.0, 0.0], [300.0, 0.0], [1000.0, 0.0]]])
+    target = torch.tensor([[-1, 5, 7]])
+    target_dist = torch.tensor([[0.0, 50.0, 10.0]])
+    task_id = torch.tensor([[[5, 7, -1], [-1, -1, -1], [-1, -1, -1]]])
+    slot_dist = torch.tensor([[[250.0, 300.0, 0.0], [0.0] * 3, [0.0] * 3]])
+    out = ob.claims(pos, target, target_dist, task_id, slot_dist, 800.0, 400.0, 9, backend)
+    expect = torch.zeros(1, 3, 3, 2)
+    expect[0, 0, 0] = torch.tensor([1.0, (250.0 - 50.0) / 400.0])
+    torch.testing.assert_close(out, expect)
+    # an agent never hears itself: agent 1's own target does not count as claimed for it
+    task_id[0, 1, 0] = 5
+    out = ob.claims(pos, target, target_dist, task_id, slot_dist, 800.0, 400.0, 9, backend)
+    assert out[0, 1, 0, 0] == 0

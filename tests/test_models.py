@@ -36,11 +36,15 @@ def local_obs(
     dist = delta.norm(dim=-1, keepdim=True)
     edges = torch.cat([delta / (dist + 1e-6), dist / 3], -1) * mask.unsqueeze(-1)
     tasks = torch.rand(b, n, k, 5, generator=gen) * mask.unsqueeze(-1)
+    claimed = (torch.rand(b, n, k, 1, generator=gen) < 0.5).float()
+    lead = torch.rand(b, n, k, 1, generator=gen) * 2 - 1
+    claims = torch.cat([claimed, lead * claimed], -1) * mask.unsqueeze(-1)
     ids = first_id + torch.randperm(1000, generator=gen)[: b * n * k].view(b, n, k)
     return {
         "agent": torch.rand(b, n, 6, generator=gen),
         "tasks": tasks,
         "edges": edges,
+        "claims": claims,
         "task_mask": mask,
         "task_id": torch.where(mask, ids, -1),
         "action_mask": torch.cat([torch.ones(b, n, 1, dtype=torch.bool), mask], -1),
@@ -50,7 +54,7 @@ def local_obs(
 def permute_slots(obs: dict, perm: torch.Tensor) -> dict:
     """Apply ``perm [B, N, K]`` (new slot j holds old slot perm[j]) to every slot tensor."""
     out = dict(obs)
-    for key in ("tasks", "edges"):
+    for key in ("tasks", "edges", "claims"):
         out[key] = obs[key].gather(2, perm.unsqueeze(-1).expand_as(obs[key]))
     for key in ("task_mask", "task_id"):
         out[key] = obs[key].gather(2, perm)
@@ -67,6 +71,7 @@ def pad_slots(obs: dict, extra: int, seed: int = 1) -> dict:
     out = dict(obs)
     out["tasks"] = torch.cat([obs["tasks"], 5 * torch.randn(b, n, extra, 5, generator=gen)], 2)
     out["edges"] = torch.cat([obs["edges"], 5 * torch.randn(b, n, extra, 3, generator=gen)], 2)
+    out["claims"] = torch.cat([obs["claims"], 5 * torch.randn(b, n, extra, 2, generator=gen)], 2)
     no = torch.zeros(b, n, extra, dtype=torch.bool)
     out["task_mask"] = torch.cat([obs["task_mask"], no], 2)
     out["task_id"] = torch.cat([obs["task_id"], torch.full((b, n, extra), -1)], 2)
@@ -332,6 +337,19 @@ def test_edge_ablation_ignores_edges():
     obs = local_obs(1, 2, 3, torch.tensor([[3, 2]]))
     other = {**obs, "edges": torch.randn_like(obs["edges"])}
     assert_close(net(other, net.initial_state(1, 2))[0], net(obs, net.initial_state(1, 2))[0])
+
+
+def test_intent_switch():
+    """intent=False never reads obs['claims'] (it may be absent); intent=True reacts to it."""
+    obs = local_obs(1, 2, 3, torch.tensor([[3, 2]]))
+    off = actor(ActorConfig(hidden=16, heads=2, head_dim=8, gru_hidden=16, intent=False))
+    bare = {key: v for key, v in obs.items() if key != "claims"}
+    assert_close(off(bare, off.initial_state(1, 2))[0], off(obs, off.initial_state(1, 2))[0])
+    on = actor()
+    flipped = {**obs, "claims": obs["claims"].flip(-1) * obs["task_mask"].unsqueeze(-1)}
+    a = on(obs, on.initial_state(1, 2))[0]
+    b = on(flipped, on.initial_state(1, 2))[0]
+    assert not torch.allclose(a, b)
 
 
 def test_zero_padding_ablation_attends_to_padding_and_drops_far_slots():

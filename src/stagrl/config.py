@@ -34,6 +34,11 @@ class ScenarioConfig(ConfigBase):
         "an agent this close to its goal is placed on it (m)", default=5.0
     )
     obs_radius: float = doc_field("sensing radius R_obs (m)", default=400.0)
+    comm_radius: float = doc_field(
+        "an agent hears the current targets of agents within this range (m); "
+        "obs['claims'], ours (docs/scenario.md)",
+        default=800.0,
+    )
     deadline_min: float = doc_field("deadline after arrival, lower bound (s)", default=40.0)
     deadline_max: float = doc_field("deadline after arrival, upper bound (s)", default=120.0)
     service_min: float = doc_field("service duration tau_req, lower bound (s)", default=40.0)
@@ -45,7 +50,7 @@ class ScenarioConfig(ConfigBase):
     )
     w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)
     w_dist: float = doc_field(
-        "distance penalty weight omega_dist, per metre (eq. 7)", default=0.001
+        "distance penalty weight omega_dist, per metre (eq. 7)", default=0.0002
     )
     w_exp: float = doc_field("expiration penalty weight omega_exp (eq. 7)", default=0.5)
     max_obs_tasks: int | None = doc_field(
@@ -90,7 +95,15 @@ class ScenarioConfig(ConfigBase):
             self.rate_profile in RATE_PROFILES,
             f"rate_profile must be one of {RATE_PROFILES}, got {self.rate_profile!r}",
         )
-        for name in ("world_size", "dt", "v_max", "a_max", "obs_radius", "energy_capacity"):
+        for name in (
+            "world_size",
+            "dt",
+            "v_max",
+            "a_max",
+            "obs_radius",
+            "comm_radius",
+            "energy_capacity",
+        ):
             need(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
         need(self.arrival_radius >= 0, f"arrival_radius must be >= 0, got {self.arrival_radius}")
         need(

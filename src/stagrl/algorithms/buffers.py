@@ -23,6 +23,7 @@ LOCAL_KEYS = (
     "agent",
     "tasks",
     "edges",
+    "claims",
     "task_mask",
     "task_id",
     "action_mask",
@@ -30,7 +31,7 @@ LOCAL_KEYS = (
     "target",
     "in_service",
 )
-SLOT_KEYS = ("tasks", "edges", "task_mask", "task_id", "action_mask")  # dim 3 of [L, B, N, K]
+SLOT_KEYS = ("tasks", "edges", "claims", "task_mask", "task_id", "action_mask")  # dim 3: [L,B,N,K]
 GLOBAL_SLOT_KEYS = ("global_tasks", "global_task_mask", "global_task_id")  # dim 1 of [B, A]
 
 

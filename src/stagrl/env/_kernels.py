@@ -122,3 +122,44 @@ def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel,
             new_pos[k, 0] = min(max(px + sx, f(0.0)), world)
             new_pos[k, 1] = min(max(py + sy, f(0.0)), world)
             new_vel[k, 0], new_vel[k, 1] = nvx * c, nvy * c
+
+
+@njit(cache=True)
+def claims(
+    pos, target, target_dist, task_id, slot_dist, comm_radius, obs_radius, head, nxt, out
+):  # pragma: no cover - compiled
+    """Neighbour intent per slot (``observation.claims``): ``out[e, i, s] = [claimed,
+    lead]``. Claimants of each task are chained in ``head``/``nxt`` (one pass over the
+    agents), so the cost is one lookup per slot rather than one per (slot, agent)."""
+    e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
+    rc2 = comm_radius * comm_radius
+    for e in range(e_n):
+        for j in range(n_n):
+            t = target[e, j]
+            if t >= 0:
+                nxt[j] = head[t]
+                head[t] = j
+        for i in range(n_n):
+            for s in range(k_n):
+                out[e, i, s, 0] = 0.0
+                out[e, i, s, 1] = 0.0
+                t = task_id[e, i, s]
+                if t < 0:
+                    continue
+                best = np.inf
+                j = head[t]
+                while j >= 0:
+                    if j != i:
+                        dx = pos[e, i, 0] - pos[e, j, 0]
+                        dy = pos[e, i, 1] - pos[e, j, 1]
+                        if dx * dx + dy * dy <= rc2 and target_dist[e, j] < best:
+                            best = target_dist[e, j]
+                    j = nxt[j]
+                if best < np.inf:
+                    out[e, i, s, 0] = 1.0
+                    lead = (slot_dist[e, i, s] - best) / obs_radius
+                    out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+        for j in range(n_n):
+            t = target[e, j]
+            if t >= 0:
+                head[t] = -1

@@ -25,6 +25,7 @@ AGENT_FEATURES = 6  # [x, y, vx, vy, psi, e]                      (s_i^a, sectio
 TASK_FEATURES = 5  # [x, y, tau_req, tau_rem, tau_rem/tau_req]     (eq. 11)
 EDGE_FEATURES = 3  # [unit(p_i - p_k) (2), |p_i - p_k|]             (eq. 12)
 GLOBAL_TASK_FEATURES = 6  # eq. 11 features + [in_service]
+CLAIM_FEATURES = 2  # [claimed by a heard neighbour, its lead (d_ik - d_jk) / R_obs]   (ours)
 
 
 def _use_kernels(backend: str) -> bool:
@@ -204,3 +205,57 @@ def _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, c
         lid.numpy(),
     )
     return tasks, edges, mask, lid, torch.from_numpy(counts)
+
+
+def claims(
+    pos: torch.Tensor,
+    target: torch.Tensor,
+    target_dist: torch.Tensor,
+    task_id: torch.Tensor,
+    slot_dist: torch.Tensor,
+    comm_radius: float,
+    obs_radius: float,
+    num_task_ids: int,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """Neighbour intent per observed slot, ``[E, N, K, 2]`` (not in the paper; see
+    docs/scenario.md, *Neighbour intent*).
+
+    Agent i hears the current target of every other agent j within ``comm_radius``. For
+    the task in slot s of agent i: ``claimed`` = 1 when some heard j flies to it, and
+    ``lead`` = ``(d_is - min_j d_j) / R_obs`` clipped to [-1, 1] (> 0: a claimant is
+    nearer its target than i is), 0 when unclaimed. Inputs: agent positions ``pos [E, N,
+    2]`` (m), targets ``target [E, N]`` (task id or -1) and each agent's distance to its
+    target ``target_dist [E, N]`` (m), the slots' task ids ``task_id [E, N, K]`` (-1 =
+    padding) and distances ``slot_dist [E, N, K]`` (m); task ids are below
+    ``num_task_ids``."""
+    e, n, k = task_id.shape
+    if _use_kernels(backend):
+        out = torch.empty(e, n, k, CLAIM_FEATURES)
+        head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
+        nxt = _scratch("claim_next", (n,), torch.int64).numpy()
+        head.fill(-1)  # numpy: the buffer may have been made under torch.inference_mode
+        _kernels.claims(
+            pos.contiguous().numpy(),
+            target.contiguous().numpy(),
+            target_dist.contiguous().numpy(),
+            task_id.contiguous().numpy(),
+            slot_dist.contiguous().numpy(),
+            float(comm_radius),
+            float(obs_radius),
+            head,
+            nxt,
+            out.numpy(),
+        )
+        return out
+    d_ij = torch.cdist(pos, pos, compute_mode="donot_use_mm_for_euclid_dist")  # [E, N, N]
+    heard = (d_ij <= comm_radius) & ~torch.eye(n, dtype=torch.bool) & (target >= 0)[:, None]
+    match = (task_id.unsqueeze(-1) == target[:, None, None, :]) & heard.unsqueeze(2)
+    match &= (task_id >= 0).unsqueeze(-1)  # [E, N, K, N]
+    best = torch.where(match, target_dist[:, None, None, :], math.inf).amin(-1)  # [E, N, K]
+    claimed = match.any(-1)
+    lead = ((slot_dist - best) / obs_radius).clamp(-1.0, 1.0)
+    out = torch.zeros(e, n, k, CLAIM_FEATURES)
+    out[..., 0] = claimed.to(out.dtype)
+    out[..., 1] = torch.where(claimed, lead, 0.0)
+    return out

@@ -395,6 +395,21 @@ class SwarmEnv:
         where[:, -1] = -1
         gtarget = torch.where(self.target >= 0, where.gather(1, self.target.clamp_min(0)), -1)
 
+        # neighbour intent (ours): who of the agents i hears flies to each of its tasks
+        tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]
+        tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
+        claim = ob.claims(
+            self.pos,
+            self.target,
+            tdist,
+            lid,
+            edges[..., 2] * cfg.obs_radius,
+            cfg.comm_radius,
+            cfg.obs_radius,
+            self.num_task_slots,
+            self.backend,
+        )
+
         free = self.target < 0
         if cfg.ground_when_empty:
             free &= self.energy > 0
@@ -410,6 +425,7 @@ class SwarmEnv:
             ),
             "tasks": lfeat,
             "edges": edges,
+            "claims": claim,
             "task_mask": mask,
             "task_id": lid,
             "action_mask": torch.cat([torch.ones(e, n, 1, dtype=torch.bool), mask], -1),

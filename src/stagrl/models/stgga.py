@@ -12,6 +12,7 @@ key                shape               use
 ``agent``          [B, N, 6]  f32      h_i^a, agent node features
 ``tasks``          [B, N, K, 5] f32    h_k^m, eq. 11 task node features
 ``edges``          [B, N, K, 3] f32    E_ik, eq. 12 edge features
+``claims``         [B, N, K, 2] f32    neighbour intent (ours; read when ``intent``)
 ``task_mask``      [B, N, K] bool      slot holds an observed task
 ``task_id``        [B, N, K] long      episode-unique id (-1 padding): follows the gate
 ``action_mask``    [B, N, K+1] bool    legal actions; index 0 = idle
@@ -39,7 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
-from stagrl.env.observation import AGENT_FEATURES, EDGE_FEATURES, TASK_FEATURES
+from stagrl.env.observation import AGENT_FEATURES, CLAIM_FEATURES, EDGE_FEATURES, TASK_FEATURES
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
@@ -60,6 +61,11 @@ class ActorConfig(ConfigBase):
     edge_features: bool = doc_field(
         "use E_ik (eq. 12-13); False = distance-blind attention, edges unused", default=True
     )
+    intent: bool = doc_field(
+        "read obs['claims'] (neighbour intent, ours: not in the paper) in eq. 13 and the "
+        "pointer head; False = the paper's observation only",
+        default=True,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -71,7 +77,7 @@ class ActorConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "heads", "head_dim", "gru_hidden", "pad_width")
-        self.need_bools("gate", "edge_features", "masking")
+        self.need_bools("gate", "edge_features", "intent", "masking")
         slope = self.negative_slope
         self.need(
             isinstance(slope, int | float) and not isinstance(slope, bool) and 0 <= slope < 1,
@@ -98,6 +104,10 @@ class STGGAActor(nn.Module):
         if cfg.edge_features:
             self.w_e = nn.Linear(EDGE_FEATURES, d, bias=False)
             self.att_e = nn.Linear(d, heads, bias=False)
+        if cfg.intent:
+            # ours: neighbour intent enters eq. 13 beside E_ik, as one more partial score
+            self.w_c = nn.Linear(CLAIM_FEATURES, d, bias=False)
+            self.att_c = nn.Linear(d, heads, bias=False)
         if cfg.gate:
             # eq. 14: g = sigmoid(W_g h_k + U_g g_prev + b_g) (the bias of w_g is b_g)
             self.w_g = nn.Linear(TASK_FEATURES, d)
@@ -109,7 +119,7 @@ class STGGAActor(nn.Module):
         # eq. 18-21, input [z || W_a h_a]
         self.gru = nn.GRUCell(heads * cfg.head_dim + d, cfg.gru_hidden)
         # policy head: pointer over slots + idle score
-        key_in = d + (d if cfg.edge_features else 0) + heads
+        key_in = d + (d if cfg.edge_features else 0) + (d if cfg.intent else 0) + heads
         self.key = nn.Sequential(nn.Linear(key_in, d), nn.ReLU(), nn.Linear(d, d))
         self.query = nn.Linear(cfg.gru_hidden, d)
         self.idle = nn.Sequential(
@@ -168,6 +178,8 @@ class STGGAActor(nn.Module):
         check_shape("obs['tasks']", obs["tasks"], (b, n, k, TASK_FEATURES))
         check_shape("obs['edges']", obs["edges"], (b, n, k, EDGE_FEATURES))
         check_shape("obs['task_id']", obs["task_id"], (b, n, k))
+        if cfg.intent:
+            check_shape("obs['claims']", obs["claims"], (b, n, k, CLAIM_FEATURES))
         check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
         gru, gate, gate_ids = self._reset(state, reset, b, n)
 
@@ -176,6 +188,11 @@ class STGGAActor(nn.Module):
         b_valid = b_mask.unsqueeze(-1)
         b_tasks = obs["tasks"].reshape(bn, k, TASK_FEATURES).masked_fill(~b_valid, 0.0)
         b_edges = obs["edges"].reshape(bn, k, EDGE_FEATURES).masked_fill(~b_valid, 0.0)
+        b_claims = (
+            obs["claims"].reshape(bn, k, CLAIM_FEATURES).masked_fill(~b_valid, 0.0)
+            if cfg.intent
+            else None
+        )
         b_ids = obs["task_id"].reshape(bn, k).masked_fill(~b_mask, -1)  # [BN, K]
         b_amask = obs["action_mask"].reshape(bn, k + 1).clone()  # [BN, K+1]
         b_amask[:, 1:] &= b_mask
@@ -184,6 +201,7 @@ class STGGAActor(nn.Module):
         if cfg.masking:
             attn_mask = b_mask
             s_tasks, s_edges, s_ids, s_amask = b_tasks, b_edges, b_ids, b_amask
+            s_claims = b_claims
         else:
             # zero-padding ablation: the first pad_width observed slots (nearest first by
             # the env contract) are packed into pad_width zero-padded slots; the softmax
@@ -200,6 +218,7 @@ class STGGAActor(nn.Module):
 
             s_tasks = pack(b_tasks, 0.0)  # [BN, P, 5]
             s_edges = pack(b_edges, 0.0)  # [BN, P, 3]
+            s_claims = pack(b_claims, 0.0) if cfg.intent else None  # [BN, P, 2]
             s_ids = pack(b_ids, -1)  # [BN, P]
             s_amask = torch.cat([b_amask[:, :1], pack(b_amask[:, 1:] & kept, False)], -1)
             attn_mask = torch.ones_like(s_ids, dtype=torch.bool)  # [BN, P]
@@ -216,6 +235,9 @@ class STGGAActor(nn.Module):
         if cfg.edge_features:
             e_emb = self.w_e(s_edges)  # [BN, S, d']
             score = score + self.att_e(e_emb)
+        if cfg.intent:
+            c_emb = self.w_c(s_claims)  # [BN, S, d']
+            score = score + self.att_c(c_emb)
         e_spa = F.leaky_relu(score, cfg.negative_slope).transpose(1, 2)  # [BN, heads, S]
 
         if cfg.gate:
@@ -245,7 +267,7 @@ class STGGAActor(nn.Module):
         h = self.gru(torch.cat([z, a_emb], -1), b_gru)  # [BN, H]
 
         # policy head: idle score + scaled dot-product pointer over slots
-        parts = [m_emb, e_emb] if cfg.edge_features else [m_emb]
+        parts = [m_emb] + ([e_emb] if cfg.edge_features else []) + ([c_emb] if cfg.intent else [])
         key = self.key(torch.cat([*parts, e_hat.transpose(1, 2)], -1))  # [BN, S, d']
         query = self.query(h)  # [BN, d']
         pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)

@@ -25,6 +25,7 @@ from stagrl.algorithms import get_algorithm
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import (
     AGENT_FEATURES,
+    CLAIM_FEATURES,
     EDGE_FEATURES,
     GLOBAL_TASK_FEATURES,
     TASK_FEATURES,
@@ -44,6 +45,7 @@ def obs_layout() -> dict[str, int]:
         "agent": AGENT_FEATURES,
         "tasks": TASK_FEATURES,
         "edges": EDGE_FEATURES,
+        "claims": CLAIM_FEATURES,
         "global_tasks": GLOBAL_TASK_FEATURES,
     }
 
@@ -88,7 +90,12 @@ def read_checkpoint(path: str | Path, algo: str | None = None) -> dict[str, Any]
         )
     if algo is not None and data.get("algo") != algo:
         raise ValueError(f"checkpoint {p} is for algorithm {data.get('algo')!r}, not {algo!r}")
-    if data.get("obs_layout") != obs_layout():
+    layout = data.get("obs_layout")
+    if isinstance(layout, dict) and "claims" not in layout:
+        # written before obs["claims"] existed: such actors never read it (intent=False)
+        layout = {**layout, "claims": CLAIM_FEATURES}
+        data["actor_config"] = {"intent": False, **data.get("actor_config", {})}
+    if layout != obs_layout():
         raise ValueError(
             f"checkpoint {p} was built for observation layout {data.get('obs_layout')}, "
             f"this version has {obs_layout()}"
