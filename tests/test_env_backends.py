@@ -60,20 +60,31 @@ def test_unknown_backend():
 
 @pytest.mark.parametrize("backend", ["torch", "numba"])
 def test_claims_hand_made(backend: str):
-    """Agent 0 sees tasks 5 and 7; agent 1 (300 m away) flies to task 5 and is 50 m from
-    it, agent 2 (1 km away, beyond comm_radius) flies to task 7: only task 5 is claimed."""
+    """Agent 0 (free) sees tasks 5 at (250, 0) and 7 at (0, 300); agent 1 (300 m away)
+    flies to task 5 and is 50 m from it, agent 2 (1 km away, beyond comm_radius) flies to
+    task 7: for agent 0 only task 5 is claimed, and no free agent is nearer to either."""
     if backend == "numba" and ob._kernels is None:
         pytest.skip("numba not installed")
     pos = torch.tensor([[[0.0, 0.0], [300.0, 0.0], [1000.0, 0.0]]])
     target = torch.tensor([[-1, 5, 7]])
     target_dist = torch.tensor([[0.0, 50.0, 10.0]])
+    where = {5: [250.0, 0.0], 7: [0.0, 300.0], -1: [0.0, 0.0]}
+
+    def run(task_id):
+        slot_pos = torch.tensor([[[where[t] for t in row] for row in task_id[0].tolist()]])
+        slot_dist = (pos.unsqueeze(2) - slot_pos).norm(dim=-1) * (task_id >= 0)
+        return ob.claims(
+            pos, target, target_dist, task_id, slot_pos, slot_dist, 800.0, 400.0, 9, backend
+        )
+
     task_id = torch.tensor([[[5, 7, -1], [-1, -1, -1], [-1, -1, -1]]])
-    slot_dist = torch.tensor([[[250.0, 300.0, 0.0], [0.0] * 3, [0.0] * 3]])
-    out = ob.claims(pos, target, target_dist, task_id, slot_dist, 800.0, 400.0, 9, backend)
-    expect = torch.zeros(1, 3, 3, 2)
-    expect[0, 0, 0] = torch.tensor([1.0, (250.0 - 50.0) / 400.0])
-    torch.testing.assert_close(out, expect)
-    # an agent never hears itself: agent 1's own target does not count as claimed for it
-    task_id[0, 1, 0] = 5
-    out = ob.claims(pos, target, target_dist, task_id, slot_dist, 800.0, 400.0, 9, backend)
-    assert out[0, 1, 0, 0] == 0
+    expect = torch.zeros(1, 3, 3, 3)
+    expect[0, 0, 0, :2] = torch.tensor([1.0, (250.0 - 50.0) / 400.0])
+    torch.testing.assert_close(run(task_id), expect)
+    # agent 1 never hears itself (task 5 is not "claimed" for it); it hears agent 2 (700 m)
+    # fly to task 7 (lead (424 - 10) / 400 clipped to 1), and free agent 0 is nearer than
+    # agent 1 to task 7 (300 m against 424 m)
+    task_id[0, 1, :2] = torch.tensor([5, 7])
+    out = run(task_id)
+    assert out[0, 1, 0].tolist() == [0.0, 0.0, 0.0]
+    assert out[0, 1, 1].tolist() == [1.0, 1.0, 1.0]

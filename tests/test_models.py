@@ -38,7 +38,8 @@ def local_obs(
     tasks = torch.rand(b, n, k, 5, generator=gen) * mask.unsqueeze(-1)
     claimed = (torch.rand(b, n, k, 1, generator=gen) < 0.5).float()
     lead = torch.rand(b, n, k, 1, generator=gen) * 2 - 1
-    claims = torch.cat([claimed, lead * claimed], -1) * mask.unsqueeze(-1)
+    nearer = (torch.rand(b, n, k, 1, generator=gen) < 0.3).float()
+    claims = torch.cat([claimed, lead * claimed, nearer], -1) * mask.unsqueeze(-1)
     ids = first_id + torch.randperm(1000, generator=gen)[: b * n * k].view(b, n, k)
     return {
         "agent": torch.rand(b, n, 6, generator=gen),
@@ -71,7 +72,7 @@ def pad_slots(obs: dict, extra: int, seed: int = 1) -> dict:
     out = dict(obs)
     out["tasks"] = torch.cat([obs["tasks"], 5 * torch.randn(b, n, extra, 5, generator=gen)], 2)
     out["edges"] = torch.cat([obs["edges"], 5 * torch.randn(b, n, extra, 3, generator=gen)], 2)
-    out["claims"] = torch.cat([obs["claims"], 5 * torch.randn(b, n, extra, 2, generator=gen)], 2)
+    out["claims"] = torch.cat([obs["claims"], 5 * torch.randn(b, n, extra, 3, generator=gen)], 2)
     no = torch.zeros(b, n, extra, dtype=torch.bool)
     out["task_mask"] = torch.cat([obs["task_mask"], no], 2)
     out["task_id"] = torch.cat([obs["task_id"], torch.full((b, n, extra), -1)], 2)

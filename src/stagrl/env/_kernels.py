@@ -126,11 +126,11 @@ def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel,
 
 @njit(cache=True)
 def claims(
-    pos, target, target_dist, task_id, slot_dist, comm_radius, obs_radius, head, nxt, out
+    pos, target, target_dist, task_id, slot_pos, slot_dist, comm_radius, obs_radius, head, nxt, out
 ):  # pragma: no cover - compiled
     """Neighbour intent per slot (``observation.claims``): ``out[e, i, s] = [claimed,
-    lead]``. Claimants of each task are chained in ``head``/``nxt`` (one pass over the
-    agents), so the cost is one lookup per slot rather than one per (slot, agent)."""
+    lead, nearer_free]``. Claimants of each task are chained in ``head``/``nxt`` (one pass
+    over the agents), so the claim part costs one lookup per slot."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     rc2 = comm_radius * comm_radius
     for e in range(e_n):
@@ -143,6 +143,7 @@ def claims(
             for s in range(k_n):
                 out[e, i, s, 0] = 0.0
                 out[e, i, s, 1] = 0.0
+                out[e, i, s, 2] = 0.0
                 t = task_id[e, i, s]
                 if t < 0:
                     continue
@@ -159,6 +160,23 @@ def claims(
                     out[e, i, s, 0] = 1.0
                     lead = (slot_dist[e, i, s] - best) / obs_radius
                     out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+                # a heard free agent nearer to the task (ties: the lower index is nearer)
+                kx = pos[e, i, 0] - slot_pos[e, i, s, 0]
+                ky = pos[e, i, 1] - slot_pos[e, i, s, 1]
+                mine = kx * kx + ky * ky
+                for j in range(n_n):
+                    if j == i or target[e, j] >= 0:
+                        continue
+                    dx = pos[e, i, 0] - pos[e, j, 0]
+                    dy = pos[e, i, 1] - pos[e, j, 1]
+                    if dx * dx + dy * dy > rc2:
+                        continue
+                    jx = pos[e, j, 0] - slot_pos[e, i, s, 0]
+                    jy = pos[e, j, 1] - slot_pos[e, i, s, 1]
+                    theirs = jx * jx + jy * jy
+                    if theirs < mine or (theirs == mine and j < i):
+                        out[e, i, s, 2] = 1.0
+                        break
         for j in range(n_n):
             t = target[e, j]
             if t >= 0:

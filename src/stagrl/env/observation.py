@@ -25,7 +25,7 @@ AGENT_FEATURES = 6  # [x, y, vx, vy, psi, e]                      (s_i^a, sectio
 TASK_FEATURES = 5  # [x, y, tau_req, tau_rem, tau_rem/tau_req]     (eq. 11)
 EDGE_FEATURES = 3  # [unit(p_i - p_k) (2), |p_i - p_k|]             (eq. 12)
 GLOBAL_TASK_FEATURES = 6  # eq. 11 features + [in_service]
-CLAIM_FEATURES = 2  # [claimed by a heard neighbour, its lead (d_ik - d_jk) / R_obs]   (ours)
+CLAIM_FEATURES = 3  # [claimed by a heard neighbour, its lead, a heard free agent is nearer] (ours)
 
 
 def _use_kernels(backend: str) -> bool:
@@ -212,23 +212,26 @@ def claims(
     target: torch.Tensor,
     target_dist: torch.Tensor,
     task_id: torch.Tensor,
+    slot_pos: torch.Tensor,
     slot_dist: torch.Tensor,
     comm_radius: float,
     obs_radius: float,
     num_task_ids: int,
     backend: str = "auto",
 ) -> torch.Tensor:
-    """Neighbour intent per observed slot, ``[E, N, K, 2]`` (not in the paper; see
+    """Neighbour intent per observed slot, ``[E, N, K, 3]`` (not in the paper; see
     docs/scenario.md, *Neighbour intent*).
 
-    Agent i hears the current target of every other agent j within ``comm_radius``. For
-    the task in slot s of agent i: ``claimed`` = 1 when some heard j flies to it, and
-    ``lead`` = ``(d_is - min_j d_j) / R_obs`` clipped to [-1, 1] (> 0: a claimant is
-    nearer its target than i is), 0 when unclaimed. Inputs: agent positions ``pos [E, N,
-    2]`` (m), targets ``target [E, N]`` (task id or -1) and each agent's distance to its
+    Agent i hears the position and current target of every other agent j within
+    ``comm_radius``. For the task in slot s of agent i: ``claimed`` = 1 when some heard j
+    flies to it; ``lead`` = ``(d_is - min_j d_j) / R_obs`` clipped to [-1, 1] over those
+    claimants (> 0: a claimant is nearer its target than i is), 0 when unclaimed;
+    ``nearer_free`` = 1 when a heard agent without a target is nearer to the task than i
+    (squared distances; a tie goes to the lower index). Inputs: agent positions ``pos [E,
+    N, 2]`` (m), targets ``target [E, N]`` (task id or -1), each agent's distance to its
     target ``target_dist [E, N]`` (m), the slots' task ids ``task_id [E, N, K]`` (-1 =
-    padding) and distances ``slot_dist [E, N, K]`` (m); task ids are below
-    ``num_task_ids``."""
+    padding), positions ``slot_pos [E, N, K, 2]`` and distances ``slot_dist [E, N, K]``
+    (m); task ids are below ``num_task_ids``."""
     e, n, k = task_id.shape
     if _use_kernels(backend):
         out = torch.empty(e, n, k, CLAIM_FEATURES)
@@ -240,6 +243,7 @@ def claims(
             target.contiguous().numpy(),
             target_dist.contiguous().numpy(),
             task_id.contiguous().numpy(),
+            slot_pos.contiguous().numpy(),
             slot_dist.contiguous().numpy(),
             float(comm_radius),
             float(obs_radius),
@@ -248,14 +252,26 @@ def claims(
             out.numpy(),
         )
         return out
-    d_ij = torch.cdist(pos, pos, compute_mode="donot_use_mm_for_euclid_dist")  # [E, N, N]
-    heard = (d_ij <= comm_radius) & ~torch.eye(n, dtype=torch.bool) & (target >= 0)[:, None]
-    match = (task_id.unsqueeze(-1) == target[:, None, None, :]) & heard.unsqueeze(2)
-    match &= (task_id >= 0).unsqueeze(-1)  # [E, N, K, N]
+    dx = pos[:, :, None, 0] - pos[:, None, :, 0]  # [E, N, N]
+    dy = pos[:, :, None, 1] - pos[:, None, :, 1]
+    heard = (dx * dx + dy * dy <= comm_radius * comm_radius) & ~torch.eye(n, dtype=torch.bool)
+    valid = (task_id >= 0).unsqueeze(-1)  # [E, N, K, 1]
+    has = (target >= 0)[:, None, None, :]  # [E, 1, 1, N]
+    match = (task_id.unsqueeze(-1) == target[:, None, None, :]) & heard.unsqueeze(2) & valid
     best = torch.where(match, target_dist[:, None, None, :], math.inf).amin(-1)  # [E, N, K]
     claimed = match.any(-1)
     lead = ((slot_dist - best) / obs_radius).clamp(-1.0, 1.0)
+    kx = pos[:, :, None, 0] - slot_pos[..., 0]  # [E, N, K]
+    ky = pos[:, :, None, 1] - slot_pos[..., 1]
+    mine = kx * kx + ky * ky
+    jx = pos[:, None, None, :, 0] - slot_pos[..., 0].unsqueeze(-1)  # [E, N, K, N]
+    jy = pos[:, None, None, :, 1] - slot_pos[..., 1].unsqueeze(-1)
+    theirs = jx * jx + jy * jy
+    lower = torch.arange(n).view(1, 1, 1, n) < torch.arange(n).view(1, n, 1, 1)
+    closer = (theirs < mine.unsqueeze(-1)) | ((theirs == mine.unsqueeze(-1)) & lower)
+    nearer = (heard.unsqueeze(2) & ~has & valid & closer).any(-1)
     out = torch.zeros(e, n, k, CLAIM_FEATURES)
     out[..., 0] = claimed.to(out.dtype)
     out[..., 1] = torch.where(claimed, lead, 0.0)
+    out[..., 2] = nearer.to(out.dtype)
     return out

@@ -9,20 +9,20 @@ Spaces (per agent)
 ========================  ==============================  ==================================
 entry                     space                           meaning
 ========================  ==============================  ==================================
-``obs["observation"]``    ``Box(float32, (6 + 11K,))``     flat local star graph, see below
+``obs["observation"]``    ``Box(float32, (6 + 12K,))``     flat local star graph, see below
 ``obs["action_mask"]``    ``Box(0, 1, (K + 1,), int8)``   1 where the action is allowed
 action                    ``Discrete(K + 1)``             0 = idle (fly home), k = task slot
                                                           k-1 of the observation (eq. 3)
-``state()``               ``Box(float32, (N (6 + 11K),))`` all agents' observations, in order
+``state()``               ``Box(float32, (N (6 + 12K),))`` all agents' observations, in order
 ========================  ==============================  ==================================
 
 Layout of ``obs["observation"]`` (all entries normalised as in :mod:`stagrl.env.observation`)::
 
     [0:6]                 agent s_i^a = [x/L, y/L, vx/v_max, vy/v_max, psi/pi, e/e_max]
-    [6 + 10j : 16 + 10j]  task slot j < K: eq. 11 [x/L, y/L, tau_req/S, tau_rem/S,
+    [6 + 11j : 17 + 11j]  task slot j < K: eq. 11 [x/L, y/L, tau_req/S, tau_rem/S,
                           tau_rem/tau_req], eq. 12 [unit(p_i - p_k) (2), d/R_obs], then
-                          neighbour intent [claimed, lead] (observation.claims)
-    [6 + 10K + j]          1.0 if slot j holds an observed task, else 0.0 (features are 0)
+                          neighbour intent [claimed, lead, nearer_free] (observation.claims)
+    [6 + 11K + j]          1.0 if slot j holds an observed task, else 0.0 (features are 0)
 
 with L the world side, S = max(deadline_max, service_max) (s). Slots are ordered nearest
 first; tasks beyond the K nearest are dropped, and the wrapped env counts them (the total
@@ -58,7 +58,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env.observation import AGENT_FEATURES, CLAIM_FEATURES, EDGE_FEATURES, TASK_FEATURES
 from stagrl.env.swarm_env import SwarmEnv
 
-SLOT_FEATURES = TASK_FEATURES + EDGE_FEATURES + CLAIM_FEATURES  # 10 per observed-task slot
+SLOT_FEATURES = TASK_FEATURES + EDGE_FEATURES + CLAIM_FEATURES  # 11 per observed-task slot
 BOUND_SLACK = 1e-3  # widening of every Box bound (float32 rounding of times and distances)
 RENDER_MODES = ("rgb_array",)
 
@@ -156,13 +156,14 @@ class SwarmParallelEnv(ParallelEnv):
         agent_lo = [0.0, 0.0, -1.0, -1.0, -1.0, 0.0]
         agent_hi = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
         # tau_rem of an observed (unstarted, unexpired) task is in [0, deadline_max]
-        slot_lo = [0.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, -1.0]
+        slot_lo = [0.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, -1.0, 0.0]
         slot_hi = [
             1.0,
             1.0,
             cfg.service_max / scale,
             cfg.deadline_max / scale,
             cfg.deadline_max / cfg.service_min,
+            1.0,
             1.0,
             1.0,
             1.0,
@@ -238,7 +239,7 @@ class SwarmParallelEnv(ParallelEnv):
         n, k = self.num_uavs, self.max_obs_tasks
         seen = obs["task_mask"][0].numpy()  # [N, K'] (K' <= K)
         kk = seen.shape[1]
-        slots = np.zeros((n, k, SLOT_FEATURES), dtype=np.float32)  # [N, K, 10]
+        slots = np.zeros((n, k, SLOT_FEATURES), dtype=np.float32)  # [N, K, 11]
         slots[:, :kk, :TASK_FEATURES] = obs["tasks"][0].numpy()
         slots[:, :kk, TASK_FEATURES : TASK_FEATURES + EDGE_FEATURES] = obs["edges"][0].numpy()
         slots[:, :kk, TASK_FEATURES + EDGE_FEATURES :] = obs["claims"][0].numpy()

@@ -53,6 +53,9 @@ from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, 
 
 KEEP = -2  # step_global: leave the agent as it is
 RELEASE = -1  # step_global: drop any travelling target and idle
+# step_global: TOWARD - k (<= -3) = idle like RELEASE, but fly to the position of episode task
+# id k (arrived or not) instead of home: the waypoint of offline planners (clairvoyant)
+TOWARD = -3
 
 
 class SwarmEnv:
@@ -153,12 +156,16 @@ class SwarmEnv:
     def step_global(self, assignment: torch.Tensor):
         """Advance one step with a centralised assignment ``[E, N]``: ``j >= 0`` sends the
         agent to column j of ``obs["global_tasks"]`` (re-targeting a travelling agent is
-        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is. Agents
-        in service are never changed."""
+        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is, and
+        ``TOWARD - k`` (``<= -3``) makes it idle flying to the position of task id ``k`` of
+        the episode (arrived or not) instead of home. Agents in service are never changed."""
         obs = self._require_obs()
         assignment = self._check_actions(assignment)
         width = obs["global_task_id"].shape[1]
-        bad = (assignment < KEEP) | (assignment >= width)
+        toward = assignment <= TOWARD  # [E, N] waypoint actions
+        bad = assignment >= width
+        if bool(toward.any()):
+            bad |= toward & (TOWARD - assignment >= self.tasks.count.unsqueeze(1))
         col = assignment.clamp(0, max(width - 1, 0))
         if width:
             gid = obs["global_task_id"].gather(1, col)  # [E, N]
@@ -171,13 +178,17 @@ class SwarmEnv:
             ei, ai = (int(v) for v in bad.nonzero()[0])
             raise ValueError(
                 f"global assignment {int(assignment[ei, ai])} invalid for env {ei} agent {ai}:"
-                f" expected -2, -1 or a column of an unserved task in 0..{width - 1}"
+                f" expected -2, -1, a column of an unserved task in 0..{width - 1} or"
+                f" TOWARD - k for a task id k in 0..{int(self.tasks.count[ei]) - 1}"
             )
         new_target = torch.where(
             assignment >= 0, gid, torch.where(assignment == RELEASE, -1, self.target)
         )
         new_target = torch.where(self.in_service, self.target, new_target)
-        return self._advance(new_target)
+        if not bool(toward.any()):
+            return self._advance(new_target)
+        new_target = torch.where(toward & ~self.in_service, -1, new_target)
+        return self._advance(new_target, torch.where(toward, TOWARD - assignment, -1))
 
     def _require_obs(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
@@ -196,7 +207,7 @@ class SwarmEnv:
         return actions.long()
 
     # ------------------------------------------------------------------ dynamics
-    def _advance(self, target: torch.Tensor):
+    def _advance(self, target: torch.Tensor, waypoint: torch.Tensor | None = None):
         cfg, tk = self.cfg, self.tasks
         e, n = self.num_envs, self.num_agents
         sink = self.num_task_slots - 1  # padding column that absorbs masked scatters
@@ -220,7 +231,11 @@ class SwarmEnv:
         self.metrics.add("steps", self._ones)
 
         # -- motion (eq. 4-5) toward the target task, or home when idle
-        goal = torch.where(has.unsqueeze(-1), tk.pos[self._rows, tgt], self.home)  # [E, N, 2]
+        home = self.home  # [E, N, 2] where idle agents fly
+        if waypoint is not None:  # step_global's TOWARD actions (task ids, -1 none)
+            wpos = tk.pos[self._rows, waypoint.clamp_min(0)]  # [E, N, 2]
+            home = torch.where((waypoint >= 0).unsqueeze(-1), wpos, home)
+        goal = torch.where(has.unsqueeze(-1), tk.pos[self._rows, tgt], home)  # [E, N, 2]
         if cfg.ground_when_empty:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
         old_pos = self.pos
@@ -398,11 +413,13 @@ class SwarmEnv:
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
         tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
+        spos = tk.pos[rows, lid.clamp_min(0).view(e, -1)].view(e, n, -1, 2)  # [E, N, K, 2]
         claim = ob.claims(
             self.pos,
             self.target,
             tdist,
             lid,
+            spos,
             edges[..., 2] * cfg.obs_radius,
             cfg.comm_radius,
             cfg.obs_radius,

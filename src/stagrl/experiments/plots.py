@@ -103,3 +103,121 @@ def training_curve(
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write(out, lambda fh: fig.savefig(fh, format="png"), binary=True)
+
+
+def _save_png(fig, out: str | Path) -> Path:
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return atomic_write(out, lambda fh: fig.savefig(fh, format="png"), binary=True)
+
+
+def return_curves(
+    logs: Mapping[str, str | Path],
+    out: str | Path,
+    horizon: int = 300,
+    window: int = 10,
+    missing: Mapping[str, str] | None = None,
+    title: str = "",
+) -> Path:
+    """The paper's Figure 1: smoothed episodic training return per algorithm.
+
+    ``logs`` maps a legend label to a ``progress.csv`` (columns ``env_steps`` and
+    ``episode_return``); x is training episodes (``env_steps / horizon``). ``missing``
+    (label -> reason) is written under the axes, so an absent log is visible in the PNG.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.2), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for (label, path), color in zip(logs.items(), ("C0", "C1", "C2", "C3"), strict=False):
+        log = read_progress(path)
+        for col in ("env_steps", "episode_return"):
+            if col not in log:
+                raise ValueError(f"training log {path} has no column {col!r}")
+        episodes = log["env_steps"] / horizon
+        ret = log["episode_return"]
+        ax.plot(episodes, ret, color=color, alpha=0.2, lw=0.8)
+        ax.plot(episodes, smooth(ret, window), color=color, label=label)
+    if not logs:
+        ax.text(
+            0.5, 0.5, "no training logs found", ha="center", va="center", transform=ax.transAxes
+        )
+    notes = [f"{k}: {v}" for k, v in (missing or {}).items()]
+    if notes:
+        fig.text(0.01, 0.01, "\n".join(notes), fontsize=6, color="0.35", va="bottom")
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel(f"episodic return ({window}-iteration moving average)")
+    ax.set_title(title or "Figure 1: training curves, N = 30, λ = 0.6", fontsize=9)
+    ax.grid(alpha=0.3)
+    if logs:
+        ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout(rect=(0, 0.04 * len(notes), 1, 1))
+    return _save_png(fig, out)
+
+
+def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = "") -> Path:
+    """The paper's Figure 2: one agent's attention to three tasks over a window.
+
+    ``trace`` (from :func:`stagrl.experiments.reproduce.attention_trace`): ``step`` [T],
+    ``attention`` and ``distance`` [3, T] (NaN while a task is not observed), ``labels``
+    [3], ``expiry_steps`` / ``service_steps`` (label -> step or None) and
+    ``switches`` (list of ``(step, label)``: the agent commits to that task, ``label`` is
+    ``"other"`` for a task outside the three).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    step = np.asarray(trace["step"])
+    att, dist = np.asarray(trace["attention"]), np.asarray(trace["distance"])
+    labels = list(trace["labels"])  # type: ignore[arg-type]
+    colors = dict(zip(labels, ("C3", "C0", "C2"), strict=False))
+    fig = Figure(figsize=(7, 5.2), dpi=110)
+    FigureCanvasAgg(fig)
+    top, bottom = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
+    for row, label in enumerate(labels):
+        top.plot(step, att[row], color=colors[label], label=label, lw=1.6)
+        bottom.plot(step, dist[row], color=colors[label], lw=1.2)
+    for ax in (top, bottom):
+        for label, s in dict(trace.get("expiry_steps", {})).items():  # type: ignore[arg-type]
+            if s is not None:
+                ax.axvline(s, color=colors[label], ls="--", lw=1)
+        for label, s in dict(trace.get("service_steps", {})).items():  # type: ignore[arg-type]
+            if s is not None:
+                ax.axvline(s, color=colors[label], ls=":", lw=1)
+        for s, _label in list(trace.get("switches", [])):  # type: ignore[arg-type]
+            ax.axvline(s, color="0.2", ls="-", lw=0.6, alpha=0.6)
+        ax.grid(alpha=0.3)
+    for label, s in dict(trace.get("expiry_steps", {})).items():  # type: ignore[arg-type]
+        if s is not None:
+            top.annotate(
+                f"{label} expires",
+                (s, 1.0),
+                fontsize=7,
+                rotation=90,
+                va="top",
+                ha="right",
+                color=colors[label],
+            )
+    for label, s in dict(trace.get("service_steps", {})).items():  # type: ignore[arg-type]
+        if s is not None:
+            top.annotate(
+                f"{label} reached",
+                (s, 1.0),
+                fontsize=7,
+                rotation=90,
+                va="top",
+                ha="right",
+                color=colors[label],
+            )
+    for s, label in list(trace.get("switches", [])):  # type: ignore[arg-type]
+        top.annotate(f"→ {label}", (s, 0.02), fontsize=7, color="0.2", ha="left")
+    top.set_ylim(0, 1.05)
+    top.set_ylabel("attention α (head mean)")
+    top.legend(fontsize=8, loc="upper left")
+    bottom.set_ylabel("distance to agent (m)")
+    bottom.set_xlabel("step")
+    top.set_title(title or "Figure 2: attention of one agent to three tasks", fontsize=9)
+    fig.tight_layout()
+    return _save_png(fig, out)

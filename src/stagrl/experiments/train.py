@@ -55,12 +55,13 @@ from stagrl.policies.learned import (
 )
 from stagrl.utils import atomic_write, is_int
 
-# ablation name -> (which config, field changes); the paper's Table 4 rows
+# ablation name -> (which config, field changes); the paper's Table 4 rows, then ours
 ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "no-gate": ("actor", {"gate": False}),
     "standard-gcn": ("critic", {"beta": 0.0}),
     "no-edges": ("actor", {"edge_features": False}),
     "zero-padding": ("actor", {"masking": False}),
+    "no-intent": ("actor", {"intent": False}),  # the paper's observation (no obs["claims"])
 }
 
 COLUMNS = (
@@ -140,6 +141,8 @@ def train(
     "last": last CSV row}``. ``eval_every=0`` turns evaluation off."""
     # -- setup: check arguments, resolve configs (from the checkpoint on resume)
     spec = get_algorithm(algo)
+    if spec.trainer != "ppo":
+        raise ValueError(f"{algo} is not trained with PPO (see stagrl.experiments.train_maddpg)")
     _check_budget(minutes, iterations, seed, eval_every, eval_episodes, checkpoint_every_s)
     out = Path(out_dir)
     ckpt_path, csv_path = out / CHECKPOINT, out / PROGRESS
@@ -157,6 +160,11 @@ def train(
     cfg = ppo_config if ppo_config is not None else PPOConfig()
     actor_config = actor_config if actor_config is not None else spec.actor_config()
     critic_config = critic_config if critic_config is not None else spec.critic_config()
+    if saved is None and spec.calibrate is not None:
+        # fixed input widths (MLP baselines): measured once, recorded in the configs
+        actor_config, critic_config = spec.calibrate(
+            actor_config, critic_config, scenario, train_seeds(seed, 0, cfg.num_envs)
+        )
     for name, value, kind in (
         ("scenario", scenario, ScenarioConfig),
         ("ppo_config", cfg, PPOConfig),
@@ -214,7 +222,9 @@ def train(
             # -- collect: E episodes, the whole horizon, actions sampled from pi_old
             t0 = time.perf_counter()
             seeds = train_seeds(seed, it, cfg.num_envs)
+            pop_counters(actor)  # actor-side counters (zero-padding drops): this rollout's only
             rollout, episode = collect(env, learner, cfg.chunk_length, seeds)
+            counters = pop_counters(actor)
             t1 = time.perf_counter()
 
             # -- GAE (eq. 26-27) per agent over all steps; value and advantage normalisation
@@ -251,6 +261,7 @@ def train(
                 "time/update_s": t2 - t1,
                 "time/eval_s": t3 - t2,
                 **{f"eval/{k}": v for k, v in evaluation.items()},
+                **counters,  # not in COLUMNS: TensorBoard only
             }
             log.write(row)
             bar.update(1)
@@ -417,14 +428,25 @@ def _set_rng(state: dict[str, Any], generator: torch.Generator) -> None:
     random.setstate((version, tuple(internal), gauss))
 
 
-def _match_saved(saved, seed, scenario, ppo_config, actor_config, critic_config, spec):
-    """Configs of the run being resumed; a given config must equal the saved one."""
+def pop_counters(module: torch.nn.Module) -> dict[str, float]:
+    """The module's counters since the last call (``pop_counters()``, e.g. the MLP actor's
+    zero-padding drops); ``{}`` for modules without any."""
+    pop = getattr(module, "pop_counters", None)
+    return pop() if callable(pop) else {}
+
+
+def _match_saved(
+    saved, seed, scenario, ppo_config, actor_config, critic_config, spec,
+    algo_config=("PPO config", "ppo", PPOConfig),
+):  # fmt: skip
+    """Configs of the run being resumed; a given config must equal the saved one.
+    ``algo_config``: (name, checkpoint key, class) of the trainer's own config."""
     if saved["seed"] != seed:
         raise ValueError(f"checkpoint was trained with seed {saved['seed']}, got seed {seed}")
     out = []
     for name, given, key, kind in (
         ("scenario", scenario, "scenario", ScenarioConfig),
-        ("PPO config", ppo_config, "ppo", PPOConfig),
+        (algo_config[0], ppo_config, algo_config[1], algo_config[2]),
         ("actor config", actor_config, "actor_config", spec.actor_config),
         ("critic config", critic_config, "critic_config", spec.critic_config),
     ):

@@ -5,11 +5,18 @@ from __future__ import annotations
 from stagrl.config import ScenarioConfig
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
-from stagrl.policies.greedy import GreedyPolicy
+from stagrl.policies.greedy import GreedyIntentPolicy, GreedyPolicy
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
 from stagrl.policies.learned import LearnedPolicy
 
-_CLASSES = (GreedyPolicy, HungarianPolicy, DeadlineHungarianPolicy, CBBAPolicy, LearnedPolicy)
+_CLASSES = (
+    GreedyPolicy,
+    GreedyIntentPolicy,
+    HungarianPolicy,
+    DeadlineHungarianPolicy,
+    CBBAPolicy,
+    LearnedPolicy,
+)
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 
 

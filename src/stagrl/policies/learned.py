@@ -4,7 +4,10 @@
 ``stagrl train`` (``stagrl.experiments.train``), rebuilds the actor with the factory
 registered for the checkpoint's algorithm, and acts on the local observation only. The
 actor is independent of N and K, so a checkpoint trained at N = 30, lambda = 0.6 runs
-zero-shot on any other scenario.
+zero-shot on any other scenario. :class:`MAPPOPolicy` (``"mappo"``) and
+:class:`MADDPGPolicy` (``"maddpg"``) are the same class for the MLP baselines' checkpoints
+(``stagrl.experiments.train_maddpg`` writes the same format, with ``maddpg`` in place of
+``ppo``); their actors are independent of N too (K is zero-padded to the recorded K_pad).
 
 Checkpoint (``torch.save`` of a dict; read with ``weights_only=True``): ``format``,
 ``format_version``, ``stagrl_version``, ``algo``, ``obs_layout`` (feature widths), the
@@ -57,12 +60,12 @@ def repo_root() -> Path:
     return root if (root / "pyproject.toml").is_file() else Path.cwd()
 
 
-def resolve_checkpoint(path: str | Path | None) -> Path:
-    """``None``: :data:`DEFAULT_CHECKPOINT` under the repository root. Otherwise ``path``
-    as given when it is absolute or exists from the current directory, else relative to the
-    repository root."""
+def resolve_checkpoint(path: str | Path | None, default: str = DEFAULT_CHECKPOINT) -> Path:
+    """``None``: ``default`` (:data:`DEFAULT_CHECKPOINT`) under the repository root.
+    Otherwise ``path`` as given when it is absolute or exists from the current directory,
+    else relative to the repository root."""
     if path is None:
-        return repo_root() / DEFAULT_CHECKPOINT
+        return repo_root() / default
     p = Path(path).expanduser()
     if p.is_absolute() or p.exists():
         return p
@@ -126,7 +129,8 @@ class LearnedPolicy(Policy):
     name = "stagrl"
     learned = True
     mode = "local"
-    algo = "stagrl"
+    algo = "stagrl"  # the checkpoint's algorithm (ALGORITHMS key)
+    default_checkpoint = DEFAULT_CHECKPOINT
     description = "STA-GRL: trained STGGA actor (decentralised, local observations)"
 
     def __init__(
@@ -136,7 +140,7 @@ class LearnedPolicy(Policy):
         deterministic: bool = True,
     ) -> None:
         super().__init__(config)
-        path = resolve_checkpoint(checkpoint)
+        path = resolve_checkpoint(checkpoint, self.default_checkpoint)
         data = read_checkpoint(path, algo=self.algo)
         self.checkpoint = path
         self._setup(build_actor(data, f"checkpoint {path}"), deterministic)
@@ -144,7 +148,7 @@ class LearnedPolicy(Policy):
     @classmethod
     def available(cls) -> bool:
         """True when the default checkpoint exists."""
-        return resolve_checkpoint(None).is_file()
+        return resolve_checkpoint(None, cls.default_checkpoint).is_file()
 
     @classmethod
     def from_actor(
@@ -190,3 +194,22 @@ class LearnedPolicy(Policy):
         pick = torch.searchsorted(cdf, u.unsqueeze(-1)).squeeze(-1)  # [E, N]
         last = obs["action_mask"].sum(-1) - 1  # highest legal action (slots are left-aligned)
         return torch.minimum(pick, last)  # guards u above a cdf that rounds below 1
+
+
+class MAPPOPolicy(LearnedPolicy):
+    """MAPPO baseline (section 4.2): trained zero-padded MLP actor, argmax (or sampled)."""
+
+    name = "mappo"
+    algo = "mappo"
+    default_checkpoint = "checkpoints/mappo-n30-l0.6.pt"
+    description = "MAPPO: trained zero-padded MLP actor (decentralised, local observations)"
+
+
+class MADDPGPolicy(LearnedPolicy):
+    """MADDPG baseline (section 4.2): the deterministic actor's output mapped to a task
+    index by argmax (``deterministic=False`` samples it: Gumbel-max, as in training)."""
+
+    name = "maddpg"
+    algo = "maddpg"
+    default_checkpoint = "checkpoints/maddpg-n30-l0.6.pt"
+    description = "MADDPG: trained zero-padded MLP actor, argmax over its output"
