@@ -188,6 +188,26 @@ def test_centralised_allocators_have_no_conflicts(name):
     assert any(bool(next_obs["in_service"].any()) for _, next_obs, _ in steps)
 
 
+def test_greedy_intent_defers_to_nearer_neighbours_and_conflicts_less():
+    cfg = ScenarioConfig(num_agents=12, arrival_rate=0.4, horizon=150)
+    acr = {}
+    for name in ("greedy", "greedy-intent"):
+        env, policy = SwarmEnv(cfg, num_envs=8, seed=3), make_policy(name, cfg)
+        obs, done = env.reset(), torch.zeros(8, dtype=torch.bool)
+        policy.reset(8)
+        while not bool(done.all()):
+            actions = policy.act(obs)
+            if name == "greedy-intent" and obs["task_mask"].shape[-1] > 0:
+                chosen = (actions - 1).clamp_min(0)
+                pick = obs["claims"].gather(2, chosen[..., None, None].expand(-1, -1, 1, 3))
+                picked = (actions > 0).unsqueeze(-1)
+                assert not bool((picked & (pick[:, :, 0, 2:] > 0)).any())
+                assert not bool((picked & (pick[:, :, 0, :1] * pick[:, :, 0, 1:2] > 0)).any())
+            obs, _, done, info = env.step(actions)
+        acr[name] = float(info["episode"]["acr"].mean())
+    assert acr["greedy-intent"] < 0.5 * acr["greedy"]
+
+
 def test_hungarian_changes_targets_only_on_recomputation_steps():
     retargeted = 0
     for obs, next_obs, _ in rollout("hungarian"):

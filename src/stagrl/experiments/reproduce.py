@@ -354,19 +354,19 @@ def run_shard(
     threads: int = 1,
     checkpoint_sha: str | None = None,
     blob: bytes | None = None,
-) -> tuple[dict[str, np.ndarray], float]:
+) -> tuple[dict[str, np.ndarray], float, float]:
     """Episodes ``seed .. seed + episodes - 1`` of one cell, as one batch: per-episode
-    metrics and the wall time. A module-level function, so process pools and Ray can run
-    it by reference."""
+    metrics, wall time and CPU time (s) of this process. Module-level, so process pools
+    and Ray can run it by reference."""
     torch.set_num_threads(threads)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     kw = dict(kwargs)
     if "checkpoint" in kw:
         kw["checkpoint"] = _materialize(kw["checkpoint"], checkpoint_sha, blob)
     cfg = ScenarioConfig.from_dict(config)
     pol = make_policy(policy, cfg, **kw)
     out = run_episodes(pol, cfg, episodes, seed, num_envs=episodes, progress=False)
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - t0, time.process_time() - c0
 
 
 @dataclass
@@ -543,8 +543,9 @@ def run_cells(
     todo = [c for i, c in unique.items() if i not in results]
     idents = [c.ident() for c in todo]
     shards = _shards(todo, shard_size)
-    parts: dict[int, dict[int, tuple[dict[str, np.ndarray], float]]] = {}
+    parts: dict[int, dict[int, tuple[dict[str, np.ndarray], float, float]]] = {}
     expected = {i: len(range(0, c.episodes, shard_size)) for i, c in enumerate(todo)}
+    cpu: dict[int, float] = {}
     bar = tqdm(
         total=sum(c.episodes for c in todo),
         desc="reproduce",
@@ -559,7 +560,7 @@ def run_cells(
             path.parent.mkdir(parents=True, exist_ok=True)
             write_json(path, payload)
 
-    def done(s: _Shard, result: tuple[dict[str, np.ndarray], float]) -> None:
+    def done(s: _Shard, result: tuple[dict[str, np.ndarray], float, float]) -> None:
         bar.update(s.count)
         got = parts.setdefault(s.cell, {})
         got[s.start] = result
@@ -569,6 +570,7 @@ def run_cells(
         ordered = [got[k] for k in sorted(got)]
         per = {k: np.concatenate([p[0][k] for p in ordered]) for k in ordered[0][0]}
         seconds = float(sum(p[1] for p in ordered))
+        cpu[s.cell] = float(sum(p[2] for p in ordered))
         write(idents[s.cell], _cell_payload(cell, per, seconds))  # atomic, per cell
         results[idents[s.cell]] = {"per_episode": per, "seconds": seconds, "resumed": False}
         del parts[s.cell]
@@ -598,7 +600,10 @@ def run_cells(
         "shards": len(shards),
         "episodes_computed": sum(c.episodes for c in todo),
         "wall_s": round(time.perf_counter() - t0, 2),
-        "cpu_s": round(sum(r["seconds"] or 0.0 for i, r in results.items() if i in idents), 2),
+        "shard_wall_s": round(
+            sum(r["seconds"] or 0.0 for i, r in results.items() if i in idents), 2
+        ),
+        "shard_cpu_s": round(sum(cpu.values()), 2),
     }
 
 

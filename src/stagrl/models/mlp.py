@@ -10,8 +10,8 @@ Local input (one per agent; the same information as the STGGA actor reads):
 part                width                   content
 ==================  ======================  =============================================
 agent               6                       ``obs["agent"]`` (s_i^a)
-slot j < K_pad      11 each                 ``tasks`` (5) || ``edges`` (3) || ``claims``
-                                            (2) || present (1); zeros when empty
+slot j < K_pad      12 each                 ``tasks`` (5) || ``edges`` (3) || ``claims``
+                                            (3) || present (1); zeros when empty
 ==================  ======================  =============================================
 
 Slots follow the env's order (nearest first), so when an agent observes more than K_pad
@@ -79,7 +79,7 @@ def _fit(x: Tensor, width: int, dim: int, fill: float | bool) -> Tensor:
 
 
 def local_input(obs: dict[str, Tensor], k_pad: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Zero-padded local input ``[B, N, 6 + 11 K_pad]``, the action mask over {idle} U the
+    """Zero-padded local input ``[B, N, 6 + 12 K_pad]``, the action mask over {idle} U the
     K_pad slots ``[B, N, K_pad+1]`` and the number of observed tasks dropped per agent
     (those past the first K_pad slots) ``[B, N]``."""
     b, n = check_agent_obs(obs, AGENT_FEATURES)
@@ -92,8 +92,8 @@ def local_input(obs: dict[str, Tensor], k_pad: int) -> tuple[Tensor, Tensor, Ten
     check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
     slots = torch.cat(
         [obs["tasks"], obs["edges"], obs["claims"], mask.unsqueeze(-1).to(obs["tasks"].dtype)], -1
-    ).masked_fill(~mask.unsqueeze(-1), 0.0)  # [B, N, K, 11]
-    slots = _fit(slots, k_pad, 2, 0.0)  # [B, N, K_pad, 11]
+    ).masked_fill(~mask.unsqueeze(-1), 0.0)  # [B, N, K, 12]
+    slots = _fit(slots, k_pad, 2, 0.0)  # [B, N, K_pad, 12]
     x = torch.cat([obs["agent"], slots.reshape(b, n, k_pad * SLOT_FEATURES)], -1)
     legal = obs["action_mask"][..., 1:].bool() & mask  # [B, N, K]
     amask = torch.cat([obs["action_mask"][..., :1].bool(), _fit(legal, k_pad, 2, False)], -1)

@@ -7,7 +7,7 @@ from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
 from stagrl.policies.greedy import GreedyIntentPolicy, GreedyPolicy
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
-from stagrl.policies.learned import LearnedPolicy
+from stagrl.policies.learned import LearnedPolicy, MADDPGPolicy, MAPPOPolicy
 
 _CLASSES = (
     GreedyPolicy,
@@ -16,6 +16,8 @@ _CLASSES = (
     DeadlineHungarianPolicy,
     CBBAPolicy,
     LearnedPolicy,
+    MAPPOPolicy,
+    MADDPGPolicy,
 )
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 
