@@ -17,7 +17,7 @@ from stagrl.cli import main
 from stagrl.experiments import reproduce as rp
 from stagrl.experiments.evaluate import EVAL_SEED, paper_results
 from stagrl.experiments.train import ABLATIONS
-from stagrl.policies import POLICIES
+from stagrl.policies import POLICIES, make_policy
 from stagrl.policies.learned import DEFAULT_CHECKPOINT, repo_root
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -122,7 +122,8 @@ def test_quick_figures_and_manifest(quick: Path) -> None:
 def test_paper_data_maps_every_ablation() -> None:
     names = paper_results()["table4"]["ablation_names"]
     variants = {r["variant"] for r in paper_results()["table4"]["rows"]}
-    assert set(ABLATIONS) <= set(names.values())
+    mapped = {v for k, v in names.items() if k != "note"}
+    assert len(mapped) == 4 and mapped <= set(ABLATIONS)  # ours may have more rows
     assert {k for k in names if k != "note"} <= variants
 
 
@@ -205,11 +206,17 @@ def test_interrupted_sweep_resumes(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
 # ---------------------------------------------------------------------- Table 4 ablations
 @needs_ckpt
 def test_table4_uses_the_ablation_checkpoints_present(tmp_path: Path) -> None:
-    from stagrl.models import ActorConfig, make_actor
+    from stagrl.algorithms import get_algorithm
 
     data = torch.load(CKPT, map_location="cpu", weights_only=True)
-    data["actor_config"] = {**data["actor_config"], "edge_features": False}
-    data["actor"] = make_actor(ActorConfig.from_dict(data["actor_config"])).state_dict()
+    spec = get_algorithm(data["algo"])
+    # the config the reader actually builds (it may fill fields an older checkpoint lacks)
+    full = make_policy("stagrl", rp.ScenarioConfig(), checkpoint=str(CKPT)).actor.cfg
+    data["actor_config"] = {**full.to_dict(), "edge_features": False}
+    actor = spec.make_actor(
+        spec.actor_config.from_dict(data["actor_config"]), rp.ScenarioConfig(**data["scenario"])
+    )
+    data["actor"] = actor.state_dict()
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
     torch.save(data, ckpts / "stagrl-no-edges-n30-l0.6.pt")

@@ -386,12 +386,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def _add_train_parser(sub: Any) -> None:
     from stagrl.algorithms import ALGORITHMS
+    from stagrl.algorithms.maddpg import MADDPGConfig
     from stagrl.algorithms.ppo import PPOConfig
     from stagrl.experiments.train import ABLATIONS
 
     ppo_help = ["PPOConfig fields for --ppo key=value (default in brackets):"]
     for f in fields(PPOConfig):
         ppo_help.append(f"  {f.name:<18} {f.metadata.get('doc', '')} [{f.default!r}]")
+    ppo_help.append("MADDPGConfig fields for --maddpg key=value (ALGO maddpg; one iteration =")
+    ppo_help.append("num_envs episodes, as PPO's):")
+    for f in fields(MADDPGConfig):
+        ppo_help.append(f"  {f.name:<21} {f.metadata.get('doc', '')} [{f.default!r}]")
     tr = sub.add_parser(
         "train",
         help="train a learned allocator with PPO (checkpoint, progress.csv, TensorBoard)",
@@ -429,6 +434,13 @@ def _add_train_parser(sub: Any) -> None:
         help="override any PPOConfig field (repeatable; list below)",
     )
     tr.add_argument(
+        "--maddpg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override any MADDPGConfig field (ALGO maddpg; repeatable; list below)",
+    )
+    tr.add_argument(
         "--eval-every", type=int, default=10, metavar="K", help="evaluate every K iterations"
     )
     tr.add_argument(
@@ -455,25 +467,37 @@ def cmd_train(args: argparse.Namespace) -> int:
     from stagrl.algorithms.ppo import PPOConfig
     from stagrl.experiments.train import apply_ablation, train
 
-    get_algorithm(args.algo)
+    spec = get_algorithm(args.algo)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file; expected a folder")
     # on --resume, what is not given comes from the checkpoint (None)
     scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
     scenario = build_config(args) if scenario_given or not args.resume else None
-    ppo_changes = parse_set(args.ppo or [])
+    # the trainer's own config: --ppo (PPO algorithms) or --maddpg (MADDPG)
+    run: Any = train
+    flag, given, wrong, config_cls = "--ppo", args.ppo, args.maddpg, PPOConfig
+    if spec.trainer == "maddpg":
+        from stagrl.algorithms.maddpg import MADDPGConfig
+        from stagrl.experiments.train_maddpg import train_maddpg
+
+        run, config_cls = train_maddpg, MADDPGConfig
+        flag, given, wrong = "--maddpg", args.maddpg, args.ppo
+    if wrong:
+        other = "--ppo" if flag == "--maddpg" else "--maddpg"
+        raise ValueError(f"{other} does not apply to {args.algo}; use {flag}")
+    ppo_changes = parse_set(given or [])
     if args.num_envs is not None:
         if "num_envs" in ppo_changes and ppo_changes["num_envs"] != args.num_envs:
-            raise ValueError(f"--num-envs {args.num_envs} conflicts with --ppo num_envs=...")
+            raise ValueError(f"--num-envs {args.num_envs} conflicts with {flag} num_envs=...")
         ppo_changes["num_envs"] = args.num_envs
-    ppo = PPOConfig.from_dict(ppo_changes) if ppo_changes or not args.resume else None
+    ppo = config_cls.from_dict(ppo_changes) if ppo_changes or not args.resume else None
     actor_cfg = critic_cfg = None
     if args.ablation is not None or not args.resume:
         actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
     if args.checkpoint_minutes <= 0:
         raise ValueError(f"--checkpoint-minutes must be > 0, got {args.checkpoint_minutes}")
     progress = not args.no_progress and sys.stderr.isatty()
-    result = train(
+    result = run(
         args.algo,
         scenario,
         ppo,

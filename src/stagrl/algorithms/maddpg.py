@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from stagrl.algorithms.ppo import NonFiniteError, explained_variance, masked_mean
+from stagrl.algorithms.ppo import NonFiniteError, explained_variance
 from stagrl.models.mlp import slot_tasks as slot_task_features
 from stagrl.utils import ConfigBase, doc_field, is_num
 
@@ -45,7 +45,7 @@ class MADDPGConfig(ConfigBase):
     buffer_size: int = doc_field(
         "replay capacity in joint transitions (all N agents)", default=50_000
     )
-    updates_per_iteration: int = doc_field("gradient steps after each collection", default=50)
+    updates_per_iteration: int = doc_field("gradient steps after each collection", default=100)
     learning_starts: int = doc_field(
         "joint transitions in the buffer before the first gradient step", default=2_400
     )
@@ -153,21 +153,19 @@ def critic_loss(
     }
 
 
-def actor_loss(
-    q_pi: Tensor, chosen: Tensor, logits: Tensor, amask: Tensor, logit_reg: float
-) -> dict[str, Tensor]:
-    """``loss_policy`` = -E[Q_i(s, a_1..mu_i(o_i)..a_N)] over the rows of ``chosen``
-    [B, N] (one deciding agent per joint transition, see :func:`maddpg_update`) and
-    ``loss_logit_reg`` = ``logit_reg`` * mean square of their legal logits; diagnostic
+def actor_loss(q_pi: Tensor, logits: Tensor, amask: Tensor, logit_reg: float) -> dict[str, Tensor]:
+    """``loss_policy`` = -E[Q_i(s, a_1..mu_i(o_i)..a_N)] over R rows, one deciding agent i
+    each (``q_pi`` [R], see :func:`actor_terms`), and ``loss_logit_reg`` = ``logit_reg`` *
+    mean square of their legal logits (``logits``, ``amask`` [R, K+1]); diagnostic
     ``entropy`` of the softmax policy on those rows."""
-    rows = chosen.unsqueeze(-1) & amask  # [B, N, K+1]
-    legal = logits.masked_fill(~rows, 0.0)
+    legal = logits.masked_fill(~amask, 0.0)
     logp = torch.log_softmax(logits, -1)
-    ent = -(logp.exp() * logp).sum(-1)  # [B, N]
+    ent = -(logp.exp() * logp).sum(-1)  # [R]
+    rows = max(q_pi.shape[0], 1)
     return {
-        "loss_policy": -masked_mean(q_pi, chosen),
-        "loss_logit_reg": logit_reg * (legal**2).sum() / rows.sum().clamp_min(1),
-        "entropy": masked_mean(ent, chosen).detach(),
+        "loss_policy": -q_pi.sum() / rows,
+        "loss_logit_reg": logit_reg * (legal**2).sum() / amask.sum().clamp_min(1),
+        "entropy": (ent.sum() / rows).detach(),
     }
 
 
@@ -266,7 +264,11 @@ class ReplayBuffer:
             "capacity": self.capacity,
             "pos": self.pos,
             "size": self.size,
-            "data": {k: v[: self.size].clone() for k, v in self.data.items()},
+            # a full buffer is saved as it is; a partial one as a (smaller) copy
+            "data": {
+                k: v if self.size == self.capacity else v[: self.size].clone()
+                for k, v in self.data.items()
+            },
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -315,16 +317,19 @@ def actor_terms(
     """Actor loss on a replay ``batch``: for each joint transition one deciding agent i is
     drawn; its action is replaced by the current actor's soft Gumbel-softmax sample, the
     others keep their replayed actions, and the loss is -Q_i (MADDPG's per-agent policy
-    gradient, with parameters shared by the agents). Rows without a decision add nothing."""
+    gradient, with parameters shared by the agents). Rows without a decision add nothing;
+    the actor and the critic's per-agent part run on the drawn agents only."""
     free, amask = batch["free"], batch["amask"]
-    tasks = slot_task_features(batch["local"], k_pad)
-    taken = F.one_hot(batch["action"], k_pad + 1).float()  # [B, N, K+1]
-    logits = actor.padded_logits(batch["local"], amask)  # [B, N, K+1]
-    soft = gumbel_softmax(logits, cfg.temperature, generator)
     chosen = pick_deciders(decision_mask(free, amask), generator)  # [B, N]
-    mixed = torch.where(chosen.unsqueeze(-1), soft, taken)
-    q_pi = critic(batch["state"], action_embedding(mixed, tasks, free))  # [B, N]
-    terms = actor_loss(q_pi, chosen, logits, amask, cfg.logit_reg)
+    b_idx, a_idx = chosen.nonzero(as_tuple=True)  # [R] each
+    logits = actor.padded_logits(batch["local"][b_idx, a_idx], amask[b_idx, a_idx])  # [R, K+1]
+    soft = gumbel_softmax(logits, cfg.temperature, generator)  # [R, K+1]
+    mixed = F.one_hot(batch["action"][b_idx], k_pad + 1).float()  # [R, N, K+1] replayed
+    mixed = mixed.index_put((torch.arange(len(b_idx)), a_idx), soft)
+    tasks = slot_task_features(batch["local"][b_idx], k_pad)  # [R, N, K_pad, 5]
+    emb = action_embedding(mixed, tasks, free[b_idx])  # [R, N, 7]
+    q_pi = critic(batch["state"][b_idx], emb, agent=a_idx)  # [R]
+    terms = actor_loss(q_pi, logits, amask[b_idx, a_idx], cfg.logit_reg)
     terms["decision_fraction"] = chosen.any(-1).float().mean()
     return terms
 
@@ -332,7 +337,8 @@ def actor_terms(
 def _check_finite(terms: dict[str, Tensor], where: str) -> None:
     for key, value in terms.items():
         if not bool(torch.isfinite(value).all()):
-            raise NonFiniteError(f"{key.replace('loss_', 'loss/')} is {float(value)} {where}")
+            name = key.replace("loss_", "loss/")
+            raise NonFiniteError(f"{name} is {float(value.detach())} {where}")
 
 
 def maddpg_step(

@@ -313,7 +313,7 @@ def plan_table4(p: _Planner, ckpt: Path, ckpt_dir: Path) -> list[Row]:
     rows = []
     for variant in ("full", *ABLATIONS):
         paper_row = paper_rows.get("full" if variant == "full" else by_ablation.get(variant, ""))
-        desc = paper_row["description"] if paper_row else variant
+        desc = paper_row["description"] if paper_row else f"{variant} (ours, not in the paper)"
         if variant == "full":
             row = p.row("stagrl-n30-l0.6", "stagrl", "full", cfg, _learned_kwargs("stagrl", ckpt))
         else:
@@ -414,19 +414,23 @@ def _run_pool(cells, shards, threads, done, workers: int) -> None:
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     ctx = mp.get_context("spawn")  # no fork of a parent holding torch/OpenMP threads
-    with ProcessPoolExecutor(
+    pool = ProcessPoolExecutor(
         workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
-    ) as pool:
+    )
+    try:
         futures = {
             pool.submit(run_shard, *_shard_args(cells[s.cell], s, threads)): s for s in shards
         }
-        try:
-            for fut in as_completed(futures):
-                done(futures[fut], fut.result())
-        except BaseException:
-            for fut in futures:
-                fut.cancel()
-            raise
+        for fut in as_completed(futures):
+            done(futures[fut], fut.result())
+    except BaseException:
+        # interrupted: stop the running shards now (finished cells are already on disk)
+        procs = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.terminate()
+        raise
+    pool.shutdown()
 
 
 def import_ray():

@@ -283,8 +283,10 @@ class _CentralMLP(nn.Module):
         self.head = _init(nn.Linear(hidden, 1), 1.0)
 
     def forward(self, g: Tensor, p: Tensor) -> Tensor:
-        h = self.g_in(self.g_norm(g)).unsqueeze(1) + self.p_in(self.p_norm(p))  # [B, N, H]
-        return self.head(self.body(torch.relu(h))).squeeze(-1)  # [B, N]
+        """``g`` [B, G], ``p`` [B, N, P] -> [B, N]; or ``p`` [B, P] (one agent a row) -> [B]."""
+        gh = self.g_in(self.g_norm(g))  # [B, H]
+        h = (gh.unsqueeze(1) if p.dim() == 3 else gh) + self.p_in(self.p_norm(p))
+        return self.head(self.body(torch.relu(h))).squeeze(-1)
 
 
 class MLPCritic(nn.Module):
@@ -335,12 +337,15 @@ class QCritic(nn.Module):
         )  # fmt: skip
         self.register_buffer("eye", torch.eye(n), persistent=False)
 
-    def forward(self, state: Tensor, action_emb: Tensor) -> Tensor:
-        """``state`` [B, D] (:func:`global_input`), ``action_emb`` [B, N, 7] -> [B, N]."""
+    def forward(self, state: Tensor, action_emb: Tensor, agent: Tensor | None = None) -> Tensor:
+        """``state`` [B, D] (:func:`global_input`), ``action_emb`` [B, N, 7] -> Q [B, N];
+        with ``agent`` [B] (long) only Q of that agent in each row, [B]."""
         b, n = state.shape[0], self.num_agents
         check_shape("action_emb", action_emb, (b, n, ACTION_EMBED))
         g = torch.cat([state, action_emb.reshape(b, n * ACTION_EMBED)], -1)
         p = torch.cat([self.eye.expand(b, n, n), agent_blocks(state, n), action_emb], -1)
+        if agent is not None:
+            p = p[torch.arange(b, device=p.device), agent]  # [B, P]
         return self.net(g, p)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from stagrl.config import ScenarioConfig
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
+from stagrl.policies.clairvoyant import ClairvoyantPolicy
 from stagrl.policies.greedy import GreedyIntentPolicy, GreedyPolicy
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
 from stagrl.policies.learned import LearnedPolicy, MADDPGPolicy, MAPPOPolicy
@@ -15,6 +16,7 @@ _CLASSES = (
     HungarianPolicy,
     DeadlineHungarianPolicy,
     CBBAPolicy,
+    ClairvoyantPolicy,
     LearnedPolicy,
     MAPPOPolicy,
     MADDPGPolicy,

@@ -29,17 +29,21 @@ The model (:func:`plan_tasks`), in integer control steps (``dt``):
   (their deadline is past the horizon) cannot change TCR and are left out.
 
 Search: a first solution (``first_solution``, default parallel cheapest insertion), then
-guided local search stopped after ``solution_limit`` solutions (deterministic) or at
-``time_limit`` seconds (a wall-clock cap: when it binds, the plan depends on the machine's
-speed; :attr:`Plan.hit_time_limit` records it). This is a strong plan found by local
-search with optimistic travel, not a proven optimum.
+local search (``metaheuristic``): by default greedy descent, which stops by itself at a
+local optimum (deterministic: the same plan on any machine and any worker count); or
+guided local search, which escapes local optima and needs ``solution_limit`` (solutions
+found; deterministic) to stop. ``time_limit`` seconds per episode is a wall-clock cap on
+either: when it binds the plan depends on the machine's speed, and
+:attr:`Plan.hit_time_limit` records it. This is a strong plan found by local search with
+optimistic travel, not a proven optimum.
 
 Execution (:meth:`ClairvoyantPolicy.act`, ``mode = "global"``): each agent walks its route.
 Its next task, once it has appeared, is its target (a column of ``obs["global_tasks"]``);
 before it appears the agent flies to the task's position and waits there
 (:data:`~stagrl.env.swarm_env.TOWARD`, the env's waypoint action); a route task that has
 gone (expired because the agent was late) or can no longer be reached before its deadline
-even at full speed is skipped; an agent whose route is done idles (flies home).
+even at full speed is skipped; an agent whose route is done idles (flies home). Energy is
+not modelled (with ``ground_when_empty`` an agent that runs dry drops out of its route).
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ from stagrl.env.swarm_env import KEEP, RELEASE, TOWARD
 from stagrl.env.tasks import sample_episode
 from stagrl.policies.base import Policy
 
+METAHEURISTICS = ("GREEDY_DESCENT", "GUIDED_LOCAL_SEARCH")
 FIRST_SOLUTIONS = (
     "PARALLEL_CHEAPEST_INSERTION",
     "LOCAL_CHEAPEST_INSERTION",
@@ -81,12 +86,19 @@ class PlanOptions:
     """Search options of :func:`plan_tasks` (validated here, one-line ``ValueError``)."""
 
     time_limit: float = 5.0  # s per episode: wall-clock cap on the search
-    solution_limit: int = 200  # solutions of the local search (the deterministic stop)
+    solution_limit: int | None = None  # stop after this many solutions (None: no limit)
     first_solution: str = "PARALLEL_CHEAPEST_INSERTION"
+    metaheuristic: str = "GREEDY_DESCENT"
 
     def __post_init__(self) -> None:
         _check_positive("time_limit", self.time_limit, integer=False)
-        _check_positive("solution_limit", self.solution_limit, integer=True)
+        if self.solution_limit is not None:
+            _check_positive("solution_limit", self.solution_limit, integer=True)
+        if self.metaheuristic not in METAHEURISTICS:
+            raise ValueError(
+                f"metaheuristic must be one of {', '.join(METAHEURISTICS)}, "
+                f"got {self.metaheuristic!r}"
+            )
         if self.first_solution not in FIRST_SOLUTIONS:
             raise ValueError(
                 f"first_solution must be one of {', '.join(FIRST_SOLUTIONS)}, "
@@ -108,7 +120,6 @@ class Plan:
     open: int  # neither (in service at the horizon, or deadline past it)
     solve_seconds: float
     hit_time_limit: bool
-    solutions: int = 0
     stats: dict = field(default_factory=dict)
 
     @property
@@ -218,10 +229,11 @@ def plan_tasks(
     params.first_solution_strategy = getattr(
         routing_enums_pb2.FirstSolutionStrategy, options.first_solution
     )
-    params.local_search_metaheuristic = (
-        routing_enums_pb2.LocalSearchMetaheuristic.GUIDED_LOCAL_SEARCH
+    params.local_search_metaheuristic = getattr(
+        routing_enums_pb2.LocalSearchMetaheuristic, options.metaheuristic
     )
-    params.solution_limit = options.solution_limit
+    if options.solution_limit is not None:
+        params.solution_limit = options.solution_limit
     params.time_limit.FromMilliseconds(max(1, int(1000 * options.time_limit)))
     # the per-neighbour completion search has its own wall-clock limit (100 ms by default);
     # give it the whole budget so that only time_limit can make the search speed-dependent
@@ -317,9 +329,11 @@ class ClairvoyantPolicy(Policy):
     """Offline VRPTW plan of the whole episode (OR-Tools), then followed step by step.
 
     Options: ``time_limit`` (s per episode, default 5): wall-clock cap on each episode's
-    search; ``solution_limit`` (default 200): the deterministic stop of the local search;
+    search; ``solution_limit`` (default None: no limit): stop after that many solutions;
     ``first_solution`` (an OR-Tools first-solution strategy, default
-    ``"PARALLEL_CHEAPEST_INSERTION"``); ``workers`` (default ``os.cpu_count()``): processes
+    ``"PARALLEL_CHEAPEST_INSERTION"``); ``metaheuristic`` (``"GREEDY_DESCENT"``, the
+    default, or ``"GUIDED_LOCAL_SEARCH"``, which needs ``solution_limit`` to stop before
+    ``time_limit``); ``workers`` (default ``os.cpu_count()``): processes
     planning episodes in parallel (the plans do not depend on it); ``progress`` (default
     ``None``: a bar on a terminal only). Plans are cached by seed, so a second reset with
     the same seeds does not plan again. :meth:`plan_metrics` gives the plans' own numbers.
@@ -333,13 +347,14 @@ class ClairvoyantPolicy(Policy):
         self,
         config: ScenarioConfig,
         time_limit: float = 5.0,
-        solution_limit: int = 200,
+        solution_limit: int | None = None,
         first_solution: str = "PARALLEL_CHEAPEST_INSERTION",
+        metaheuristic: str = "GREEDY_DESCENT",
         workers: int | None = None,
         progress: bool | None = None,
     ) -> None:
         super().__init__(config)
-        self.options = PlanOptions(time_limit, solution_limit, first_solution)
+        self.options = PlanOptions(time_limit, solution_limit, first_solution, metaheuristic)
         if workers is None:
             workers = os.cpu_count() or 1
         _check_positive("workers", workers, integer=True)
@@ -357,8 +372,14 @@ class ClairvoyantPolicy(Policy):
 
         todo = [s for s in dict.fromkeys(seeds) if s not in self.plans]
         jobs = [(self.cfg, s, self.options) for s in todo]
-        bar = tqdm(total=len(jobs), desc="clairvoyant plans", unit="episode", leave=False)
-        bar.disable = bar.disable or self.progress is False or not jobs
+        show = None if self.progress is None else self.progress  # None: on a terminal only
+        bar = tqdm(
+            total=len(jobs),
+            desc="clairvoyant plans",
+            unit="episode",
+            leave=False,
+            disable=True if not jobs else (None if show is None else not show),
+        )
         with bar:
             if self.workers == 1 or len(jobs) <= 1:
                 for job in jobs:
@@ -367,8 +388,11 @@ class ClairvoyantPolicy(Policy):
             else:
                 import multiprocessing
 
-                # spawn, not fork: the parent holds torch (and maybe its thread pools)
-                ctx = multiprocessing.get_context("spawn")
+                # fork where there is one: workers run numpy and OR-Tools only (no torch op
+                # that could meet the parent's thread pools), and spawn would re-run the
+                # caller's main module, which scripts without a __main__ guard cannot take
+                methods = multiprocessing.get_all_start_methods()
+                ctx = multiprocessing.get_context("fork" if "fork" in methods else None)
                 workers = min(self.workers, len(jobs))
                 with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
                     for plan in pool.map(_plan_job, jobs):

@@ -1,0 +1,246 @@
+"""MADDPG baseline: Gumbel-softmax -> task index, action embedding, target-network (Polyak)
+update, replay-buffer wrap-around, checkpoints / resume / NaN guard with the STA-GRL run
+machinery, the CLI, and the probe task of tests/test_train.py."""
+
+import copy
+import csv
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from test_train import PROBE, TINY, probe_episode
+
+from stagrl import SwarmEnv
+from stagrl.algorithms import NonFiniteError
+from stagrl.algorithms.maddpg import (
+    MADDPGConfig,
+    ReplayBuffer,
+    action_embedding,
+    epsilon,
+    explore,
+    gumbel_softmax,
+    pick_deciders,
+    soft_update,
+    to_index,
+)
+from stagrl.cli import main
+from stagrl.env import swarm_env
+from stagrl.experiments import train_maddpg as tm
+from stagrl.experiments.evaluate import EVAL_SEED, run_episodes
+from stagrl.experiments.train import COLUMNS
+from stagrl.models import MASKED_LOGIT, MLPActorConfig, MLPCriticConfig, make_q_critic
+from stagrl.models.mlp import make_mlp_actor
+from stagrl.policies.learned import MADDPGPolicy, read_checkpoint
+
+TINY_MADDPG = MADDPGConfig(
+    num_envs=2, batch_size=16, buffer_size=200, updates_per_iteration=3, learning_starts=16
+)
+
+
+def fit(out: Path, iterations: int, resume: bool = False, **kw):
+    return tm.train_maddpg(
+        scenario=TINY, maddpg_config=TINY_MADDPG, out_dir=out, iterations=iterations,
+        resume=resume, progress=False, eval_every=2, eval_episodes=2, **kw,
+    )  # fmt: skip
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+# ----------------------------------------------------------------- continuous -> discrete
+def test_gumbel_softmax_maps_to_legal_indices_with_softmax_frequencies() -> None:
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.tensor([0.0, 1.0, MASKED_LOGIT, 2.0]).expand(20_000, 4)
+    soft = gumbel_softmax(logits, 1.0, gen)
+    assert torch.allclose(soft.sum(-1), torch.ones(20_000)) and (soft[:, 2] == 0).all()
+    picks = to_index(soft)  # argmax of a Gumbel-softmax sample = a sample of softmax(logits)
+    freq = torch.bincount(picks, minlength=4).float() / 20_000
+    assert freq[2] == 0
+    assert torch.allclose(freq, torch.softmax(logits[0], -1), atol=0.015)
+    # low temperature: (nearly) one-hot; evaluation: the argmax of the output itself
+    cold = gumbel_softmax(logits[:100], 1e-3, gen)
+    assert torch.allclose(cold.max(-1).values, torch.ones(100))
+    assert (to_index(logits) == 3).all()
+
+
+def test_exploration_schedule_and_actions() -> None:
+    cfg = MADDPGConfig(eps_start=1.0, eps_end=0.1, eps_decay_steps=100)
+    assert epsilon(0, cfg) == 1.0 and math.isclose(epsilon(50, cfg), 0.55)
+    assert epsilon(100, cfg) == epsilon(10**6, cfg) == pytest.approx(0.1)
+    gen = torch.Generator().manual_seed(1)
+    logits = torch.tensor([5.0, MASKED_LOGIT, 0.0, MASKED_LOGIT]).expand(4000, 4)
+    amask = logits > MASKED_LOGIT
+    uniform = explore(logits, amask, 1.0, gen)
+    assert (
+        set(uniform.tolist()) == {0, 2} and abs(float((uniform == 2).float().mean()) - 0.5) < 0.05
+    )
+    greedyish = explore(logits, amask, 0.0, gen)
+    assert float((greedyish == 0).float().mean()) > 0.98  # Gumbel-max of a peaked output
+
+
+def test_action_embedding_and_deciders() -> None:
+    tasks = torch.arange(2 * 3 * 2 * 5, dtype=torch.float32).view(2, 3, 2, 5)  # [B, N, K, 5]
+    onehot = torch.nn.functional.one_hot(torch.tensor([[2, 0, 1], [1, 1, 2]]), 3).float()
+    free = torch.tensor([[True, True, False], [True, True, True]])
+    emb = action_embedding(onehot, tasks, free)
+    assert emb.shape == (2, 3, 7)
+    assert torch.equal(emb[0, 0], torch.cat([torch.tensor([1.0, 0.0]), tasks[0, 0, 1]]))
+    assert torch.equal(emb[0, 1], torch.tensor([1.0, 1.0, 0, 0, 0, 0, 0]))  # idle
+    assert not emb[0, 2].any()  # committed: its action is ignored by the env
+    decision = torch.tensor([[False, True, True], [False, False, False]])
+    picked = pick_deciders(decision, torch.Generator().manual_seed(0))
+    assert picked[0].sum() == 1 and (picked[0] <= decision[0]).all() and not picked[1].any()
+
+
+def test_soft_update_is_polyak_averaging() -> None:
+    torch.manual_seed(0)
+    critic = make_q_critic(MLPCriticConfig(task_cap=4), TINY)
+    target = copy.deepcopy(critic)
+    for p in critic.parameters():
+        p.data.add_(1.0)
+    before = [p.clone() for p in target.parameters()]
+    soft_update(target, critic, 0.25)
+    for t, s, b in zip(target.parameters(), critic.parameters(), before, strict=True):
+        assert torch.allclose(t, 0.25 * s + 0.75 * b)
+    soft_update(target, critic, 0.0)
+    soft_update(target, critic, 1.0)
+    pairs = zip(target.parameters(), critic.parameters(), strict=True)
+    assert all(torch.equal(t, s) for t, s in pairs)
+
+
+# ----------------------------------------------------------------- replay buffer
+def test_replay_buffer_wraps_around() -> None:
+    buf = ReplayBuffer(capacity=5, num_agents=2, local_dim=3, k_pad=1, state_dim=4)
+
+    def batch(start: int, e: int = 2) -> dict[str, torch.Tensor]:
+        ids = torch.arange(start, start + e, dtype=torch.float32)
+        out = {
+            "local": ids.view(e, 1, 1).expand(e, 2, 3), "amask": torch.ones(e, 2, 2, dtype=bool),
+            "free": torch.ones(e, 2, dtype=bool), "state": ids.view(e, 1).expand(e, 4),
+            "action": torch.ones(e, 2, dtype=torch.long), "reward": ids.view(e, 1).expand(e, 2),
+            "done": torch.zeros(e, dtype=bool),
+        }  # fmt: skip
+        out.update({f"next_{k}": out[k] for k in ReplayBuffer.NEXT})
+        return out
+
+    for start in (0, 2):
+        buf.add(batch(start))
+    assert (len(buf), buf.pos) == (4, 4)
+    buf.add(batch(4))  # rows 4 and 0: the oldest (id 0) is overwritten
+    assert (len(buf), buf.pos) == (5, 1)
+    assert buf.data["reward"][:, 0].tolist() == [5.0, 1.0, 2.0, 3.0, 4.0]
+    sample = buf.sample(200, torch.Generator().manual_seed(0))
+    assert set(sample["reward"][:, 0].tolist()) == {1.0, 2.0, 3.0, 4.0, 5.0}
+    copy_ = ReplayBuffer(capacity=5, num_agents=2, local_dim=3, k_pad=1, state_dim=4)
+    copy_.load_state_dict(buf.state_dict())
+    assert (copy_.pos, len(copy_)) == (1, 5)
+    assert all(torch.equal(v, buf.data[k]) for k, v in copy_.data.items())
+    with pytest.raises(ValueError, match="replay field state: expected shape"):
+        bad = batch(0)
+        bad["state"] = torch.zeros(2, 3)
+        buf.add(bad)
+    with pytest.raises(ValueError, match="capacity"):
+        ReplayBuffer(0, 2, 3, 1, 4)
+
+
+# ----------------------------------------------------------------- training machinery
+def test_run_writes_checkpoint_csv_and_resumes_exactly(tmp_path: Path) -> None:
+    result = fit(tmp_path / "a", 2)
+    assert result["env_steps"] == 2 * 2 * TINY.horizon
+    fit(tmp_path / "a", 3, resume=True)
+    fit(tmp_path / "b", 3)
+    a = read_checkpoint(tmp_path / "a" / "checkpoint.pt", algo="maddpg")
+    b = read_checkpoint(tmp_path / "b" / "checkpoint.pt", algo="maddpg")
+    assert a["maddpg"] == TINY_MADDPG.to_dict() and a["actor_config"]["k_pad"] >= 1
+    assert a["critic_config"]["task_cap"] >= 1 and a["iteration"] == 3
+    for key in ("actor", "critic", "target_actor", "target_critic"):
+        for name, tensor in a[key].items():
+            assert torch.equal(tensor, b[key][name]), f"{key}.{name}"
+    ra, rb = rows(tmp_path / "a" / "progress.csv"), rows(tmp_path / "b" / "progress.csv")
+    assert list(ra[0]) == list(COLUMNS)  # the same CSV format as PPO
+    assert [r["iteration"] for r in ra] == ["1", "2", "3"]
+    for key in ("loss/policy", "loss/value", "tcr", "eval/tcr"):
+        assert [r[key] for r in ra] == [r[key] for r in rb], key
+    assert ra[0]["approx_kl"] == "" and ra[0]["loss/value"] != "" and ra[1]["eval/tcr"] != ""
+    assert (tmp_path / "a" / "replay.pt").is_file()
+    with pytest.raises(ValueError, match="already holds a run"):
+        fit(tmp_path / "a", 4)
+    with pytest.raises(ValueError, match="another MADDPG config: tau=0.5"):
+        tm.train_maddpg(scenario=TINY, maddpg_config=TINY_MADDPG.replace(tau=0.5),
+                        out_dir=tmp_path / "a", iterations=4, resume=True)  # fmt: skip
+
+
+def test_nan_guard_keeps_last_good_checkpoint(tmp_path: Path, monkeypatch) -> None:
+    fit(tmp_path, 1)
+    real_step = tm.maddpg_step
+
+    def poisoned(batch, nets, *args, **kwargs):
+        stats = real_step(batch, nets, *args, **kwargs)
+        with torch.no_grad():
+            nets["actor"].out.weight[0, 0] = math.nan
+        return stats
+
+    monkeypatch.setattr(tm, "maddpg_step", poisoned)
+    # the poisoned actor makes the next step's actor loss NaN: stopped before that step
+    with pytest.raises(NonFiniteError, match=r"loss/policy is nan in an actor step") as err:
+        fit(tmp_path, 3, resume=True)
+    assert "\n" not in str(err.value)
+    data = read_checkpoint(tmp_path / "checkpoint.pt", algo="maddpg")
+    assert data["iteration"] == 1
+    MADDPGPolicy(TINY, checkpoint=tmp_path / "checkpoint.pt")  # still loadable
+
+
+def test_cli_train_resume_and_errors(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    base = ["train", "maddpg", "--agents", "3", "--set", "horizon=10", "--num-envs", "2",
+            "--maddpg", "batch_size=8", "--maddpg", "learning_starts=8", "--maddpg",
+            "buffer_size=100", "--maddpg", "updates_per_iteration=2", "--eval-every", "1",
+            "--eval-episodes", "2", "--no-progress", "--out", str(out)]  # fmt: skip
+    assert main([*base, "--iterations", "1"]) == 0
+    assert main(["train", "maddpg", "--out", str(out), "--iterations", "2", "--resume",
+                 "--no-progress"]) == 0  # fmt: skip
+    assert read_checkpoint(out / "checkpoint.pt", algo="maddpg")["iteration"] == 2
+    capsys.readouterr()
+    for argv, match in (
+        ([*base, "--iterations", "3", "--ppo", "lr=1e-3"], "--ppo does not apply to maddpg"),
+        ([*base, "--iterations", "3", "--maddpg", "tau=2"], "tau must be in [0, 1]"),
+        ([*base, "--iterations", "3", "--maddpg", "nope=1"], "unknown field(s) ['nope']"),
+        ([*base, "--iterations", "3"], "already holds a run"),
+    ):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith("stagrl: error:") and match in err and err.count("\n") == 1
+    assert main(["evaluate", "--policy", "maddpg", "--checkpoint", str(out / "checkpoint.pt"),
+                 "--agents", "3", "--set", "horizon=10", "--episodes", "2",
+                 "--no-progress"]) == 0  # fmt: skip
+
+
+# ----------------------------------------------------------------- the probe task
+def test_maddpg_learns_the_probe_task(tmp_path: Path, monkeypatch) -> None:
+    """Argmax actions on held-out probe episodes: serve the urgent task first (both tasks
+    completed). Idle at t = 0 and the urgent task next is almost as good, so the test reads
+    the choice among the tasks and the completion rate, not P(urgent) itself."""
+    monkeypatch.setattr(swarm_env, "sample_episode", probe_episode)
+    torch.manual_seed(0)
+    cfg = MADDPGConfig(num_envs=32, batch_size=256, buffer_size=20_000, learning_starts=256,
+                       updates_per_iteration=40, eps_decay_steps=8_000, tau=0.05)  # fmt: skip
+    tm.train_maddpg(scenario=PROBE, maddpg_config=cfg, out_dir=tmp_path, iterations=30,
+                    eval_every=0, progress=False)  # fmt: skip
+    policy = MADDPGPolicy(PROBE, checkpoint=tmp_path / "checkpoint.pt")
+    env = SwarmEnv(PROBE, num_envs=64)
+    obs = env.reset(seed=EVAL_SEED)
+    with torch.no_grad():
+        logits, _, _ = policy.actor(obs, {})
+    urgent = obs["task_id"][:, 0] == 0  # [E, K]
+    task_logits = logits[:, 0, 1:]
+    assert float((task_logits.argmax(-1) == urgent.long().argmax(-1)).float().mean()) > 0.9
+    tcr = run_episodes(policy, PROBE, 64, EVAL_SEED, num_envs=64, progress=False)["tcr"]
+    assert float(tcr.mean()) > 90.0
+    untrained = MADDPGPolicy.from_actor(PROBE, make_mlp_actor(MLPActorConfig(k_pad=2)))
+    assert (
+        run_episodes(untrained, PROBE, 64, EVAL_SEED, num_envs=64, progress=False)["tcr"].mean()
+        < 80.0
+    )
