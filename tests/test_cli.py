@@ -56,6 +56,14 @@ def assert_one_line_error(rc: int, err: str, *needles: str) -> None:
         (["bench"], ["required"]),
         (["render", "--policy", "nope", "--out", "x.gif"], ["unknown policy 'nope'"]),
         (["render", "--policy", "greedy"], ["--out"]),
+        (["evaluate", "--policy", "greedy", "--policy-opt", "greedy.foo=1"], ["no option 'foo'"]),
+        (["evaluate", "--policy", "greedy", "--policy-opt", "cbba.rounds=2"], ["not being"]),
+        (["evaluate", "--policy", "cbba", "--policy-opt", "rounds=2"], ["NAME.KEY=VALUE"]),
+        (
+            ["evaluate", "--policy", "clairvoyant", "--policy-opt", "clairvoyant.time_limit=-1"],
+            ["time_limit must be a positive number"],
+        ),
+        (["evaluate", "--offline-episodes", "0"], ["--offline-episodes must be > 0"]),
     ],
 )
 def test_bad_input_is_one_line_exit_2(
@@ -103,6 +111,17 @@ def test_tiny_evaluate_writes_json(capsys: pytest.CaptureFixture[str], tmp_path:
     assert greedy["summary"]["acr"]["n"] == 4
     assert greedy["paper"] is None  # N = 5 is not in the paper
     assert not [p for p in tmp_path.iterdir() if p.name != "out.json"]  # no temp file left
+
+
+def test_policy_opt_reaches_the_constructor(capsys: pytest.CaptureFixture[str]) -> None:
+    tiny = ["--episodes", "2", "--agents", "3", "--set", "horizon=5", "--no-progress"]
+    rc, out, err = run(
+        capsys, "evaluate", "--policy", "hungarian", "--policy-opt", "hungarian.interval=3", *tiny
+    )
+    assert rc == 0, err
+    assert cli.parse_policy_opts(["hungarian.interval=3"], ["hungarian"]) == {
+        "hungarian": {"interval": 3}
+    }
 
 
 def test_default_is_every_registered_policy(

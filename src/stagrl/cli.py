@@ -9,6 +9,7 @@
     stagrl bench env [--num-envs E ...] [--steps K]
     stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
                  [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
+                 [--maddpg key=value ...]
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
 
@@ -19,6 +20,7 @@ status 2.
 from __future__ import annotations
 
 import argparse
+import inspect
 import re
 import sys
 import time
@@ -33,6 +35,7 @@ from stagrl import __version__
 from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import (
     EVAL_SEED,
+    OFFLINE_EPISODES,
     evaluate,
     format_table,
     results_payload,
@@ -146,6 +149,30 @@ def _add_learned_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+def parse_policy_opts(items: Sequence[str], names: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``["name.key=value", ...]`` -> ``{name: {key: value}}``, each key checked against
+    the allocator's constructor (``ValueError``, one line, otherwise)."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        target, sep, value = item.partition("=")
+        name, dot, key = target.strip().rpartition(".")
+        if not sep or not dot or not name or not key:
+            raise ValueError(f"--policy-opt expects NAME.KEY=VALUE, got {item!r}")
+        if name not in names:
+            raise ValueError(f"--policy-opt {item!r}: policy {name!r} is not being evaluated")
+        params = inspect.signature(POLICIES[name].__init__).parameters
+        allowed = [k for k in params if k not in ("self", "config")]
+        if key not in allowed:
+            raise ValueError(
+                f"--policy-opt {item!r}: {name} has no option {key!r}; "
+                f"options: {', '.join(allowed) or 'none'}"
+            )
+        if key in out.setdefault(name, {}):
+            raise ValueError(f"--policy-opt {name}.{key} given twice")
+        out[name][key] = parse_value(value.strip())
+    return out
+
+
 def _learned_kwargs(args: argparse.Namespace, names: Sequence[str]) -> dict[str, dict[str, Any]]:
     """Constructor options for the learned policies among ``names``."""
     learned = [n for n in names if POLICIES[n].learned]
@@ -215,6 +242,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write per-episode and aggregate metrics here (atomically)",
     )
     _add_learned_args(ev)
+    ev.add_argument(
+        "--policy-opt",
+        action="append",
+        default=[],
+        metavar="NAME.KEY=VALUE",
+        help="constructor option of one allocator (repeatable), e.g. "
+        "clairvoyant.time_limit=10, cbba.comm_radius=600, hungarian.interval=5",
+    )
+    ev.add_argument(
+        "--offline-episodes",
+        type=int,
+        default=OFFLINE_EPISODES,
+        metavar="K",
+        help="episodes for the clairvoyant planner when it runs as part of the default "
+        f"comparison (default {OFFLINE_EPISODES}; name it with --policy for all --episodes)",
+    )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     rd = sub.add_parser(
@@ -304,13 +347,51 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json is not None:
         _check_out_path(args.json, "--json")
     progress = not args.no_progress and sys.stderr.isatty()
+    if args.offline_episodes <= 0:
+        raise ValueError(f"--offline-episodes must be > 0, got {args.offline_episodes}")
     t0 = time.perf_counter()
     kwargs = _learned_kwargs(args, names)
+    for name, opts in parse_policy_opts(args.policy_opt, names).items():
+        kwargs.setdefault(name, {}).update(opts)
+    # the offline planner takes seconds per episode: in the default comparison it runs on
+    # the first --offline-episodes episodes only (the same seeds as everyone's first ones)
+    short = [
+        n
+        for n in names
+        if not args.policy and POLICIES[n].offline and args.episodes > args.offline_episodes
+    ]
+    full = [n for n in names if n not in short]
     results = evaluate(
-        names, config, args.episodes, args.seed, args.num_envs, progress, policy_kwargs=kwargs
+        full, config, args.episodes, args.seed, args.num_envs, progress, policy_kwargs=kwargs
     )
+    if short:
+        results.update(
+            evaluate(
+                short,
+                config,
+                args.offline_episodes,
+                args.seed,
+                args.num_envs,
+                progress,
+                policy_kwargs=kwargs,
+            )
+        )
+        results = {n: results[n] for n in names}
     wall = time.perf_counter() - t0
     print(format_table(results, config, args.episodes, args.seed))
+    for n in short:
+        print(
+            f"{n}: first {args.offline_episodes} episodes only (offline planner; "
+            f"`--policy {n}` evaluates all {args.episodes})"
+        )
+    for n, r in results.items():
+        plan = r.get("plan")
+        if plan:
+            print(
+                f"{n}: plan's own predicted TCR {plan['predicted_tcr']:.1f}%, solver "
+                f"{plan['solve_seconds']:.2f} s per episode, time limit hit in "
+                f"{plan['hit_time_limit']:.0f} episodes"
+            )
     times = ", ".join(f"{name} {r['seconds']:.1f} s" for name, r in results.items())
     print(f"wall time: {times}; total {wall:.1f} s")
     if args.json is not None:
@@ -399,7 +480,7 @@ def _add_train_parser(sub: Any) -> None:
         ppo_help.append(f"  {f.name:<21} {f.metadata.get('doc', '')} [{f.default!r}]")
     tr = sub.add_parser(
         "train",
-        help="train a learned allocator with PPO (checkpoint, progress.csv, TensorBoard)",
+        help="train a learned allocator with PPO or MADDPG (checkpoint, progress.csv, TB)",
         description="Train ALGO on batched episodes; writes DIR/checkpoint.pt (atomically, "
         "every few minutes and at the end), DIR/progress.csv and DIR/tb. --minutes and "
         "--iterations count the whole run, including what ran before a --resume.",
@@ -562,6 +643,14 @@ def _add_reproduce_parser(sub: Any) -> None:
         help=f"episodes per cell (default 500; {QUICK_EPISODES} with --quick)",
     )
     rp.add_argument(
+        "--offline-episodes",
+        type=int,
+        default=OFFLINE_EPISODES,
+        metavar="K",
+        help=f"episodes per cell for the clairvoyant planner (default {OFFLINE_EPISODES}, "
+        "at most --episodes)",
+    )
+    rp.add_argument(
         "--quick",
         action="store_true",
         help="every artefact with few episodes per cell (a smoke run)",
@@ -639,6 +728,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         progress=not args.no_progress and sys.stderr.isatty(),
         command="stagrl " + " ".join(args.argv),
         log=log,
+        offline_episodes=args.offline_episodes,
     )
     return 0
 

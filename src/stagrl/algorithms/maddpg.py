@@ -40,7 +40,7 @@ class MADDPGConfig(ConfigBase):
     actor_lr: float = doc_field("actor Adam learning rate", default=1e-3)
     critic_lr: float = doc_field("critic Adam learning rate", default=1e-3)
     gamma: float = doc_field("discount gamma", default=0.99)
-    tau: float = doc_field("Polyak factor of the target networks", default=0.01)
+    tau: float = doc_field("Polyak factor of the target networks", default=0.05)
     batch_size: int = doc_field("joint transitions per gradient step", default=1024)
     buffer_size: int = doc_field(
         "replay capacity in joint transitions (all N agents)", default=50_000

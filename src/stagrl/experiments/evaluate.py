@@ -37,6 +37,7 @@ from stagrl.utils import atomic_write
 # Evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...; training uses seeds below
 # EVAL_SEED, so no policy is ever evaluated on an episode it was trained on.
 EVAL_SEED = 1_000_000
+OFFLINE_EPISODES = 100  # default episodes of an offline planner in a default comparison
 
 # Metrics shown in the comparison table: (key, header). The paper reports the first three.
 TABLE_METRICS = (
@@ -147,6 +148,13 @@ def evaluate(
             "summary": summarize(per_episode),
             "seconds": time.perf_counter() - t0,
         }
+        if hasattr(policy, "plan_metrics"):  # offline planners: the plan's own numbers
+            plan = policy.plan_metrics(list(range(seed, seed + episodes)))
+            out[name]["plan"] = {
+                "predicted_tcr": float(plan["predicted_tcr"].mean()),
+                "solve_seconds": float(plan["solve_seconds"].mean()),
+                "hit_time_limit": float(plan["hit_time_limit"].sum()),
+            }
     return out
 
 
@@ -316,6 +324,7 @@ def results_payload(
                 "summary": result["summary"],
                 "paper": paper_numbers(name, config) or None,
                 "seconds": result.get("seconds"),
+                "plan": result.get("plan"),
                 "per_episode": result["per_episode"],
             }
             for name, result in results.items()

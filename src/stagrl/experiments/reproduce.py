@@ -65,6 +65,7 @@ TABLES = ("table2", "table3", "table4")
 DEFAULT_EPISODES = 500  # per cell, as in the paper
 QUICK_EPISODES = 4
 DEFAULT_SHARD = 250
+OFFLINE_EPISODES = 100  # per cell for the clairvoyant planner (seconds per episode)
 
 # Tables 2 and 3 rows: our registry name and the paper's label (None: not in the paper)
 ALLOCATORS: tuple[tuple[str, str | None], ...] = (
@@ -73,6 +74,7 @@ ALLOCATORS: tuple[tuple[str, str | None], ...] = (
     ("maddpg", "MADDPG"),
     ("mappo", "MAPPO"),
     ("stagrl", "STA-GRL"),
+    ("greedy-intent", None),
     ("hungarian-dl", None),
     ("cbba", None),
     ("clairvoyant", None),
@@ -193,8 +195,11 @@ class _Setup:
 class _Planner:
     """Builds each (policy, options) once to check it and hash its checkpoint."""
 
-    def __init__(self, episodes: int, seed: int, notices: list[str]) -> None:
+    def __init__(
+        self, episodes: int, seed: int, notices: list[str], offline_episodes: int | None = None
+    ) -> None:
         self.episodes, self.seed, self.notices = episodes, seed, notices
+        self.offline_episodes = episodes if offline_episodes is None else offline_episodes
         self._cache: dict[str, _Setup] = {}
         self._noticed: set[str] = set()
 
@@ -230,7 +235,11 @@ class _Planner:
                 self._noticed.add(s.reason)
                 self.notices.append(f"{label}: not available: {s.reason}")
             return row
-        row.cell = Cell(key, name, config, s.kwargs, self.episodes, self.seed, s.checkpoint, s.sha)
+        # an offline planner (seconds per episode) runs on the first offline_episodes only
+        episodes = self.episodes
+        if POLICIES[name].offline:
+            episodes = min(episodes, self.offline_episodes)
+        row.cell = Cell(key, name, config, s.kwargs, episodes, self.seed, s.checkpoint, s.sha)
         return row
 
 
@@ -240,6 +249,8 @@ def _learned_kwargs(name: str, checkpoint: Path) -> dict[str, Any]:
         return {"checkpoint": str(checkpoint), "deterministic": True}
     if name in POLICIES and POLICIES[name].learned:
         return {"deterministic": True}
+    if name in POLICIES and POLICIES[name].offline:
+        return {"workers": 1, "progress": False}  # the sweep's own workers parallelise
     return {}
 
 
@@ -315,7 +326,10 @@ def plan_table4(p: _Planner, ckpt: Path, ckpt_dir: Path) -> list[Row]:
         paper_row = paper_rows.get("full" if variant == "full" else by_ablation.get(variant, ""))
         desc = paper_row["description"] if paper_row else f"{variant} (ours, not in the paper)"
         if variant == "full":
-            row = p.row("stagrl-n30-l0.6", "stagrl", "full", cfg, _learned_kwargs("stagrl", ckpt))
+            # the full model trained with the ablations' budget, when shipped apart
+            same_budget = ckpt_dir / f"stagrl-full-n{TABLE4_AGENTS}-l{TABLE4_RATE:g}.pt"
+            full = same_budget if same_budget.is_file() else ckpt
+            row = p.row(full.stem, "stagrl", "full", cfg, _learned_kwargs("stagrl", full))
         else:
             path = ablation_checkpoint(ckpt_dir, variant)
             reason = _check_ablation(path, variant)
@@ -710,10 +724,20 @@ def _learned_note(rows: Iterable[Row], zero_shot: str) -> list[str]:
     return [f"Learned policies ({zero_shot}, argmax actions): {items}."]
 
 
+def _offline_note(rows: Iterable[Row], episodes: int) -> list[str]:
+    short = {r.label: r.cell.episodes for r in rows if r.cell and r.cell.episodes < episodes}
+    return [
+        f"{label}: offline planner, first {n} episodes of each cell only "
+        "(`--offline-episodes`; docs/results.md, *Clairvoyant reference*)."
+        for label, n in short.items()
+    ]
+
+
 def _head(title: str, rows: Sequence[Row], episodes: int, seed: int, command: str) -> list[str]:
     return [
         f"# {title}",
         "",
+        *[line for note in _offline_note(rows, episodes) for line in (note, "")],
         f"Ours: {episodes} episodes per cell, seeds {seed}..{seed + episodes - 1} (disjoint "
         'from training seeds), mean ± 95% Student-t CI. "paper": the paper\'s number '
         "(`stagrl/data/paper_results.json`), — where it has none.",
@@ -1079,8 +1103,12 @@ def reproduce(
     policies: Sequence[str] | None = None,
     command: str | None = None,
     log: Callable[[str], None] = print,
+    offline_episodes: int = OFFLINE_EPISODES,
 ) -> dict[str, Any]:
     """Produce the requested artefacts under ``out``; returns the manifest entry written.
+
+    Offline planners (the clairvoyant reference) run on the first ``offline_episodes``
+    episodes of each cell (at most ``episodes``).
 
     ``episodes`` per cell defaults to 500 (``QUICK_EPISODES`` with ``quick``). ``policies``
     restricts the Table 2/3 rows (default: every allocator of :data:`ALLOCATORS`).
@@ -1108,7 +1136,9 @@ def reproduce(
     ckpt_dir = _resolve_dir(checkpoint_dir)
     command = command or "stagrl reproduce " + " ".join(targets)
     notices: list[str] = []
-    planner = _Planner(episodes, seed, notices)
+    if not isinstance(offline_episodes, int) or offline_episodes <= 0:
+        raise ValueError(f"offline episodes must be a positive integer, got {offline_episodes!r}")
+    planner = _Planner(episodes, seed, notices, offline_episodes)
     tables: dict[str, list[Row]] = {}
     if "table2" in targets:
         tables["table2"] = plan_table2(planner, ckpt, policies)

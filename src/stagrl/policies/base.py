@@ -25,6 +25,7 @@ class Policy:
     mode: ClassVar[str] = "local"
     description: ClassVar[str] = ""
     learned: ClassVar[bool] = False  # built from a checkpoint (accepts checkpoint=, deterministic=)
+    offline: ClassVar[bool] = False  # plans whole episodes in advance (seconds per episode)
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config

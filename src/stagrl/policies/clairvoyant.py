@@ -340,6 +340,7 @@ class ClairvoyantPolicy(Policy):
     """
 
     name = "clairvoyant"
+    offline = True
     mode = "global"
     description = "offline VRPTW plan knowing every future task (OR-Tools), then followed"
 
