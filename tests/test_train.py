@@ -237,7 +237,8 @@ def test_ablations_and_seeds() -> None:
     assert apply_ablation("stagrl", "no-edges")[0].edge_features is False
     assert apply_ablation("stagrl", "zero-padding")[0].masking is False
     assert apply_ablation("stagrl", None) == (ActorConfig(), CriticConfig())
-    assert set(ABLATIONS) == {"no-gate", "standard-gcn", "no-edges", "zero-padding"}
+    assert apply_ablation("stagrl", "no-intent")[0].intent is False
+    assert set(ABLATIONS) == {"no-gate", "standard-gcn", "no-edges", "zero-padding", "no-intent"}
     with pytest.raises(ValueError, match="unknown ablation 'nope'"):
         apply_ablation("stagrl", "nope")
     with pytest.raises(ValueError, match="unknown algorithm 'nope'"):
