@@ -189,28 +189,22 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
         for s, _label in list(trace.get("switches", [])):  # type: ignore[arg-type]
             ax.axvline(s, color="0.2", ls="-", lw=0.6, alpha=0.6)
         ax.grid(alpha=0.3)
-    for label, s in dict(trace.get("expiry_steps", {})).items():  # type: ignore[arg-type]
-        if s is not None:
-            top.annotate(
-                f"{label} expires",
-                (s, 1.0),
-                fontsize=7,
-                rotation=90,
-                va="top",
-                ha="right",
-                color=colors[label],
-            )
-    for label, s in dict(trace.get("service_steps", {})).items():  # type: ignore[arg-type]
-        if s is not None:
-            top.annotate(
-                f"{label} reached",
-                (s, 1.0),
-                fontsize=7,
-                rotation=90,
-                va="top",
-                ha="right",
-                color=colors[label],
-            )
+    marks = [
+        (f"{label} {what}", s, label)
+        for key, what in (("expiry_steps", "expires"), ("service_steps", "reached"))
+        for label, s in dict(trace.get(key, {})).items()  # type: ignore[arg-type]
+        if s is not None
+    ]
+    for i, (text, s, label) in enumerate(marks):  # staggered so that marks never overlap
+        top.annotate(
+            text,
+            (s, 1.0 - 0.3 * (i % 3)),
+            fontsize=7,
+            rotation=90,
+            va="top",
+            ha="right",
+            color=colors[label],
+        )
     for s, label in list(trace.get("switches", [])):  # type: ignore[arg-type]
         top.annotate(f"→ {label}", (s, 0.02), fontsize=7, color="0.2", ha="left")
     top.set_ylim(0, 1.05)
