@@ -80,9 +80,14 @@ def test_quick_tables_are_well_formed(quick: Path) -> None:
 
     t4 = _rows(quick / "table4.csv")
     assert t4[0]["row"] == "full" and t4[0]["paper_tcr"] == "86.8"
-    # the full row is Table 2's stagrl cell at lambda = 0.6, evaluated once
+    # the full row is the same-budget full checkpoint when shipped, else Table 2's stagrl
+    # cell at lambda = 0.6 (evaluated once)
     full = next(r for r in t2 if r["policy"] == "stagrl" and r["arrival_rate"] == "0.6")
-    assert t4[0]["tcr"] == full["tcr"]
+    same_budget = repo_root() / "checkpoints" / "stagrl-full-n30-l0.6.pt"
+    if same_budget.is_file():
+        assert t4[0]["checkpoint_sha256"] == rp.sha256_file(same_budget)
+    else:
+        assert t4[0]["tcr"] == full["tcr"]
 
     md2 = (quick / "table2.md").read_text()
     assert "# Table 2" in md2 and "## λ = 1" in md2 and "HA (hungarian)" in md2
