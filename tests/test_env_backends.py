@@ -68,13 +68,14 @@ def test_claims_hand_made(backend: str):
     pos = torch.tensor([[[0.0, 0.0], [300.0, 0.0], [1000.0, 0.0]]])
     target = torch.tensor([[-1, 5, 7]])
     target_dist = torch.tensor([[0.0, 50.0, 10.0]])
-    where = {5: [250.0, 0.0], 7: [0.0, 300.0], -1: [0.0, 0.0]}
+    task_pos = torch.zeros(1, 9, 2)
+    task_pos[0, 5], task_pos[0, 7] = torch.tensor([250.0, 0.0]), torch.tensor([0.0, 300.0])
 
     def run(task_id):
-        slot_pos = torch.tensor([[[where[t] for t in row] for row in task_id[0].tolist()]])
+        slot_pos = task_pos[0, task_id.clamp_min(0)]  # [1, N, K, 2]
         slot_dist = (pos.unsqueeze(2) - slot_pos).norm(dim=-1) * (task_id >= 0)
         return ob.claims(
-            pos, target, target_dist, task_id, slot_pos, slot_dist, 800.0, 400.0, 9, backend
+            pos, target, target_dist, task_id, task_pos, slot_dist, 800.0, 400.0, 9, backend
         )
 
     task_id = torch.tensor([[[5, 7, -1], [-1, -1, -1], [-1, -1, -1]]])

@@ -126,11 +126,23 @@ def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel,
 
 @njit(cache=True)
 def claims(
-    pos, target, target_dist, task_id, slot_pos, slot_dist, comm_radius, obs_radius, head, nxt, out
+    pos,
+    target,
+    target_dist,
+    task_id,
+    task_pos,
+    slot_dist,
+    comm_radius,
+    obs_radius,
+    head,
+    nxt,
+    heard,
+    out,
 ):  # pragma: no cover - compiled
     """Neighbour intent per slot (``observation.claims``): ``out[e, i, s] = [claimed,
     lead, nearer_free]``. Claimants of each task are chained in ``head``/``nxt`` (one pass
-    over the agents), so the claim part costs one lookup per slot."""
+    over the agents), so the claim part costs one lookup per slot; the free agents agent i
+    hears are listed once per agent (``heard``), not once per slot."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     rc2 = comm_radius * comm_radius
     for e in range(e_n):
@@ -140,6 +152,15 @@ def claims(
                 nxt[j] = head[t]
                 head[t] = j
         for i in range(n_n):
+            nh = 0  # the free agents i hears, in index order
+            for j in range(n_n):
+                if j == i or target[e, j] >= 0:
+                    continue
+                dx = pos[e, i, 0] - pos[e, j, 0]
+                dy = pos[e, i, 1] - pos[e, j, 1]
+                if dx * dx + dy * dy <= rc2:
+                    heard[nh] = j
+                    nh += 1
             for s in range(k_n):
                 out[e, i, s, 0] = 0.0
                 out[e, i, s, 1] = 0.0
@@ -161,18 +182,14 @@ def claims(
                     lead = (slot_dist[e, i, s] - best) / obs_radius
                     out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
                 # a heard free agent nearer to the task (ties: the lower index is nearer)
-                kx = pos[e, i, 0] - slot_pos[e, i, s, 0]
-                ky = pos[e, i, 1] - slot_pos[e, i, s, 1]
+                px, py = task_pos[e, t, 0], task_pos[e, t, 1]
+                kx = pos[e, i, 0] - px
+                ky = pos[e, i, 1] - py
                 mine = kx * kx + ky * ky
-                for j in range(n_n):
-                    if j == i or target[e, j] >= 0:
-                        continue
-                    dx = pos[e, i, 0] - pos[e, j, 0]
-                    dy = pos[e, i, 1] - pos[e, j, 1]
-                    if dx * dx + dy * dy > rc2:
-                        continue
-                    jx = pos[e, j, 0] - slot_pos[e, i, s, 0]
-                    jy = pos[e, j, 1] - slot_pos[e, i, s, 1]
+                for h in range(nh):
+                    j = heard[h]
+                    jx = pos[e, j, 0] - px
+                    jy = pos[e, j, 1] - py
                     theirs = jx * jx + jy * jy
                     if theirs < mine or (theirs == mine and j < i):
                         out[e, i, s, 2] = 1.0

@@ -212,7 +212,7 @@ def claims(
     target: torch.Tensor,
     target_dist: torch.Tensor,
     task_id: torch.Tensor,
-    slot_pos: torch.Tensor,
+    task_pos: torch.Tensor,
     slot_dist: torch.Tensor,
     comm_radius: float,
     obs_radius: float,
@@ -230,25 +230,27 @@ def claims(
     (squared distances; a tie goes to the lower index). Inputs: agent positions ``pos [E,
     N, 2]`` (m), targets ``target [E, N]`` (task id or -1), each agent's distance to its
     target ``target_dist [E, N]`` (m), the slots' task ids ``task_id [E, N, K]`` (-1 =
-    padding), positions ``slot_pos [E, N, K, 2]`` and distances ``slot_dist [E, N, K]``
-    (m); task ids are below ``num_task_ids``."""
+    padding) and distances ``slot_dist [E, N, K]`` (m), and every task's position
+    ``task_pos [E, M, 2]`` (m) indexed by task id; task ids are below ``num_task_ids``."""
     e, n, k = task_id.shape
     if _use_kernels(backend):
         out = torch.empty(e, n, k, CLAIM_FEATURES)
         head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
         nxt = _scratch("claim_next", (n,), torch.int64).numpy()
+        heard = _scratch("claim_heard", (n,), torch.int64).numpy()
         head.fill(-1)  # numpy: the buffer may have been made under torch.inference_mode
         _kernels.claims(
             pos.contiguous().numpy(),
             target.contiguous().numpy(),
             target_dist.contiguous().numpy(),
             task_id.contiguous().numpy(),
-            slot_pos.contiguous().numpy(),
+            task_pos.contiguous().numpy(),
             slot_dist.contiguous().numpy(),
             float(comm_radius),
             float(obs_radius),
             head,
             nxt,
+            heard,
             out.numpy(),
         )
         return out
@@ -261,6 +263,8 @@ def claims(
     best = torch.where(match, target_dist[:, None, None, :], math.inf).amin(-1)  # [E, N, K]
     claimed = match.any(-1)
     lead = ((slot_dist - best) / obs_radius).clamp(-1.0, 1.0)
+    slot_pos = task_pos[torch.arange(e)[:, None], task_id.clamp_min(0).view(e, -1)]
+    slot_pos = slot_pos.view(e, n, k, 2)  # [E, N, K, 2]
     kx = pos[:, :, None, 0] - slot_pos[..., 0]  # [E, N, K]
     ky = pos[:, :, None, 1] - slot_pos[..., 1]
     mine = kx * kx + ky * ky

@@ -413,13 +413,12 @@ class SwarmEnv:
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
         tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
-        spos = tk.pos[rows, lid.clamp_min(0).view(e, -1)].view(e, n, -1, 2)  # [E, N, K, 2]
         claim = ob.claims(
             self.pos,
             self.target,
             tdist,
             lid,
-            spos,
+            tk.pos,
             edges[..., 2] * cfg.obs_radius,
             cfg.comm_radius,
             cfg.obs_radius,
