@@ -87,6 +87,21 @@ def check_agent_obs(obs: dict[str, torch.Tensor], features: int) -> tuple[int, i
     return agent.shape[0], agent.shape[1]
 
 
+def check_global_obs(
+    obs: dict[str, torch.Tensor], agent_features: int, task_features: int
+) -> tuple[int, int, int]:
+    """``(B, N, A)`` of the critics' global view (agents, the A open tasks, targets,
+    in-service flags); ``ValueError`` naming the first key of the wrong shape."""
+    b, n = check_agent_obs(obs, agent_features)
+    tasks = obs["global_tasks"]
+    a = tasks.shape[1] if tasks.dim() == 3 else -1
+    check_shape("obs['global_tasks']", tasks, (b, a, task_features))
+    check_shape("obs['global_task_mask']", obs["global_task_mask"], (b, a))
+    check_shape("obs['global_target']", obs["global_target"], (b, n))
+    check_shape("obs['in_service']", obs["in_service"], (b, n))
+    return b, n, a
+
+
 def atomic_write(
     path: str | os.PathLike[str], write: Callable[[IO[Any]], None], binary: bool = False
 ) -> Path:

@@ -146,34 +146,9 @@ def train(
     _check_budget(minutes, iterations, seed, eval_every, eval_episodes, checkpoint_every_s)
     out = Path(out_dir)
     ckpt_path, csv_path = out / CHECKPOINT, out / PROGRESS
-    saved: dict[str, Any] | None = None
-    if resume:
-        saved = read_checkpoint(ckpt_path, algo=algo)
-        scenario, ppo_config, actor_config, critic_config = _match_saved(
-            saved, seed, scenario, ppo_config, actor_config, critic_config, spec
-        )
-    elif ckpt_path.exists():
-        raise ValueError(
-            f"{out} already holds a run ({CHECKPOINT}); resume it or use another output folder"
-        )
-    scenario = scenario if scenario is not None else ScenarioConfig()
-    cfg = ppo_config if ppo_config is not None else PPOConfig()
-    actor_config = actor_config if actor_config is not None else spec.actor_config()
-    critic_config = critic_config if critic_config is not None else spec.critic_config()
-    if saved is None and spec.calibrate is not None:
-        # fixed input widths (MLP baselines): measured once, recorded in the configs
-        actor_config, critic_config = spec.calibrate(
-            actor_config, critic_config, scenario, train_seeds(seed, 0, cfg.num_envs)
-        )
-    for name, value, kind in (
-        ("scenario", scenario, ScenarioConfig),
-        ("ppo_config", cfg, PPOConfig),
-        ("actor_config", actor_config, spec.actor_config),
-        ("critic_config", critic_config, spec.critic_config),
-    ):
-        if not isinstance(value, kind):
-            raise ValueError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
-    out.mkdir(parents=True, exist_ok=True)
+    saved, scenario, cfg, actor_config, critic_config = _resolve_configs(
+        out, resume, algo, seed, spec, scenario, ppo_config, actor_config, critic_config
+    )
 
     # -- models, optimisers (Adam, one per network: eq. 29 and 30 are minimised apart), RNG
     torch.manual_seed(seed)
@@ -433,6 +408,47 @@ def pop_counters(module: torch.nn.Module) -> dict[str, float]:
     zero-padding drops); ``{}`` for modules without any."""
     pop = getattr(module, "pop_counters", None)
     return pop() if callable(pop) else {}
+
+
+def _resolve_configs(
+    out, resume, algo, seed, spec, scenario, algo_cfg, actor_config, critic_config,
+    algo_config=("PPO config", "ppo", PPOConfig),
+):  # fmt: skip
+    """The run's checkpoint (``None`` for a new run) and its configs: taken from the
+    checkpoint on resume (given ones must match), defaults otherwise, input widths
+    calibrated for a new run of an algorithm that needs it; creates ``out``.
+    ``algo_config``: (name, checkpoint key, class) of the trainer's own config."""
+    ckpt_path = out / CHECKPOINT
+    saved: dict[str, Any] | None = None
+    if resume:
+        saved = read_checkpoint(ckpt_path, algo=algo)
+        scenario, algo_cfg, actor_config, critic_config = _match_saved(
+            saved, seed, scenario, algo_cfg, actor_config, critic_config, spec, algo_config
+        )
+    elif ckpt_path.exists():
+        raise ValueError(
+            f"{out} already holds a run ({CHECKPOINT}); resume it or use another output folder"
+        )
+    kind = algo_config[2]
+    scenario = scenario if scenario is not None else ScenarioConfig()
+    cfg = algo_cfg if algo_cfg is not None else kind()
+    actor_config = actor_config if actor_config is not None else spec.actor_config()
+    critic_config = critic_config if critic_config is not None else spec.critic_config()
+    if saved is None and spec.calibrate is not None:
+        # fixed input widths (MLP baselines): measured once, recorded in the configs
+        actor_config, critic_config = spec.calibrate(
+            actor_config, critic_config, scenario, train_seeds(seed, 0, cfg.num_envs)
+        )
+    for name, value, want in (
+        ("scenario", scenario, ScenarioConfig),
+        (f"{algo_config[1]}_config", cfg, kind),
+        ("actor_config", actor_config, spec.actor_config),
+        ("critic_config", critic_config, spec.critic_config),
+    ):
+        if not isinstance(value, want):
+            raise ValueError(f"{name} must be a {want.__name__}, got {type(value).__name__}")
+    out.mkdir(parents=True, exist_ok=True)
+    return saved, scenario, cfg, actor_config, critic_config
 
 
 def _match_saved(

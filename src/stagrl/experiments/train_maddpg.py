@@ -48,7 +48,7 @@ from stagrl.experiments.train import (
     _check_budget,
     _episode_means,
     _Log,
-    _match_saved,
+    _resolve_configs,
     _set_rng,
     checkpoint_payload,
     evaluate_actor,
@@ -56,7 +56,6 @@ from stagrl.experiments.train import (
     train_seeds,
 )
 from stagrl.models.mlp import global_input, local_dim, local_input, state_dim
-from stagrl.policies.learned import read_checkpoint
 
 REPLAY = "replay.pt"
 
@@ -138,34 +137,10 @@ def train_maddpg(
     _check_budget(minutes, iterations, seed, eval_every, eval_episodes, checkpoint_every_s)
     out = Path(out_dir)
     ckpt_path, csv_path, replay_path = out / CHECKPOINT, out / PROGRESS, out / REPLAY
-    saved: dict[str, Any] | None = None
-    if resume:
-        saved = read_checkpoint(ckpt_path, algo=algo)
-        scenario, maddpg_config, actor_config, critic_config = _match_saved(
-            saved, seed, scenario, maddpg_config, actor_config, critic_config, spec,
-            ("MADDPG config", "maddpg", MADDPGConfig),
-        )  # fmt: skip
-    elif ckpt_path.exists():
-        raise ValueError(
-            f"{out} already holds a run ({CHECKPOINT}); resume it or use another output folder"
-        )
-    scenario = scenario if scenario is not None else ScenarioConfig()
-    cfg = maddpg_config if maddpg_config is not None else MADDPGConfig()
-    actor_config = actor_config if actor_config is not None else spec.actor_config()
-    critic_config = critic_config if critic_config is not None else spec.critic_config()
-    if saved is None and spec.calibrate is not None:
-        actor_config, critic_config = spec.calibrate(
-            actor_config, critic_config, scenario, train_seeds(seed, 0, cfg.num_envs)
-        )
-    for name, value, kind in (
-        ("scenario", scenario, ScenarioConfig),
-        ("maddpg_config", cfg, MADDPGConfig),
-        ("actor_config", actor_config, spec.actor_config),
-        ("critic_config", critic_config, spec.critic_config),
-    ):
-        if not isinstance(value, kind):
-            raise ValueError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
-    out.mkdir(parents=True, exist_ok=True)
+    saved, scenario, cfg, actor_config, critic_config = _resolve_configs(
+        out, resume, algo, seed, spec, scenario, maddpg_config, actor_config, critic_config,
+        ("MADDPG config", "maddpg", MADDPGConfig),
+    )  # fmt: skip
 
     # -- models, targets, optimisers, RNG, replay buffer
     torch.manual_seed(seed)

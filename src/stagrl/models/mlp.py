@@ -50,7 +50,14 @@ from stagrl.env.observation import (
     TASK_FEATURES,
 )
 from stagrl.models.stgga import MASKED_LOGIT
-from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field, is_int
+from stagrl.utils import (
+    ConfigBase,
+    check_agent_obs,
+    check_global_obs,
+    check_shape,
+    doc_field,
+    is_int,
+)
 
 SLOT_FEATURES = TASK_FEATURES + EDGE_FEATURES + CLAIM_FEATURES + 1  # + present flag
 AGENT_BLOCK = AGENT_FEATURES + 2 + GLOBAL_TASK_FEATURES  # + in_service, has_target, target
@@ -111,13 +118,8 @@ def global_input(obs: dict[str, Tensor], task_cap: int) -> tuple[Tensor, Tensor]
     """Zero-padded global state ``[B, N * 14 + task_cap * 7]`` and the number of open
     tasks dropped from its task part ``[B]``. The first ``N * 14`` entries are the agent
     blocks (see :func:`agent_blocks`)."""
-    b, n = check_agent_obs(obs, AGENT_FEATURES)
+    b, n, a = check_global_obs(obs, AGENT_FEATURES, GLOBAL_TASK_FEATURES)
     tasks = obs["global_tasks"]
-    a = tasks.shape[1] if tasks.dim() == 3 else -1
-    check_shape("obs['global_tasks']", tasks, (b, a, GLOBAL_TASK_FEATURES))
-    check_shape("obs['global_task_mask']", obs["global_task_mask"], (b, a))
-    check_shape("obs['global_target']", obs["global_target"], (b, n))
-    check_shape("obs['in_service']", obs["in_service"], (b, n))
     tmask = obs["global_task_mask"].bool()
     tasks = tasks.masked_fill(~tmask.unsqueeze(-1), 0.0)
     target = obs["global_target"]

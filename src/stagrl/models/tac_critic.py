@@ -25,7 +25,12 @@ from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import AGENT_FEATURES, GLOBAL_TASK_FEATURES
-from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field, is_num
+from stagrl.utils import (
+    ConfigBase,
+    check_global_obs,
+    doc_field,
+    is_num,
+)
 
 AGENT_NODE_FEATURES = AGENT_FEATURES + 2  # s_i^a + [has_target, in_service]
 
@@ -115,13 +120,8 @@ class TopologyAwareCritic(nn.Module):
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
         """Per-agent values ``[B, N]``."""
         agent = obs["agent"]
-        b, n = check_agent_obs(obs, AGENT_FEATURES)
+        b, n, a = check_global_obs(obs, AGENT_FEATURES, GLOBAL_TASK_FEATURES)
         tasks = obs["global_tasks"]
-        a = tasks.shape[1] if tasks.dim() == 3 else -1
-        check_shape("obs['global_tasks']", tasks, (b, a, GLOBAL_TASK_FEATURES))
-        check_shape("obs['global_task_mask']", obs["global_task_mask"], (b, a))
-        check_shape("obs['global_target']", obs["global_target"], (b, n))
-        check_shape("obs['in_service']", obs["in_service"], (b, n))
         tmask = obs["global_task_mask"].bool()
         target = obs["global_target"]
         target = torch.where((target >= 0) & (target < a), target, -1)
