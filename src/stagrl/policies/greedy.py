@@ -18,14 +18,19 @@ class GreedyPolicy(Policy):
     mode = "local"
     description = "GD: nearest observed task, no coordination"
 
+    def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[E, N, K]`` the slots this rule may take: every observed one."""
+        return obs["task_mask"]
+
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        mask = obs["task_mask"]  # [E, N, K]
-        if mask.shape[-1] == 0:
-            return torch.zeros(mask.shape[:2], dtype=torch.long)
-        return mask[..., 0].long()  # [E, N]
+        ok = self.allowed(obs)  # [E, N, K]
+        if ok.shape[-1] == 0:
+            return torch.zeros(ok.shape[:2], dtype=torch.long)
+        first = ok.long().argmax(-1)  # nearest first: the first allowed slot
+        return torch.where(ok.any(-1), first + 1, 0)  # [E, N]; 0 = idle
 
 
-class GreedyIntentPolicy(Policy):
+class GreedyIntentPolicy(GreedyPolicy):
     """Greedy that listens to its neighbours (ours): the nearest observed task that no
     heard neighbour nearer to it is flying to and no heard free neighbour is nearer to
     (``obs["claims"]``, docs/scenario.md); idle when every observed task is so taken.
@@ -39,13 +44,12 @@ class GreedyIntentPolicy(Policy):
     mode = "local"
     description = "GD + neighbour intent: nearest task no nearer neighbour takes"
 
-    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Observed slots no nearer neighbour takes."""
         mask = obs["task_mask"]  # [E, N, K]
         if mask.shape[-1] == 0:
-            return torch.zeros(mask.shape[:2], dtype=torch.long)
+            return mask
         claims = obs["claims"]  # [E, N, K, 3] = [claimed, lead, nearer_free]
         lost = (claims[..., 0] > 0) & (claims[..., 1] > 0)  # a claimant is nearer
         lost |= claims[..., 2] > 0  # or a free neighbour is nearer: leave it to them
-        ok = mask & ~lost
-        first = ok.long().argmax(-1)  # nearest first: the first allowed slot
-        return torch.where(ok.any(-1), first + 1, 0)  # [E, N]
+        return mask & ~lost
