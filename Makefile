@@ -1,32 +1,42 @@
-# make demo   create .venv if missing, install, run the main job (heuristic allocators,
-#             N = 30, lambda = 0.6, 500 episodes; table on stdout, record in results/)
-# make test   create .venv if missing, install with test extras, ruff check, pytest
-# make lint   ruff check only
+# make demo         create .venv if missing, install from the lock, run the main job (every
+#                   registered allocator, N = 30, lambda = 0.6, 500 episodes; table on
+#                   stdout, record in results/)
+# make test         create .venv if missing, install the test lock, ruff check, pytest
+# make lint         ruff check only
+# make lock         re-resolve pyproject.toml's ranges into requirements/lock*.txt (pip-tools)
+# make test-latest  fresh .venv-latest with the newest versions pyproject.toml allows, then
+#                   ruff and pytest: shows dependency drift before it reaches the lock
 #
-# Stamp files in .venv record what was installed; they are redone when pyproject.toml
-# changes. torch is pinned (==2.13.0) in pyproject.toml.
+# What gets installed is decided by the committed lock files, not by the day's registry;
+# stamp files in .venv record what was installed and are redone when a lock changes.
 
 PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.stamp-install
 TEST_STAMP := $(VENV)/.stamp-install-test
+LOCK := requirements/lock.txt
+TEST_LOCK := requirements/lock-test.txt
+PIP_TOOLS := pip-tools==7.7.0
+COMPILE := $(BIN)/pip-compile -q --strip-extras --no-emit-index-url --no-emit-find-links
 
 # Empty = every registered allocator (stagrl evaluate's default); e.g. DEMO_POLICIES="greedy".
 DEMO_POLICIES ?=
 DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 500 --json results/demo.json
 
-.PHONY: demo test lint
+.PHONY: demo test lint lock test-latest
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
-$(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install -e .
+$(STAMP): $(LOCK) pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -r $(LOCK)
+	$(BIN)/python -m pip install --no-deps -e .
 	touch $@
 
-$(TEST_STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install -e '.[test]'
+$(TEST_STAMP): $(TEST_LOCK) pyproject.toml | $(BIN)/python
+	$(BIN)/python -m pip install -r $(TEST_LOCK)
+	$(BIN)/python -m pip install --no-deps -e .
 	touch $@ $(STAMP)
 
 demo: $(STAMP)
@@ -39,3 +49,16 @@ test: $(TEST_STAMP)
 
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check src tests
+
+lock: | $(BIN)/python
+	$(BIN)/python -m pip install $(PIP_TOOLS)
+	$(COMPILE) -o $(LOCK) pyproject.toml
+	$(COMPILE) --extra test -o $(TEST_LOCK) pyproject.toml
+
+test-latest:
+	rm -rf .venv-latest
+	$(PYTHON) -m venv .venv-latest
+	.venv-latest/bin/python -m pip install --upgrade -e '.[test]'
+	.venv-latest/bin/python -m pip list
+	.venv-latest/bin/ruff check src tests
+	.venv-latest/bin/pytest -q

@@ -8,6 +8,7 @@ from gymnasium.utils.env_checker import data_equivalence
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 from stagrl.config import ScenarioConfig
+from stagrl.env.metrics import UNDEFINED
 from stagrl.env.pettingzoo import parallel_env
 
 SMALL = ScenarioConfig(num_agents=4, arrival_rate=0.3, horizon=40)
@@ -35,9 +36,34 @@ def test_parallel_api() -> None:
     parallel_api_test(parallel_env(SMALL, max_obs_tasks=8, seed=0), num_cycles=SMALL.horizon + 5)
 
 
-def test_parallel_seed() -> None:
-    parallel_seed_test(lambda: parallel_env(SMALL, max_obs_tasks=8))
-    parallel_seed_test(lambda: parallel_env(max_obs_tasks=16))  # default scenario
+@pytest.mark.parametrize("horizon", [30, 40, None])
+def test_parallel_seed(horizon) -> None:
+    # short horizons: some infos are read before any task completed (undefined metrics)
+    cfg = SMALL.replace(horizon=horizon) if horizon else ScenarioConfig()
+    parallel_seed_test(lambda: parallel_env(cfg, max_obs_tasks=8))
+
+
+def test_infos_are_flat_numeric_and_nan_free() -> None:
+    env = parallel_env(SMALL, max_obs_tasks=8, seed=0)
+    trace = rollout(env, seed=4, action_seed=2)
+    keys = None
+    for step in trace:
+        infos = step[-1]
+        for info in infos.values():
+            keys = keys or set(info)
+            assert set(info) == keys  # the same flat keys at every step
+            for key, value in info.items():
+                assert isinstance(value, bool | int | float), (key, value)
+                assert value == value, key  # no NaN
+    first = trace[0][-1]["uav_0"]
+    assert first["episode_tcr"] == UNDEFINED and first["episode_art"] == UNDEFINED
+    assert first["episode_over"] is False
+    # the last step's flat metrics are SwarmEnv's episode metrics, NaN -> UNDEFINED
+    metrics = env.env.episode_metrics()
+    last = trace[-1][-1]["uav_3"]
+    for key, value in metrics.items():
+        x = float(value[0])
+        assert last[f"episode_{key}"] == (UNDEFINED if x != x else x), key
 
 
 def test_same_seed_same_episode_over_the_whole_horizon() -> None:
@@ -80,7 +106,8 @@ def test_observations_stay_in_their_spaces_over_a_rollout() -> None:
     assert not any(terminations.values())
     assert all(isinstance(r, float) for r in rewards.values())
     assert env.agents == []
-    assert isinstance(infos["uav_0"]["episode"]["tcr"], float)
+    assert isinstance(infos["uav_0"]["episode_tcr"], float)
+    assert infos["uav_0"]["episode_over"] is True
     env.reset(seed=1)
     assert env.state_space.contains(env.state())
     assert env.state().shape == (DENSE.num_agents * env.obs_dim,)

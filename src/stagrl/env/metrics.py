@@ -81,6 +81,20 @@ class MetricAccumulator:
         }
 
 
+UNDEFINED = -1.0  # flat infos: a metric with no defined value yet (every metric is >= 0)
+
+
+def flat_episode_info(metrics: dict[str, torch.Tensor], env: int = 0) -> dict[str, float]:
+    """``{"episode_<metric>": float}`` of env ``env``: flat, NaN-free scalars for external
+    libraries (PettingZoo, TorchRL), with :data:`UNDEFINED` where a metric is undefined
+    (e.g. TCR before any task completed or expired), so equal episodes give equal infos."""
+    out = {}
+    for key, value in metrics.items():
+        x = float(value[env])
+        out[f"episode_{key}"] = UNDEFINED if math.isnan(x) else x
+    return out
+
+
 def mean_ci(values: np.ndarray, level: float = 0.95) -> tuple[float, float, int]:
     """Mean, half-width of the Student-t CI, and count of the finite values."""
     from scipy import stats

@@ -36,9 +36,14 @@ ignores its choice until the task completes or disappears. Any action the mask f
 a ``ValueError``. ``action_space(agent).sample()`` without a mask draws among the actions
 the current mask allows, so unmasked random play (as in PettingZoo's seed test) is legal.
 
-Infos (per agent): ``dropped_obs_tasks`` (int), ``free`` (bool), ``in_service`` (bool),
-``target`` (episode task id, -1 none); at the last step also ``episode``, the episode
-metrics of :meth:`SwarmEnv.episode_metrics` as floats (NaN where undefined).
+Infos (per agent, the same flat keys at every step, numeric scalars only, so TorchRL's
+``PettingZooWrapper`` and PettingZoo's seed test can read and compare them):
+``dropped_obs_tasks`` (int), ``free`` (bool), ``in_service`` (bool), ``target`` (episode
+task id, -1 none), ``episode_over`` (bool, True at the last step) and ``episode_<metric>``
+for every metric of :meth:`SwarmEnv.episode_metrics` (``episode_tcr``, ``episode_art``, ...)
+as floats, the episode so far; a metric that is undefined so far (TCR before any task
+completed or expired, ART before any completion) is :data:`stagrl.env.metrics.UNDEFINED`
+(-1.0, never NaN: it compares equal to itself).
 
 Seeding: ``reset(seed=s)`` starts the episode that ``SwarmEnv.reset(seed=s)`` starts (same
 seed, identical episode); ``reset()`` without a seed moves on to the next seed.
@@ -55,6 +60,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from stagrl.config import ScenarioConfig
+from stagrl.env.metrics import flat_episode_info
 from stagrl.env.observation import AGENT_FEATURES, CLAIM_FEATURES, EDGE_FEATURES, TASK_FEATURES
 from stagrl.env.swarm_env import SwarmEnv
 
@@ -182,7 +188,7 @@ class SwarmParallelEnv(ParallelEnv):
         obs = self.env.reset(seed=seed)
         self.agents = list(self.possible_agents)
         dropped = int(self.env.metrics.sums["dropped"][0])  # drops of the reset observation
-        return self._convert(obs), self._infos(obs, dropped)
+        return self._convert(obs), self._infos(obs, dropped, False)
 
     def step(self, actions: dict[str, int]):
         """Advance one step. ``actions`` maps every live agent to an allowed action.
@@ -201,11 +207,8 @@ class SwarmParallelEnv(ParallelEnv):
         terminations = dict.fromkeys(live, False)
         truncations = dict.fromkeys(live, over)
         observations = self._convert(obs)
-        infos = self._infos(obs, int(info["dropped_obs_tasks"][0]))
+        infos = self._infos(obs, int(info["dropped_obs_tasks"][0]), over)
         if over:
-            episode = {k: float(v[0]) for k, v in info["episode"].items()}
-            for a in live:
-                infos[a]["episode"] = dict(episode)
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
@@ -263,14 +266,17 @@ class SwarmParallelEnv(ParallelEnv):
             for i, a in enumerate(self.possible_agents)
         }
 
-    def _infos(self, obs: dict[str, torch.Tensor], dropped: int) -> dict[str, dict]:
+    def _infos(self, obs: dict[str, torch.Tensor], dropped: int, over: bool) -> dict[str, dict]:
         free, busy, target = (obs[key][0].tolist() for key in ("free", "in_service", "target"))
+        episode = flat_episode_info(self.env.episode_metrics())
         return {
             a: {
                 "dropped_obs_tasks": dropped,
                 "free": free[i],
                 "in_service": busy[i],
                 "target": target[i],
+                "episode_over": over,
+                **episode,
             }
             for i, a in enumerate(self.possible_agents)
         }
