@@ -538,3 +538,35 @@ def benchmark(num_agents: int = 60, repeats: int = 500) -> float:
 
 if __name__ == "__main__":
     benchmark()
+
+
+@pytest.mark.parametrize(
+    "changes", [{}, {"gate": False}, {"masking": False, "pad_width": 6}, {"intent": False}]
+)
+def test_bucketed_forward_equals_one_padded_batch(changes) -> None:
+    # forward() runs large batches in buckets by observed-task count; the outputs and the
+    # state equal those of the single padded batch, step after step
+    from stagrl.models.stgga import BUCKET_MIN_ROWS
+    from stagrl.policies import make_policy
+
+    torch.manual_seed(0)
+    net = STGGAActor(ActorConfig(**changes))
+    cfg = ScenarioConfig(num_agents=30)
+    e = -(-BUCKET_MIN_ROWS // cfg.num_agents)
+    env, greedy = SwarmEnv(cfg, num_envs=e, seed=3), make_policy("greedy", cfg)
+    obs = env.reset()
+    greedy.reset(e)
+    s1, s2 = net.initial_state(e, 30), net.initial_state(e, 30)
+    reset = torch.ones(e, dtype=torch.bool)
+    for _ in range(60):
+        with torch.no_grad():
+            l1, s1, x1 = net(obs, s1, reset)
+            l2, s2, x2 = net._forward(obs, s2, reset)
+        assert_close(l1, l2)
+        assert torch.equal(s1["gate_ids"], s2["gate_ids"])
+        for key in ("gru", "gate"):
+            assert_close(s1[key], s2[key])
+        for key in ("attention", "gate_scale", "gate"):
+            assert_close(x1[key], x2[key])
+        obs, _, _, _ = env.step(greedy.act(obs))
+        reset = torch.zeros(e, dtype=torch.bool)

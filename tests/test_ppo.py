@@ -19,8 +19,14 @@ from stagrl.algorithms import (
     prepare,
     value_loss,
 )
-from stagrl.algorithms.ppo import explained_variance, gradient_penalty, masked_mean
-from stagrl.experiments.train import Learner, collect
+from stagrl.algorithms.ppo import (
+    decision_update,
+    explained_variance,
+    gradient_penalty,
+    masked_mean,
+    prepare_decisions,
+)
+from stagrl.experiments.train import Learner, collect, collect_decisions
 from stagrl.models import MASKED_LOGIT, make_actor, make_critic
 
 BUSY = ScenarioConfig(
@@ -242,3 +248,65 @@ def test_minibatch_count_is_checked() -> None:
     prepare(ro, learner.value_norm, PPOConfig())
     with pytest.raises(ValueError, match="3 data chunks cannot fill 4 minibatches"):
         next(ro.minibatches(4, torch.Generator()))
+
+
+# ----------------------------------------------------------------- the decision engine
+def _decisions(seeds=(5, 6, 7)):
+    learner, _, _ = _rollout()
+    env = SwarmEnv(BUSY, num_envs=len(seeds))
+    rollout, episode = collect_decisions(env, learner, list(seeds))
+    return learner, rollout, episode
+
+
+def test_decision_rollout_holds_exactly_the_decisions() -> None:
+    learner, ro, _ = _rollout()
+    env = SwarmEnv(BUSY, num_envs=3)
+    dec, _ = collect_decisions(env, learner, [5, 6, 7])
+    # the same episodes seen step by step: the same decision points
+    assert dec.rewards.shape == (BUSY.horizon, 3, BUSY.num_agents)
+    dense = dec.dense(torch.ones(dec.num_decisions, dtype=torch.bool))
+    assert dense.sum() == dec.num_decisions > 0  # no (t, e, i) twice
+    # the stored observations are decisions: free, with a task to choose
+    assert bool(dec.obs["free"].all()) and bool((dec.obs["action_mask"].sum(-1) > 1).all())
+    # each decision's graph holds the env's observation at that step, and says it decides
+    assert bool(dec.graph_decides[dec.graph, dec.agent].all())
+    assert int(dec.graph_decides.sum()) == dec.num_decisions
+    got_time = dec.graph_obs["time"][dec.graph]
+    torch.testing.assert_close(got_time, dec.step.float() * BUSY.dt)
+
+
+def test_decision_replay_reproduces_rollout_log_probs_and_values() -> None:
+    learner, dec, _ = _decisions()
+    seen = torch.zeros(dec.num_decisions, dtype=torch.long)
+    for obs, states, resets, idx in dec.actor_minibatches(3, torch.Generator().manual_seed(0)):
+        with torch.no_grad():
+            logits, _, _ = learner.actor(obs, states, resets)
+        logp, _ = log_prob_entropy(logits, dec.actions[idx].unsqueeze(1))
+        torch.testing.assert_close(logp[:, 0], dec.logp[idx], atol=1e-5, rtol=0)
+        seen[idx] += 1
+    assert bool((seen == 1).all())  # every decision in exactly one minibatch
+    graphs = torch.zeros(dec.graph_decides.shape[0], dtype=torch.long)
+    for chunks, idx in dec.critic_minibatches(2, torch.Generator().manual_seed(1), chunk=4):
+        with torch.no_grad():
+            values = learner.value_norm.denormalize(torch.cat([learner.critic(o) for o in chunks]))
+        where = {int(g): row for row, g in enumerate(idx)}
+        rows = torch.tensor([where.get(int(g), -1) for g in dec.graph])
+        hit = rows >= 0
+        torch.testing.assert_close(values[rows[hit], dec.agent[hit]], dec.values[hit],
+                                   atol=1e-5, rtol=0)  # fmt: skip
+        graphs[idx] += 1
+    assert bool((graphs == 1).all())
+    prepare_decisions(dec, learner.value_norm, PPOConfig())  # (after: it moves the normaliser)
+    assert dec.advantages.shape == dec.returns.shape == (dec.num_decisions,)
+
+
+def test_decision_update_changes_policy_and_keeps_kl_small() -> None:
+    learner, dec, _ = _decisions()
+    prepare_decisions(dec, learner.value_norm, PPOConfig())
+    before = [p.detach().clone() for p in learner.actor.parameters()]
+    stats = decision_update(dec, *learner.parts(), PPOConfig(epochs=2, num_minibatches=2))
+    assert any(
+        not torch.equal(a, b) for a, b in zip(before, learner.actor.parameters(), strict=True)
+    )
+    assert 0 <= stats["approx_kl"] < 0.05 and math.isfinite(stats["loss_value"])
+    assert stats["loss_grad_penalty"] >= 0

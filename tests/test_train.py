@@ -41,10 +41,10 @@ TINY = ScenarioConfig(
 TINY_PPO = PPOConfig(num_envs=2, epochs=2, num_minibatches=2, chunk_length=5)
 
 
-def fit(out: Path, iterations: int, resume: bool = False, **kw):
+def fit(out: Path, iterations: int, resume: bool = False, engine: str = "decision", **kw):
     return train(
-        scenario=TINY, ppo_config=TINY_PPO, out_dir=out, iterations=iterations, resume=resume,
-        progress=False, eval_every=2, eval_episodes=2, **kw,
+        scenario=TINY, ppo_config=TINY_PPO.replace(engine=engine), out_dir=out,
+        iterations=iterations, resume=resume, progress=False, eval_every=2, eval_episodes=2, **kw,
     )  # fmt: skip
 
 
@@ -76,10 +76,11 @@ def test_run_writes_checkpoint_and_csv(tmp_path: Path) -> None:
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
-def test_resume_continues_exactly(tmp_path: Path) -> None:
-    fit(tmp_path / "a", 2)
-    fit(tmp_path / "a", 3, resume=True)
-    fit(tmp_path / "b", 3)
+@pytest.mark.parametrize("engine", ["decision", "step"])
+def test_resume_continues_exactly(tmp_path: Path, engine: str) -> None:
+    fit(tmp_path / "a", 2, engine=engine)
+    fit(tmp_path / "a", 3, resume=True, engine=engine)
+    fit(tmp_path / "b", 3, engine=engine)
     a, b = load(tmp_path / "a" / "checkpoint.pt"), load(tmp_path / "b" / "checkpoint.pt")
     assert a["iteration"] == b["iteration"] == 3
     assert a["env_steps"] == b["env_steps"]
@@ -118,9 +119,10 @@ def test_resume_and_fresh_start_are_checked(tmp_path: Path) -> None:
         fit(tmp_path, 0, resume=True)
 
 
-def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch) -> None:
-    fit(tmp_path, 1)
-    real_update = train_mod.ppo_update
+@pytest.mark.parametrize("engine,update", [("decision", "decision_update"), ("step", "ppo_update")])
+def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch, engine, update):
+    fit(tmp_path, 1, engine=engine)
+    real_update = getattr(train_mod, update)
 
     def poisoned(*args, **kwargs):
         stats = real_update(*args, **kwargs)
@@ -129,9 +131,9 @@ def test_nan_guard_stops_and_keeps_last_good_checkpoint(tmp_path, monkeypatch) -
             actor.w_a.weight[0, 0] = math.nan
         return stats
 
-    monkeypatch.setattr(train_mod, "ppo_update", poisoned)
+    monkeypatch.setattr(train_mod, update, poisoned)
     with pytest.raises(NonFiniteError, match=r"parameter actor\.w_a\.weight") as err:
-        fit(tmp_path, 3, resume=True)
+        fit(tmp_path, 3, resume=True, engine=engine)
     assert isinstance(err.value, ValueError) and "\n" not in str(err.value)
     data = load(tmp_path / "checkpoint.pt")
     assert data["iteration"] == 1
@@ -305,7 +307,8 @@ def p_urgent(actor: torch.nn.Module, episodes: int = 64) -> float:
     return float((probs * (obs["task_id"][:, 0] == 0)).sum(-1).mean())
 
 
-def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch) -> None:
+@pytest.mark.parametrize("engine", ["decision", "step"])
+def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch, engine: str) -> None:
     monkeypatch.setattr(swarm_env, "sample_episode", probe_episode)
     # the probe is as intended: urgent first completes both tasks, the other order one
     env = SwarmEnv(PROBE, num_envs=2)
@@ -320,7 +323,8 @@ def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch) -> None:
 
     torch.manual_seed(0)
     assert p_urgent(make_actor()) < 0.6  # untrained: about 1/3
-    train(scenario=PROBE, ppo_config=PPOConfig(num_envs=32, epochs=4), out_dir=tmp_path,
-          iterations=50, eval_every=0, progress=False)  # fmt: skip
+    cfg = PPOConfig(num_envs=32, epochs=4, num_minibatches=2, engine=engine)
+    train(scenario=PROBE, ppo_config=cfg, out_dir=tmp_path, iterations=50, eval_every=0,
+          progress=False)  # fmt: skip
     learned = LearnedPolicy(PROBE, checkpoint=tmp_path / "checkpoint.pt")
     assert p_urgent(learned.actor) > 0.9

@@ -19,7 +19,8 @@ import torch
 from torch import Tensor, nn
 
 from stagrl.algorithms.buffers import Rollout
-from stagrl.algorithms.gae import gae
+from stagrl.algorithms.decisions import DecisionRollout
+from stagrl.algorithms.gae import gae, smdp_gae
 from stagrl.utils import ConfigBase, doc_field, is_num
 
 
@@ -29,7 +30,7 @@ class PPOConfig(ConfigBase):
     docs/training-notes.md)."""
 
     num_envs: int = doc_field(
-        "envs E rolled out side by side; one iteration = E episodes", default=8
+        "envs E rolled out side by side; one iteration = E episodes", default=64
     )
     lr: float = doc_field("actor Adam learning rate", default=5e-4)
     critic_lr: float = doc_field("critic Adam learning rate", default=5e-4)
@@ -41,16 +42,36 @@ class PPOConfig(ConfigBase):
     )
     gamma: float = doc_field("discount gamma", default=0.99)
     gae_lambda: float = doc_field("GAE lambda (eq. 26)", default=0.95)
-    epochs: int = doc_field("passes over each rollout", default=5)
-    num_minibatches: int = doc_field("minibatches per epoch (of data chunks)", default=2)
+    epochs: int = doc_field("passes over each rollout", default=4)
+    num_minibatches: int = doc_field(
+        "minibatches per epoch (of decisions and of graphs; of data chunks for 'step')", default=4
+    )
     chunk_length: int = doc_field("recurrent data chunk length L (steps)", default=10)
     max_grad_norm: float = doc_field("gradient-norm clip per network; 0 disables it", default=10.0)
     value_norm: bool = doc_field("normalise value targets by running return mean/std", default=True)
     advantage_norm: bool = doc_field("normalise advantages over the decision steps", default=True)
+    engine: str = doc_field(
+        "'decision': store and replay decision points only, GAE per decision with rewards "
+        "between decisions discounted per second (semi-MDP, ours); 'step': every agent-step, "
+        "per-step GAE (eq. 26-27 as written) and chunked recurrent replay",
+        default="decision",
+    )
+    grad_penalty_graphs: int = doc_field(
+        "decision engine: graphs per minibatch the eq. 30 penalty is computed on (a random "
+        "subset; 0 = every graph of the minibatch)",
+        default=16,
+    )
 
     def __post_init__(self) -> None:
         need = self.need
         self.need_positive_ints("num_envs", "epochs", "num_minibatches", "chunk_length")
+        need(self.engine in ENGINES, f"engine must be one of {ENGINES}, got {self.engine!r}")
+        need(
+            isinstance(self.grad_penalty_graphs, int)
+            and not isinstance(self.grad_penalty_graphs, bool)
+            and self.grad_penalty_graphs >= 0,
+            f"grad_penalty_graphs must be an integer >= 0, got {self.grad_penalty_graphs!r}",
+        )
         for name in ("lr", "critic_lr", "adam_eps", "clip"):
             value = getattr(self, name)
             need(is_num(value) and value > 0, f"{name} must be a number > 0, got {value!r}")
@@ -66,6 +87,9 @@ class PPOConfig(ConfigBase):
             f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}",
         )
         self.need_bools("value_norm", "advantage_norm")
+
+
+ENGINES = ("decision", "step")
 
 
 class NonFiniteError(ValueError):
@@ -298,3 +322,104 @@ def prepare(rollout: Rollout, value_norm: ValueNormalizer, cfg: PPOConfig) -> di
         "explained_variance": explained_variance(rollout.values[:-1], returns),
         "decision_fraction": float(decision.float().mean()),
     }
+
+
+# ---------------------------------------------------------------------- the decision engine
+def prepare_decisions(
+    rollout: DecisionRollout, value_norm: ValueNormalizer, cfg: PPOConfig
+) -> dict[str, float]:
+    """GAE per decision (:func:`~.gae.smdp_gae`), value-normaliser update and advantage
+    normalisation over the decisions. Fills ``rollout.advantages``, ``returns`` and
+    ``graph_returns``."""
+    values = rollout.dense(rollout.values.double())  # [T, E, N]
+    decision = rollout.dense(torch.ones_like(rollout.actions, dtype=torch.bool))
+    adv_all, ret_all = smdp_gae(
+        rollout.rewards, values, decision, rollout.dones, cfg.gamma, cfg.gae_lambda
+    )  # [T, E, N] each
+    at = (rollout.step, rollout.env, rollout.agent)
+    advantages = adv_all[at].to(rollout.values.dtype)  # [D]
+    returns = ret_all[at].to(rollout.values.dtype)  # [D]
+    value_norm.update(returns)
+    ev = explained_variance(rollout.values, returns)
+    if cfg.advantage_norm and advantages.numel() > 1:
+        advantages = (advantages - advantages.mean()) / (advantages.std(unbiased=False) + 1e-8)
+    rollout.advantages, rollout.returns = advantages, returns
+    graph_returns = rollout.values.new_zeros(rollout.graph_decides.shape)  # [G, N]
+    graph_returns[rollout.graph, rollout.agent] = returns
+    rollout.graph_returns = graph_returns
+    t, e, n = rollout.rewards.shape
+    return {"explained_variance": ev, "decision_fraction": rollout.num_decisions / (t * e * n)}
+
+
+def decision_update(
+    rollout: DecisionRollout,
+    actor: nn.Module,
+    critic: nn.Module,
+    actor_optim: torch.optim.Optimizer,
+    critic_optim: torch.optim.Optimizer,
+    value_norm: ValueNormalizer,
+    generator: torch.Generator,
+    cfg: PPOConfig,
+) -> dict[str, float]:
+    """``cfg.epochs`` passes; each pass splits the decisions (actor) and the graphs (critic)
+    into ``cfg.num_minibatches`` shuffled parts and takes one Adam step per part and network.
+    The actor replays each decision as one step from its stored state (the log-probabilities
+    equal the rollout's; gradients do not flow into earlier steps). The critic's value loss
+    (eq. 30, first term) is over the deciding agents of each graph; the gradient penalty
+    (second term) over a random subset of ``cfg.grad_penalty_graphs`` graphs of the part.
+    Returns the means of the loss terms and diagnostics; raises :class:`NonFiniteError`
+    before any step that would use a non-finite loss."""
+    sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
+    actor.train()
+    critic.train()
+
+    def record(terms: dict[str, Tensor]) -> None:
+        for key, value in terms.items():
+            sums[key] = sums.get(key, 0.0) + float(value.detach())
+            counts[key] = counts.get(key, 0) + 1
+
+    def step(net: nn.Module, optim: torch.optim.Optimizer, loss: Tensor, name: str, epoch: int):
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.max_grad_norm > 0:
+            norm = nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
+            _check_finite({f"grad_norm_{name}": norm}, f"in epoch {epoch + 1}")
+            record({f"grad_norm_{name}": norm})
+        optim.step()
+
+    for epoch in range(cfg.epochs):
+        # -- actor: one replayed step per decision (eq. 25, 28, 29)
+        for obs, states, resets, idx in rollout.actor_minibatches(cfg.num_minibatches, generator):
+            logits, _, _ = actor(obs, states, resets)  # [B, 1, K+1]
+            logp, ent = log_prob_entropy(logits, rollout.actions[idx].unsqueeze(1))  # [B, 1]
+            ones = torch.ones_like(logp, dtype=torch.bool)
+            terms = policy_loss(
+                logp, rollout.logp[idx].unsqueeze(1), rollout.advantages[idx].unsqueeze(1),
+                ent, ones, cfg.clip, cfg.entropy_coef,
+            )  # fmt: skip
+            _check_finite(terms, f"in epoch {epoch + 1}")
+            step(actor, actor_optim, terms["loss_policy"] + terms["loss_entropy"], "actor", epoch)
+            record(terms)
+        # -- critic: the deciding agents of each graph, targets normalised (eq. 30)
+        for chunks, idx in rollout.critic_minibatches(cfg.num_minibatches, generator):
+            values = torch.cat([critic(obs) for obs in chunks])  # [B, N], rows as idx
+            decides = rollout.graph_decides[idx]  # [B, N]
+            terms = value_loss(values, value_norm.normalize(rollout.graph_returns[idx]), decides)
+            sub = cfg.grad_penalty_graphs
+            if cfg.grad_penalty_coef > 0 and 0 < sub < idx.numel():
+                # a random subset of the part (idx is in size order: draw positions)
+                pick = torch.randperm(idx.numel(), generator=generator)[:sub]
+                few = rollout.graph_obs_at(idx[pick])
+                penalty_values, penalty_mask = critic(few), decides[pick]
+            else:
+                penalty_values, penalty_mask = values, decides
+            terms["loss_grad_penalty"] = gradient_penalty(
+                masked_mean(penalty_values, penalty_mask), critic.parameters(),
+                cfg.grad_penalty_coef,
+            )  # fmt: skip
+            _check_finite(terms, f"in epoch {epoch + 1}")
+            step(critic, critic_optim, terms["loss_value"] + terms["loss_grad_penalty"], "critic",
+                 epoch)  # fmt: skip
+            record(terms)
+    return {key: value / counts[key] for key, value in sums.items()}

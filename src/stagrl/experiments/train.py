@@ -34,14 +34,17 @@ from tqdm.auto import tqdm
 from stagrl import __version__
 from stagrl.algorithms import get_algorithm
 from stagrl.algorithms.buffers import Rollout, RolloutBuffer
+from stagrl.algorithms.decisions import DecisionBuffer, DecisionRollout, decision_mask
 from stagrl.algorithms.ppo import (
     NonFiniteError,
     PPOConfig,
     ValueNormalizer,
     check_parameters,
+    decision_update,
     log_prob_entropy,
     ppo_update,
     prepare,
+    prepare_decisions,
 )
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
@@ -198,19 +201,25 @@ def train(
             t0 = time.perf_counter()
             seeds = train_seeds(seed, it, cfg.num_envs)
             pop_counters(actor)  # actor-side counters (zero-padding drops): this rollout's only
-            rollout, episode = collect(env, learner, cfg.chunk_length, seeds)
+            if cfg.engine == "decision":
+                rollout, episode = collect_decisions(env, learner, seeds)
+            else:
+                rollout, episode = collect(env, learner, cfg.chunk_length, seeds)
             counters = pop_counters(actor)
             t1 = time.perf_counter()
 
-            # -- GAE (eq. 26-27) per agent over all steps; value and advantage normalisation
-            diag = prepare(rollout, learner.value_norm, cfg)
-
-            # -- update: PPO epochs over data chunks (eq. 25-30)
-            stats = ppo_update(rollout, *learner.parts(), cfg)
+            # -- GAE (eq. 26-27; per decision or per step), value and advantage normalisation
+            # -- update: PPO epochs (eq. 25-30)
+            if cfg.engine == "decision":
+                diag = prepare_decisions(rollout, learner.value_norm, cfg)
+                stats = decision_update(rollout, *learner.parts(), cfg)
+            else:
+                diag = prepare(rollout, learner.value_norm, cfg)
+                stats = ppo_update(rollout, *learner.parts(), cfg)
             check_parameters(nets, f" after iteration {it + 1}")
             t2 = time.perf_counter()
             it += 1
-            env_steps += rollout.actions.shape[0] * rollout.actions.shape[1]
+            env_steps += rollout.rewards.shape[0] * rollout.rewards.shape[1]
 
             # -- evaluate: greedy actions on held-out seeds
             done = (iterations is not None and it >= iterations) or (
@@ -305,6 +314,45 @@ def collect(
     if "episode" not in info:
         raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
     return buffer.finish(last_values), info["episode"]
+
+
+def collect_decisions(
+    env: SwarmEnv, learner: Learner, seeds: list[int]
+) -> tuple[DecisionRollout, dict[str, torch.Tensor]]:
+    """Roll out one batch of episodes (actions sampled from the actor, the same draws as
+    :func:`collect`) keeping only the decision points; the critic runs only on the graphs
+    where some agent decides. Returns the :class:`DecisionRollout` and ``info["episode"]``."""
+    actor, critic, value_norm = learner.actor, learner.critic, learner.value_norm
+    obs = env.reset(seeds=seeds)
+    e, n = obs["agent"].shape[:2]
+    state = actor.initial_state(e, n)
+    reset = torch.ones(e, dtype=torch.bool)  # [E]
+    buffer = DecisionBuffer()
+    keys = DecisionBuffer.graph_keys(obs)
+    info: dict[str, Any] = {}
+    actor.eval()
+    critic.eval()
+    with torch.inference_mode():
+        for _ in range(env.cfg.horizon):
+            logits, next_state, _ = actor(obs, state, reset)  # [E, N, K+1]
+            probs = torch.softmax(logits, -1).reshape(e * n, -1)
+            actions = torch.multinomial(probs, 1, generator=learner.generator).reshape(e, n)
+            logp, _ = log_prob_entropy(logits, actions)  # [E, N]
+            decides = decision_mask(obs)  # [E, N]
+            graphs = decides.any(1)  # [E]
+            if bool(graphs.any()):
+                values = value_norm.denormalize(critic({k: obs[k][graphs] for k in keys}))
+            else:
+                values = logp.new_zeros(0, n)  # [G_t, N]
+            buffer.add(obs, state, reset, decides, actions, logp, values)
+            next_obs, reward, done, info = env.step(actions)
+            buffer.add_step(reward, done)
+            obs, state, reset = next_obs, next_state, done
+            if bool(done.all()):
+                break
+    if "episode" not in info:
+        raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
+    return buffer.finish(), info["episode"]
 
 
 def evaluate_actor(
@@ -466,7 +514,10 @@ def _match_saved(
         ("actor config", actor_config, "actor_config", spec.actor_config),
         ("critic config", critic_config, "critic_config", spec.critic_config),
     ):
-        stored = kind.from_dict(saved[key])
+        stored_dict = dict(saved[key])
+        if key == "ppo" and "engine" not in stored_dict:
+            stored_dict["engine"] = "step"  # runs from before the decision engine
+        stored = kind.from_dict(stored_dict)
         if given is not None and given.to_dict() != stored.to_dict():
             diff = [
                 f"{k}={v!r} (checkpoint {stored.to_dict()[k]!r})"

@@ -24,8 +24,9 @@ Recurrent state (``initial_state``): ``gru`` [B, N, H] GRU hidden (eq. 18-21), `
 
 Outputs of ``forward``: logits [B, N, K+1] over {0 = idle} U observed slots, masked by
 ``action_mask`` (illegal = ``MASKED_LOGIT``, so ``Categorical(logits=...)`` gives them
-probability exactly 0), the new state, and extras: ``attention`` alpha [B, N, heads, K]
-(eq. 16), ``gate`` g [B, N, K, d'] (eq. 14; zeros when the gate is ablated) and
+probability exactly 0; rows without a choice, i.e. not ``free`` when that key is given or
+with idle as the only legal action, are idle with probability 1), the new state, and
+extras: ``attention`` alpha [B, N, heads, K] (eq. 16), ``gate`` g [B, N, K, d'] (eq. 14; zeros when the gate is ablated) and
 ``gate_scale`` [B, N, heads, K], the factor that multiplies e_spa in eq. 15 (ones when
 ablated). Design choices are written up in docs/models-notes.md.
 """
@@ -44,6 +45,12 @@ from stagrl.env.observation import AGENT_FEATURES, CLAIM_FEATURES, EDGE_FEATURES
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
+# forward() runs batches of at least BUCKET_MIN_ROWS agent rows in buckets by observed-task
+# count: K <= 1, 2, 4, 8, 16, more
+BUCKET_MIN_ROWS = 256
+BUCKET_EDGES = (1, 2, 4, 8, 16)
+# the observation keys the actor reads (all [B, N, ...])
+ACTOR_KEYS = ("agent", "tasks", "edges", "claims", "task_mask", "task_id", "action_mask", "free")
 
 
 @dataclass(frozen=True)
@@ -168,7 +175,80 @@ class STGGAActor(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         """One decision step for every agent. ``reset`` ([B] or [B, N] bool) zeroes the
         state of those rows first (episode starts). Returns ``(logits [B, N, K+1],
-        new_state, extras)``."""
+        new_state, extras)``.
+
+        Agents are independent rows, so a large batch is run in buckets of rows with
+        similar numbers of observed tasks (each padded only to its own largest K) and put
+        back together: the same outputs as one padded batch, at a fraction of its cost
+        when K varies (mean 2 observed tasks against a batch maximum of 9 at N = 30)."""
+        b, n = check_agent_obs(obs, AGENT_FEATURES)
+        mask = obs["task_mask"]
+        if b * n < BUCKET_MIN_ROWS or mask.dim() != 3 or mask.shape[-1] <= BUCKET_EDGES[0]:
+            return self._forward(obs, state, reset)
+        return self._forward_buckets(obs, state, reset, b, n)
+
+    def _forward_buckets(
+        self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None,
+        b: int, n: int,
+    ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:  # fmt: skip
+        cfg, bn = self.cfg, b * n
+        k = obs["task_mask"].shape[-1]
+        if reset is not None:
+            reset = reset.bool()
+            reset = (reset.unsqueeze(1).expand(b, n) if reset.dim() == 1 else reset).reshape(bn)
+        rows_obs = {
+            key: obs[key].reshape(bn, 1, *obs[key].shape[2:]) for key in ACTOR_KEYS if key in obs
+        }
+        rows_state = {key: v.reshape(bn, 1, *v.shape[2:]) for key, v in state.items()}
+        count = obs["task_mask"].reshape(bn, k).sum(-1)  # [BN] observed tasks per row
+        bucket = torch.bucketize(count, torch.tensor(BUCKET_EDGES, device=count.device))
+        dtype = obs["agent"].dtype
+        logits = obs["agent"].new_full((bn, 1, k + 1), MASKED_LOGIT, dtype=dtype)
+        # the new gate state is as wide as one padded batch's would be: its slot count
+        width = (k if cfg.masking else cfg.pad_width) if cfg.gate else 0
+        gate = logits.new_zeros(bn, 1, width, cfg.hidden)
+        gate_ids = torch.full((bn, 1, width), -1, dtype=torch.long, device=count.device)
+        gru = logits.new_zeros(bn, 1, cfg.gru_hidden)
+        attention = logits.new_zeros(bn, 1, cfg.heads, k)
+        gate_out = logits.new_zeros(bn, 1, k, cfg.hidden)
+        scale_out = logits.new_full((bn, 1, cfg.heads, k), 0.0 if cfg.gate else 1.0)
+        for which in torch.unique(bucket).tolist():
+            rows = (bucket == which).nonzero().squeeze(-1)  # [R]
+            kb = int(count[rows].max())  # this bucket's largest K
+            sub = {key: v[rows] for key, v in rows_obs.items()}
+            for key in ("tasks", "edges", "claims", "task_mask", "task_id"):
+                if key in sub:
+                    sub[key] = sub[key][:, :, :kb]
+            sub["action_mask"] = sub["action_mask"][:, :, : kb + 1]
+            st = {key: v[rows] for key, v in rows_state.items()}
+            used = (st["gate_ids"] >= 0).flatten(0, 1).any(0).nonzero()
+            kpb = int(used.max()) + 1 if used.numel() else 0
+            st["gate"], st["gate_ids"] = st["gate"][:, :, :kpb], st["gate_ids"][:, :, :kpb]
+            out, new, extra = self._forward(sub, st, None if reset is None else reset[rows])
+            logits[rows, :, : kb + 1] = out
+            gru[rows] = new["gru"]
+            sb = new["gate_ids"].shape[-1]
+            gate[rows, :, :sb] = new["gate"]
+            gate_ids[rows, :, :sb] = new["gate_ids"]
+            attention[rows, :, :, :kb] = extra["attention"]
+            gate_out[rows, :, :kb] = extra["gate"]
+            scale_out[rows, :, :, :kb] = extra["gate_scale"]
+        new_state = {
+            "gru": gru.view(b, n, -1),
+            "gate": gate.view(b, n, width, cfg.hidden),
+            "gate_ids": gate_ids.view(b, n, width),
+        }
+        extras = {
+            "attention": attention.view(b, n, cfg.heads, k),
+            "gate": gate_out.view(b, n, k, cfg.hidden),
+            "gate_scale": scale_out.view(b, n, cfg.heads, k),
+        }
+        return logits.view(b, n, k + 1), new_state, extras
+
+    def _forward(
+        self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None
+    ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
+        """:meth:`forward` on one padded batch (the reference)."""
         cfg = self.cfg
         agent = obs["agent"]
         b, n = check_agent_obs(obs, AGENT_FEATURES)
@@ -266,13 +346,26 @@ class STGGAActor(nn.Module):
         # eq. 18-21: GRU on [z || W_a h_a]
         h = self.gru(torch.cat([z, a_emb], -1), b_gru)  # [BN, H]
 
-        # policy head: idle score + scaled dot-product pointer over slots
-        parts = [m_emb] + ([e_emb] if cfg.edge_features else []) + ([c_emb] if cfg.intent else [])
-        key = self.key(torch.cat([*parts, e_hat.transpose(1, 2)], -1))  # [BN, S, d']
-        query = self.query(h)  # [BN, d']
-        pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
-        s_logits = torch.cat([self.idle(h), pointer], -1)  # [BN, S+1]
-        s_logits = s_logits.masked_fill(~s_amask, MASKED_LOGIT)
+        # policy head: idle score + scaled dot-product pointer over slots, computed only for
+        # the rows with a choice (free, more than one legal action; ours, exact): elsewhere
+        # idle is the one action that matters (probability 1 here; a committed agent's
+        # action is ignored by the env), and the head is most of the cost of a step
+        choice = s_amask.sum(-1) > 1  # [BN]
+        if "free" in obs:
+            choice &= obs["free"].reshape(bn).bool()
+        rows = choice.nonzero().squeeze(-1)  # [R]
+        s_logits = s_amask.new_full(s_amask.shape, MASKED_LOGIT, dtype=h.dtype)  # [BN, S+1]
+        s_logits[:, 0] = 0.0
+        if rows.numel():
+            parts = [m_emb] + ([e_emb] if cfg.edge_features else [])
+            parts += [c_emb] if cfg.intent else []
+            feats = torch.cat([x[rows] for x in [*parts, e_hat.transpose(1, 2)]], -1)
+            key = self.key(feats)  # [R, S, d']
+            h_rows = h[rows]  # [R, H]
+            query = self.query(h_rows)  # [R, d']
+            pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
+            head = torch.cat([self.idle(h_rows), pointer], -1)  # [R, S+1]
+            s_logits = s_logits.index_copy(0, rows, head.masked_fill(~s_amask[rows], MASKED_LOGIT))
 
         if cfg.masking:
             logits, attention, gate_out, scale_out = s_logits, alpha, g, scale
