@@ -26,9 +26,9 @@ Outputs of ``forward``: logits [B, N, K+1] over {0 = idle} U observed slots, mas
 ``action_mask`` (illegal = ``MASKED_LOGIT``, so ``Categorical(logits=...)`` gives them
 probability exactly 0; rows without a choice, i.e. not ``free`` when that key is given or
 with idle as the only legal action, are idle with probability 1), the new state, and
-extras: ``attention`` alpha [B, N, heads, K] (eq. 16), ``gate`` g [B, N, K, d'] (eq. 14; zeros when the gate is ablated) and
-``gate_scale`` [B, N, heads, K], the factor that multiplies e_spa in eq. 15 (ones when
-ablated). Design choices are written up in docs/models-notes.md.
+extras: ``attention`` alpha [B, N, heads, K] (eq. 16), ``gate`` g [B, N, K, d'] (eq. 14;
+zeros when the gate is ablated) and ``gate_scale`` [B, N, heads, K], the factor that
+multiplies e_spa in eq. 15 (ones when ablated). Design choices: docs/models-notes.md.
 """
 
 from __future__ import annotations
