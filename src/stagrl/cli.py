@@ -7,6 +7,7 @@
     stagrl render --policy NAME --out episode.gif [--agents N] [--rate L] [--seed S]
                   [--steps K] [--fps F]
     stagrl bench env [--num-envs E ...] [--steps K]
+    stagrl bench train ALGO [--num-envs E] [--iterations K]
     stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
                  [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
                  [--maddpg key=value ...]
@@ -323,6 +324,18 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
     bp.add_argument("--repeats", type=int, default=200, metavar="K", help="timed calls")
     bp.add_argument("--checkpoint", default=None, metavar="PATH", help="learned checkpoint")
+    bt = bsub.add_parser(
+        "train", help="end-to-end training throughput and its split, beside the simulator's"
+    )
+    bt.add_argument("algo", metavar="ALGO", help="stagrl, mappo or maddpg")
+    bt.add_argument("--num-envs", type=int, default=None, metavar="E", help="envs per iteration")
+    bt.add_argument("--iterations", type=int, default=3, metavar="K", help="timed iterations (3)")
+    bt.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
+    bt.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    bt.add_argument(
+        "--set", dest="changes", action="append", default=[], metavar="KEY=VALUE",
+        help="trainer config field (PPOConfig / MADDPGConfig), repeatable",
+    )  # fmt: skip
     _add_train_parser(sub)
     _add_reproduce_parser(sub)
     return parser
@@ -346,7 +359,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
     if args.json is not None:
         _check_out_path(args.json, "--json")
-    progress = not args.no_progress and sys.stderr.isatty()
+    # a bar on a terminal; one line per iteration in a log (nohup ... > log)
+    progress: bool | str = False if args.no_progress else (sys.stderr.isatty() or "lines")
     if args.offline_episodes <= 0:
         raise ValueError(f"--offline-episodes must be > 0, got {args.offline_episodes}")
     t0 = time.perf_counter()
@@ -427,7 +441,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         from stagrl.env.render import render_episode
     except ImportError as exc:
         raise ValueError(f"rendering is unavailable: {exc}") from exc
-    progress = not args.no_progress and sys.stderr.isatty()
+    # a bar on a terminal; one line per iteration in a log (nohup ... > log)
+    progress: bool | str = False if args.no_progress else (sys.stderr.isatty() or "lines")
     try:
         info = render_episode(
             config,
@@ -450,8 +465,18 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from stagrl.experiments.bench import bench_env, bench_policy
+    from stagrl.experiments.bench import bench_env, bench_policy, bench_train
 
+    if args.target == "train":
+        from stagrl.algorithms import ALGORITHMS
+
+        if args.algo not in ALGORITHMS:
+            raise ValueError(f"unknown algorithm {args.algo!r}; known: {', '.join(ALGORITHMS)}")
+        bench_train(
+            args.algo, args.num_envs, args.iterations, args.agents, args.rate,
+            parse_set(args.changes),
+        )  # fmt: skip
+        return 0
     if args.target == "policy":
         if args.policy not in POLICIES:
             raise ValueError(f"unknown policy {args.policy!r}; known: {', '.join(POLICIES)}")
@@ -577,7 +602,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
     if args.checkpoint_minutes <= 0:
         raise ValueError(f"--checkpoint-minutes must be > 0, got {args.checkpoint_minutes}")
-    progress = not args.no_progress and sys.stderr.isatty()
+    # a bar on a terminal; one line per iteration in a log (nohup ... > log)
+    progress: bool | str = False if args.no_progress else (sys.stderr.isatty() or "lines")
     result = run(
         args.algo,
         scenario,

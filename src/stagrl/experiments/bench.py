@@ -123,3 +123,97 @@ def bench_policy(
             f"p50 {row['p50_ms']:.2f} ms, p90 {row['p90_ms']:.2f} ms over {repeats} calls"
         )
     return row
+
+
+def bench_train(
+    algo: str = "stagrl",
+    num_envs: int | None = None,
+    iterations: int = 3,
+    num_agents: int = 30,
+    arrival_rate: float = 0.6,
+    changes: dict | None = None,
+    seed: int = 0,
+    print_fn: Callable[[str], None] | None = print,
+) -> dict[str, float]:
+    """End-to-end training throughput of ``algo`` (``stagrl``, ``mappo``, ``maddpg``).
+
+    Runs ``1 + iterations`` training iterations in a temporary folder (no evaluation; the
+    first is a warm-up and is not counted) and reports, over the timed ones: env
+    agent-steps per wall second and per CPU second of this process (rollout + update +
+    logging + checkpoint), the split rollout / update / other, decisions per second, and the
+    simulator's own agent-steps/s (:func:`bench_env`) at the same E, N, lambda with the
+    ratio. ``changes``: trainer config fields (``--ppo`` / ``--maddpg`` key=value)."""
+    import csv
+    import tempfile
+    from pathlib import Path
+
+    from stagrl.algorithms import get_algorithm
+
+    if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations <= 0:
+        raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
+    spec = get_algorithm(algo)
+    scenario = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    fields_ = dict(changes or {})
+    if num_envs is not None:
+        fields_["num_envs"] = num_envs
+    if spec.trainer == "maddpg":
+        from stagrl.algorithms.maddpg import MADDPGConfig
+        from stagrl.experiments.train_maddpg import train_maddpg as run
+
+        cfg: object = MADDPGConfig.from_dict(fields_)
+    else:
+        from stagrl.algorithms.ppo import PPOConfig
+        from stagrl.experiments.train import train as run
+
+        cfg = PPOConfig.from_dict(fields_)
+    e = cfg.num_envs  # type: ignore[attr-defined]
+    say = print_fn if print_fn is not None else (lambda _line: None)
+    with tempfile.TemporaryDirectory(prefix="stagrl-bench-") as tmp:
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        run(algo, scenario, cfg, None, None, Path(tmp), iterations=1 + iterations, seed=seed,
+            progress=False, eval_every=0, checkpoint_every_s=1e9)  # fmt: skip
+        cpu_total, wall_total = time.process_time() - cpu0, time.perf_counter() - wall0
+        with (Path(tmp) / "progress.csv").open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    timed = rows[1:]
+    wall = float(timed[-1]["wall_s"]) - float(rows[0]["wall_s"])
+    rollout = sum(float(r["time/rollout_s"]) for r in timed)
+    update = sum(float(r["time/update_s"]) for r in timed)
+    steps = (int(timed[-1]["env_steps"]) - int(rows[0]["env_steps"])) * num_agents
+    frac = [float(r["decision_fraction"]) for r in timed if r.get("decision_fraction")]
+    decisions = steps * (sum(frac) / len(frac)) if frac else float("nan")
+    # CPU seconds of the timed iterations: the whole run's CPU time scaled by their share of
+    # its wall time (the warm-up and setup are not timed)
+    cpu = cpu_total * wall / wall_total
+    env_rate = bench_env([e], steps=300, num_agents=num_agents, arrival_rate=arrival_rate,
+                         seed=seed, print_fn=None)[0]["agent_steps_per_s"]  # fmt: skip
+    row = {
+        "agent_steps_per_s": steps / wall,
+        "agent_steps_per_cpu_s": steps / cpu,
+        "rollout_s": rollout,
+        "update_s": update,
+        "other_s": wall - rollout - update,
+        "decisions_per_s": decisions / wall,
+        "env_agent_steps_per_s": env_rate,
+        "ratio": env_rate / (steps / wall),
+        "iterations": iterations,
+        "num_envs": e,
+    }
+    say(
+        f"train {algo}: N={num_agents} lambda={arrival_rate:g} E={e}, {iterations} timed "
+        f"iterations after 1 warm-up, torch threads={torch.get_num_threads()}"
+    )
+    say(
+        f"  end to end   {row['agent_steps_per_s']:>12,.0f} agent-steps/s "
+        f"({row['agent_steps_per_cpu_s']:,.0f} per CPU second of this process)"
+    )
+    say(
+        f"  split        rollout {rollout:.1f} s, update {update:.1f} s, "
+        f"other {row['other_s']:.1f} s of {wall:.1f} s"
+    )
+    say(f"  decisions    {row['decisions_per_s']:>12,.0f} per second")
+    say(
+        f"  simulator    {env_rate:>12,.0f} agent-steps/s (bench env, E={e}, greedy): "
+        f"{row['ratio']:.1f}x training"
+    )
+    return row

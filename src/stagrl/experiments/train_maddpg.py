@@ -1,8 +1,8 @@
 """Train the MADDPG baseline (paper section 4.2) with the STA-GRL run machinery.
 
-Same run folder, CLI, ``progress.csv`` columns, held-out evaluation, atomic checkpoints,
-resume and NaN guard as ``stagrl.experiments.train`` (imported from there, not copied);
-only the learner differs. One iteration: collect E whole episodes side by side (the same
+Same run loop as PPO (:func:`stagrl.experiments.run_loop.run`: run folder, ``progress.csv``
+columns, held-out evaluation, atomic checkpoints, resume, NaN and signal handling); only
+the collect and the update differ. One iteration: collect E whole episodes side by side (the same
 episode seeds as PPO's iteration i), every env step's E joint transitions into the replay
 buffer, then ``updates_per_iteration`` MADDPG gradient steps (``stagrl.algorithms.maddpg``).
 So ``iterations`` counts the same env steps as PPO: 64 iterations x 8 envs x 300 steps =
@@ -21,16 +21,12 @@ from __future__ import annotations
 import copy
 import os
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from tqdm.auto import tqdm
 
-from stagrl.algorithms import get_algorithm
 from stagrl.algorithms.maddpg import (
     MADDPGConfig,
     ReplayBuffer,
@@ -39,22 +35,9 @@ from stagrl.algorithms.maddpg import (
     explore,
     maddpg_step,
 )
-from stagrl.algorithms.ppo import NonFiniteError, check_parameters
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
-from stagrl.experiments.train import (
-    CHECKPOINT,
-    PROGRESS,
-    _check_budget,
-    _episode_means,
-    _Log,
-    _resolve_configs,
-    _set_rng,
-    checkpoint_payload,
-    evaluate_actor,
-    save_checkpoint,
-    train_seeds,
-)
+from stagrl.experiments.run_loop import RunConfig, rng_state, run, save_checkpoint, set_rng
 from stagrl.models.mlp import global_input, local_dim, local_input, state_dim
 
 REPLAY = "replay.pt"
@@ -87,19 +70,11 @@ class MADDPGLearner:
         return {"actor": self.actor_optim, "critic": self.critic_optim}
 
     def state_dict(self) -> dict[str, Any]:
-        import random
-
-        np_state = np.random.get_state()
         return {
             **{k: v.state_dict() for k, v in self.nets.items()},
             "actor_optim": self.actor_optim.state_dict(),
             "critic_optim": self.critic_optim.state_dict(),
-            "rng": {
-                "generator": self.generator.get_state(),
-                "torch": torch.get_rng_state(),
-                "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
-                "python": random.getstate(),
-            },
+            "rng": rng_state(self.generator),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -107,10 +82,10 @@ class MADDPGLearner:
             net.load_state_dict(state[key])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.critic_optim.load_state_dict(state["critic_optim"])
-        _set_rng(state["rng"], self.generator)
+        set_rng(state["rng"], self.generator)
 
 
-# ---------------------------------------------------------------------- the loop
+# ---------------------------------------------------------------------- the trainer
 def train_maddpg(
     algo: str = "maddpg",
     scenario: ScenarioConfig | None = None,
@@ -122,7 +97,7 @@ def train_maddpg(
     iterations: int | None = None,
     seed: int = 0,
     resume: bool = False,
-    progress: bool = True,
+    progress: bool | str = True,
     *,
     eval_every: int = 10,
     eval_episodes: int = 16,
@@ -130,147 +105,62 @@ def train_maddpg(
 ) -> dict[str, Any]:
     """Train MADDPG until ``iterations`` iterations or ``minutes`` in all (as
     :func:`stagrl.experiments.train.train`, whose return value this mirrors)."""
-    # -- setup: check arguments, resolve configs (from the checkpoint on resume)
-    spec = get_algorithm(algo)
-    if spec.trainer != "maddpg":
-        raise ValueError(f"{algo} is not trained with MADDPG (see stagrl.experiments.train)")
-    _check_budget(minutes, iterations, seed, eval_every, eval_episodes, checkpoint_every_s)
-    out = Path(out_dir)
-    ckpt_path, csv_path, replay_path = out / CHECKPOINT, out / PROGRESS, out / REPLAY
-    saved, scenario, cfg, actor_config, critic_config = _resolve_configs(
-        out, resume, algo, seed, spec, scenario, maddpg_config, actor_config, critic_config,
-        ("MADDPG config", "maddpg", MADDPGConfig),
+    rc = RunConfig(
+        minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
+        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
     )  # fmt: skip
+    plugin = MADDPGTrainer()
+    return run(plugin, algo, scenario, maddpg_config, actor_config, critic_config, out_dir, rc)
 
-    # -- models, targets, optimisers, RNG, replay buffer
-    torch.manual_seed(seed)
-    actor = spec.make_actor(actor_config, scenario)
-    critic = spec.make_critic(critic_config, scenario)
-    learner = MADDPGLearner(
-        actor,
-        critic,
-        copy.deepcopy(actor),
-        copy.deepcopy(critic),
-        torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr),
-        torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr),
-        torch.Generator().manual_seed(seed),
-    )
-    k_pad, cap, n = actor_config.k_pad, critic_config.task_cap, scenario.num_agents
-    buffer = ReplayBuffer(cfg.buffer_size, n, local_dim(k_pad), k_pad, state_dim(n, cap))
-    it, env_steps, wall_before = 0, 0, 0.0
-    if saved is not None:
-        learner.load_state_dict(saved)
-        it, env_steps, wall_before = saved["iteration"], saved["env_steps"], saved["wall_s"]
-        _load_replay(buffer, replay_path, it)
-    configs = {
-        "algo": algo,
-        "seed": seed,
-        "scenario": scenario.to_dict(),
-        "maddpg": cfg.to_dict(),
-        "actor_config": actor_config.to_dict(),
-        "critic_config": critic_config.to_dict(),
-    }
-    log = _Log(out, csv_path, it, resume)
-    env = SwarmEnv(scenario, num_envs=cfg.num_envs)
-    nets = learner.nets
-    t_start = time.perf_counter()
 
-    def wall() -> float:
-        return wall_before + time.perf_counter() - t_start
+class MADDPGTrainer:
+    """MADDPG's collect (exploration, every joint transition into the replay) and update
+    (gradient steps on replayed minibatches) for :func:`~stagrl.experiments.run_loop.run`.
+    The replay buffer is written beside the checkpoint (``replay.pt``) when it matches it."""
 
-    def save(snapshot: dict[str, Any], with_replay: bool) -> None:
-        save_checkpoint(snapshot, ckpt_path)
-        if with_replay:
-            payload = {"iteration": snapshot["iteration"], "buffer": buffer.state_dict()}
-            save_checkpoint(payload, replay_path)
+    trainer = "maddpg"
+    config = ("MADDPG config", "maddpg", MADDPGConfig)
 
-    snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())  # type: ignore[arg-type]
-    on_disk, last_save = it, time.perf_counter()
-    clean = True  # the replay buffer matches the snapshot (False while an iteration runs)
-    row: dict[str, Any] = {}
-    bar = tqdm(
-        total=iterations, initial=it, unit="it", desc=algo, disable=not progress, dynamic_ncols=True
-    )
-    try:
-        while (iterations is None or it < iterations) and (
-            minutes is None or wall() < 60.0 * minutes
-        ):
-            check_parameters(nets, f" before iteration {it + 1}")
-            clean = False
+    def make_learner(self, spec, scenario, cfg, actor_config, critic_config, seed, out, saved):
+        actor = spec.make_actor(actor_config, scenario)
+        critic = spec.make_critic(critic_config, scenario)
+        learner = MADDPGLearner(
+            actor,
+            critic,
+            copy.deepcopy(actor),
+            copy.deepcopy(critic),
+            torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr),
+            torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr),
+            torch.Generator().manual_seed(seed),
+        )
+        self.cfg = cfg
+        self.k_pad, self.cap = actor_config.k_pad, critic_config.task_cap
+        n = scenario.num_agents
+        self.buffer = ReplayBuffer(
+            cfg.buffer_size, n, local_dim(self.k_pad), self.k_pad, state_dim(n, self.cap)
+        )
+        if saved is not None:
+            learner.load_state_dict(saved)
+            _load_replay(self.buffer, Path(out) / REPLAY, saved["iteration"])
+        return learner
 
-            # -- collect: E episodes with exploration, every joint transition into the replay
-            t0 = time.perf_counter()
-            seeds = train_seeds(seed, it, cfg.num_envs)
-            episode, diag = collect(env, learner, buffer, seeds, env_steps, cfg, k_pad, cap)
-            t1 = time.perf_counter()
+    def collect(self, env, learner, seeds, env_steps):
+        episode, diag = collect(
+            env, learner, self.buffer, seeds, env_steps, self.cfg, self.k_pad, self.cap
+        )
+        return None, episode, diag
 
-            # -- update: MADDPG gradient steps on replayed minibatches
-            stats = _update(buffer, learner, k_pad, cfg)
-            check_parameters(nets, f" after iteration {it + 1}")
-            t2 = time.perf_counter()
-            it += 1
-            env_steps += env.cfg.horizon * cfg.num_envs
+    def update(self, data, learner):
+        return _update(self.buffer, learner, self.k_pad, self.cfg)
 
-            # -- evaluate: argmax actions on held-out seeds
-            done = (iterations is not None and it >= iterations) or (
-                minutes is not None and wall() >= 60.0 * minutes
-            )
-            evaluation: dict[str, float] = {}
-            if eval_every and (it % eval_every == 0 or done):
-                evaluation = evaluate_actor(actor, scenario, eval_episodes)
-                actor.pop_counters()
-            t3 = time.perf_counter()
+    def after_eval(self, learner) -> None:
+        learner.actor.pop_counters()
 
-            # -- log (PPO-only columns stay empty)
-            row = {
-                "iteration": it,
-                "env_steps": env_steps,
-                "wall_s": round(wall(), 2),
-                **_episode_means(episode),
-                **{
-                    k.replace("loss_", "loss/").replace("grad_norm_", "grad_norm/"): v
-                    for k, v in stats.items()
-                },
-                **diag,
-                "time/rollout_s": t1 - t0,
-                "time/update_s": t2 - t1,
-                "time/eval_s": t3 - t2,
-                **{f"eval/{k}": v for k, v in evaluation.items()},
-            }
-            log.write(row)
-            bar.update(1)
-            bar.set_postfix(tcr=f"{row['tcr']:.1f}", eval_tcr=log.last_eval, refresh=False)
-
-            # -- checkpoint: in memory every iteration, on disk every few minutes and at the end
-            snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())  # type: ignore[arg-type]
-            clean = True
-            if done or time.perf_counter() - last_save >= checkpoint_every_s:
-                save(snapshot, with_replay=True)
-                on_disk, last_save = it, time.perf_counter()
-    except NonFiniteError as exc:
-        # the replay now holds the failed iteration's data: only the checkpoint is written
-        if snapshot["iteration"] > on_disk or not ckpt_path.exists():
-            save(snapshot, with_replay=False)
-        raise NonFiniteError(
-            f"training stopped: {exc}; last good checkpoint {ckpt_path} "
-            f"(iteration {snapshot['iteration']})"
-        ) from None
-    except KeyboardInterrupt:
-        if snapshot["iteration"] > on_disk or not ckpt_path.exists():
-            save(snapshot, with_replay=clean)
-        raise
-    finally:
-        bar.close()
-        log.close()
-    if snapshot["iteration"] > on_disk or not ckpt_path.exists():
-        save(snapshot, with_replay=True)
-    return {
-        "iteration": it,
-        "env_steps": env_steps,
-        "wall_s": wall(),
-        "checkpoint": str(ckpt_path),
-        "last": row,
-    }
+    def after_save(self, snapshot, out, complete) -> None:
+        # the replay goes with the checkpoint only when it holds exactly its data
+        if complete:
+            payload = {"iteration": snapshot["iteration"], "buffer": self.buffer.state_dict()}
+            save_checkpoint(payload, Path(out) / REPLAY)
 
 
 # ---------------------------------------------------------------------- collect / update

@@ -1,0 +1,558 @@
+"""One run loop for every trainer: budget, held-out evaluation, the log row, checkpoint
+cadence, interrupt and NaN handling, resume (PPO in ``stagrl.experiments.train``, MADDPG in
+``stagrl.experiments.train_maddpg`` plug in with their collect and update only).
+
+A run folder holds ``checkpoint.pt`` (atomic, every ``checkpoint_every_s`` and at the end),
+``progress.csv`` (one row per iteration, :data:`COLUMNS`), ``config.json`` (every config,
+the seed, versions) and ``tb/`` (TensorBoard, x-axis = env steps, hyper-parameters at the
+end). ``iterations`` and ``minutes`` are totals over the run, counting time before a
+resume, so rerunning an interrupted command with ``resume=True`` finishes the same run. A
+NaN or an infinity in a loss or a parameter stops training with :class:`NonFiniteError`
+(a ``ValueError``) and leaves the last good checkpoint; SIGINT and SIGTERM write the last
+completed iteration and raise ``KeyboardInterrupt``.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import math
+import os
+import random
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from stagrl import __version__
+from stagrl.algorithms import get_algorithm
+from stagrl.algorithms.ppo import NonFiniteError, PPOConfig, check_parameters
+from stagrl.config import ScenarioConfig
+from stagrl.env import SwarmEnv
+from stagrl.experiments.evaluate import EVAL_SEED, run_episodes
+from stagrl.policies.learned import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    LearnedPolicy,
+    obs_layout,
+    read_checkpoint,
+)
+from stagrl.utils import ConfigBase, atomic_write, doc_field, is_int
+
+COLUMNS = (
+    "iteration",
+    "env_steps",
+    "wall_s",
+    "episode_return",
+    "tcr",
+    "art",
+    "acr",
+    "loss/policy",
+    "loss/value",
+    "loss/entropy",
+    "loss/grad_penalty",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "explained_variance",
+    "grad_norm/actor",
+    "grad_norm/critic",
+    "decision_fraction",
+    "time/rollout_s",
+    "time/update_s",
+    "time/eval_s",
+    "eval/tcr",
+    "eval/art",
+    "eval/acr",
+    "eval/return",
+)
+CHECKPOINT = "checkpoint.pt"
+PROGRESS = "progress.csv"
+
+
+@dataclass(frozen=True)
+class RunConfig(ConfigBase):
+    """The run settings every trainer shares (the algorithm's own config is separate)."""
+
+    minutes: float | None = doc_field("wall-clock budget over the run (minutes)", default=None)
+    iterations: int | None = doc_field("iteration budget over the whole run", default=None)
+    seed: int = doc_field("training seed (models, sampling, episode seeds)", default=0)
+    resume: bool = doc_field("continue the run in the output folder", default=False)
+    progress: bool | str = doc_field(
+        "True: a progress bar; 'lines': one line per iteration on stderr; False: quiet",
+        default=True,
+    )
+    eval_every: int = doc_field("held-out evaluation every K iterations (0: never)", default=10)
+    eval_episodes: int = doc_field("held-out episodes per evaluation", default=16)
+    checkpoint_every_s: float = doc_field("seconds between checkpoints on disk", default=300.0)
+
+    def __post_init__(self) -> None:
+        _check_budget(self.minutes, self.iterations, self.seed, self.eval_every,
+                      self.eval_episodes, self.checkpoint_every_s)  # fmt: skip
+        self.need_bools("resume")
+        self.need(
+            self.progress in (True, False, "lines"),
+            f"progress must be True, False or 'lines', got {self.progress!r}",
+        )
+
+
+class Trainer(Protocol):
+    """What an algorithm plugs into :func:`run`.
+
+    ``trainer``: the ``AlgoSpec.trainer`` it serves; ``config``: (name, checkpoint key,
+    class) of its own config. ``make_learner`` builds the learner (``actor``, ``nets``,
+    ``state_dict``/``load_state_dict``); ``collect`` rolls out one iteration's episodes and
+    returns ``(data, info["episode"], row extras)``; ``update`` learns from the data and
+    returns the row's loss terms and diagnostics; ``after_save(snapshot, out, complete)``
+    writes what goes beside the checkpoint (``complete``: the learner's data matches it)."""
+
+    trainer: str
+    config: tuple[str, str, type]
+
+    def make_learner(self, spec, scenario, cfg, actor_config, critic_config, seed, out, saved): ...
+    def collect(self, env, learner, seeds, env_steps): ...
+    def update(self, data, learner): ...
+    def after_eval(self, learner) -> None: ...
+    def after_save(self, snapshot, out, complete) -> None: ...
+
+
+def rng_state(generator: torch.Generator) -> dict[str, Any]:
+    """Every random stream a run draws from: its generator, torch, numpy and Python's."""
+    np_state = np.random.get_state()
+    return {
+        "generator": generator.get_state(),
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+        "python": random.getstate(),
+    }
+
+
+# ---------------------------------------------------------------------- the loop
+def run(
+    plugin: Trainer,
+    algo: str,
+    scenario: ScenarioConfig | None,
+    algo_config: Any,
+    actor_config: Any,
+    critic_config: Any,
+    out_dir: str | os.PathLike[str],
+    rc: RunConfig,
+) -> dict[str, Any]:
+    """Train ``algo`` with ``plugin`` until the budget of ``rc`` (none: until interrupted).
+    Returns ``{"iteration", "env_steps", "wall_s", "checkpoint", "last": last CSV row}``."""
+    # -- setup: resolve configs (from the checkpoint on resume), learner, log
+    spec = get_algorithm(algo)
+    if spec.trainer != plugin.trainer:
+        raise ValueError(f"{algo} is trained with {spec.trainer}, not {plugin.trainer}")
+    out = Path(out_dir)
+    ckpt_path, csv_path = out / CHECKPOINT, out / PROGRESS
+    saved, scenario, cfg, actor_config, critic_config = resolve_configs(
+        out, rc.resume, algo, rc.seed, spec, scenario, algo_config, actor_config, critic_config,
+        plugin.config,
+    )  # fmt: skip
+    torch.manual_seed(rc.seed)
+    learner = plugin.make_learner(
+        spec, scenario, cfg, actor_config, critic_config, rc.seed, out, saved
+    )
+    it, env_steps, wall_before = 0, 0, 0.0
+    if saved is not None:
+        it, env_steps, wall_before = saved["iteration"], saved["env_steps"], saved["wall_s"]
+    configs = {
+        "algo": algo,
+        "seed": rc.seed,
+        "scenario": scenario.to_dict(),
+        plugin.config[1]: cfg.to_dict(),
+        "actor_config": actor_config.to_dict(),
+        "critic_config": critic_config.to_dict(),
+    }
+    log = RunLog(out, csv_path, it, env_steps, rc.resume)
+    write_run_config(out, configs)
+    env = SwarmEnv(scenario, num_envs=cfg.num_envs)
+    t_start = time.perf_counter()
+
+    def wall() -> float:
+        return wall_before + time.perf_counter() - t_start
+
+    def save(snapshot: dict[str, Any], complete: bool) -> None:
+        save_checkpoint(snapshot, ckpt_path)
+        plugin.after_save(snapshot, out, complete)
+
+    def over() -> bool:
+        return (rc.iterations is not None and it >= rc.iterations) or (
+            rc.minutes is not None and wall() >= 60.0 * rc.minutes
+        )
+
+    snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())
+    on_disk, last_save = it, time.perf_counter()
+    complete = True  # the learner's data (MADDPG's replay) matches the snapshot
+    row: dict[str, Any] = {}
+    bar = tqdm(
+        total=rc.iterations, initial=it, unit="it", desc=algo, disable=rc.progress is not True,
+        dynamic_ncols=True,
+    )  # fmt: skip
+    restore = _sigterm_as_interrupt()
+    try:
+        while not over():
+            check_parameters(learner.nets, f" before iteration {it + 1}")
+            complete = False
+
+            # -- collect: E episodes, the whole horizon
+            t0 = time.perf_counter()
+            seeds = train_seeds(rc.seed, it, cfg.num_envs)
+            data, episode, extras = plugin.collect(env, learner, seeds, env_steps)
+            t1 = time.perf_counter()
+
+            # -- update: the algorithm's own
+            stats = plugin.update(data, learner)
+            check_parameters(learner.nets, f" after iteration {it + 1}")
+            t2 = time.perf_counter()
+            it += 1
+            env_steps += env.cfg.horizon * cfg.num_envs
+
+            # -- evaluate: greedy actions on held-out seeds
+            done = over()
+            evaluation: dict[str, float] = {}
+            if rc.eval_every and (it % rc.eval_every == 0 or done):
+                evaluation = evaluate_actor(learner.actor, scenario, rc.eval_episodes)
+                plugin.after_eval(learner)
+            t3 = time.perf_counter()
+
+            # -- log
+            row = {
+                "iteration": it,
+                "env_steps": env_steps,
+                "wall_s": round(wall(), 2),
+                **_episode_means(episode),
+                **{
+                    k.replace("loss_", "loss/").replace("grad_norm_", "grad_norm/"): v
+                    for k, v in stats.items()
+                },
+                "time/rollout_s": t1 - t0,
+                "time/update_s": t2 - t1,
+                "time/eval_s": t3 - t2,
+                **{f"eval/{k}": v for k, v in evaluation.items()},
+                **extras,  # not in COLUMNS: TensorBoard only
+            }
+            log.write(row)
+            bar.update(1)
+            bar.set_postfix(tcr=f"{row['tcr']:.1f}", eval_tcr=log.last_eval, refresh=False)
+            if rc.progress == "lines":
+                print_progress(algo, row, log.last_eval, rc.iterations, rc.minutes, sys.stderr)
+
+            # -- checkpoint: in memory every iteration, on disk every few minutes and at the end
+            snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())
+            complete = True
+            if done or time.perf_counter() - last_save >= rc.checkpoint_every_s:
+                save(snapshot, True)
+                on_disk, last_save = it, time.perf_counter()
+    except NonFiniteError as exc:
+        # the learner's data now holds the failed iteration's: only the checkpoint is written
+        if snapshot["iteration"] > on_disk or not ckpt_path.exists():
+            save(snapshot, False)
+        raise NonFiniteError(
+            f"training stopped: {exc}; last good checkpoint {ckpt_path} "
+            f"(iteration {snapshot['iteration']})"
+        ) from None
+    except KeyboardInterrupt:
+        if snapshot["iteration"] > on_disk or not ckpt_path.exists():
+            save(snapshot, complete)
+        raise
+    finally:
+        restore()
+        bar.close()
+        log.close(configs, row)
+    if snapshot["iteration"] > on_disk or not ckpt_path.exists():
+        save(snapshot, True)
+    return {
+        "iteration": it,
+        "env_steps": env_steps,
+        "wall_s": wall(),
+        "checkpoint": str(ckpt_path),
+        "last": row,
+    }
+
+
+def _sigterm_as_interrupt():
+    """While the loop runs, SIGTERM (``timeout``, Docker, Slurm) is handled as SIGINT: the
+    last completed iteration is written. Returns the function that restores the handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
+
+
+def train_seeds(seed: int, iteration: int, num_envs: int) -> list[int]:
+    """Episode seeds of the ``iteration``-th iteration (0-based): all below ``EVAL_SEED``."""
+    return [(seed * 10_000 + iteration * num_envs + e) % EVAL_SEED for e in range(num_envs)]
+
+
+def evaluate_actor(
+    actor: torch.nn.Module, scenario: ScenarioConfig, episodes: int
+) -> dict[str, float]:
+    """Greedy (argmax) episodes on seeds ``EVAL_SEED, ...``: mean tcr, art, acr, return."""
+    policy = LearnedPolicy.from_actor(scenario, actor, deterministic=True)
+    actor.eval()
+    res = run_episodes(policy, scenario, episodes, EVAL_SEED, num_envs=episodes, progress=False)
+    return {k: _nanmean(torch.from_numpy(res[k])) for k in ("tcr", "art", "acr", "return")}
+
+
+
+def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike[str]) -> Path:
+    """``torch.save`` to a temporary file in the same folder, then an atomic rename: a
+    crash never leaves a half-written checkpoint, and the old one stays until replaced."""
+    return atomic_write(path, lambda fh: torch.save(payload, fh), binary=True)
+
+
+def checkpoint_payload(
+    configs: dict[str, Any], learner: Any, iteration: int, env_steps: int, wall_s: float
+) -> dict[str, Any]:
+    """The checkpoint dict (a deep copy: later training does not change it). ``configs``
+    holds ``algo``, ``seed`` and the four configs as dicts (keys ``scenario``, ``ppo``,
+    ``actor_config``, ``critic_config``)."""
+    return copy.deepcopy(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "format_version": CHECKPOINT_VERSION,
+            "stagrl_version": __version__,
+            "torch_version": str(torch.__version__),
+            "obs_layout": obs_layout(),
+            **configs,
+            "iteration": iteration,
+            "env_steps": env_steps,
+            "wall_s": wall_s,
+            **learner.state_dict(),
+        }
+    )
+
+
+def set_rng(state: dict[str, Any], generator: torch.Generator) -> None:
+    generator.set_state(state["generator"])
+    torch.set_rng_state(state["torch"])
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def pop_counters(module: torch.nn.Module) -> dict[str, float]:
+    """The module's counters since the last call (``pop_counters()``, e.g. the MLP actor's
+    zero-padding drops); ``{}`` for modules without any."""
+    pop = getattr(module, "pop_counters", None)
+    return pop() if callable(pop) else {}
+
+
+def resolve_configs(
+    out, resume, algo, seed, spec, scenario, algo_cfg, actor_config, critic_config,
+    algo_config=("PPO config", "ppo", PPOConfig),
+):  # fmt: skip
+    """The run's checkpoint (``None`` for a new run) and its configs: taken from the
+    checkpoint on resume (given ones must match), defaults otherwise, input widths
+    calibrated for a new run of an algorithm that needs it; creates ``out``.
+    ``algo_config``: (name, checkpoint key, class) of the trainer's own config."""
+    ckpt_path = out / CHECKPOINT
+    saved: dict[str, Any] | None = None
+    if resume:
+        saved = read_checkpoint(ckpt_path, algo=algo)
+        scenario, algo_cfg, actor_config, critic_config = _match_saved(
+            saved, seed, scenario, algo_cfg, actor_config, critic_config, spec, algo_config
+        )
+    elif ckpt_path.exists():
+        raise ValueError(
+            f"{out} already holds a run ({CHECKPOINT}); resume it or use another output folder"
+        )
+    kind = algo_config[2]
+    scenario = scenario if scenario is not None else ScenarioConfig()
+    cfg = algo_cfg if algo_cfg is not None else kind()
+    actor_config = actor_config if actor_config is not None else spec.actor_config()
+    critic_config = critic_config if critic_config is not None else spec.critic_config()
+    if saved is None and spec.calibrate is not None:
+        # fixed input widths (MLP baselines): measured once, recorded in the configs
+        actor_config, critic_config = spec.calibrate(
+            actor_config, critic_config, scenario, train_seeds(seed, 0, cfg.num_envs)
+        )
+    for name, value, want in (
+        ("scenario", scenario, ScenarioConfig),
+        (f"{algo_config[1]}_config", cfg, kind),
+        ("actor_config", actor_config, spec.actor_config),
+        ("critic_config", critic_config, spec.critic_config),
+    ):
+        if not isinstance(value, want):
+            raise ValueError(f"{name} must be a {want.__name__}, got {type(value).__name__}")
+    out.mkdir(parents=True, exist_ok=True)
+    return saved, scenario, cfg, actor_config, critic_config
+
+
+def _match_saved(
+    saved, seed, scenario, ppo_config, actor_config, critic_config, spec,
+    algo_config=("PPO config", "ppo", PPOConfig),
+):  # fmt: skip
+    """Configs of the run being resumed; a given config must equal the saved one.
+    ``algo_config``: (name, checkpoint key, class) of the trainer's own config."""
+    if saved["seed"] != seed:
+        raise ValueError(f"checkpoint was trained with seed {saved['seed']}, got seed {seed}")
+    out = []
+    for name, given, key, kind in (
+        ("scenario", scenario, "scenario", ScenarioConfig),
+        (algo_config[0], ppo_config, algo_config[1], algo_config[2]),
+        ("actor config", actor_config, "actor_config", spec.actor_config),
+        ("critic config", critic_config, "critic_config", spec.critic_config),
+    ):
+        stored_dict = dict(saved[key])
+        if key == "ppo" and "engine" not in stored_dict:
+            stored_dict["engine"] = "step"  # runs from before the decision engine
+        stored = kind.from_dict(stored_dict)
+        if given is not None and given.to_dict() != stored.to_dict():
+            diff = [
+                f"{k}={v!r} (checkpoint {stored.to_dict()[k]!r})"
+                for k, v in given.to_dict().items()
+                if stored.to_dict()[k] != v
+            ]
+            raise ValueError(f"checkpoint was trained with another {name}: {', '.join(diff)}")
+        out.append(stored)
+    return tuple(out)
+
+
+class RunLog:
+    """``progress.csv`` (appended on resume, rows past the checkpoint dropped) and
+    TensorBoard when it is installed."""
+
+    def __init__(
+        self, out: Path, csv_path: Path, iteration: int, env_steps: int, resume: bool
+    ) -> None:
+        rows: list[dict[str, str]] = []
+        if resume and csv_path.exists():
+            with csv_path.open(newline="") as fh:
+                rows = [r for r in csv.DictReader(fh) if int(r["iteration"]) <= iteration]
+        tmp = csv_path.with_name(f".{csv_path.name}.tmp")
+        with tmp.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, COLUMNS, extrasaction="ignore", restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, csv_path)
+        self.last_eval = next((r["eval/tcr"] for r in reversed(rows) if r.get("eval/tcr")), "-")
+        self._fh = csv_path.open("a", newline="")
+        self._csv = csv.DictWriter(self._fh, COLUMNS, extrasaction="ignore", restval="")
+        self._tb = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            print(
+                "stagrl: tensorboard is not installed; logging to progress.csv only",
+                file=sys.stderr,
+            )
+        else:
+            # x-axis: env steps, so runs with different --num-envs line up
+            self._tb = SummaryWriter(str(out / "tb"), purge_step=env_steps + 1)
+
+    def write(self, row: dict[str, Any]) -> None:
+        self._csv.writerow({k: _fmt(v) for k, v in row.items()})
+        self._fh.flush()
+        if "eval/tcr" in row:
+            self.last_eval = f"{row['eval/tcr']:.1f}"
+        if self._tb is not None:
+            for key, value in row.items():
+                if key != "env_steps" and isinstance(value, int | float) and math.isfinite(value):
+                    self._tb.add_scalar(key, value, row["env_steps"])
+
+    def close(self, configs: dict[str, Any], last: dict[str, Any]) -> None:
+        """Close the CSV; TensorBoard gets the run's hyper-parameters beside its last metrics."""
+        self._fh.close()
+        if self._tb is not None:
+            if last:
+                hparams = {
+                    f"{group}/{k}": v
+                    for group in ("ppo", "maddpg", "actor_config", "critic_config", "scenario")
+                    for k, v in configs.get(group, {}).items()
+                    if isinstance(v, int | float | str | bool)
+                }
+                hparams["seed"] = configs["seed"]
+                metrics = {
+                    f"hparam/{k}": v
+                    for k, v in last.items()
+                    if k in ("tcr", "eval/tcr", "eval/acr", "episode_return")
+                    and isinstance(v, int | float) and math.isfinite(v)
+                }  # fmt: skip
+                self._tb.add_hparams(hparams, metrics, run_name=".", global_step=last["env_steps"])
+            self._tb.close()
+
+
+def write_run_config(out: Path, configs: dict[str, Any]) -> Path:
+    """``out/config.json``: every config of the run, its seed and the package versions."""
+    import json
+
+    payload = {
+        **configs,
+        "stagrl_version": __version__,
+        "torch_version": str(torch.__version__),
+        "python": sys.version.split()[0],
+    }
+    return atomic_write(out / "config.json", lambda fh: json.dump(payload, fh, indent=2))
+
+
+def print_progress(
+    algo: str, row: dict[str, Any], last_eval: str, iterations: int | None,
+    minutes: float | None, file: Any = None,
+) -> None:  # fmt: skip
+    """One line per iteration (when stderr is not a terminal): iteration, env steps, wall
+    time, the budget's ETA, train and last held-out TCR."""
+    done = row["iteration"] / iterations if iterations else None
+    if minutes:
+        done = max(done or 0.0, row["wall_s"] / (60.0 * minutes))
+    eta = f"{row['wall_s'] * (1 - done) / done / 60:.1f} min" if done else "?"
+    print(
+        f"{algo}: iteration {row['iteration']}, {row['env_steps']:,} env-steps, "
+        f"{row['wall_s'] / 60:.1f} min, ETA {eta}; train TCR {row.get('tcr', math.nan):.1f}%, "
+        f"eval TCR {last_eval}",
+        file=file, flush=True,
+    )  # fmt: skip
+
+
+def _episode_means(episode: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Training-episode means for the CSV (``episode_return``: the team return)."""
+    keys = {"episode_return": "return", "tcr": "tcr", "art": "art", "acr": "acr"}
+    return {k: _nanmean(episode[m]) for k, m in keys.items()}
+
+
+def _nanmean(x: torch.Tensor) -> float:
+    x = x.double()
+    x = x[torch.isfinite(x)]
+    return float(x.mean()) if x.numel() else math.nan
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return value
+
+
+def _check_budget(minutes, iterations, seed, eval_every, eval_episodes, checkpoint_every_s):
+    if minutes is not None and not (
+        isinstance(minutes, int | float)
+        and not isinstance(minutes, bool)
+        and math.isfinite(minutes)
+        and minutes > 0
+    ):
+        raise ValueError(f"minutes must be a number > 0, got {minutes!r}")
+    if iterations is not None and not (is_int(iterations) and iterations > 0):
+        raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
+    if not (is_int(seed) and seed >= 0):
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if not (is_int(eval_every) and eval_every >= 0):
+        raise ValueError(f"eval_every must be an integer >= 0, got {eval_every!r}")
+    if not (is_int(eval_episodes) and eval_episodes > 0):
+        raise ValueError(f"eval_episodes must be a positive integer, got {eval_episodes!r}")
+    if not (isinstance(checkpoint_every_s, int | float) and checkpoint_every_s >= 0):
+        raise ValueError(f"checkpoint_every_s must be >= 0, got {checkpoint_every_s!r}")
