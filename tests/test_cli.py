@@ -230,3 +230,12 @@ def test_bench_policy_runs(capsys: pytest.CaptureFixture[str]) -> None:
     assert "p50" in out
     rc, _, err = run(capsys, "bench", "policy", "--policy", "nope")
     assert rc == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_bench_train_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--threads", "1", "bench", "train", "stagrl", "--num-envs", "2", "--agents", "3",
+            "--iterations", "1", "--set", "epochs=1"]  # fmt: skip
+    assert cli.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "agent-steps/s" in out and "rollout" in out and "simulator" in out
+    assert cli.main(["bench", "train", "nope"]) == 2

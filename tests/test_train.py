@@ -2,6 +2,7 @@
 task that PPO must learn."""
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -328,3 +329,44 @@ def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch, engine: str) -> 
           progress=False)  # fmt: skip
     learned = LearnedPolicy(PROBE, checkpoint=tmp_path / "checkpoint.pt")
     assert p_urgent(learned.actor) > 0.9
+
+
+def test_sigterm_writes_the_last_iteration_and_resume_matches_a_straight_run(tmp_path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def argv(out: Path, iterations: int, *extra: str) -> list[str]:
+        return [sys.executable, "-m", "stagrl.cli", "--threads", "1", "train", "stagrl",
+                "--agents", "3", "--set", "horizon=10", "--num-envs", "2", "--ppo", "epochs=1",
+                "--eval-every", "0", "--out", str(out), "--iterations", str(iterations),
+                *extra]  # fmt: skip
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(argv(killed, 100_000), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)  # fmt: skip
+    progress = killed / "progress.csv"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (
+        not progress.exists() or len(progress.read_text().splitlines()) < 3
+    ):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "interrupted" in err
+    done = load(killed / "checkpoint.pt")["iteration"]
+    assert done >= 2
+    # resumed to done + 1 iterations: the same weights as a straight run of done + 1
+    resumed = subprocess.run(argv(killed, done + 1, "--resume"), capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr
+    straight = subprocess.run(argv(tmp_path / "straight", done + 1), capture_output=True,
+                              text=True)  # fmt: skip
+    assert straight.returncode == 0, straight.stderr
+    a, b = load(killed / "checkpoint.pt"), load(tmp_path / "straight" / "checkpoint.pt")
+    assert a["iteration"] == b["iteration"] == done + 1
+    for key in ("actor", "critic"):
+        for name, tensor in a[key].items():
+            assert torch.equal(tensor, b[key][name]), f"{key}.{name}"
+    config = json.loads((killed / "config.json").read_text())
+    assert config["seed"] == 0 and config["ppo"]["epochs"] == 1 and config["stagrl_version"]
