@@ -3,7 +3,7 @@
 import torch
 from conftest import SMALL, greedy_actions
 
-from stagrl import SwarmEnv
+from stagrl import ScenarioConfig, SwarmEnv
 
 
 def run(cfg, num_envs, seed=None, seeds=None, steps=None):
@@ -46,3 +46,40 @@ def test_reset_moves_on_to_next_seeds():
     assert env.seeds == [6, 7]
     env.reset(seed=4)
     assert env.seeds == [4, 5]
+
+
+def test_observation_matches_its_spec() -> None:
+    # every key of SwarmEnv's observation is in OBS_SPEC with its dtype, shape and padding,
+    # and the env module's docstring table lists exactly those keys with those shapes
+    import re
+
+    from stagrl.env import swarm_env
+    from stagrl.env.observation import OBS_SPEC
+    from stagrl.policies import make_policy
+
+    cfg = ScenarioConfig(num_agents=6, arrival_rate=1.0, horizon=40)
+    env, greedy = SwarmEnv(cfg, num_envs=3, seed=2), make_policy("greedy", cfg)
+    obs = env.reset()
+    greedy.reset(3)
+    for _ in range(25):
+        obs, _, _, _ = env.step(greedy.act(obs))
+    assert set(obs) == {key.name for key in OBS_SPEC}
+    e, n = 3, cfg.num_agents
+    k, a = obs["task_mask"].shape[-1], obs["global_task_mask"].shape[-1]
+    assert k > 0 and a > 0
+    slot_pad = ~obs["task_mask"]  # [E, N, K]
+    task_pad = ~obs["global_task_mask"]  # [E, A]
+    for key in OBS_SPEC:
+        x = obs[key.name]
+        assert x.dtype == key.dtype, key.name
+        assert tuple(x.shape) == key.shape(e, n, k, a), key.name
+        pad = {"slot": slot_pad, "task": task_pad}.get(key.scope)
+        if pad is not None and bool(pad.any()):
+            assert bool((x[pad] == key.pad).all()), key.name
+    table = dict(re.findall(r"^``(\w+)``\s+(\[[^\]]*\])", swarm_env.__doc__, re.MULTILINE))
+    assert set(table) == {key.name for key in OBS_SPEC}
+    letters = {"agent": "[E, N", "slot": "[E, N, K", "action": "[E, N, K+1", "task": "[E, A",
+               "env": "[E"}  # fmt: skip
+    for key in OBS_SPEC:
+        width = "" if key.width is None else f", {key.width}"
+        assert table[key.name] == letters[key.scope] + width + "]", key.name

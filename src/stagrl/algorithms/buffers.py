@@ -17,22 +17,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-# SwarmEnv observation keys (stagrl.env.swarm_env): per-agent local ones [E, N, ...] feed
-# the decentralised actor; slot-indexed ones share the K (resp. A) dim that padding widens
-LOCAL_KEYS = (
-    "agent",
-    "tasks",
-    "edges",
-    "claims",
-    "task_mask",
-    "task_id",
-    "action_mask",
-    "free",
-    "target",
-    "in_service",
-)
-SLOT_KEYS = ("tasks", "edges", "claims", "task_mask", "task_id", "action_mask")  # dim 3: [L,B,N,K]
-GLOBAL_SLOT_KEYS = ("global_tasks", "global_task_mask", "global_task_id")  # dim 1 of [B, A]
+# SwarmEnv observation keys (stagrl.env.observation.OBS_SPEC): per-agent local ones
+# [E, N, ...] feed the decentralised actor; slot-indexed ones share the K (resp. A) dim
+# that padding widens
+from stagrl.env.observation import GLOBAL_SLOT_KEYS, LOCAL_KEYS, SLOT_KEYS
 
 
 def _fill(dtype: torch.dtype) -> bool | int | float:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 
 import torch
 
@@ -26,6 +27,70 @@ TASK_FEATURES = 5  # [x, y, tau_req, tau_rem, tau_rem/tau_req]     (eq. 11)
 EDGE_FEATURES = 3  # [unit(p_i - p_k) (2), |p_i - p_k|]             (eq. 12)
 GLOBAL_TASK_FEATURES = 6  # eq. 11 features + [in_service]
 CLAIM_FEATURES = 3  # [claimed by a heard neighbour, its lead, a heard free agent is nearer] (ours)
+
+
+@dataclass(frozen=True)
+class ObsKey:
+    """One entry of the ``SwarmEnv`` observation.
+
+    ``scope``: ``"agent"`` ``[E, N]``, ``"slot"`` ``[E, N, K]`` (the observed-task slots),
+    ``"action"`` ``[E, N, K+1]``, ``"task"`` ``[E, A]`` (the global task columns), ``"env"``
+    ``[E]``; then ``width`` trailing features (None: none). ``pad``: the value of padding
+    slots / columns (and what buffers pad with). ``local``: read by decentralised actors."""
+
+    name: str
+    scope: str
+    dtype: torch.dtype
+    width: int | None
+    pad: bool | int | float
+    local: bool
+    doc: str
+
+    def shape(self, e: int, n: int, k: int, a: int) -> tuple[int, ...]:
+        lead = {"agent": (e, n), "slot": (e, n, k), "action": (e, n, k + 1), "task": (e, a),
+                "env": (e,)}[self.scope]  # fmt: skip
+        return lead if self.width is None else (*lead, self.width)
+
+
+# The observation, in one place: the env's docstring table, the buffers' padding and
+# trimming, the models' shape checks and the checkpoint layout read it (tests hold the env
+# to it).
+OBS_SPEC: tuple[ObsKey, ...] = (
+    ObsKey("agent", "agent", torch.float32, AGENT_FEATURES, 0.0, True,
+           "s_i^a = [x, y, vx, vy, psi, e] normalised"),
+    ObsKey("tasks", "slot", torch.float32, TASK_FEATURES, 0.0, True,
+           "eq. 11 node features of observed tasks"),
+    ObsKey("edges", "slot", torch.float32, EDGE_FEATURES, 0.0, True,
+           "eq. 12 edge features [unit(p_i-p_k), d/R_obs]"),
+    ObsKey("claims", "slot", torch.float32, CLAIM_FEATURES, 0.0, True,
+           "neighbour intent [claimed, lead, nearer_free] (ours)"),
+    ObsKey("task_mask", "slot", torch.bool, None, False, True, "slot holds an observed task"),
+    ObsKey("task_id", "slot", torch.long, None, -1, True,
+           "episode-unique task id (-1 in padding)"),
+    ObsKey("action_mask", "action", torch.bool, None, False, True,
+           "index 0 (idle) always valid"),
+    ObsKey("free", "agent", torch.bool, None, False, True,
+           "agent may choose this step (no committed task)"),
+    ObsKey("target", "agent", torch.long, None, -1, True, "current target task id (-1 none)"),
+    ObsKey("in_service", "agent", torch.bool, None, False, True,
+           "agent is serving its target"),
+    ObsKey("global_tasks", "task", torch.float32, GLOBAL_TASK_FEATURES, 0.0, False,
+           "all arrived open tasks: eq. 11 + [in_service]"),
+    ObsKey("global_task_mask", "task", torch.bool, None, False, False, "real task column"),
+    ObsKey("global_task_id", "task", torch.long, None, -1, False, "(-1 in padding)"),
+    ObsKey("global_target", "agent", torch.long, None, -1, False,
+           "column of global_tasks targeted (-1 none)"),
+    ObsKey("time", "env", torch.float32, None, 0.0, False, "simulation time t (s)"),
+)  # fmt: skip
+OBS_KEYS = {key.name: key for key in OBS_SPEC}
+LOCAL_KEYS = tuple(key.name for key in OBS_SPEC if key.local)  # what actors read
+SLOT_KEYS = tuple(key.name for key in OBS_SPEC if key.scope in ("slot", "action"))
+GLOBAL_SLOT_KEYS = tuple(key.name for key in OBS_SPEC if key.scope == "task")
+
+
+def obs_layout() -> dict[str, int]:
+    """Feature widths of the observation (recorded in checkpoints)."""
+    return {key.name: key.width for key in OBS_SPEC if key.width is not None}
 
 
 def _use_kernels(backend: str) -> bool:

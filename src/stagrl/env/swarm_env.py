@@ -10,6 +10,7 @@ key                           shape            meaning
 ``agent``                     [E, N, 6]  f32   s_i^a = [x, y, vx, vy, psi, e] normalised
 ``tasks``                     [E, N, K, 5] f32 eq. 11 node features of observed tasks
 ``edges``                     [E, N, K, 3] f32 eq. 12 edge features [unit(p_i-p_k), d/R_obs]
+``claims``                    [E, N, K, 3] f32 neighbour intent [claimed, lead, nearer_free] (ours)
 ``task_mask``                 [E, N, K] bool   slot holds an observed task
 ``task_id``                   [E, N, K] long   episode-unique task id (-1 in padding)
 ``action_mask``               [E, N, K+1] bool index 0 (idle) always valid
@@ -23,9 +24,11 @@ key                           shape            meaning
 ``time``                      [E] f32          simulation time t (s)
 ============================  ===============  ==============================================
 
-Observed tasks (eq. 2) are the arrived tasks that nobody serves with
-``|p_i - p_k| <= R_obs``, nearest first. K is the largest count in the batch (or
-``max_obs_tasks`` if set; what the cap drops is counted in ``info["dropped_obs_tasks"]``).
+The table is ``stagrl.env.observation.OBS_SPEC`` (which buffers, models and checkpoints
+read; a test holds the env and this table to it). Observed tasks (eq. 2) are the arrived
+tasks that nobody serves with ``|p_i - p_k| <= R_obs``, nearest first. K is the largest
+count in the batch (or ``max_obs_tasks`` if set; what the cap drops is counted in
+``info["dropped_obs_tasks"]``).
 
 Actions (eq. 3, :meth:`SwarmEnv.step`): ``LongTensor [E, N]``; a free agent's ``0`` = idle
 (fly home: the patrol behaviour), ``k >= 1`` = commit to slot k-1 of its last observation.

@@ -292,8 +292,6 @@ def _sigterm_as_interrupt():
     return lambda: signal.signal(signal.SIGTERM, previous)
 
 
-
-
 def train_seeds(seed: int, iteration: int, num_envs: int) -> list[int]:
     """Episode seeds of the ``iteration``-th iteration (0-based): all below ``EVAL_SEED``."""
     return [(seed * 10_000 + iteration * num_envs + e) % EVAL_SEED for e in range(num_envs)]
@@ -307,7 +305,6 @@ def evaluate_actor(
     actor.eval()
     res = run_episodes(policy, scenario, episodes, EVAL_SEED, num_envs=episodes, progress=False)
     return {k: _nanmean(torch.from_numpy(res[k])) for k in ("tcr", "art", "acr", "return")}
-
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike[str]) -> Path:

@@ -12,7 +12,7 @@ key                shape               use
 ``agent``          [B, N, 6]  f32      h_i^a, agent node features
 ``tasks``          [B, N, K, 5] f32    h_k^m, eq. 11 task node features
 ``edges``          [B, N, K, 3] f32    E_ik, eq. 12 edge features
-``claims``         [B, N, K, 2] f32    neighbour intent (ours; read when ``intent``)
+``claims``         [B, N, K, 3] f32    neighbour intent (ours; read when ``intent``)
 ``task_mask``      [B, N, K] bool      slot holds an observed task
 ``task_id``        [B, N, K] long      episode-unique id (-1 padding): follows the gate
 ``action_mask``    [B, N, K+1] bool    legal actions; index 0 = idle
@@ -41,7 +41,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
-from stagrl.env.observation import AGENT_FEATURES, CLAIM_FEATURES, EDGE_FEATURES, TASK_FEATURES
+from stagrl.env.observation import (
+    AGENT_FEATURES,
+    CLAIM_FEATURES,
+    EDGE_FEATURES,
+    LOCAL_KEYS,
+    TASK_FEATURES,
+)
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
@@ -49,8 +55,6 @@ MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no N
 # count: K <= 1, 2, 4, 8, 16, more
 BUCKET_MIN_ROWS = 256
 BUCKET_EDGES = (1, 2, 4, 8, 16)
-# the observation keys the actor reads (all [B, N, ...])
-ACTOR_KEYS = ("agent", "tasks", "edges", "claims", "task_mask", "task_id", "action_mask", "free")
 
 
 @dataclass(frozen=True)
@@ -197,7 +201,7 @@ class STGGAActor(nn.Module):
             reset = reset.bool()
             reset = (reset.unsqueeze(1).expand(b, n) if reset.dim() == 1 else reset).reshape(bn)
         rows_obs = {
-            key: obs[key].reshape(bn, 1, *obs[key].shape[2:]) for key in ACTOR_KEYS if key in obs
+            key: obs[key].reshape(bn, 1, *obs[key].shape[2:]) for key in LOCAL_KEYS if key in obs
         }
         rows_state = {key: v.reshape(bn, 1, *v.shape[2:]) for key, v in state.items()}
         count = obs["task_mask"].reshape(bn, k).sum(-1)  # [BN] observed tasks per row

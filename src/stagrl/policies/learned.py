@@ -26,13 +26,7 @@ from torch import nn
 
 from stagrl.algorithms import get_algorithm
 from stagrl.config import ScenarioConfig
-from stagrl.env.observation import (
-    AGENT_FEATURES,
-    CLAIM_FEATURES,
-    EDGE_FEATURES,
-    GLOBAL_TASK_FEATURES,
-    TASK_FEATURES,
-)
+from stagrl.env.observation import CLAIM_FEATURES, obs_layout
 from stagrl.policies.base import Policy
 
 CHECKPOINT_FORMAT = "stagrl-checkpoint"
@@ -40,17 +34,6 @@ CHECKPOINT_VERSION = 1
 DEFAULT_CHECKPOINT = "checkpoints/stagrl-n30-l0.6.pt"
 
 _SAMPLING_SALT = 7_919_000_000  # keeps action streams apart from the env's own seeds
-
-
-def obs_layout() -> dict[str, int]:
-    """Feature widths of the observation the networks were built for."""
-    return {
-        "agent": AGENT_FEATURES,
-        "tasks": TASK_FEATURES,
-        "edges": EDGE_FEATURES,
-        "claims": CLAIM_FEATURES,
-        "global_tasks": GLOBAL_TASK_FEATURES,
-    }
 
 
 def repo_root() -> Path:
