@@ -303,6 +303,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME=TCR",
         help="horizontal reference line, e.g. hungarian=70.7 (repeatable)",
     )
+    pt.add_argument(
+        "--x", choices=("wall", "env_steps", "both"), default="wall",
+        help="x-axis: training wall time, env steps, or both side by side (default wall)",
+    )  # fmt: skip
 
     bn = sub.add_parser("bench", help="benchmarks")
     bsub = bn.add_subparsers(dest="target", required=True, metavar="TARGET")
@@ -641,7 +645,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
         if not sep:
             raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
         refs[name] = float(parse_value(value))
-    path = training_curve(args.runs, args.out, labels=args.label, references=refs)
+    path = training_curve(args.runs, args.out, labels=args.label, references=refs, x=args.x)
     print(f"wrote {path}")
     return 0
 

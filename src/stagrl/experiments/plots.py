@@ -46,59 +46,68 @@ def smooth(x: np.ndarray, window: int) -> np.ndarray:
     return out
 
 
+X_AXES = ("wall", "env_steps", "both")
+
+
 def training_curve(
     runs: Sequence[str | Path],
     out: str | Path,
     labels: Sequence[str] | None = None,
     references: Mapping[str, float] | None = None,
     window: int = 10,
+    x: str = "wall",
 ) -> Path:
-    """Write a PNG of TCR against training wall time for each run."""
+    """Write a PNG of TCR for each run against training wall time (``x="wall"``), env steps
+    (``"env_steps"``) or both side by side (``"both"``)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    if x not in X_AXES:
+        raise ValueError(f"x must be one of {X_AXES}, got {x!r}")
     labels = list(labels) if labels else [Path(r).name for r in runs]
     if len(labels) != len(runs):
         raise ValueError(f"expected {len(runs)} labels, got {len(labels)}")
-    fig = Figure(figsize=(7, 4.2), dpi=110)
+    axes_x = ["wall", "env_steps"] if x == "both" else [x]
+    fig = Figure(figsize=(7 * len(axes_x), 4.2), dpi=110)
     FigureCanvasAgg(fig)
-    ax = fig.add_subplot(1, 1, 1)
-    for run, label, color in zip(runs, labels, ("C0", "C1", "C2", "C3", "C4"), strict=False):
-        log = read_progress(run)
-        minutes = log["wall_s"] / 60.0
-        ax.plot(
-            minutes,
-            smooth(log["tcr"], window),
-            color=color,
-            alpha=0.6,
-            label=f"{label}: training episodes (sampled, {window}-iter mean)",
-        )
-        ev = np.isfinite(log["eval/tcr"])
-        ax.plot(
-            minutes[ev],
-            log["eval/tcr"][ev],
-            "o-",
-            color=color,
-            ms=3,
-            label=f"{label}: held-out evaluation (argmax)",
-        )
-    for (name, value), style in zip(
-        (references or {}).items(), ("--", ":", "-.", "--"), strict=False
-    ):
-        ax.axhline(value, ls=style, color="0.35", lw=1)
-        ax.annotate(
-            name,
-            (ax.get_xlim()[1], value),
-            xytext=(-4, 3),
-            textcoords="offset points",
-            ha="right",
-            fontsize=8,
-            color="0.25",
-        )
-    ax.set_xlabel("training wall time (min)")
-    ax.set_ylabel("TCR (%)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    logs = [read_progress(run) for run in runs]
+    for col, which in enumerate(axes_x):
+        ax = fig.add_subplot(1, len(axes_x), col + 1)
+        for log, label, color in zip(logs, labels, ("C0", "C1", "C2", "C3", "C4"), strict=False):
+            xs = log["wall_s"] / 60.0 if which == "wall" else log["env_steps"] / 1e6
+            ax.plot(
+                xs,
+                smooth(log["tcr"], window),
+                color=color,
+                alpha=0.6,
+                label=f"{label}: training episodes (sampled, {window}-iter mean)",
+            )
+            ev = np.isfinite(log["eval/tcr"])
+            ax.plot(
+                xs[ev],
+                log["eval/tcr"][ev],
+                "o-",
+                color=color,
+                ms=3,
+                label=f"{label}: held-out evaluation (argmax)",
+            )
+        for (name, value), style in zip(
+            (references or {}).items(), ("--", ":", "-.", "--"), strict=False
+        ):
+            ax.axhline(value, ls=style, color="0.35", lw=1)
+            ax.annotate(
+                name,
+                (ax.get_xlim()[1], value),
+                xytext=(-4, 3),
+                textcoords="offset points",
+                ha="right",
+                fontsize=8,
+                color="0.25",
+            )
+        ax.set_xlabel("training wall time (min)" if which == "wall" else "env steps (millions)")
+        ax.set_ylabel("TCR (%)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

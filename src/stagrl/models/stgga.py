@@ -46,6 +46,7 @@ from stagrl.env.observation import (
     CLAIM_FEATURES,
     EDGE_FEATURES,
     LOCAL_KEYS,
+    SLOT_KEYS,
     TASK_FEATURES,
 )
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
@@ -195,59 +196,76 @@ class STGGAActor(nn.Module):
         self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None,
         b: int, n: int,
     ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:  # fmt: skip
+        """Rows sorted once by bucket, each bucket a contiguous slice trimmed to its own K
+        (and gate width), the outputs padded back, concatenated and unsorted once."""
         cfg, bn = self.cfg, b * n
         k = obs["task_mask"].shape[-1]
+        count = obs["task_mask"].reshape(bn, k).sum(-1)  # [BN] observed tasks per row
+        bucket = torch.bucketize(count, torch.tensor(BUCKET_EDGES, device=count.device))
+        order = torch.argsort(bucket, stable=True)  # [BN]
+        sizes = torch.bincount(bucket, minlength=len(BUCKET_EDGES) + 1).tolist()
+        rows_obs = {
+            key: obs[key].reshape(bn, 1, *obs[key].shape[2:])[order]
+            for key in LOCAL_KEYS
+            if key in obs
+        }
+        rows_state = {key: v.reshape(bn, 1, *v.shape[2:])[order] for key, v in state.items()}
         if reset is not None:
             reset = reset.bool()
             reset = (reset.unsqueeze(1).expand(b, n) if reset.dim() == 1 else reset).reshape(bn)
-        rows_obs = {
-            key: obs[key].reshape(bn, 1, *obs[key].shape[2:]) for key in LOCAL_KEYS if key in obs
-        }
-        rows_state = {key: v.reshape(bn, 1, *v.shape[2:]) for key, v in state.items()}
-        count = obs["task_mask"].reshape(bn, k).sum(-1)  # [BN] observed tasks per row
-        bucket = torch.bucketize(count, torch.tensor(BUCKET_EDGES, device=count.device))
-        dtype = obs["agent"].dtype
-        logits = obs["agent"].new_full((bn, 1, k + 1), MASKED_LOGIT, dtype=dtype)
+            reset = reset[order]
         # the new gate state is as wide as one padded batch's would be: its slot count
         width = (k if cfg.masking else cfg.pad_width) if cfg.gate else 0
-        gate = logits.new_zeros(bn, 1, width, cfg.hidden)
-        gate_ids = torch.full((bn, 1, width), -1, dtype=torch.long, device=count.device)
-        gru = logits.new_zeros(bn, 1, cfg.gru_hidden)
-        attention = logits.new_zeros(bn, 1, cfg.heads, k)
-        gate_out = logits.new_zeros(bn, 1, k, cfg.hidden)
-        scale_out = logits.new_full((bn, 1, cfg.heads, k), 0.0 if cfg.gate else 1.0)
-        for which in torch.unique(bucket).tolist():
-            rows = (bucket == which).nonzero().squeeze(-1)  # [R]
-            kb = int(count[rows].max())  # this bucket's largest K
-            sub = {key: v[rows] for key, v in rows_obs.items()}
-            for key in ("tasks", "edges", "claims", "task_mask", "task_id"):
+        parts: dict[str, list[Tensor]] = {
+            "logits": [], "gru": [], "gate": [], "gate_ids": [], "attention": [],
+            "gate_out": [], "scale": [],
+        }  # fmt: skip
+        start = 0
+        for size in sizes:
+            if size == 0:
+                continue
+            sl = slice(start, start + size)
+            start += size
+            kb = int(count[order[sl]].max())  # this bucket's largest K
+            sub = {key: v[sl] for key, v in rows_obs.items()}
+            for key in SLOT_KEYS:
                 if key in sub:
-                    sub[key] = sub[key][:, :, :kb]
-            sub["action_mask"] = sub["action_mask"][:, :, : kb + 1]
-            st = {key: v[rows] for key, v in rows_state.items()}
+                    sub[key] = sub[key][:, :, : kb + 1 if key == "action_mask" else kb]
+            st = {key: v[sl] for key, v in rows_state.items()}
             used = (st["gate_ids"] >= 0).flatten(0, 1).any(0).nonzero()
             kpb = int(used.max()) + 1 if used.numel() else 0
             st["gate"], st["gate_ids"] = st["gate"][:, :, :kpb], st["gate_ids"][:, :, :kpb]
-            out, new, extra = self._forward(sub, st, None if reset is None else reset[rows])
-            logits[rows, :, : kb + 1] = out
-            gru[rows] = new["gru"]
-            sb = new["gate_ids"].shape[-1]
-            gate[rows, :, :sb] = new["gate"]
-            gate_ids[rows, :, :sb] = new["gate_ids"]
-            attention[rows, :, :, :kb] = extra["attention"]
-            gate_out[rows, :, :kb] = extra["gate"]
-            scale_out[rows, :, :, :kb] = extra["gate_scale"]
+            out, new, extra = self._forward(sub, st, None if reset is None else reset[sl])
+            parts["logits"].append(F.pad(out, (0, k - kb), value=MASKED_LOGIT))
+            parts["gru"].append(new["gru"])
+            pad_gate = width - new["gate_ids"].shape[-1]
+            parts["gate"].append(F.pad(new["gate"], (0, 0, 0, pad_gate)))
+            parts["gate_ids"].append(F.pad(new["gate_ids"], (0, pad_gate), value=-1))
+            parts["attention"].append(F.pad(extra["attention"], (0, k - kb)))
+            if not (cfg.gate and cfg.masking):  # else the extra is the new gate state
+                parts["gate_out"].append(F.pad(extra["gate"], (0, 0, 0, k - kb)))
+            parts["scale"].append(
+                F.pad(extra["gate_scale"], (0, k - kb), value=0.0 if cfg.gate else 1.0)
+            )
+        inverse = torch.empty_like(order)
+        inverse[order] = torch.arange(bn, device=order.device)
+
+        def merged(key: str, *shape: int) -> Tensor:
+            return torch.cat(parts[key])[inverse].reshape(b, n, *shape)
+
         new_state = {
-            "gru": gru.view(b, n, -1),
-            "gate": gate.view(b, n, width, cfg.hidden),
-            "gate_ids": gate_ids.view(b, n, width),
+            "gru": merged("gru", cfg.gru_hidden),
+            "gate": merged("gate", width, cfg.hidden),
+            "gate_ids": merged("gate_ids", width),
         }
         extras = {
-            "attention": attention.view(b, n, cfg.heads, k),
-            "gate": gate_out.view(b, n, k, cfg.hidden),
-            "gate_scale": scale_out.view(b, n, cfg.heads, k),
+            "attention": merged("attention", cfg.heads, k),
+            "gate": new_state["gate"]
+            if cfg.gate and cfg.masking
+            else merged("gate_out", k, cfg.hidden),
+            "gate_scale": merged("scale", cfg.heads, k),
         }
-        return logits.view(b, n, k + 1), new_state, extras
+        return merged("logits", k + 1), new_state, extras
 
     def _forward(
         self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None

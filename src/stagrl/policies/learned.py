@@ -164,7 +164,7 @@ class LearnedPolicy(Policy):
         e, n = obs["agent"].shape[:2]
         if self._state is None or self._shape != (e, n):
             self._state, self._shape = self.actor.initial_state(e, n), (e, n)
-        with torch.no_grad():
+        with torch.inference_mode():
             logits, self._state, _ = self.actor(obs, self._state)  # [E, N, K+1]
         if self.deterministic:
             return logits.argmax(-1)  # [E, N]
