@@ -6,7 +6,7 @@
                     [--num-envs E] [--json PATH] [--set key=value ...]
     stagrl render --policy NAME --out episode.gif [--agents N] [--rate L] [--seed S]
                   [--steps K] [--fps F]
-    stagrl bench env [--num-envs E ...] [--steps K]
+    stagrl bench env [--num-envs E ...] [--steps K] [--torchrl]
     stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
                  [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
                  [--maddpg key=value ...]
@@ -317,6 +317,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--steps", type=int, default=300, metavar="K", help="steps per size")
     be.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
     be.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    be.add_argument(
+        "--torchrl",
+        action="store_true",
+        help="also time the batched TorchRL env on the same actions (needs stagrl[torchrl])",
+    )
     bp = bsub.add_parser("policy", help="decision latency of one act() for one env")
     bp.add_argument("--policy", default="stagrl", metavar="NAME", help="allocator (stagrl)")
     bp.add_argument("--agents", type=int, default=60, metavar="N", help="number of UAVs (60)")
@@ -459,8 +464,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
             args.policy, args.agents, args.rate, repeats=args.repeats, checkpoint=args.checkpoint
         )
         return 0
+    if args.torchrl:
+        import importlib.util
+
+        if importlib.util.find_spec("torchrl") is None:
+            raise ValueError("--torchrl needs the torchrl package: pip install 'stagrl[torchrl]'")
     bench_env(
-        num_envs=args.num_envs, steps=args.steps, num_agents=args.agents, arrival_rate=args.rate
+        num_envs=args.num_envs,
+        steps=args.steps,
+        num_agents=args.agents,
+        arrival_rate=args.rate,
+        torchrl=args.torchrl,
     )
     return 0
 

@@ -3,20 +3,30 @@
 Agents are ``"uav_0" .. "uav_{N-1}"``; all act at every step and all leave together when
 the episode is truncated at the horizon (there is no termination). K = ``max_obs_tasks``.
 
+Two observation conventions (``observation=``):
+
+* ``"dict"`` (default, PettingZoo's action-masking convention): each agent's observation is
+  ``{"observation": Box, "action_mask": Box}``.
+* ``"box"`` (the convention of SuperSuit's observation wrappers and of SB3-style
+  vectorisation, ``supersuit.pettingzoo_env_to_vec_env_v1``): the observation is the flat
+  ``Box`` alone and the action mask is ``infos[agent]["action_mask"]``.
+
 Spaces (per agent)
 ==================
 
-========================  ==============================  ==================================
-entry                     space                           meaning
-========================  ==============================  ==================================
-``obs["observation"]``    ``Box(float32, (6 + 12K,))``     flat local star graph, see below
-``obs["action_mask"]``    ``Box(0, 1, (K + 1,), int8)``   1 where the action is allowed
-action                    ``Discrete(K + 1)``             0 = idle (fly home), k = task slot
-                                                          k-1 of the observation (eq. 3)
-``state()``               ``Box(float32, (N (6 + 12K),))`` all agents' observations, in order
-========================  ==============================  ==================================
+====================================  ==============================  =========================
+entry                                 space                           meaning
+====================================  ==============================  =========================
+``obs["observation"]`` / obs ("box")  ``Box(float32, (6 + 12K,))``     flat local star graph
+``obs["action_mask"]`` /              ``Box(0, 1, (K + 1,), int8)``   1 where the action is
+``infos[agent]["action_mask"]``                                       allowed
+action                                ``Discrete(K + 1)``             0 = idle (fly home),
+                                                                      k = task slot k-1 of
+                                                                      the observation (eq. 3)
+``state()``                           ``Box(float32, (N (6 + 12K),))`` all agents' observations
+====================================  ==============================  =========================
 
-Layout of ``obs["observation"]`` (all entries normalised as in :mod:`stagrl.env.observation`)::
+The layout of the flat observation is written once in :mod:`stagrl.env.flat`::
 
     [0:6]                 agent s_i^a = [x/L, y/L, vx/v_max, vy/v_max, psi/pi, e/e_max]
     [6 + 11j : 17 + 11j]  task slot j < K: eq. 11 [x/L, y/L, tau_req/S, tau_rem/S,
@@ -33,8 +43,12 @@ ranges) widened by ``BOUND_SLACK`` to absorb float32 rounding.
 Action mask: a *free* agent (no committed task) may take 0 or any slot it observes; a
 *committed* agent (travelling to or serving a task) has only 0 allowed, because the env
 ignores its choice until the task completes or disappears. Any action the mask forbids is
-a ``ValueError``. ``action_space(agent).sample()`` without a mask draws among the actions
-the current mask allows, so unmasked random play (as in PettingZoo's seed test) is legal.
+a ``ValueError``. ``sample()`` without a mask is always legal: in ``"dict"`` mode each agent
+has its own space, which draws among the actions that agent's current mask allows (so
+unmasked random play, as in PettingZoo's seed test, is legal); in ``"box"`` mode one space
+object serves every agent (as a vectorised env's single ``action_space`` does), and it
+draws among the actions allowed to *every* live agent (0 always is). Masked random play
+passes each agent's own mask: ``space.sample(mask=infos[agent]["action_mask"])``.
 
 Infos (per agent, the same flat keys at every step, numeric scalars only, so TorchRL's
 ``PettingZooWrapper`` and PettingZoo's seed test can read and compare them):
@@ -43,7 +57,8 @@ task id, -1 none), ``episode_over`` (bool, True at the last step) and ``episode_
 for every metric of :meth:`SwarmEnv.episode_metrics` (``episode_tcr``, ``episode_art``, ...)
 as floats, the episode so far; a metric that is undefined so far (TCR before any task
 completed or expired, ART before any completion) is :data:`stagrl.env.metrics.UNDEFINED`
-(-1.0, never NaN: it compares equal to itself).
+(-1.0, never NaN: it compares equal to itself). In ``"box"`` mode the infos also hold
+``action_mask`` (``int8 [K + 1]`` array).
 
 Seeding: ``reset(seed=s)`` starts the episode that ``SwarmEnv.reset(seed=s)`` starts (same
 seed, identical episode); ``reset()`` without a seed moves on to the next seed.
@@ -60,17 +75,20 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from stagrl.config import ScenarioConfig
+from stagrl.env import flat
+from stagrl.env.flat import BOUND_SLACK, SLOT_FEATURES
 from stagrl.env.metrics import flat_episode_info
-from stagrl.env.observation import AGENT_FEATURES, CLAIM_FEATURES, EDGE_FEATURES, TASK_FEATURES
 from stagrl.env.swarm_env import SwarmEnv
 
-SLOT_FEATURES = TASK_FEATURES + EDGE_FEATURES + CLAIM_FEATURES  # 11 per observed-task slot
-BOUND_SLACK = 1e-3  # widening of every Box bound (float32 rounding of times and distances)
 RENDER_MODES = ("rgb_array",)
+OBSERVATION_MODES = ("dict", "box")
+
+__all__ = ["BOUND_SLACK", "OBSERVATION_MODES", "SLOT_FEATURES", "SwarmParallelEnv", "parallel_env"]
 
 
 class _MaskedDiscrete(spaces.Discrete):
-    """``Discrete`` whose ``sample()`` without a mask uses the agent's current action mask."""
+    """``Discrete`` whose ``sample()`` without a mask uses ``current_mask()``: one agent's
+    current action mask, or (one space for all agents) what every live agent may take."""
 
     def __init__(self, n: int, current_mask: Callable[[], np.ndarray | None]) -> None:
         super().__init__(n)
@@ -98,6 +116,7 @@ class SwarmParallelEnv(ParallelEnv):
         max_obs_tasks: int = 32,
         seed: int | None = None,
         render_mode: str | None = None,
+        observation: str = "dict",
     ) -> None:
         if (
             not isinstance(max_obs_tasks, int)
@@ -109,6 +128,10 @@ class SwarmParallelEnv(ParallelEnv):
             raise ValueError(
                 f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}"
             )
+        if observation not in OBSERVATION_MODES:
+            raise ValueError(
+                f"observation must be one of {OBSERVATION_MODES}, got {observation!r}"
+            )
         if seed is not None and (not isinstance(seed, int | np.integer) or isinstance(seed, bool)):
             raise ValueError(f"seed must be None or an integer, got {seed!r}")
         base = config if config is not None else ScenarioConfig()
@@ -117,6 +140,7 @@ class SwarmParallelEnv(ParallelEnv):
         self.cfg = base.replace(max_obs_tasks=max_obs_tasks)
         self.max_obs_tasks = max_obs_tasks
         self.render_mode = render_mode
+        self.observation_mode = observation
         if seed is None:  # unseeded: an arbitrary episode sequence, as in gymnasium
             seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
         self.env = SwarmEnv(self.cfg, num_envs=1, seed=int(seed))
@@ -124,21 +148,23 @@ class SwarmParallelEnv(ParallelEnv):
         self.possible_agents = [f"uav_{i}" for i in range(self.num_uavs)]
         self.agents: list[str] = []
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
-        self.obs_dim = AGENT_FEATURES + max_obs_tasks * (SLOT_FEATURES + 1)
-        low, high = self._bounds()
-        self.observation_spaces = {
-            name: spaces.Dict(
-                {
-                    "observation": spaces.Box(low, high, dtype=np.float32),
-                    "action_mask": spaces.Box(0, 1, (max_obs_tasks + 1,), dtype=np.int8),
-                }
-            )
-            for name in self.possible_agents
-        }
-        self.action_spaces = {
-            name: _MaskedDiscrete(max_obs_tasks + 1, self._mask_getter(i))
-            for i, name in enumerate(self.possible_agents)
-        }
+        self.obs_dim = flat.obs_dim(max_obs_tasks)
+        low, high = flat.obs_bounds(self.cfg, max_obs_tasks)
+        box = spaces.Box(low, high, dtype=np.float32)
+        mask_box = spaces.Box(0, 1, (max_obs_tasks + 1,), dtype=np.int8)
+        if observation == "dict":
+            self.observation_spaces = {
+                name: spaces.Dict({"observation": box, "action_mask": mask_box})
+                for name in self.possible_agents
+            }
+            self.action_spaces = {
+                name: _MaskedDiscrete(max_obs_tasks + 1, self._mask_getter(i))
+                for i, name in enumerate(self.possible_agents)
+            }
+        else:  # one space object for all agents, as a vectorised env has
+            shared = _MaskedDiscrete(max_obs_tasks + 1, self._common_mask)
+            self.observation_spaces = dict.fromkeys(self.possible_agents, box)
+            self.action_spaces = dict.fromkeys(self.possible_agents, shared)
         self.state_space = spaces.Box(
             np.tile(low, self.num_uavs), np.tile(high, self.num_uavs), dtype=np.float32
         )
@@ -147,7 +173,7 @@ class SwarmParallelEnv(ParallelEnv):
         self._renderer = None
 
     # ------------------------------------------------------------------ spaces
-    def observation_space(self, agent: str) -> spaces.Dict:
+    def observation_space(self, agent: str) -> spaces.Space:
         return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Discrete:
@@ -156,34 +182,17 @@ class SwarmParallelEnv(ParallelEnv):
     def _mask_getter(self, i: int) -> Callable[[], np.ndarray | None]:
         return lambda: None if self._mask is None else self._mask[i]
 
-    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        cfg, k = self.cfg, self.max_obs_tasks
-        scale = max(cfg.deadline_max, cfg.service_max)  # SwarmEnv.time_scale
-        agent_lo = [0.0, 0.0, -1.0, -1.0, -1.0, 0.0]
-        agent_hi = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-        # tau_rem of an observed (unstarted, unexpired) task is in [0, deadline_max]
-        slot_lo = [0.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, -1.0, 0.0]
-        slot_hi = [
-            1.0,
-            1.0,
-            cfg.service_max / scale,
-            cfg.deadline_max / scale,
-            cfg.deadline_max / cfg.service_min,
-            1.0,
-            1.0,
-            1.0,
-            1.0,
-            1.0,
-            1.0,
-        ]
-        low = np.array(agent_lo + slot_lo * k + [0.0] * k, dtype=np.float64) - BOUND_SLACK
-        high = np.array(agent_hi + slot_hi * k + [1.0] * k, dtype=np.float64) + BOUND_SLACK
-        return low.astype(np.float32), high.astype(np.float32)
+    def _common_mask(self) -> np.ndarray | None:
+        """``[K + 1]`` int8: the actions every live agent may take (0 always)."""
+        if self._mask is None:
+            return None
+        live = [self._index[a] for a in self.agents] or list(range(self.num_uavs))
+        return self._mask[live].min(axis=0)
 
     # ------------------------------------------------------------------ episode
     def reset(
         self, seed: int | None = None, options: dict | None = None
-    ) -> tuple[dict[str, dict[str, np.ndarray]], dict[str, dict]]:
+    ) -> tuple[dict[str, dict[str, np.ndarray] | np.ndarray], dict[str, dict]]:
         """Start an episode (seed ``seed``, or the next seed); returns ``(obs, infos)``."""
         obs = self.env.reset(seed=seed)
         self.agents = list(self.possible_agents)
@@ -239,37 +248,21 @@ class SwarmParallelEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ conversion
     def _convert(self, obs: dict[str, torch.Tensor]) -> dict[str, dict[str, np.ndarray]]:
-        n, k = self.num_uavs, self.max_obs_tasks
-        seen = obs["task_mask"][0].numpy()  # [N, K'] (K' <= K)
-        kk = seen.shape[1]
-        slots = np.zeros((n, k, SLOT_FEATURES), dtype=np.float32)  # [N, K, 11]
-        slots[:, :kk, :TASK_FEATURES] = obs["tasks"][0].numpy()
-        slots[:, :kk, TASK_FEATURES : TASK_FEATURES + EDGE_FEATURES] = obs["edges"][0].numpy()
-        slots[:, :kk, TASK_FEATURES + EDGE_FEATURES :] = obs["claims"][0].numpy()
-        present = np.zeros((n, k), dtype=np.float32)  # [N, K]
-        present[:, :kk] = seen
-        flat = np.concatenate(
-            [
-                obs["agent"][0].numpy().astype(np.float32),
-                slots.reshape(n, k * SLOT_FEATURES),
-                present,
-            ],
-            axis=1,
-        )  # [N, D]
-        mask = np.zeros((n, k + 1), dtype=np.int8)  # [N, K + 1]
-        mask[:, 0] = 1
-        free = obs["free"][0].numpy()  # [N]
-        mask[:, 1 : kk + 1] = seen & free[:, None]
-        self._flat, self._mask = flat, mask
+        k = self.max_obs_tasks
+        flat_obs = flat.local_observation(obs, k)[0].numpy()  # [N, D]
+        mask = flat.action_mask(obs, k)[0].numpy().astype(np.int8)  # [N, K + 1]
+        self._flat, self._mask = flat_obs, mask
+        if self.observation_mode == "box":
+            return {a: flat_obs[i].copy() for i, a in enumerate(self.possible_agents)}
         return {
-            a: {"observation": flat[i].copy(), "action_mask": mask[i].copy()}
+            a: {"observation": flat_obs[i].copy(), "action_mask": mask[i].copy()}
             for i, a in enumerate(self.possible_agents)
         }
 
     def _infos(self, obs: dict[str, torch.Tensor], dropped: int, over: bool) -> dict[str, dict]:
         free, busy, target = (obs[key][0].tolist() for key in ("free", "in_service", "target"))
         episode = flat_episode_info(self.env.episode_metrics())
-        return {
+        infos = {
             a: {
                 "dropped_obs_tasks": dropped,
                 "free": free[i],
@@ -280,10 +273,14 @@ class SwarmParallelEnv(ParallelEnv):
             }
             for i, a in enumerate(self.possible_agents)
         }
+        if self.observation_mode == "box":
+            for i, a in enumerate(self.possible_agents):
+                infos[a]["action_mask"] = self._mask[i].copy()
+        return infos
 
     # ------------------------------------------------------------------ extras
     def state(self) -> np.ndarray:
-        """Global state ``[N * (6 + 9K)]`` float32: every agent's flat observation in order."""
+        """Global state ``[N * (6 + 12K)]`` float32: every agent's flat observation in order."""
         if self._flat is None:
             raise RuntimeError("call reset() before state()")
         return self._flat.reshape(-1).copy()
@@ -315,6 +312,7 @@ def parallel_env(
     max_obs_tasks: int = 32,
     seed: int | None = None,
     render_mode: str | None = None,
+    observation: str = "dict",
 ) -> SwarmParallelEnv:
     """The swarm scenario ``config`` (default :class:`ScenarioConfig`) as a PettingZoo
     ``ParallelEnv``.
@@ -323,6 +321,14 @@ def parallel_env(
     ``config.replace(max_obs_tasks=K)`` (whatever cap ``config`` had), so it keeps each
     agent's K nearest observed tasks and counts the rest. ``seed`` is the first episode's seed when
     ``reset()`` is called without one (``None``: an arbitrary one). ``render_mode`` is
-    ``None`` or ``"rgb_array"``.
+    ``None`` or ``"rgb_array"``. ``observation`` is ``"dict"`` (observation and action mask
+    in one ``Dict``) or ``"box"`` (flat ``Box`` observation, action mask in the infos, one
+    action space for all agents), see the module docstring.
     """
-    return SwarmParallelEnv(config, max_obs_tasks=max_obs_tasks, seed=seed, render_mode=render_mode)
+    return SwarmParallelEnv(
+        config,
+        max_obs_tasks=max_obs_tasks,
+        seed=seed,
+        render_mode=render_mode,
+        observation=observation,
+    )

@@ -3,7 +3,10 @@ test; numbers depend on the machine and on ``torch.get_num_threads()``).
 
 ``stagrl bench env`` times, for each E, one ``SwarmEnv.reset`` plus ``steps`` steps with
 greedy actions (resetting again whenever the horizon is reached, inside the timing).
-agent-steps = E x N x steps.
+agent-steps = E x N x steps. With ``--torchrl`` it also times the batched TorchRL env
+(:class:`stagrl.env.torchrl.SwarmTorchRLEnv`, K = 32 observed and A = 128 global task
+slots) on the same greedy actions through ``EnvBase.step_and_maybe_reset``: what the
+wrapper adds (padding, TensorDicts, the action-mask check) is the gap between the rows.
 """
 
 from __future__ import annotations
@@ -34,6 +37,29 @@ def _time_one(config: ScenarioConfig, num_envs: int, steps: int, seed: int) -> t
     return t_reset, time.perf_counter() - t0
 
 
+def _time_torchrl(
+    config: ScenarioConfig, num_envs: int, steps: int, seed: int
+) -> tuple[float, float]:
+    """:func:`_time_one` for :class:`SwarmTorchRLEnv`: greedy actions from the wrapped
+    simulator's observation, stepped through TorchRL."""
+    from stagrl.env.torchrl import GROUP, SwarmTorchRLEnv
+
+    env = SwarmTorchRLEnv(config, num_envs=num_envs, seed=seed)
+    policy = make_policy("greedy", env.cfg)
+    t0 = time.perf_counter()
+    td = env.reset()
+    policy.reset(num_envs)
+    t_reset = time.perf_counter() - t0
+    for _ in range(steps):
+        obs = env.sim._obs
+        # committed agents get 0, the only action the TorchRL mask allows them
+        td.set((GROUP, "action"), torch.where(obs["free"], policy.act(obs), 0))
+        _out, td = env.step_and_maybe_reset(td)
+        if env.sim.steps == 0:  # the batch was reset
+            policy.reset(num_envs)
+    return t_reset, time.perf_counter() - t0
+
+
 def bench_env(
     num_envs: Sequence[int] = (1, 64, 256),
     steps: int = 300,
@@ -41,11 +67,13 @@ def bench_env(
     arrival_rate: float = 0.6,
     seed: int = 0,
     print_fn: Callable[[str], None] | None = print,
+    torchrl: bool = False,
 ) -> list[dict[str, float]]:
     """Time ``SwarmEnv(ScenarioConfig(num_agents, arrival_rate))`` with greedy actions.
 
     Returns one row per E: ``num_envs``, ``steps``, ``reset_s``, ``total_s`` (reset + steps)
-    and ``agent_steps_per_s`` = E x N x steps / total_s; prints each row unless
+    and ``agent_steps_per_s`` = E x N x steps / total_s, and ``env`` (``"SwarmEnv"``, or
+    ``"torchrl"`` for the rows of the TorchRL env when ``torchrl``); prints each row unless
     ``print_fn`` is None.
     """
     if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
@@ -62,21 +90,27 @@ def bench_env(
             f"horizon={config.horizon}, greedy actions, {steps} steps, "
             f"torch {torch.__version__} threads={torch.get_num_threads()}"
         )
-        say(f"{'E':>6} {'reset s':>9} {'total s':>9} {'agent-steps/s':>15}")
+        say(f"{'env':>8} {'E':>6} {'reset s':>9} {'total s':>9} {'agent-steps/s':>15}")
+        timers = [("SwarmEnv", _time_one)]
+        if torchrl:
+            _time_torchrl(config, 1, min(steps, 10), seed)
+            timers.append(("torchrl", _time_torchrl))
         rows = []
         for e in sizes:
-            t_reset, total = _time_one(config, e, steps, seed)
-            rate = e * config.num_agents * steps / total
-            rows.append(
-                {
-                    "num_envs": e,
-                    "steps": steps,
-                    "reset_s": t_reset,
-                    "total_s": total,
-                    "agent_steps_per_s": rate,
-                }
-            )
-            say(f"{e:>6} {t_reset:>9.3f} {total:>9.3f} {rate:>15,.0f}")
+            for name, timer in timers:
+                t_reset, total = timer(config, e, steps, seed)
+                rate = e * config.num_agents * steps / total
+                rows.append(
+                    {
+                        "env": name,
+                        "num_envs": e,
+                        "steps": steps,
+                        "reset_s": t_reset,
+                        "total_s": total,
+                        "agent_steps_per_s": rate,
+                    }
+                )
+                say(f"{name:>8} {e:>6} {t_reset:>9.3f} {total:>9.3f} {rate:>15,.0f}")
     return rows
 
 
