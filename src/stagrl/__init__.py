@@ -2,7 +2,8 @@
 
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
+from stagrl.make import make_env
 
 __version__ = "0.1.0"
 
-__all__ = ["ScenarioConfig", "SwarmEnv", "__version__"]
+__all__ = ["ScenarioConfig", "SwarmEnv", "__version__", "make_env"]

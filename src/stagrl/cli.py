@@ -12,6 +12,8 @@
                  [--maddpg key=value ...]
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
+    stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
+                     [--frames F] [--num-envs E] [--eval-episodes K] [--seed S]
 
 Bad input of any kind ends with one line ``stagrl: error: <message>`` on stderr and exit
 status 2.
@@ -330,7 +332,76 @@ def build_parser() -> argparse.ArgumentParser:
     bp.add_argument("--checkpoint", default=None, metavar="PATH", help="learned checkpoint")
     _add_train_parser(sub)
     _add_reproduce_parser(sub)
+    _add_benchmarl_parser(sub)
     return parser
+
+
+def _add_benchmarl_parser(sub: Any) -> None:
+    bm = sub.add_parser(
+        "benchmarl",
+        help="train BenchMARL's MAPPO on the stagrl/swarm task, score it on held-out seeds",
+        description="BenchMARL's MAPPO (its default hyperparameters, MLP actor and critic) on "
+        "the batched TorchRL env; then argmax actions on held-out episode seeds 1000000+i. "
+        "Needs stagrl[benchmarl].",
+    )
+    bm.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    bm.add_argument("--preset", default="paper-n30-l0.6", metavar="NAME", help="scenario preset")
+    bm.add_argument("--agents", type=int, default=None, metavar="N", help="override N")
+    bm.add_argument("--rate", type=float, default=None, metavar="L", help="override lambda")
+    bm.add_argument("--horizon", type=int, default=None, metavar="T", help="override horizon")
+    bm.add_argument("--max-obs-tasks", type=int, default=16, metavar="K", help="slots (16)")
+    bm.add_argument(
+        "--max-global-tasks", type=int, default=128, metavar="A", help="state task slots (128)"
+    )
+    bm.add_argument(
+        "--frames", type=int, default=96_000, metavar="F", help="training frames (96000)"
+    )
+    bm.add_argument(
+        "--num-envs", type=int, default=20, metavar="E", help="batched envs; a batch is one "
+        "horizon of each (20)"
+    )
+    bm.add_argument(
+        "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"
+    )
+    bm.add_argument("--seed", type=int, default=0, metavar="S", help="training seed")
+
+
+def cmd_benchmarl(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("benchmarl") is None:
+        raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
+    from stagrl.experiments.benchmarl import train_mappo
+
+    for flag, value in (
+        ("--frames", args.frames),
+        ("--num-envs", args.num_envs),
+        ("--eval-episodes", args.eval_episodes),
+    ):
+        if value <= 0:
+            raise ValueError(f"{flag} must be a positive integer, got {value}")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file; expected a folder")
+    task = {
+        "preset": args.preset,
+        "num_agents": args.agents,
+        "arrival_rate": args.rate,
+        "horizon": args.horizon,
+        "max_obs_tasks": args.max_obs_tasks,
+        "max_global_tasks": args.max_global_tasks,
+    }
+    from stagrl.experiments.benchmarl import scenario_of
+
+    scenario_of(task)  # bad preset or override: fail before BenchMARL starts
+    train_mappo(
+        task,
+        args.out,
+        frames=args.frames,
+        num_envs=args.num_envs,
+        eval_episodes=args.eval_episodes,
+        seed=args.seed,
+    )
+    return 0
 
 
 # ---------------------------------------------------------------------- commands
@@ -754,6 +825,7 @@ COMMANDS = {
     "render": cmd_render,
     "bench": cmd_bench,
     "train": cmd_train,
+    "benchmarl": cmd_benchmarl,
 }
 
 

@@ -1,0 +1,358 @@
+"""The swarm scenario as a BenchMARL task, and a MAPPO run on it (``stagrl benchmarl``).
+
+BenchMARL (``pip install 'stagrl[benchmarl]'``) keeps its tasks as ``Task`` enums whose
+members are built by a ``TaskClass`` from a config loaded from yaml and type-checked by a
+``TaskConfig`` dataclass; ``benchmarl.environments`` lists the enums and maps
+``"env/task"`` names to members. :func:`register` enters ours the same way:
+
+* ``StagrlTask.SWARM`` (``"stagrl/swarm"``): :class:`StagrlClass` builds the batched
+  :class:`~stagrl.env.torchrl.SwarmTorchRLEnv` (``batch_size = [E]``, so BenchMARL steps it
+  as one vectorised env, as it does VMAS); observation ``("agents", "observation")``,
+  action mask ``("agents", "action_mask")``, info ``("agents", "info")``, and the global
+  ``"state"`` for centralised critics (MAPPO's).
+* :class:`TaskConfig` (``stagrl_swarm_config`` in hydra's ``ConfigStore``), defaults in
+  ``stagrl/data/benchmarl-swarm.yaml``: ``preset`` (a name of :mod:`stagrl.presets`),
+  optional ``num_agents`` / ``arrival_rate`` / ``horizon`` overrides, ``max_obs_tasks``
+  (K) and ``max_global_tasks`` (A).
+
+Metrics: the env's ``("info", "episode_*")`` entries reach BenchMARL's own info logging
+(``collection/info/...``, means over frames); :meth:`StagrlClass.log_info` adds
+``collection/episode/{tcr,art,acr,...}``, the means over the episodes that ended in the
+batch, and :class:`SwarmMetrics` logs ``eval/episode/{tcr,art,acr}`` after each BenchMARL
+evaluation. Undefined metrics (-1, :data:`stagrl.env.metrics.UNDEFINED`) are left out of
+means.
+
+:func:`train_mappo` runs BenchMARL's MAPPO (its yaml defaults, MLP actor and critic) and
+then :func:`evaluate_policy` scores the final policy on held-out episode seeds with
+argmax actions, the protocol of ``stagrl evaluate`` (seeds 1,000,000 + i).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from benchmarl.environments import Task, TaskClass
+from benchmarl.experiment.callback import Callback
+from tensordict import TensorDictBase
+from torchrl.data import Composite
+from torchrl.envs import EnvBase
+
+from stagrl.config import ScenarioConfig
+from stagrl.env.metrics import UNDEFINED
+from stagrl.env.torchrl import GROUP, SwarmTorchRLEnv
+from stagrl.presets import preset
+
+TASK_YAML = Path(__file__).resolve().parent.parent / "data" / "benchmarl-swarm.yaml"
+ENV_NAME = "stagrl"
+EVAL_SEED = 1_000_000  # held-out episode seeds, as stagrl evaluate's
+LOGGED = ("tcr", "art", "acr", "latency", "conflict_steps", "completed", "expired", "return")
+
+
+@dataclass
+class TaskConfig:
+    """BenchMARL config of ``stagrl/swarm`` (type-checks the yaml, as BenchMARL's own)."""
+
+    preset: str = "paper-n30-l0.6"
+    num_agents: int | None = None  # overrides of the preset (None: the preset's)
+    arrival_rate: float | None = None
+    horizon: int | None = None
+    max_obs_tasks: int = 16  # K observed-task slots per agent
+    max_global_tasks: int = 128  # A global task slots in the critic's state
+
+
+def scenario_of(config: dict[str, Any]) -> ScenarioConfig:
+    """The :class:`ScenarioConfig` a task config describes (preset plus overrides)."""
+    unknown = sorted(set(config) - set(TaskConfig.__dataclass_fields__))
+    if unknown:
+        raise ValueError(
+            f"unknown stagrl/swarm task option(s) {unknown}; "
+            f"known: {list(TaskConfig.__dataclass_fields__)}"
+        )
+    cfg = preset(config.get("preset", TaskConfig.preset))
+    changes = {
+        key: config[key]
+        for key in ("num_agents", "arrival_rate", "horizon")
+        if config.get(key) is not None
+    }
+    return cfg.replace(**changes) if changes else cfg
+
+
+class StagrlClass(TaskClass):
+    """Builds the batched swarm env for BenchMARL (see the module docstring)."""
+
+    def get_env_fun(
+        self, num_envs: int, continuous_actions: bool, seed: int | None, device: Any
+    ) -> Callable[[], EnvBase]:
+        config = copy.deepcopy(self.config)
+        cfg = scenario_of(config)
+        k = config.get("max_obs_tasks", TaskConfig.max_obs_tasks)
+        a = config.get("max_global_tasks", TaskConfig.max_global_tasks)
+        return lambda: SwarmTorchRLEnv(
+            cfg,
+            num_envs=num_envs,
+            max_obs_tasks=k,
+            max_global_tasks=a,
+            seed=0 if seed is None else int(seed),
+            device=device,
+        )
+
+    def supports_continuous_actions(self) -> bool:
+        return False
+
+    def supports_discrete_actions(self) -> bool:
+        return True
+
+    def has_render(self, env: EnvBase) -> bool:
+        return False
+
+    def max_steps(self, env: EnvBase) -> int:
+        return scenario_of(self.config).horizon
+
+    def group_map(self, env: EnvBase) -> dict[str, list[str]]:
+        return env.group_map
+
+    def _group_entry(self, env: EnvBase, key: str) -> Composite:
+        spec = env.full_observation_spec_unbatched
+        entry = Composite({key: spec[GROUP, key].clone()}, shape=spec[GROUP].shape)
+        return Composite({GROUP: entry})
+
+    def observation_spec(self, env: EnvBase) -> Composite:
+        return self._group_entry(env, "observation")
+
+    def action_mask_spec(self, env: EnvBase) -> Composite:
+        return self._group_entry(env, "action_mask")
+
+    def info_spec(self, env: EnvBase) -> Composite:
+        return self._group_entry(env, "info")
+
+    def state_spec(self, env: EnvBase) -> Composite:
+        return Composite({"state": env.full_observation_spec_unbatched["state"].clone()})
+
+    def action_spec(self, env: EnvBase) -> Composite:
+        return env.full_action_spec_unbatched
+
+    @staticmethod
+    def env_name() -> str:
+        return ENV_NAME
+
+    @staticmethod
+    def log_info(batch: TensorDictBase) -> dict[str, float]:
+        """Means over the episodes that ended in ``batch`` of the episode metrics."""
+        return {
+            f"collection/episode/{key}": value
+            for key, value in episode_metrics(batch.get("next")).items()
+        }
+
+
+class StagrlTask(Task):
+    """Enum of the stagrl tasks in BenchMARL (``stagrl/swarm``)."""
+
+    SWARM = None
+
+    @staticmethod
+    def associated_class():
+        return StagrlClass
+
+    def get_from_yaml(self, path: str | None = None) -> TaskClass:
+        """The task with the config of ``path`` (default: the shipped
+        ``stagrl/data/benchmarl-swarm.yaml``), type-checked by :class:`TaskConfig`."""
+        from benchmarl.utils import _read_yaml_config
+
+        config = _read_yaml_config(str(TASK_YAML if path is None else path))
+        config = TaskConfig(**config).__dict__
+        return self.get_task(config=config)
+
+
+def register() -> None:
+    """Enter ``stagrl/swarm`` in BenchMARL's registries, as its own tasks are: the task
+    list, ``task_config_registry`` (name -> enum member), ``_task_class_registry``
+    (name -> TaskConfig) and hydra's ``ConfigStore`` (``task/stagrl_swarm_config``)."""
+    import benchmarl.environments as envs
+
+    if StagrlTask not in envs.tasks:
+        envs.tasks.append(StagrlTask)
+    for task in StagrlTask:
+        name = f"{ENV_NAME}/{task.name.lower()}"
+        envs.task_config_registry[name] = task
+        envs._task_class_registry[name.replace("/", "_")] = TaskConfig
+    try:
+        from hydra.core.config_store import ConfigStore
+    except ImportError:  # pragma: no cover - hydra comes with benchmarl
+        return
+    ConfigStore.instance().store(name="stagrl_swarm_config", group="task", node=TaskConfig)
+
+
+# ---------------------------------------------------------------------- metrics
+def episode_metrics(next_td: TensorDictBase) -> dict[str, float]:
+    """Means over the episodes that end in ``next_td`` (``[..., E]`` "next" entries of a
+    rollout or batch) of ``("info", "episode_<metric>")``; UNDEFINED values are left out;
+    ``{}`` if no episode ended."""
+    done = next_td.get("done").squeeze(-1)  # [..., E]
+    out = {}
+    if not bool(done.any()):
+        return out
+    info = next_td.get("info")
+    for key in LOGGED:
+        value = info.get(f"episode_{key}")[done].double()  # [episodes]
+        value = value[value != UNDEFINED] if key in ("tcr", "art", "latency") else value
+        if value.numel():
+            out[key] = float(value.mean())
+    out["episodes"] = float(done.sum())
+    return out
+
+
+class SwarmMetrics(Callback):
+    """Logs ``eval/episode/<metric>`` (TCR, ART, ACR, ...) after each BenchMARL evaluation."""
+
+    def on_evaluation_end(self, rollouts: list[TensorDictBase]) -> None:
+        ends = [r.get("next")[-1:] for r in rollouts]  # each rollout's last step
+        values: dict[str, list[float]] = {}
+        for end in ends:
+            for key, value in episode_metrics(end).items():
+                values.setdefault(key, []).append(value)
+        to_log = {
+            f"eval/episode/{key}": sum(v) / len(v) for key, v in values.items() if key != "episodes"
+        }
+        if to_log:
+            self.experiment.logger.log(to_log, step=self.experiment.n_iters_performed)
+
+
+# ---------------------------------------------------------------------- MAPPO run
+def evaluate_policy(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    task_config: dict[str, Any],
+    episodes: int = 500,
+    num_envs: int = 100,
+    seed: int = EVAL_SEED,
+) -> dict[str, dict[str, float]]:
+    """Score ``policy`` (a TorchRL policy module) on ``episodes`` episodes of seeds ``seed,
+    seed+1, ...`` with argmax actions; ``{metric: {"mean", "ci95", "n"}}`` as
+    :func:`stagrl.env.metrics.summarize` (undefined episodes left out)."""
+    import numpy as np
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from stagrl.env.metrics import summarize
+
+    if episodes <= 0 or num_envs <= 0:
+        raise ValueError(f"episodes and num_envs must be > 0, got {episodes}, {num_envs}")
+    cfg = scenario_of(task_config)
+    k = task_config.get("max_obs_tasks", TaskConfig.max_obs_tasks)
+    a = task_config.get("max_global_tasks", TaskConfig.max_global_tasks)
+    per: dict[str, list[float]] = {}
+    done_eps = 0
+    while done_eps < episodes:
+        e = min(num_envs, episodes - done_eps)
+        env = SwarmTorchRLEnv(
+            cfg, num_envs=e, max_obs_tasks=k, max_global_tasks=a, seed=seed + done_eps
+        )
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(cfg.horizon, policy=policy, break_when_any_done=False)
+        info = rollout.get(("next", "info"))[:, -1]  # [E] the episodes' last step
+        for key in LOGGED:
+            x = info.get(f"episode_{key}").double().numpy()
+            if key in ("tcr", "art", "latency"):
+                x = np.where(x == UNDEFINED, math.nan, x)
+            per.setdefault(key, []).extend(x.tolist())
+        done_eps += e
+    return summarize({key: np.asarray(v) for key, v in per.items()})
+
+
+def train_mappo(
+    task_config: dict[str, Any],
+    out: Path,
+    frames: int,
+    num_envs: int = 20,
+    frames_per_batch: int | None = None,
+    eval_episodes: int = 500,
+    seed: int = 0,
+    print_fn: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Train BenchMARL's MAPPO (its yaml defaults; batches of ``frames_per_batch`` frames,
+    default one horizon of each of ``num_envs`` envs) for ``frames`` frames (env steps of
+    one env; rounded up to whole batches), then score the policy on ``eval_episodes``
+    held-out episodes. Writes BenchMARL's folder (csv scalars, final checkpoint) and
+    ``result.json`` under ``out``; returns the result."""
+    from benchmarl.algorithms import MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models.mlp import MlpConfig
+
+    register()
+    say = print_fn if print_fn is not None else (lambda _line: None)
+    defaults = StagrlTask.SWARM.get_from_yaml().config
+    task = StagrlTask.SWARM.get_task(config=TaskConfig(**{**defaults, **task_config}).__dict__)
+    cfg = scenario_of(task.config)
+    batch = frames_per_batch or num_envs * cfg.horizon
+    if frames <= 0 or batch <= 0:
+        raise ValueError(f"frames and frames_per_batch must be > 0, got {frames}, {batch}")
+    iters = max(1, math.ceil(frames / batch))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    exp = ExperimentConfig.get_from_yaml()
+    exp.sampling_device = exp.train_device = exp.buffer_device = "cpu"
+    exp.max_n_iters, exp.max_n_frames = iters, None
+    exp.on_policy_collected_frames_per_batch = batch
+    exp.on_policy_n_envs_per_worker = num_envs
+    exp.on_policy_minibatch_size = min(exp.on_policy_minibatch_size, batch)
+    exp.evaluation = True
+    exp.evaluation_interval = batch * max(1, iters // 5)  # about 5 evaluations
+    exp.evaluation_episodes = 4
+    exp.render = False
+    exp.loggers = ["csv"]
+    exp.create_json = False
+    exp.save_folder = str(out)
+    exp.checkpoint_interval = 0
+    exp.checkpoint_at_end = True
+    algorithm = MappoConfig.get_from_yaml()
+    model = MlpConfig.get_from_yaml()
+    critic = MlpConfig.get_from_yaml()
+    experiment = Experiment(
+        task=task,
+        algorithm_config=algorithm,
+        model_config=model,
+        critic_model_config=critic,
+        seed=seed,
+        config=exp,
+        callbacks=[SwarmMetrics()],
+    )
+    say(
+        f"BenchMARL MAPPO on stagrl/swarm {task.config}: {iters} iterations x {batch} frames "
+        f"({num_envs} envs), torch threads={torch.get_num_threads()}"
+    )
+    t0 = time.perf_counter()
+    experiment.run()
+    train_s = time.perf_counter() - t0
+    say(f"trained {experiment.total_frames} frames in {train_s / 60:.1f} min; evaluating")
+    t1 = time.perf_counter()
+    metrics = evaluate_policy(experiment.policy, task.config, episodes=eval_episodes)
+    result = {
+        "algorithm": "benchmarl-mappo",
+        "task": task.config,
+        "seed": seed,
+        "frames": int(experiment.total_frames),
+        "iterations": iters,
+        "frames_per_batch": batch,
+        "num_envs": num_envs,
+        "train_minutes": train_s / 60,
+        "eval_minutes": (time.perf_counter() - t1) / 60,
+        "eval_episodes": eval_episodes,
+        "eval_seeds": [EVAL_SEED, EVAL_SEED + eval_episodes - 1],
+        "torch_threads": torch.get_num_threads(),
+        "experiment_folder": str(experiment.folder_name),
+        "metrics": metrics,
+    }
+    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    m = metrics
+    say(
+        f"held-out ({eval_episodes} episodes, argmax): TCR {m['tcr']['mean']:.1f} ± "
+        f"{m['tcr']['ci95']:.2f} %, ART {m['art']['mean']:.1f} s, ACR {m['acr']['mean']:.1f} %"
+    )
+    return result
