@@ -179,6 +179,16 @@ def test_bench_env_runs(capsys: pytest.CaptureFixture[str]) -> None:
     assert "agent-steps/s" in out and len(out.strip().splitlines()) == 4
 
 
+def test_bench_env_torchrl_line(capsys: pytest.CaptureFixture[str]) -> None:
+    rc, out, err = run(
+        capsys, "bench", "env", "--num-envs", "2", "--steps", "3", "--agents", "3", "--torchrl"
+    )
+    assert rc == 0, err
+    lines = out.strip().splitlines()
+    assert len(lines) == 4 and lines[2].split()[:2] == ["SwarmEnv", "2"]
+    assert lines[3].split()[:2] == ["torchrl", "2"]
+
+
 def test_console_script_error_is_one_line() -> None:
     exe = shutil.which("stagrl", path=str(Path(sys.executable).parent)) or shutil.which("stagrl")
     if exe is None:

@@ -209,3 +209,107 @@ def test_bad_arguments_and_render() -> None:
     env.close()
     with pytest.warns(UserWarning, match="render_mode"):
         assert parallel_env(SMALL, max_obs_tasks=4).render() is None
+
+
+# ----------------------------------------------------------------------------- box mode
+def masked_random_box(env, infos, rng: np.random.Generator) -> dict[str, int]:
+    """Box mode: the mask is in the infos."""
+    return {a: int(rng.choice(np.flatnonzero(infos[a]["action_mask"]))) for a in env.agents}
+
+
+def test_box_mode_api_and_seed_tests() -> None:
+    parallel_api_test(
+        parallel_env(SMALL, max_obs_tasks=8, seed=0, observation="box"),
+        num_cycles=SMALL.horizon + 5,
+    )
+    parallel_seed_test(lambda: parallel_env(SMALL, max_obs_tasks=8, observation="box"))
+
+
+def test_box_mode_is_the_dict_observation_with_the_mask_in_infos() -> None:
+    box = parallel_env(DENSE, max_obs_tasks=6, seed=0, observation="box")
+    dic = parallel_env(DENSE, max_obs_tasks=6, seed=0)
+    (obs_b, info_b), (obs_d, info_d) = box.reset(seed=3), dic.reset(seed=3)
+    rng = np.random.default_rng(0)
+    while True:
+        for a in box.possible_agents:
+            assert box.observation_space(a).contains(obs_b[a])
+            np.testing.assert_array_equal(obs_b[a], obs_d[a]["observation"])
+            np.testing.assert_array_equal(info_b[a]["action_mask"], obs_d[a]["action_mask"])
+            assert {k: v for k, v in info_b[a].items() if k != "action_mask"} == info_d[a]
+        if not box.agents:
+            break
+        actions = masked_random_box(box, info_b, rng)
+        obs_b, rew_b, _, _, info_b = box.step(actions)
+        obs_d, rew_d, _, _, info_d = dic.step(actions)
+        assert rew_b == rew_d
+
+
+def test_box_mode_one_action_space_whose_sample_is_legal_for_every_agent() -> None:
+    env = parallel_env(DENSE, max_obs_tasks=8, seed=0, observation="box")
+    space = env.action_space("uav_0")
+    assert all(env.action_space(a) is space for a in env.possible_agents)
+    obs, infos = env.reset(seed=4)
+    space.seed(0)
+    drawn = set()
+    while env.agents:
+        actions = {a: space.sample() for a in env.agents}  # one space for everyone
+        assert all(infos[a]["action_mask"][actions[a]] for a in env.agents)
+        drawn |= set(actions.values())
+        obs, _, _, _, infos = env.step(actions)
+    assert drawn == {0} or len(drawn) > 1  # whatever it drew was legal for all
+    with pytest.raises(ValueError, match="observation"):
+        parallel_env(SMALL, observation="graph")
+
+
+def test_supersuit_wrappers_whole_episode_with_masked_random_actions() -> None:
+    import supersuit as ss
+
+    k = 6
+    base = parallel_env(DENSE, max_obs_tasks=k, seed=0, observation="box")
+    env = ss.flatten_v0(base)
+    env = ss.pad_observations_v0(env)
+    env = ss.normalize_obs_v0(env, env_min=-1.0, env_max=1.0)
+    env = ss.frame_stack_v1(env, 3)
+    width = base.observation_space("uav_0").shape[0]
+    assert env.observation_space("uav_0").shape == (3 * width,)
+    obs, infos = env.reset(seed=1)
+    rng = np.random.default_rng(1)
+    steps = 0
+    while env.agents:
+        for a, o in obs.items():
+            assert o.shape == (3 * width,) and env.observation_space(a).contains(o), a
+        obs, rewards, terms, truncs, infos = env.step(masked_random_box(env, infos, rng))
+        steps += 1
+    assert steps == DENSE.horizon and all(truncs.values()) and not any(terms.values())
+
+
+def test_pettingzoo_env_to_vec_env_whole_episode_with_masked_random_actions() -> None:
+    import supersuit as ss
+
+    base = parallel_env(DENSE, max_obs_tasks=6, seed=0, observation="box")
+    vec = ss.pettingzoo_env_to_vec_env_v1(base)
+    n = DENSE.num_agents
+    assert vec.num_envs == n
+    obs, infos = vec.reset(seed=2)
+    assert obs.shape == (n, base.obs_dim)
+    rng = np.random.default_rng(2)
+    episodes_ended = 0
+    for step in range(DENSE.horizon + 3):  # past the end: the vec env resets by itself
+        masks = [info["action_mask"] for info in infos]
+        actions = np.array([rng.choice(np.flatnonzero(m)) for m in masks])
+        obs, rewards, terms, truncs, infos = vec.step(actions)
+        assert obs.shape == (n, base.obs_dim) and rewards.shape == (n,)
+        assert not terms.any()
+        if truncs.all():
+            episodes_ended += 1
+            assert step == DENSE.horizon - 1
+            assert all("terminal_observation" in info for info in infos)
+        else:
+            assert not truncs.any()
+    assert episodes_ended == 1
+    # the vec env's single action space samples legal actions for every agent
+    vec.action_space.seed(0)
+    for _ in range(5):
+        actions = np.array([vec.action_space.sample() for _ in range(n)])
+        assert all(info["action_mask"][act] for info, act in zip(infos, actions, strict=True))
+        obs, rewards, terms, truncs, infos = vec.step(actions)

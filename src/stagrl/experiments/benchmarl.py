@@ -49,6 +49,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env.metrics import UNDEFINED
 from stagrl.env.torchrl import GROUP, SwarmTorchRLEnv
 from stagrl.presets import preset
+from stagrl.utils import is_int
 
 TASK_YAML = Path(__file__).resolve().parent.parent / "data" / "benchmarl-swarm.yaml"
 ENV_NAME = "stagrl"
@@ -67,6 +68,12 @@ class TaskConfig:
     max_obs_tasks: int = 16  # K observed-task slots per agent
     max_global_tasks: int = 128  # A global task slots in the critic's state
 
+    def __post_init__(self) -> None:
+        for name in ("max_obs_tasks", "max_global_tasks"):
+            value = getattr(self, name)
+            if not is_int(value) or value <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+
 
 def scenario_of(config: dict[str, Any]) -> ScenarioConfig:
     """The :class:`ScenarioConfig` a task config describes (preset plus overrides)."""
@@ -76,6 +83,7 @@ def scenario_of(config: dict[str, Any]) -> ScenarioConfig:
             f"unknown stagrl/swarm task option(s) {unknown}; "
             f"known: {list(TaskConfig.__dataclass_fields__)}"
         )
+    TaskConfig(**config)  # the types and ranges of K and A
     cfg = preset(config.get("preset", TaskConfig.preset))
     changes = {
         key: config[key]

@@ -1,0 +1,104 @@
+"""The BenchMARL task stagrl/swarm: registration, specs, metric logging, a tiny MAPPO run."""
+
+from __future__ import annotations
+
+import csv
+import json
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from stagrl import cli
+from stagrl.env.torchrl import GROUP, SwarmTorchRLEnv
+from stagrl.experiments import benchmarl as bm
+
+warnings.filterwarnings("ignore", module="benchmarl")
+
+TINY = {"num_agents": 4, "horizon": 50, "max_obs_tasks": 4, "max_global_tasks": 16}
+
+
+def test_registered_like_benchmarls_own_tasks() -> None:
+    import benchmarl.environments as envs
+    from hydra.core.config_store import ConfigStore
+
+    bm.register()
+    bm.register()  # idempotent
+    assert envs.tasks.count(bm.StagrlTask) == 1
+    assert envs.task_config_registry["stagrl/swarm"] is bm.StagrlTask.SWARM
+    assert envs._task_class_registry["stagrl_swarm"] is bm.TaskConfig
+    node = ConfigStore.instance().load("task/stagrl_swarm_config.yaml")
+    assert node.node["preset"] == "paper-n30-l0.6"
+    task = bm.StagrlTask.SWARM.get_from_yaml()
+    assert isinstance(task, bm.StagrlClass)
+    assert task.config == bm.TaskConfig().__dict__
+    assert bm.scenario_of(task.config).num_agents == 30
+
+
+def test_task_specs_follow_benchmarl_conventions() -> None:
+    task = bm.StagrlTask.SWARM.get_task(config={**bm.TaskConfig().__dict__, **TINY})
+    env = task.get_env_fun(num_envs=3, continuous_actions=False, seed=5, device="cpu")()
+    assert isinstance(env, SwarmTorchRLEnv) and env.batch_size == torch.Size([3])
+    assert env.sim._next_seed == 5
+    assert task.group_map(env) == {GROUP: [f"uav_{i}" for i in range(4)]}
+    assert task.max_steps(env) == 50
+    assert list(task.observation_spec(env)[GROUP].keys()) == ["observation"]
+    assert list(task.action_mask_spec(env)[GROUP].keys()) == ["action_mask"]
+    assert list(task.info_spec(env)[GROUP].keys()) == ["info"]
+    assert list(task.state_spec(env).keys()) == ["state"]
+    assert list(task.action_spec(env)[GROUP].keys()) == ["action"]
+    assert task.observation_spec(env)[GROUP, "observation"].shape == (4, 6 + 12 * 4)
+    assert not task.supports_continuous_actions() and task.supports_discrete_actions()
+    with pytest.raises(ValueError, match="unknown stagrl/swarm task option"):
+        bm.scenario_of({"nosuch": 1})
+    with pytest.raises(ValueError, match="unknown scenario preset"):
+        bm.scenario_of({"preset": "nope"})
+
+
+def test_log_info_means_over_ended_episodes() -> None:
+    env = SwarmTorchRLEnv(bm.scenario_of(TINY), num_envs=2, max_obs_tasks=4, seed=0)
+    rollout = env.rollout(50, break_when_any_done=False)  # one whole episode per env
+    logged = bm.StagrlClass.log_info(rollout)
+    info = rollout.get(("next", "info"))[:, -1]
+    assert logged["collection/episode/episodes"] == 2.0
+    assert logged["collection/episode/acr"] == pytest.approx(
+        float(info.get("episode_acr").double().mean())
+    )
+    assert bm.StagrlClass.log_info(rollout[:, :10]) == {}  # nothing ended yet
+
+
+def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    argv = ["benchmarl", "--out", str(out), "--agents", "4", "--horizon", "50"]
+    argv += ["--max-obs-tasks", "4", "--max-global-tasks", "16", "--num-envs", "4"]
+    argv += ["--frames", "400", "--eval-episodes", "6"]
+    assert cli.main(argv) == 0, capsys.readouterr().err
+    result = json.loads((out / "result.json").read_text())
+    assert result["frames"] == 400 and result["iterations"] == 2
+    assert result["eval_episodes"] == 6 and result["eval_seeds"] == [1_000_000, 1_000_005]
+    assert result["metrics"]["acr"]["n"] == 6
+    assert "held-out (6 episodes" in capsys.readouterr().out
+    scalars = next(out.glob("*/*/scalars"))
+    for name in ("collection_episode_tcr", "collection_info_episode_tcr", "eval_episode_tcr"):
+        rows = list(csv.reader(open(scalars / f"{name}.csv")))
+        assert rows, name
+    assert list(out.glob("*/checkpoints/checkpoint_400.pt"))  # BenchMARL checkpoint at end
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--preset", "nope"], "unknown scenario preset 'nope'"),
+        (["--agents", "0"], "num_agents must be a positive integer"),
+        (["--frames", "0"], "--frames must be a positive integer"),
+        (["--max-obs-tasks", "0"], "max_obs_tasks must be a positive integer"),
+    ],
+)
+def test_cli_bad_input_is_one_line(
+    argv: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = cli.main(["benchmarl", "--out", str(tmp_path / "x"), *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("stagrl: error: ") and needle in err

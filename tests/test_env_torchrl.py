@@ -1,0 +1,180 @@
+"""The batched TorchRL env: specs, equality with SwarmEnv, determinism, caps, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from stagrl import ScenarioConfig, SwarmEnv, make_env
+from stagrl.env import flat
+from stagrl.env.metrics import UNDEFINED
+from stagrl.env.torchrl import EPISODE_KEYS, GROUP, SwarmTorchRLEnv
+
+SMALL = ScenarioConfig(num_agents=4, arrival_rate=0.4, horizon=60)
+# dense: every agent sees most of the world, so small caps drop tasks
+DENSE = ScenarioConfig(num_agents=5, arrival_rate=1.5, horizon=40, obs_radius=1500.0)
+
+
+def first_allowed(td) -> torch.Tensor:
+    """A deterministic per-agent policy on the TorchRL observation: the nearest task if
+    allowed, else idle."""
+    return td.get((GROUP, "action_mask"))[..., 1].long()  # [E, N]
+
+
+def play(env: SwarmTorchRLEnv, steps: int) -> list:
+    """Observations and rewards of ``steps`` steps under :func:`first_allowed`."""
+    td = env.reset()
+    trace = [td.get((GROUP, "observation")).clone()]
+    for _ in range(steps):
+        td.set((GROUP, "action"), first_allowed(td))
+        out, td = env.step_and_maybe_reset(td)
+        trace.append(out.get(("next", GROUP, "reward")).clone())
+        trace.append(out.get(("next", GROUP, "observation")).clone())
+    return trace
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+def test_check_env_specs(num_envs: int) -> None:
+    env = SwarmTorchRLEnv(SMALL, num_envs=num_envs, max_obs_tasks=6, max_global_tasks=16)
+    check_env_specs(env)
+    check_env_specs(SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=2, max_global_tasks=3))
+
+
+def test_shapes_and_spec_contents() -> None:
+    e, n, k, a = 3, SMALL.num_agents, 6, 16
+    env = SwarmTorchRLEnv(SMALL, num_envs=e, max_obs_tasks=k, max_global_tasks=a)
+    assert env.batch_size == torch.Size([e])
+    assert env.group_map == {GROUP: [f"uav_{i}" for i in range(n)]}
+    td = env.reset()
+    assert td.get((GROUP, "observation")).shape == (e, n, flat.obs_dim(k))
+    assert td.get((GROUP, "action_mask")).shape == (e, n, k + 1)
+    assert td.get("state").shape == (e, flat.state_dim(n, a))
+    assert set(td.get("info").keys()) == {"dropped_obs_tasks", "dropped_global_tasks"} | set(
+        EPISODE_KEYS
+    )
+    assert env.full_action_spec[GROUP, "action"].space.n == k + 1
+    assert env.reward_keys == [(GROUP, "reward")]
+
+
+def test_equals_swarm_env_step_by_step() -> None:
+    # same seed and actions: the TorchRL tensors are the flat views of SwarmEnv's
+    k, a = 6, 16
+    env = SwarmTorchRLEnv(SMALL, num_envs=2, max_obs_tasks=k, max_global_tasks=a, seed=7)
+    native = SwarmEnv(SMALL.replace(max_obs_tasks=k), num_envs=2, seed=7)
+    td, obs = env.reset(), native.reset()
+    for step in range(SMALL.horizon):
+        assert torch.equal(td.get((GROUP, "observation")), flat.local_observation(obs, k))
+        assert torch.equal(td.get((GROUP, "action_mask")), flat.action_mask(obs, k))
+        assert torch.equal(td.get("state"), flat.global_state(obs, a)[0])
+        actions = first_allowed(td)
+        td.set((GROUP, "action"), actions)
+        td = env.step(td)
+        obs, reward, done, info = native.step(actions)
+        nxt = td.get("next")
+        assert torch.equal(nxt.get((GROUP, "reward")).squeeze(-1), reward)
+        assert bool(nxt.get("done").all()) == (step == SMALL.horizon - 1) == bool(done.all())
+        td = nxt
+    for key, value in info["episode"].items():
+        got = td.get(("info", f"episode_{key}"))
+        want = torch.nan_to_num(value, nan=UNDEFINED).float()
+        assert torch.equal(got, want), key
+
+
+def test_episode_independent_of_batch_size_and_slot() -> None:
+    # (after the automatic reset each env moves on by E seeds, so only the first episode
+    # is the same one)
+    steps = SMALL.horizon
+    alone = play(SwarmTorchRLEnv(SMALL, num_envs=1, max_obs_tasks=6, seed=13), steps)
+    batch = play(SwarmTorchRLEnv(SMALL, num_envs=4, max_obs_tasks=6, seed=10), steps)
+    for a, b in zip(alone, batch, strict=True):
+        assert torch.equal(a[0], b[3])
+    again = play(SwarmTorchRLEnv(SMALL, num_envs=1, max_obs_tasks=6, seed=14), 3)
+    assert not torch.equal(alone[0], again[0])
+
+
+def test_set_seed_and_reset_move_on() -> None:
+    env = SwarmTorchRLEnv(SMALL, num_envs=2, max_obs_tasks=6)
+    env.set_seed(20)
+    first = env.reset().get((GROUP, "observation")).clone()  # seeds 20, 21
+    second = env.reset().get((GROUP, "observation")).clone()  # seeds 22, 23
+    env.set_seed(21)
+    third = env.reset().get((GROUP, "observation"))  # seeds 21, 22
+    assert torch.equal(first[1], third[0]) and torch.equal(second[0], third[1])
+
+
+def test_infos_flat_and_nan_free_with_undefined_at_start() -> None:
+    env = SwarmTorchRLEnv(SMALL, num_envs=2, max_obs_tasks=6)
+    rollout = env.rollout(2 * SMALL.horizon, break_when_any_done=False)  # random, masked
+    info = rollout.get(("next", "info"))
+    for key in info.keys():
+        value = info.get(key)
+        assert value.dtype == torch.float32 and not torch.isnan(value).any(), key
+    start = env.reset().get("info")
+    assert (start.get("episode_tcr") == UNDEFINED).all()
+    assert (start.get("episode_art") == UNDEFINED).all()
+    end = info[:, SMALL.horizon - 1]  # the last step of the first episodes
+    assert (end.get("episode_arrived") > 0).all() and not math.isnan(end.get("episode_tcr")[0])
+
+
+def test_caps_are_padding_and_counted() -> None:
+    k, a = 2, 3
+    env = SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=k, max_global_tasks=a, seed=1)
+    native = SwarmEnv(DENSE.replace(max_obs_tasks=k), num_envs=2, seed=1)
+    wide = SwarmEnv(DENSE, num_envs=2, seed=1)  # no cap: how many the caps must drop
+    td, obs, full = env.reset(), native.reset(), wide.reset()
+    dropped_obs = dropped_global = 0
+    for _ in range(DENSE.horizon):
+        seen = full["task_mask"].sum(-1)  # [E, N]
+        want_obs = (seen - k).clamp_min(0).sum(1).float()
+        open_ = full["global_task_mask"].sum(1)  # [E]
+        want_global = (open_ - a).clamp_min(0).float()
+        assert torch.equal(td.get(("info", "dropped_obs_tasks")), want_obs)
+        assert torch.equal(td.get(("info", "dropped_global_tasks")), want_global)
+        present = td.get("state")[:, -a:]  # [E, A] presence bits
+        assert torch.equal(present.sum(1), open_.clamp(max=a).float())
+        dropped_obs += int(want_obs.sum())
+        dropped_global += int(want_global.sum())
+        td.set((GROUP, "action"), torch.zeros(2, DENSE.num_agents, dtype=torch.long))
+        td = env.step(td).get("next")
+        obs, *_ = native.step(torch.zeros(2, DENSE.num_agents, dtype=torch.long))
+        full, *_ = wide.step(torch.zeros(2, DENSE.num_agents, dtype=torch.long))
+    assert dropped_obs > 0 and dropped_global > 0
+    assert td.get(("info", "episode_dropped_obs")).sum() == native.metrics.sums["dropped"].sum()
+
+
+def test_bad_actions_and_arguments() -> None:
+    env = SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=4)
+    td = env.reset()
+    mask = td.get((GROUP, "action_mask"))
+    banned = (~mask).nonzero()
+    assert len(banned)
+    ei, ai, act = (int(v) for v in banned[0])
+    actions = torch.zeros(2, DENSE.num_agents, dtype=torch.long)
+    actions[ei, ai] = act
+    with pytest.raises(ValueError, match="masked out"):
+        env.step(td.set((GROUP, "action"), actions))
+    for bad in (torch.full_like(actions, -1), torch.full_like(actions, 5)):
+        with pytest.raises(ValueError, match="masked out"):
+            env.step(td.set((GROUP, "action"), bad))
+    with pytest.raises(ValueError, match="reset together"):
+        env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))
+    for kwargs, needle in (
+        ({"num_envs": 0}, "num_envs"),
+        ({"max_obs_tasks": 0}, "max_obs_tasks"),
+        ({"max_global_tasks": -1}, "max_global_tasks"),
+        ({"seed": 1.5}, "seed"),
+        ({"device": "meta"}, "device"),
+        ({"config": {"num_agents": 3}}, "ScenarioConfig"),
+    ):
+        with pytest.raises(ValueError, match=needle):
+            SwarmTorchRLEnv(**{"config": SMALL, **kwargs})
+
+
+def test_make_env_torchrl() -> None:
+    env = make_env("paper-n30-l0.6", num_envs=2, backend="torchrl", max_obs_tasks=4)
+    assert isinstance(env, SwarmTorchRLEnv) and env.batch_size == torch.Size([2])
+    assert env.cfg.num_agents == 30 and env.cfg.arrival_rate == 0.6
