@@ -357,8 +357,11 @@ def _add_benchmarl_parser(sub: Any) -> None:
         "--frames", type=int, default=96_000, metavar="F", help="training frames (96000)"
     )
     bm.add_argument(
-        "--num-envs", type=int, default=20, metavar="E", help="batched envs; a batch is one "
-        "horizon of each (20)"
+        "--num-envs",
+        type=int,
+        default=20,
+        metavar="E",
+        help="batched envs; a batch is one horizon of each (20)",
     )
     bm.add_argument(
         "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"

@@ -92,18 +92,13 @@ def local_observation(obs: dict[str, torch.Tensor], max_obs_tasks: int) -> torch
             f"observation has {kk} task slots, more than max_obs_tasks={k}: build the "
             f"SwarmEnv with config.max_obs_tasks = {k}"
         )
-    out = torch.empty(e, n, obs_dim(k))  # [E, N, D], every entry written below
+    out = torch.zeros(e, n, obs_dim(k))  # [E, N, D]; padding slots stay 0
     out[..., :AGENT_FEATURES] = obs["agent"]
-    end = AGENT_FEATURES + k * SLOT_FEATURES
-    slots = out[..., AGENT_FEATURES:end].unflatten(-1, (k, SLOT_FEATURES))  # [E, N, K, 11] view
-    t, te = TASK_FEATURES, TASK_FEATURES + EDGE_FEATURES
-    slots[:, :, :kk, :t] = obs["tasks"]
-    slots[:, :, :kk, t:te] = obs["edges"]
-    slots[:, :, :kk, te:] = obs["claims"]
-    slots[:, :, kk:] = 0.0
-    present = out[..., end:]  # [E, N, K] view
-    present[..., :kk] = seen
-    present[..., kk:] = 0.0
+    # the first K' slots are one contiguous run of each row: write them in one copy
+    slots = torch.cat([obs["tasks"], obs["edges"], obs["claims"]], dim=-1)  # [E, N, K', 11]
+    out[..., AGENT_FEATURES : AGENT_FEATURES + kk * SLOT_FEATURES] = slots.reshape(e, n, -1)
+    start = AGENT_FEATURES + k * SLOT_FEATURES
+    out[..., start : start + kk] = seen  # presence bits [E, N, K']
     return out
 
 

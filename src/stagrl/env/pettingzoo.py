@@ -129,9 +129,7 @@ class SwarmParallelEnv(ParallelEnv):
                 f"render_mode must be None or one of {RENDER_MODES}, got {render_mode!r}"
             )
         if observation not in OBSERVATION_MODES:
-            raise ValueError(
-                f"observation must be one of {OBSERVATION_MODES}, got {observation!r}"
-            )
+            raise ValueError(f"observation must be one of {OBSERVATION_MODES}, got {observation!r}")
         if seed is not None and (not isinstance(seed, int | np.integer) or isinstance(seed, bool)):
             raise ValueError(f"seed must be None or an integer, got {seed!r}")
         base = config if config is not None else ScenarioConfig()

@@ -186,8 +186,7 @@ class SwarmTorchRLEnv(EnvBase):
             ei, ai = (int(v) for v in bad.nonzero()[0])
             ok = self._mask[ei, ai].nonzero().flatten().tolist()
             raise ValueError(
-                f"action {int(actions[ei, ai])} of env {ei} agent {ai} is masked out: "
-                f"allowed {ok}"
+                f"action {int(actions[ei, ai])} of env {ei} agent {ai} is masked out: allowed {ok}"
             )
         obs, reward, done, info = self.sim.step(actions)
         out = self._observation(obs, info["dropped_obs_tasks"].float())
