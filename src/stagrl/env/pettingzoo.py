@@ -14,17 +14,18 @@ Two observation conventions (``observation=``):
 Spaces (per agent)
 ==================
 
-====================================  ==============================  =========================
-entry                                 space                           meaning
-====================================  ==============================  =========================
-``obs["observation"]`` / obs ("box")  ``Box(float32, (6 + 12K,))``     flat local star graph
-``obs["action_mask"]`` /              ``Box(0, 1, (K + 1,), int8)``   1 where the action is
+==================================  ================================  ========================
+entry                               space                             meaning
+==================================  ================================  ========================
+``obs["observation"]``, or the obs  ``Box(float32, (6 + 12K,))``      flat local star graph
+itself in ``"box"`` mode
+``obs["action_mask"]``, or          ``Box(0, 1, (K + 1,), int8)``     1 where the action is
 ``infos[agent]["action_mask"]``                                       allowed
-action                                ``Discrete(K + 1)``             0 = idle (fly home),
+action                              ``Discrete(K + 1)``               0 = idle (fly home),
                                                                       k = task slot k-1 of
                                                                       the observation (eq. 3)
-``state()``                           ``Box(float32, (N (6 + 12K),))`` all agents' observations
-====================================  ==============================  =========================
+``state()``                         ``Box(float32, (N (6 + 12K),))``  all agents' observations
+==================================  ================================  ========================
 
 The layout of the flat observation is written once in :mod:`stagrl.env.flat`::
 

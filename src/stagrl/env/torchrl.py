@@ -5,29 +5,31 @@ env tensors are wrapped in a ``TensorDict``, never split per env. All shapes are
 observed tasks are padded to K = ``max_obs_tasks`` per agent, global tasks to
 A = ``max_global_tasks``, and what either cap drops is counted in ``info``.
 
-Specs (E envs, N agents in the one group ``"agents"``, D = 6 + 12K, S = 6N + 7A)
-==============================================================================
+Specs (E envs, N agents in the one group ``"agents"``, D = 6 + 12K, S = 6N + 7A;
+defaults K = 32, A = 128)
+=======================================================================
 
-=================================  =================  =======================================
-key                                shape / dtype      meaning
-=================================  =================  =======================================
-``("agents", "observation")``      [E, N, D] f32      flat local star graph (:mod:`.flat`)
-``("agents", "action_mask")``      [E, N, K+1] bool   0 always; slot k+1 if observed and free
-``("agents", "action")``           [E, N] long        ``Categorical(K + 1)``, eq. 3; masked
-``("agents", "reward")``           [E, N, 1] f32      eq. 7 per agent
-``("agents", "info", "free")``     [E, N] bool        agent has no committed task
-``("agents", "info", "in_service")`` [E, N] bool      agent is serving its target
-``"state"``                        [E, S] f32         global state for centralised critics
-``("info", "dropped_obs_tasks")``  [E] f32            observed tasks cut by the K cap, this
-                                                      step, summed over agents
-``("info", "dropped_global_tasks")`` [E] f32          open tasks cut by the A cap, this step
-``("info", "episode_<metric>")``   [E] f32            the episode so far, for every metric of
-                                                      :meth:`SwarmEnv.episode_metrics`;
-                                                      -1 (:data:`~stagrl.env.metrics.UNDEFINED`)
-                                                      where undefined, never NaN
-``"done"``, ``"truncated"``        [E, 1] bool        the horizon is reached (all envs at once)
-``"terminated"``                   [E, 1] bool        always False (no termination)
-=================================  =================  =======================================
+====================================  ================  =========================================
+key                                   shape / dtype     meaning
+====================================  ================  =========================================
+``("agents", "observation")``         [E, N, D] f32     flat local star graph, the layout of
+                                                        :mod:`stagrl.env.flat` (PettingZoo's too)
+``("agents", "action_mask")``         [E, N, K+1] bool  0 always; slot k+1 if observed and free
+``("agents", "action")``              [E, N] long       ``Categorical(K + 1)``, eq. 3; masked
+``("agents", "reward")``              [E, N, 1] f32     eq. 7 per agent
+``("agents", "info", "free")``        [E, N] bool       agent has no committed task
+``("agents", "info", "in_service")``  [E, N] bool       agent is serving its target
+``"state"``                           [E, S] f32        global state for centralised critics
+``("info", "dropped_obs_tasks")``     [E] f32           observed tasks cut by the K cap this
+                                                        step, summed over agents
+``("info", "dropped_global_tasks")``  [E] f32           open tasks cut by the A cap this step
+``("info", "episode_<metric>")``      [E] f32           the episode so far, every metric of
+                                                        :meth:`SwarmEnv.episode_metrics`; -1
+                                                        (:data:`stagrl.env.metrics.UNDEFINED`)
+                                                        where undefined, never NaN
+``"done"``, ``"truncated"``           [E, 1] bool       the horizon is reached (all envs at once)
+``"terminated"``                      [E, 1] bool       always False (no termination)
+====================================  ================  =========================================
 
 The action spec's mask is updated at every step, so ``env.rand_step()`` and
 ``check_env_specs`` draw only allowed actions; a forbidden action is a ``ValueError``.
