@@ -77,13 +77,21 @@ def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture
     result = json.loads((out / "result.json").read_text())
     assert result["frames"] == 400 and result["iterations"] == 2
     assert result["eval_episodes"] == 6 and result["eval_seeds"] == [1_000_000, 1_000_005]
-    assert result["metrics"]["acr"]["n"] == 6
-    assert "held-out (6 episodes" in capsys.readouterr().out
+    assert result["metrics"]["acr"]["n"] == 6 and result["metrics_sampled"]["acr"]["n"] == 6
+    said = capsys.readouterr().out
+    assert "held-out (6 episodes, argmax)" in said and "held-out (6 episodes, sampled)" in said
     scalars = next(out.glob("*/*/scalars"))
     for name in ("collection_episode_tcr", "collection_info_episode_tcr", "eval_episode_tcr"):
         rows = list(csv.reader(open(scalars / f"{name}.csv")))
         assert rows, name
-    assert list(out.glob("*/checkpoints/checkpoint_400.pt"))  # BenchMARL checkpoint at end
+    (checkpoint,) = out.glob("*/checkpoints/checkpoint_400.pt")  # BenchMARL's, at the end
+    # reloaded, the checkpoint scores what the run scored
+    again = ["benchmarl", "--out", str(tmp_path / "eval"), "--eval-episodes", "6"]
+    assert cli.main([*again, "--evaluate-checkpoint", str(checkpoint)]) == 0
+    reloaded = json.loads((tmp_path / "eval" / "eval.json").read_text())
+    assert reloaded["frames"] == 400 and reloaded["task"] == result["task"]
+    assert reloaded["metrics"] == result["metrics"]
+    assert reloaded["metrics_sampled"] == result["metrics_sampled"]
 
 
 @pytest.mark.parametrize(
@@ -93,6 +101,7 @@ def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture
         (["--agents", "0"], "num_agents must be a positive integer"),
         (["--frames", "0"], "--frames must be a positive integer"),
         (["--max-obs-tasks", "0"], "max_obs_tasks must be a positive integer"),
+        (["--evaluate-checkpoint", "no/such.pt"], "checkpoint no/such.pt does not exist"),
     ],
 )
 def test_cli_bad_input_is_one_line(

@@ -14,6 +14,7 @@
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
     stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
                      [--frames F] [--num-envs E] [--eval-episodes K] [--seed S]
+                     [--evaluate-checkpoint PT]
 
 Bad input of any kind ends with one line ``stagrl: error: <message>`` on stderr and exit
 status 2.
@@ -367,6 +368,13 @@ def _add_benchmarl_parser(sub: Any) -> None:
         "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"
     )
     bm.add_argument("--seed", type=int, default=0, metavar="S", help="training seed")
+    bm.add_argument(
+        "--evaluate-checkpoint",
+        type=Path,
+        default=None,
+        metavar="PT",
+        help="no training: score this checkpoint of an earlier run, write DIR/eval.json",
+    )
 
 
 def cmd_benchmarl(args: argparse.Namespace) -> int:
@@ -374,7 +382,7 @@ def cmd_benchmarl(args: argparse.Namespace) -> int:
 
     if importlib.util.find_spec("benchmarl") is None:
         raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
-    from stagrl.experiments.benchmarl import train_mappo
+    from stagrl.experiments.benchmarl import evaluate_checkpoint, train_mappo
 
     for flag, value in (
         ("--frames", args.frames),
@@ -385,6 +393,9 @@ def cmd_benchmarl(args: argparse.Namespace) -> int:
             raise ValueError(f"{flag} must be a positive integer, got {value}")
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file; expected a folder")
+    if args.evaluate_checkpoint is not None:
+        evaluate_checkpoint(args.evaluate_checkpoint, args.out, eval_episodes=args.eval_episodes)
+        return 0
     task = {
         "preset": args.preset,
         "num_agents": args.agents,

@@ -240,9 +240,12 @@ def evaluate_policy(
     episodes: int = 500,
     num_envs: int = 100,
     seed: int = EVAL_SEED,
+    deterministic: bool = True,
 ) -> dict[str, dict[str, float]]:
     """Score ``policy`` (a TorchRL policy module) on ``episodes`` episodes of seeds ``seed,
-    seed+1, ...`` with argmax actions; ``{metric: {"mean", "ci95", "n"}}`` as
+    seed+1, ...`` with argmax actions (``deterministic``) or sampled ones (the torch
+    generator seeded with the batch's first episode seed before each batch of
+    ``num_envs``); ``{metric: {"mean", "ci95", "n"}}`` as
     :func:`stagrl.env.metrics.summarize` (undefined episodes left out)."""
     import numpy as np
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -261,7 +264,9 @@ def evaluate_policy(
         env = SwarmTorchRLEnv(
             cfg, num_envs=e, max_obs_tasks=k, max_global_tasks=a, seed=seed + done_eps
         )
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+        torch.manual_seed(seed + done_eps)
+        with torch.no_grad(), set_exploration_type(mode):
             rollout = env.rollout(cfg.horizon, policy=policy, break_when_any_done=False)
         info = rollout.get(("next", "info"))[:, -1]  # [E] the episodes' last step
         for key in LOGGED:
@@ -341,6 +346,9 @@ def train_mappo(
     say(f"trained {experiment.total_frames} frames in {train_s / 60:.1f} min; evaluating")
     t1 = time.perf_counter()
     metrics = evaluate_policy(experiment.policy, task.config, episodes=eval_episodes)
+    sampled = evaluate_policy(
+        experiment.policy, task.config, episodes=eval_episodes, deterministic=False
+    )
     result = {
         "algorithm": "benchmarl-mappo",
         "task": task.config,
@@ -356,11 +364,60 @@ def train_mappo(
         "torch_threads": torch.get_num_threads(),
         "experiment_folder": str(experiment.folder_name),
         "metrics": metrics,
+        "metrics_sampled": sampled,
     }
     (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
-    m = metrics
-    say(
-        f"held-out ({eval_episodes} episodes, argmax): TCR {m['tcr']['mean']:.1f} ± "
-        f"{m['tcr']['ci95']:.2f} %, ART {m['art']['mean']:.1f} s, ACR {m['acr']['mean']:.1f} %"
+    _say_metrics(say, eval_episodes, metrics, sampled)
+    return result
+
+
+def _say_metrics(say, episodes: int, argmax: dict, sampled: dict) -> None:
+    for name, m in (("argmax", argmax), ("sampled", sampled)):
+        say(
+            f"held-out ({episodes} episodes, {name}): TCR {m['tcr']['mean']:.1f} ± "
+            f"{m['tcr']['ci95']:.2f} %, ART {m['art']['mean']:.1f} s, "
+            f"ACR {m['acr']['mean']:.1f} %"
+        )
+
+
+def evaluate_checkpoint(
+    checkpoint: Path,
+    out: Path,
+    eval_episodes: int = 500,
+    print_fn: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Reload a BenchMARL checkpoint of a :func:`train_mappo` run
+    (``Experiment.reload_from_file``: the run's ``config.pkl`` two folders up) and score its
+    policy on the held-out seeds, argmax and sampled; writes ``out/eval.json``."""
+    from benchmarl.experiment import Experiment
+
+    register()
+    say = print_fn if print_fn is not None else (lambda _line: None)
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"checkpoint {checkpoint} does not exist")
+    if not (checkpoint.parent.parent / "config.pkl").is_file():
+        raise ValueError(f"{checkpoint} is not in a BenchMARL run folder (no ../../config.pkl)")
+    experiment = Experiment.reload_from_file(str(checkpoint))
+    task_config = experiment.task.config
+    t1 = time.perf_counter()
+    metrics = evaluate_policy(experiment.policy, task_config, episodes=eval_episodes)
+    sampled = evaluate_policy(
+        experiment.policy, task_config, episodes=eval_episodes, deterministic=False
     )
+    result = {
+        "algorithm": "benchmarl-mappo",
+        "checkpoint": str(checkpoint),
+        "task": task_config,
+        "frames": int(experiment.total_frames),
+        "eval_minutes": (time.perf_counter() - t1) / 60,
+        "eval_episodes": eval_episodes,
+        "eval_seeds": [EVAL_SEED, EVAL_SEED + eval_episodes - 1],
+        "torch_threads": torch.get_num_threads(),
+        "metrics": metrics,
+        "metrics_sampled": sampled,
+    }
+    Path(out).mkdir(parents=True, exist_ok=True)
+    (Path(out) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    _say_metrics(say, eval_episodes, metrics, sampled)
     return result
