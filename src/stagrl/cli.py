@@ -6,13 +6,16 @@
                     [--num-envs E] [--json PATH] [--set key=value ...]
     stagrl render --policy NAME --out episode.gif [--agents N] [--rate L] [--seed S]
                   [--steps K] [--fps F]
-    stagrl bench env [--num-envs E ...] [--steps K]
+    stagrl bench env [--num-envs E ...] [--steps K] [--torchrl]
     stagrl bench train ALGO [--num-envs E] [--iterations K]
     stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
                  [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
                  [--maddpg key=value ...]
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
+    stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
+                     [--frames F] [--num-envs E] [--eval-episodes K] [--seed S]
+                     [--evaluate-checkpoint PT]
 
 Bad input of any kind ends with one line ``stagrl: error: <message>`` on stderr and exit
 status 2.
@@ -322,6 +325,11 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--steps", type=int, default=300, metavar="K", help="steps per size")
     be.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
     be.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    be.add_argument(
+        "--torchrl",
+        action="store_true",
+        help="also time the batched TorchRL env on the same actions (needs stagrl[torchrl])",
+    )
     bp = bsub.add_parser("policy", help="decision latency of one act() for one env")
     bp.add_argument("--policy", default="stagrl", metavar="NAME", help="allocator (stagrl)")
     bp.add_argument("--agents", type=int, default=60, metavar="N", help="number of UAVs (60)")
@@ -342,7 +350,89 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     _add_train_parser(sub)
     _add_reproduce_parser(sub)
+    _add_benchmarl_parser(sub)
     return parser
+
+
+def _add_benchmarl_parser(sub: Any) -> None:
+    bm = sub.add_parser(
+        "benchmarl",
+        help="train BenchMARL's MAPPO on the stagrl/swarm task, score it on held-out seeds",
+        description="BenchMARL's MAPPO (its default hyperparameters, MLP actor and critic) on "
+        "the batched TorchRL env; then argmax actions on held-out episode seeds 1000000+i. "
+        "Needs stagrl[benchmarl].",
+    )
+    bm.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    bm.add_argument("--preset", default="paper-n30-l0.6", metavar="NAME", help="scenario preset")
+    bm.add_argument("--agents", type=int, default=None, metavar="N", help="override N")
+    bm.add_argument("--rate", type=float, default=None, metavar="L", help="override lambda")
+    bm.add_argument("--horizon", type=int, default=None, metavar="T", help="override horizon")
+    bm.add_argument("--max-obs-tasks", type=int, default=16, metavar="K", help="slots (16)")
+    bm.add_argument(
+        "--max-global-tasks", type=int, default=128, metavar="A", help="state task slots (128)"
+    )
+    bm.add_argument(
+        "--frames", type=int, default=96_000, metavar="F", help="training frames (96000)"
+    )
+    bm.add_argument(
+        "--num-envs",
+        type=int,
+        default=20,
+        metavar="E",
+        help="batched envs; a batch is one horizon of each (20)",
+    )
+    bm.add_argument(
+        "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"
+    )
+    bm.add_argument("--seed", type=int, default=0, metavar="S", help="training seed")
+    bm.add_argument(
+        "--evaluate-checkpoint",
+        type=Path,
+        default=None,
+        metavar="PT",
+        help="no training: score this checkpoint of an earlier run, write DIR/eval.json",
+    )
+
+
+def cmd_benchmarl(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("benchmarl") is None:
+        raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
+    from stagrl.experiments.benchmarl import evaluate_checkpoint, train_mappo
+
+    for flag, value in (
+        ("--frames", args.frames),
+        ("--num-envs", args.num_envs),
+        ("--eval-episodes", args.eval_episodes),
+    ):
+        if value <= 0:
+            raise ValueError(f"{flag} must be a positive integer, got {value}")
+    if args.out.exists() and not args.out.is_dir():
+        raise ValueError(f"--out {args.out} is a file; expected a folder")
+    if args.evaluate_checkpoint is not None:
+        evaluate_checkpoint(args.evaluate_checkpoint, args.out, eval_episodes=args.eval_episodes)
+        return 0
+    task = {
+        "preset": args.preset,
+        "num_agents": args.agents,
+        "arrival_rate": args.rate,
+        "horizon": args.horizon,
+        "max_obs_tasks": args.max_obs_tasks,
+        "max_global_tasks": args.max_global_tasks,
+    }
+    from stagrl.experiments.benchmarl import scenario_of
+
+    scenario_of(task)  # bad preset or override: fail before BenchMARL starts
+    train_mappo(
+        task,
+        args.out,
+        frames=args.frames,
+        num_envs=args.num_envs,
+        eval_episodes=args.eval_episodes,
+        seed=args.seed,
+    )
+    return 0
 
 
 # ---------------------------------------------------------------------- commands
@@ -488,8 +578,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
             args.policy, args.agents, args.rate, repeats=args.repeats, checkpoint=args.checkpoint
         )
         return 0
+    if args.torchrl:
+        import importlib.util
+
+        if importlib.util.find_spec("torchrl") is None:
+            raise ValueError("--torchrl needs the torchrl package: pip install 'stagrl[torchrl]'")
     bench_env(
-        num_envs=args.num_envs, steps=args.steps, num_agents=args.agents, arrival_rate=args.rate
+        num_envs=args.num_envs,
+        steps=args.steps,
+        num_agents=args.agents,
+        arrival_rate=args.rate,
+        torchrl=args.torchrl,
     )
     return 0
 
@@ -770,6 +869,7 @@ COMMANDS = {
     "render": cmd_render,
     "bench": cmd_bench,
     "train": cmd_train,
+    "benchmarl": cmd_benchmarl,
 }
 
 
