@@ -255,8 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=OFFLINE_EPISODES,
         metavar="K",
-        help="episodes for the clairvoyant planner when it runs as part of the default "
-        f"comparison (default {OFFLINE_EPISODES}; name it with --policy for all --episodes)",
+        help="episodes for the OR-Tools planners (clairvoyant, rolling-vrptw) when they run "
+        f"as part of the default comparison (default {OFFLINE_EPISODES}; name one with "
+        "--policy for all --episodes)",
     )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -353,12 +354,12 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     kwargs = _learned_kwargs(args, names)
     for name, opts in parse_policy_opts(args.policy_opt, names).items():
         kwargs.setdefault(name, {}).update(opts)
-    # the offline planner takes seconds per episode: in the default comparison it runs on
-    # the first --offline-episodes episodes only (the same seeds as everyone's first ones)
+    # the planners take seconds per episode: in the default comparison they run on the
+    # first --offline-episodes episodes only (the same seeds as everyone's first ones)
     short = [
         n
         for n in names
-        if not args.policy and POLICIES[n].offline and args.episodes > args.offline_episodes
+        if not args.policy and POLICIES[n].slow and args.episodes > args.offline_episodes
     ]
     full = [n for n in names if n not in short]
     results = evaluate(
@@ -381,7 +382,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(format_table(results, config, args.episodes, args.seed))
     for n in short:
         print(
-            f"{n}: first {args.offline_episodes} episodes only (offline planner; "
+            f"{n}: first {args.offline_episodes} episodes only (OR-Tools planner; "
             f"`--policy {n}` evaluates all {args.episodes})"
         )
     for n, r in results.items():
@@ -391,6 +392,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 f"{n}: plan's own predicted TCR {plan['predicted_tcr']:.1f}%, solver "
                 f"{plan['solve_seconds']:.2f} s per episode, time limit hit in "
                 f"{plan['hit_time_limit']:.0f} episodes"
+            )
+        solver = r.get("solver")
+        if solver:
+            print(
+                f"{n}: {solver['solves']:.0f} re-plans, {solver['solve_seconds']:.3f} s each "
+                f"on average (max {solver['max_solve_seconds']:.2f} s), time limit hit in "
+                f"{solver['hit_time_limit']:.0f}"
             )
     times = ", ".join(f"{name} {r['seconds']:.1f} s" for name, r in results.items())
     print(f"wall time: {times}; total {wall:.1f} s")
@@ -647,8 +655,8 @@ def _add_reproduce_parser(sub: Any) -> None:
         type=int,
         default=OFFLINE_EPISODES,
         metavar="K",
-        help=f"episodes per cell for the clairvoyant planner (default {OFFLINE_EPISODES}, "
-        "at most --episodes)",
+        help="episodes per cell for the OR-Tools planners (clairvoyant, rolling-vrptw; "
+        f"default {OFFLINE_EPISODES}, at most --episodes)",
     )
     rp.add_argument(
         "--quick",
@@ -704,6 +712,13 @@ def _add_reproduce_parser(sub: Any) -> None:
         metavar="DIR",
         help="folder of the ablation checkpoints and training logs (default checkpoints/)",
     )
+    rp.add_argument(
+        "--policy",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help="only these allocators in Tables 2 and 3 (repeatable; default: all of them)",
+    )
     rp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -712,6 +727,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     def log(line: str) -> None:
         print(line, file=sys.stderr if line.startswith("stagrl: notice") else sys.stdout)
+
+    unknown = [n for n in args.policy or [] if n not in POLICIES]
+    if unknown:
+        raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
 
     reproduce(
         [args.target],
@@ -729,6 +748,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         command="stagrl " + " ".join(args.argv),
         log=log,
         offline_episodes=args.offline_episodes,
+        policies=args.policy,
     )
     return 0
 

@@ -39,6 +39,12 @@ class ScenarioConfig(ConfigBase):
         "obs['claims'], ours (docs/scenario.md)",
         default=800.0,
     )
+    service_intent: bool = doc_field(
+        "also build obs['service_intent']: per observed task, whether a heard agent in "
+        "service will get there sooner as its next task (ours, docs/scenario.md; greedy-eta "
+        "turns it on); changes nothing else",
+        default=False,
+    )
     deadline_min: float = doc_field("deadline after arrival, lower bound (s)", default=40.0)
     deadline_max: float = doc_field("deadline after arrival, upper bound (s)", default=120.0)
     service_min: float = doc_field("service duration tau_req, lower bound (s)", default=40.0)
@@ -117,6 +123,10 @@ class ScenarioConfig(ConfigBase):
         need(
             0 < self.service_min <= self.service_max,
             f"service range [{self.service_min}, {self.service_max}] is empty or not > 0",
+        )
+        need(
+            isinstance(self.service_intent, bool),
+            f"service_intent must be a bool, got {self.service_intent!r}",
         )
         need(
             isinstance(self.ground_when_empty, bool),

@@ -198,3 +198,75 @@ def claims(
             t = target[e, j]
             if t >= 0:
                 head[t] = -1
+
+
+@njit(cache=True)
+def service_intent(
+    pos,
+    in_service,
+    left,
+    task_id,
+    slot_dist,
+    slot_rem,
+    comm_radius,
+    v_max,
+    ramp,
+    time_scale,
+    head,
+    nxt,
+    next_id,
+    next_eta,
+    out,
+):  # pragma: no cover - compiled
+    """What heard agents in service do next (``observation.service_intent``):
+    ``out[e, i, s] = [sooner, eta_lead]``. Each busy agent's next task is found once
+    (its first feasible slot) and chained by task in ``head``/``nxt``, so each slot costs
+    one walk over the busy agents heading there. Float64 ETAs, as the torch reference."""
+    e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
+    rc2 = comm_radius * comm_radius
+    for e in range(e_n):
+        for j in range(n_n):
+            next_id[j] = -1
+            next_eta[j] = np.inf
+            if not in_service[e, j]:
+                continue
+            for s in range(k_n):
+                t = task_id[e, j, s]
+                if t < 0:
+                    break
+                eta = np.float64(left[e, j]) + (np.float64(slot_dist[e, j, s]) / v_max + ramp)
+                if eta <= np.float64(slot_rem[e, j, s]):
+                    next_id[j] = t
+                    next_eta[j] = eta
+                    nxt[j] = head[t]
+                    head[t] = j
+                    break
+        for i in range(n_n):
+            for s in range(k_n):
+                out[e, i, s, 0] = 0.0
+                out[e, i, s, 1] = 0.0
+                t = task_id[e, i, s]
+                if t < 0:
+                    continue
+                mine = np.float64(left[e, i]) + (np.float64(slot_dist[e, i, s]) / v_max + ramp)
+                best = np.inf
+                sooner = False
+                j = head[t]
+                while j >= 0:
+                    if j != i:
+                        dx = pos[e, i, 0] - pos[e, j, 0]
+                        dy = pos[e, i, 1] - pos[e, j, 1]
+                        if dx * dx + dy * dy <= rc2:
+                            theirs = next_eta[j]
+                            if theirs < best:
+                                best = theirs
+                            if theirs < mine or (theirs == mine and j < i):
+                                sooner = True
+                    j = nxt[j]
+                if best < np.inf:
+                    out[e, i, s, 0] = 1.0 if sooner else 0.0
+                    lead = (mine - best) / time_scale
+                    out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+        for j in range(n_n):
+            if next_id[j] >= 0:
+                head[next_id[j]] = -1

@@ -26,6 +26,7 @@ TASK_FEATURES = 5  # [x, y, tau_req, tau_rem, tau_rem/tau_req]     (eq. 11)
 EDGE_FEATURES = 3  # [unit(p_i - p_k) (2), |p_i - p_k|]             (eq. 12)
 GLOBAL_TASK_FEATURES = 6  # eq. 11 features + [in_service]
 CLAIM_FEATURES = 3  # [claimed by a heard neighbour, its lead, a heard free agent is nearer] (ours)
+SERVICE_INTENT_FEATURES = 2  # [a heard busy agent's next task and it is sooner, ETA lead] (ours)
 
 
 def _use_kernels(backend: str) -> bool:
@@ -278,4 +279,87 @@ def claims(
     out[..., 0] = claimed.to(out.dtype)
     out[..., 1] = torch.where(claimed, lead, 0.0)
     out[..., 2] = nearer.to(out.dtype)
+    return out
+
+
+def service_intent(
+    pos: torch.Tensor,
+    in_service: torch.Tensor,
+    left: torch.Tensor,
+    task_id: torch.Tensor,
+    slot_dist: torch.Tensor,
+    slot_rem: torch.Tensor,
+    comm_radius: float,
+    v_max: float,
+    a_max: float,
+    time_scale: float,
+    num_task_ids: int,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """What heard agents in service will do next, per observed slot, ``[E, N, K, 2]``
+    (ours, not in the paper; docs/scenario.md, *Neighbour intent*; built only with
+    ``ScenarioConfig.service_intent``).
+
+    ETA of agent j to the task in its slot s: ``left_j + (d_js / v_max + v_max / a_max)``
+    (s; ``left_j`` = time left of j's service, 0 when not in service; the travel estimate
+    of ``hungarian-dl``), in float64. The *next task* of an agent in service is its first
+    slot (nearest first) whose ETA is within the task's ``tau_rem``: what it will serve
+    when done if nobody else does. For the task in slot s of agent i, over the agents j
+    != i in service within ``comm_radius`` of i whose next task it is: ``sooner`` = 1 when
+    one of them has a smaller ETA than i's own (a tie goes to the lower index);
+    ``eta_lead`` = ``(ETA_is - min_j ETA_j) / time_scale`` clipped to [-1, 1] (> 0: a busy
+    neighbour gets there first), 0 when there is none. Inputs: ``pos [E, N, 2]`` (m),
+    ``in_service [E, N]``, ``left [E, N]`` (s, f32), the slots' ``task_id [E, N, K]``
+    (-1 = padding, left-aligned), distances ``slot_dist [E, N, K]`` (m) and ``tau_rem``
+    ``slot_rem [E, N, K]`` (s); task ids are below ``num_task_ids``."""
+    e, n, k = task_id.shape
+    ramp = v_max / a_max
+    if k == 0:
+        return torch.zeros(e, n, 0, SERVICE_INTENT_FEATURES)
+    if _use_kernels(backend):
+        out = torch.empty(e, n, k, SERVICE_INTENT_FEATURES)
+        head = _scratch("intent_head", (num_task_ids,), torch.int64).numpy()
+        nxt = _scratch("intent_next", (n,), torch.int64).numpy()
+        nid = _scratch("intent_id", (n,), torch.int64).numpy()
+        neta = _scratch("intent_eta", (n,), torch.float64).numpy()
+        head.fill(-1)
+        _kernels.service_intent(
+            pos.contiguous().numpy(),
+            in_service.contiguous().numpy(),
+            left.contiguous().numpy(),
+            task_id.contiguous().numpy(),
+            slot_dist.contiguous().numpy(),
+            slot_rem.contiguous().numpy(),
+            float(comm_radius),
+            float(v_max),
+            float(ramp),
+            float(time_scale),
+            head,
+            nxt,
+            nid,
+            neta,
+            out.numpy(),
+        )
+        return out
+    valid = task_id >= 0  # [E, N, K]
+    eta = left.double().unsqueeze(-1) + (slot_dist.double() / v_max + ramp)  # [E, N, K] s
+    feasible = valid & (eta <= slot_rem.double()) & in_service.unsqueeze(-1)
+    first = feasible.long().argmax(-1, keepdim=True)  # [E, N, 1] first feasible slot
+    has = feasible.any(-1)  # [E, N] busy agents with a next task
+    next_id = torch.where(has, task_id.gather(-1, first).squeeze(-1), -1)  # [E, N]
+    next_eta = torch.where(has, eta.gather(-1, first).squeeze(-1), math.inf)  # [E, N]
+    dx = pos[:, :, None, 0] - pos[:, None, :, 0]  # [E, N, N]
+    dy = pos[:, :, None, 1] - pos[:, None, :, 1]
+    heard = (dx * dx + dy * dy <= comm_radius * comm_radius) & ~torch.eye(n, dtype=torch.bool)
+    match = (task_id.unsqueeze(-1) == next_id[:, None, None, :]) & valid.unsqueeze(-1)
+    match &= heard.unsqueeze(2) & has[:, None, None, :]  # [E, N, K, N]
+    theirs = next_eta[:, None, None, :]  # [E, 1, 1, N]
+    mine = eta.unsqueeze(-1)  # [E, N, K, 1]
+    lower = torch.arange(n).view(1, 1, 1, n) < torch.arange(n).view(1, n, 1, 1)
+    sooner = (match & ((theirs < mine) | ((theirs == mine) & lower))).any(-1)  # [E, N, K]
+    best = torch.where(match, theirs, math.inf).amin(-1)  # [E, N, K]
+    lead = ((eta - best) / time_scale).clamp(-1.0, 1.0)
+    out = torch.zeros(e, n, k, SERVICE_INTENT_FEATURES)
+    out[..., 0] = sooner.to(out.dtype)
+    out[..., 1] = torch.where(match.any(-1), lead, 0.0).to(out.dtype)
     return out

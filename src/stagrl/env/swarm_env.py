@@ -21,6 +21,8 @@ key                           shape            meaning
 ``global_task_id``            [E, A] long      (-1 in padding)
 ``global_target``             [E, N] long      column of ``global_tasks`` targeted (-1 none)
 ``time``                      [E] f32          simulation time t (s)
+``service_intent``            [E, N, K, 2] f32 only with ``ScenarioConfig.service_intent``:
+                                               heard busy agents' next tasks (ours)
 ============================  ===============  ==============================================
 
 Observed tasks (eq. 2) are the arrived tasks that nobody serves with
@@ -429,6 +431,25 @@ class SwarmEnv:
         free = self.target < 0
         if cfg.ground_when_empty:
             free &= self.energy > 0
+        extra = {}
+        if cfg.service_intent:  # optional (ours): what heard agents in service do next
+            tslot = self.target.clamp_min(0)
+            ends = self.start_time.gather(1, tslot) + tk.service.gather(1, tslot)  # [E, N]
+            left = torch.where(self.in_service, (ends - self.t).clamp_min(0.0), 0.0)
+            extra["service_intent"] = ob.service_intent(
+                self.pos,
+                self.in_service,
+                left,
+                lid,
+                edges[..., 2] * cfg.obs_radius,
+                lfeat[..., 3] * self.time_scale,
+                cfg.comm_radius,
+                cfg.v_max,
+                cfg.a_max,
+                self.time_scale,
+                self.num_task_slots,
+                self.backend,
+            )
         return {
             "agent": ob.agent_features(
                 self.pos,
@@ -453,6 +474,7 @@ class SwarmEnv:
             "global_task_id": gid_p[:, :width],
             "global_target": gtarget,
             "time": torch.full((e,), self.t),
+            **extra,
         }
 
     def _arange(self, k: int) -> torch.Tensor:

@@ -94,10 +94,11 @@ def run_episodes(
         disable=not progress,
         leave=False,
     )
+    env_config = policy.env_config(config)  # config itself unless it reads an optional key
     with bar, torch.inference_mode():
         for start in range(0, episodes, num_envs):
             batch = min(num_envs, episodes - start)
-            env = SwarmEnv(config, num_envs=batch)
+            env = SwarmEnv(env_config, num_envs=batch)
             seeds = [seed + start + e for e in range(batch)]
             obs = env.reset(seeds=seeds)
             policy.reset(batch, seeds)
@@ -155,6 +156,8 @@ def evaluate(
                 "solve_seconds": float(plan["solve_seconds"].mean()),
                 "hit_time_limit": float(plan["hit_time_limit"].sum()),
             }
+        if hasattr(policy, "solver_stats"):  # rolling planners: their re-plans' cost
+            out[name]["solver"] = policy.solver_stats()
     return out
 
 
@@ -325,6 +328,7 @@ def results_payload(
                 "paper": paper_numbers(name, config) or None,
                 "seconds": result.get("seconds"),
                 "plan": result.get("plan"),
+                "solver": result.get("solver"),
                 "per_episode": result["per_episode"],
             }
             for name, result in results.items()

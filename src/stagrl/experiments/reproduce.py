@@ -65,7 +65,7 @@ TABLES = ("table2", "table3", "table4")
 DEFAULT_EPISODES = 500  # per cell, as in the paper
 QUICK_EPISODES = 4
 DEFAULT_SHARD = 250
-OFFLINE_EPISODES = 100  # per cell for the clairvoyant planner (seconds per episode)
+OFFLINE_EPISODES = 100  # per cell for the OR-Tools planners (seconds per episode)
 
 # Tables 2 and 3 rows: our registry name and the paper's label (None: not in the paper)
 ALLOCATORS: tuple[tuple[str, str | None], ...] = (
@@ -75,8 +75,11 @@ ALLOCATORS: tuple[tuple[str, str | None], ...] = (
     ("mappo", "MAPPO"),
     ("stagrl", "STA-GRL"),
     ("greedy-intent", None),
+    ("greedy-eta", None),
     ("hungarian-dl", None),
+    ("hungarian-eta", None),
     ("cbba", None),
+    ("rolling-vrptw", None),
     ("clairvoyant", None),
 )
 TABLE2_AGENTS, TABLE2_RATES = 30, (0.4, 0.6, 0.8, 1.0)  # Table 2 (+ section 4.4's 1.0)
@@ -94,7 +97,17 @@ HEADERS = {
 }
 PAPER = ("tcr", "art", "acr")
 # relative cost per episode-agent, for scheduling the slow shards first
-_COST = {"stagrl": 6.0, "mappo": 4.0, "maddpg": 4.0, "cbba": 5.0, "clairvoyant": 3.0}
+_COST = {
+    "stagrl": 6.0,
+    "mappo": 4.0,
+    "maddpg": 4.0,
+    "cbba": 5.0,
+    "clairvoyant": 3.0,
+    "rolling-vrptw": 8.0,
+}
+# scenario options that only add an observation key: left out of a cell's spec while off,
+# so cells cached before the option existed stay valid (they change no metric)
+_OBSERVATION_ONLY = ("service_intent",)
 
 
 # ---------------------------------------------------------------------- small helpers
@@ -158,9 +171,13 @@ class Cell:
     def spec(self) -> dict[str, Any]:
         """What a cell file must match to be reused (the checkpoint by hash, not path)."""
         opts = {k: v for k, v in self.kwargs.items() if k != "checkpoint"}
+        config = self.config.to_dict()
+        for key in _OBSERVATION_ONLY:
+            if not config.get(key, True):
+                del config[key]
         return {
             "policy": self.policy,
-            "config": self.config.to_dict(),
+            "config": config,
             "seed": self.seed,
             "episodes": self.episodes,
             "options": opts,
@@ -235,9 +252,9 @@ class _Planner:
                 self._noticed.add(s.reason)
                 self.notices.append(f"{label}: not available: {s.reason}")
             return row
-        # an offline planner (seconds per episode) runs on the first offline_episodes only
+        # a planner (seconds per episode) runs on the first offline_episodes only
         episodes = self.episodes
-        if POLICIES[name].offline:
+        if POLICIES[name].slow:
             episodes = min(episodes, self.offline_episodes)
         row.cell = Cell(key, name, config, s.kwargs, episodes, self.seed, s.checkpoint, s.sha)
         return row
@@ -727,8 +744,8 @@ def _learned_note(rows: Iterable[Row], zero_shot: str) -> list[str]:
 def _offline_note(rows: Iterable[Row], episodes: int) -> list[str]:
     short = {r.label: r.cell.episodes for r in rows if r.cell and r.cell.episodes < episodes}
     return [
-        f"{label}: offline planner, first {n} episodes of each cell only "
-        "(`--offline-episodes`; docs/results.md, *Clairvoyant reference*)."
+        f"{label}: OR-Tools planner, first {n} episodes of each cell only "
+        "(`--offline-episodes`; docs/results.md)."
         for label, n in short.items()
     ]
 
@@ -1107,8 +1124,8 @@ def reproduce(
 ) -> dict[str, Any]:
     """Produce the requested artefacts under ``out``; returns the manifest entry written.
 
-    Offline planners (the clairvoyant reference) run on the first ``offline_episodes``
-    episodes of each cell (at most ``episodes``).
+    The OR-Tools planners (``clairvoyant``, ``rolling-vrptw``) run on the first
+    ``offline_episodes`` episodes of each cell (at most ``episodes``).
 
     ``episodes`` per cell defaults to 500 (``QUICK_EPISODES`` with ``quick``). ``policies``
     restricts the Table 2/3 rows (default: every allocator of :data:`ALLOCATORS`).

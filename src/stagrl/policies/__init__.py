@@ -6,16 +6,21 @@ from stagrl.config import ScenarioConfig
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
 from stagrl.policies.clairvoyant import ClairvoyantPolicy
-from stagrl.policies.greedy import GreedyIntentPolicy, GreedyPolicy
+from stagrl.policies.eta import HungarianETAPolicy
+from stagrl.policies.greedy import GreedyETAPolicy, GreedyIntentPolicy, GreedyPolicy
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
 from stagrl.policies.learned import LearnedPolicy, MADDPGPolicy, MAPPOPolicy
+from stagrl.policies.rolling import RollingVRPTWPolicy
 
 _CLASSES = (
     GreedyPolicy,
     GreedyIntentPolicy,
+    GreedyETAPolicy,
     HungarianPolicy,
     DeadlineHungarianPolicy,
+    HungarianETAPolicy,
     CBBAPolicy,
+    RollingVRPTWPolicy,
     ClairvoyantPolicy,
     LearnedPolicy,
     MAPPOPolicy,

@@ -26,6 +26,9 @@ class Policy:
     description: ClassVar[str] = ""
     learned: ClassVar[bool] = False  # built from a checkpoint (accepts checkpoint=, deterministic=)
     offline: ClassVar[bool] = False  # plans whole episodes in advance (seconds per episode)
+    # seconds per episode (an offline or rolling planner): a default comparison runs it on
+    # its first --offline-episodes episodes only
+    slow: ClassVar[bool] = False
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config
@@ -35,6 +38,12 @@ class Policy:
         """Whether the policy can be built with its defaults (a learned policy needs its
         default checkpoint); the CLI's default comparison lists only available ones."""
         return True
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
+        """The scenario to build the env with for this policy: ``config`` itself unless the
+        policy reads an optional observation (``greedy-eta``: ``service_intent``), which
+        it then turns on. Such options add observation keys and change nothing else."""
+        return config
 
     def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
         """Called after each ``env.reset()`` with the episodes' seeds; clears any

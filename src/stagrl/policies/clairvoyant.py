@@ -169,13 +169,17 @@ def plan_tasks(
     cfg: ScenarioConfig,
     options: PlanOptions | None = None,
     seed: int | None = None,
+    ready: np.ndarray | None = None,
 ) -> Plan:
     """Plan every agent's route for one episode's tasks (module docstring: the model).
 
     ``home [N, 2]`` agents' start positions (m); ``pos [M, 2]``, ``arrival [M]``,
     ``deadline [M]``, ``service [M]`` the tasks (m, s; ``arrival`` on the step grid, as the
-    env makes it). Returns the :class:`Plan`, its schedule recomputed forward from the
-    routes (each service starts as early as the windows and the travel model allow).
+    env makes it). ``ready [N]`` (int steps, optional; the rolling planner's): the step at
+    which each agent leaves ``home``; without it every agent leaves at step 0 (the
+    clairvoyant plan, computed exactly as before). Returns the :class:`Plan`, its schedule
+    recomputed forward from the routes (each service starts as early as the windows and the
+    travel model allow).
     """
     from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
@@ -218,8 +222,14 @@ def plan_tasks(
     cost_cb = routing.RegisterTransitMatrix(cost.tolist())
     routing.SetArcCostEvaluatorOfAllVehicles(cost_cb)
     time_cb = routing.RegisterTransitMatrix(transit.tolist())
-    routing.AddDimension(time_cb, horizon, horizon, True, "time")
+    routing.AddDimension(time_cb, horizon, horizon, ready is None, "time")
     clock = routing.GetDimensionOrDie("time")
+    if ready is not None:  # each vehicle leaves its start at its own step (rolling plans)
+        ready = np.minimum(np.asarray(ready, dtype=np.int64).reshape(-1), horizon)
+        if ready.shape != (n,):
+            raise ValueError(f"ready must be [N] = [{n}], got {list(ready.shape)}")
+        for v in range(n):
+            clock.CumulVar(routing.Start(v)).SetRange(int(ready[v]), int(ready[v]))
     for q, j in enumerate(keep):
         index = manager.NodeToIndex(n + q)
         clock.CumulVar(index).SetRange(int(first[j]), int(last[j]))
@@ -251,7 +261,7 @@ def plan_tasks(
             while not routing.IsEnd(index):
                 routes[v].append(int(keep[manager.IndexToNode(index) - n]))
                 index = solution.Value(routing.NextVar(index))
-    plan = schedule(routes, home, pos, arrival, deadline, service, cfg)
+    plan = schedule(routes, home, pos, arrival, deadline, service, cfg, ready)
     plan.seed, plan.solve_seconds, plan.hit_time_limit = seed, seconds, hit_time_limit
     plan.stats = {"modelled": int(k), "tasks": int(m), "status": int(status)}
     return plan
@@ -265,9 +275,11 @@ def schedule(
     deadline: np.ndarray,
     service: np.ndarray,
     cfg: ScenarioConfig,
+    ready: np.ndarray | None = None,
 ) -> Plan:
     """The earliest service starts of ``routes`` under the travel model, and the counts
-    the env's metric rules would give (``ValueError`` if a route breaks a window)."""
+    the env's metric rules would give (``ValueError`` if a route breaks a window).
+    ``ready [N]``: the step each agent leaves its start (default 0)."""
     m = pos.shape[0]
     start = np.full(m, math.nan)
     agent = np.full(m, -1, dtype=np.int64)
@@ -276,7 +288,8 @@ def schedule(
     last = np.minimum(np.floor(np.asarray(deadline) / cfg.dt + _EPS), cfg.horizon)
     stay = service_steps(service, cfg)
     for v, route in enumerate(routes):
-        here, free_at = np.asarray(home[v], dtype=np.float64), 0  # position, step
+        free_at = 0 if ready is None else int(ready[v])  # step the agent leaves its start
+        here = np.asarray(home[v], dtype=np.float64)
         for h, j in enumerate(route, 1):
             if agent[j] >= 0:
                 raise ValueError(f"task {j} is in two routes (agents {agent[j]} and {v})")
@@ -341,6 +354,7 @@ class ClairvoyantPolicy(Policy):
 
     name = "clairvoyant"
     offline = True
+    slow = True
     mode = "global"
     description = "offline VRPTW plan knowing every future task (OR-Tools), then followed"
 

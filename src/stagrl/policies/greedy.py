@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+from stagrl.config import ScenarioConfig
 from stagrl.policies.base import Policy
 
 
@@ -53,3 +54,33 @@ class GreedyIntentPolicy(GreedyPolicy):
         lost = (claims[..., 0] > 0) & (claims[..., 1] > 0)  # a claimant is nearer
         lost |= claims[..., 2] > 0  # or a free neighbour is nearer: leave it to them
         return mask & ~lost
+
+
+class GreedyETAPolicy(GreedyIntentPolicy):
+    """``greedy-intent`` that also defers to heard agents still in service (ours): the
+    nearest observed task that no nearer neighbour takes and that no heard agent in
+    service will reach sooner as its next task (``obs["service_intent"]``,
+    docs/scenario.md, *Neighbour intent*); idle when every observed task is so taken.
+
+    The decentralised counterpart of ``hungarian-eta``, from what an agent can hear. The
+    observation key exists only with ``ScenarioConfig(service_intent=True)``;
+    :meth:`env_config` turns it on, so ``run_episodes`` builds its env with it."""
+
+    name = "greedy-eta"
+    mode = "local"
+    description = "greedy-intent + heard agents in service that will get there sooner"
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
+        return config if config.service_intent else config.replace(service_intent=True)
+
+    def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Slots greedy-intent allows that no heard agent in service takes sooner."""
+        if "service_intent" not in obs:
+            raise ValueError(
+                "greedy-eta reads obs['service_intent']: build the env with "
+                "ScenarioConfig(service_intent=True) (policy.env_config(config) does)"
+            )
+        ok = super().allowed(obs)  # [E, N, K]
+        if ok.shape[-1] == 0:
+            return ok
+        return ok & ~(obs["service_intent"][..., 0] > 0)  # [E, N, K]
