@@ -283,3 +283,25 @@ def test_cell_spec_names_the_checkpoint_by_hash() -> None:
     c = rp.Cell("k", "stagrl", cfg, {"checkpoint": "/x/a.pt"}, 4, EVAL_SEED, "/x/a.pt", "cd")
     assert a.spec() == b.spec() != c.spec()
     assert np.isclose(a.spec()["config"]["arrival_rate"], 0.6)
+
+
+def test_policy_option_restricts_the_rows(capsys: pytest.CaptureFixture[str], tmp_path: Path):
+    out = tmp_path / "r"
+    args = ["reproduce", "table2", "--episodes", "2", "--out", str(out), "--workers", "1"]
+    args += ["--policy", "hungarian-eta", "--policy", "greedy-eta", "--no-progress"]
+    assert main(args) == 0
+    rows = _rows(out / "table2.csv")
+    assert [r["policy"] for r in rows] == ["hungarian-eta", "greedy-eta"] * len(rp.TABLE2_RATES)
+    capsys.readouterr()
+    assert main([*args, "--policy", "nope"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("stagrl: error: unknown policy 'nope'") and err.count("\n") == 1
+
+
+def test_cell_spec_leaves_out_observation_only_options_while_off() -> None:
+    from stagrl import ScenarioConfig
+
+    off = rp.Cell("k", "greedy", ScenarioConfig(), {}, 2, EVAL_SEED)
+    on = rp.Cell("k", "greedy", ScenarioConfig(service_intent=True), {}, 2, EVAL_SEED)
+    assert "service_intent" not in off.spec()["config"]  # cells cached before it stay valid
+    assert on.spec()["config"]["service_intent"] is True

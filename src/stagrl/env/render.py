@@ -314,7 +314,7 @@ def render_episode(
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(out_path)}.", suffix=".tmp")
     os.close(fd)
     try:
-        env = SwarmEnv(config, num_envs=1)
+        env = SwarmEnv(policy.env_config(config), num_envs=1)  # + any key the policy reads
         obs = env.reset(seed=seed)
         policy.reset(1, [seed])
         with (

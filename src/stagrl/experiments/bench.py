@@ -98,7 +98,7 @@ def bench_policy(
     config = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
     kwargs = {"checkpoint": checkpoint} if checkpoint is not None else {}
     policy = make_policy(name, config, **kwargs)
-    env = SwarmEnv(config, num_envs=1, seed=seed)
+    env = SwarmEnv(policy.env_config(config), num_envs=1, seed=seed)
     greedy = make_policy("greedy", config)
     with torch.inference_mode():
         obs = env.reset()

@@ -1,0 +1,123 @@
+"""Where the availability-aware allocators gain and lose: per-step diagnostics.
+
+    python docs/availability_diagnostics.py --rate 0.8 --episodes 50 \\
+        --policy hungarian-dl --policy hungarian-eta --policy rolling-vrptw
+
+Runs each allocator on the same held-out episodes (seeds 1,000,000 ...) and prints, per
+allocator, mean over episodes of:
+
+- ``tcr``, ``art`` (s), as `stagrl evaluate`;
+- ``assign`` (s): arrival -> first step any agent targets the task, over completed tasks;
+- ``idle %``: agent-steps with no target and not in service (agents flying home);
+- ``reserved``: tasks per episode that were at some step matched to an agent still in
+  service (``hungarian-eta``'s reservations; ``rolling-vrptw``: the first task of a busy
+  agent's route), and what became of them: ``by it %`` served by that agent, ``other %``
+  served by another, ``expired %``;
+- ``waited`` (s): for tasks served by the agent that reserved them, arrival -> service
+  start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from stagrl import ScenarioConfig, SwarmEnv
+from stagrl.env.tasks import COMPLETED, EXPIRED
+from stagrl.policies import make_policy
+
+
+def _reservations(policy, obs) -> list[tuple[int, int, int]]:
+    """(env, task id, agent) for each task matched to an agent in service this step."""
+    busy = obs["in_service"].numpy()
+    out = []
+    if hasattr(policy, "reserved"):  # hungarian-eta: reserved columns
+        gid = obs["global_task_id"].numpy()
+        for e, i in zip(*np.nonzero(busy & (policy.reserved >= 0)), strict=True):
+            out.append((int(e), int(gid[e, policy.reserved[e, i]]), int(i)))
+    elif hasattr(policy, "routes"):  # rolling-vrptw: a busy agent's next route task
+        for e, i in zip(*np.nonzero(busy), strict=True):
+            route = policy.routes[e][i]
+            if route:
+                out.append((int(e), int(route[0]), int(i)))
+    return out
+
+
+def diagnose(name: str, cfg: ScenarioConfig, episodes: int, seed: int) -> dict[str, float]:
+    policy = make_policy(name, cfg)
+    env = SwarmEnv(policy.env_config(cfg), num_envs=episodes)
+    obs = env.reset(seeds=list(range(seed, seed + episodes)))
+    policy.reset(episodes, env.seeds)
+    m = env.num_task_slots
+    first = torch.full((episodes, m), float("inf"))  # [E, M] first time targeted
+    idle = busy = 0.0
+    reserved: dict[tuple[int, int], int] = {}
+    t0 = time.perf_counter()
+    with torch.inference_mode():
+        for _ in range(cfg.horizon):
+            acts = policy.act(obs)
+            for e, k, i in _reservations(policy, obs):
+                reserved[(e, k)] = i
+            obs, _, done, info = (
+                env.step_global(acts) if policy.mode == "global" else env.step(acts)
+            )
+            tgt = obs["target"]
+            has = tgt >= 0
+            tt = torch.where(has, torch.tensor(env.t), torch.tensor(float("inf")))
+            first.scatter_reduce_(1, tgt.clamp_min(0), tt, reduce="amin")
+            idle += float((~has & ~obs["in_service"]).sum())
+            busy += float(tgt.numel())
+    seconds = time.perf_counter() - t0
+    ep = info["episode"]
+    done_ = env.status == COMPLETED
+    arrival = env.tasks.arrival
+    assign = torch.where(done_, (first - arrival).clamp_min(0), torch.nan)
+    by_it = other = expired = 0
+    waited = []
+    for (e, k), i in reserved.items():
+        if int(env.status[e, k]) == EXPIRED:
+            expired += 1
+        elif int(env.server[e, k]) == i:
+            by_it += 1
+            waited.append(float(env.start_time[e, k] - arrival[e, k]))
+        elif int(env.server[e, k]) >= 0:
+            other += 1
+    total = max(len(reserved), 1)
+    return {
+        "tcr": float(ep["tcr"].nanmean()),
+        "art": float(ep["art"].nanmean()),
+        "assign": float(torch.nanmean(assign)),
+        "idle %": 100 * idle / busy,
+        "reserved": len(reserved) / episodes,
+        "by it %": 100 * by_it / total,
+        "other %": 100 * other / total,
+        "expired %": 100 * expired / total,
+        "waited": float(np.mean(waited)) if waited else float("nan"),
+        "seconds": seconds,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--policy", action="append", required=True)
+    p.add_argument("--agents", type=int, default=30)
+    p.add_argument("--rate", type=float, default=0.6)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1_000_000)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+    rows = {n: diagnose(n, cfg, args.episodes, args.seed) for n in args.policy}
+    keys = list(next(iter(rows.values())))
+    print(f"N = {args.agents}, λ = {args.rate:g}, {args.episodes} episodes from {args.seed}")
+    print("| allocator | " + " | ".join(keys) + " |")
+    print("|---|" + "---|" * len(keys))
+    for n, r in rows.items():
+        print(f"| {n} | " + " | ".join(f"{r[k]:.1f}" for k in keys) + " |")
+
+
+if __name__ == "__main__":
+    main()
