@@ -1,5 +1,6 @@
 # make demo         create .venv if missing, install from the lock, run the main job (every
-#                   registered allocator, N = 30, lambda = 0.6, 500 episodes; table on
+#                   registered allocator, N = 30, lambda = 0.6, 500 episodes; the OR-Tools
+#                   planners clairvoyant and rolling-vrptw on the first 10 only; table on
 #                   stdout, record in results/)
 # make test         create .venv if missing, install the test lock, ruff check, pytest
 # make lint         ruff check only
@@ -22,7 +23,8 @@ COMPILE := $(BIN)/pip-compile -q --strip-extras --no-emit-index-url --no-emit-fi
 
 # Empty = every registered allocator (stagrl evaluate's default); e.g. DEMO_POLICIES="greedy".
 DEMO_POLICIES ?=
-DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 500 --json results/demo.json
+# The OR-Tools planners take seconds per episode: 10 episodes keep the demo to minutes.
+DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 500 --offline-episodes 10 --json results/demo.json
 
 .PHONY: demo test lint lock test-latest
 

@@ -14,7 +14,9 @@ allocator, mean over episodes of:
   agent's route), and what became of them: ``by it %`` served by that agent, ``other %``
   served by another, ``expired %``;
 - ``waited`` (s): for tasks served by the agent that reserved them, arrival -> service
-  start.
+  start;
+- ``changed %`` (``greedy-eta`` only): of the free agents' decisions, those that differ
+  from ``greedy-intent``'s on the same observation (the ``service_intent`` rule at work).
 """
 
 from __future__ import annotations
@@ -55,10 +57,16 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int, seed: int) -> dict[s
     first = torch.full((episodes, m), float("inf"))  # [E, M] first time targeted
     idle = busy = 0.0
     reserved: dict[tuple[int, int], int] = {}
+    base = make_policy("greedy-intent", cfg) if name == "greedy-eta" else None
+    changed = decisions = 0
     t0 = time.perf_counter()
     with torch.inference_mode():
         for _ in range(cfg.horizon):
             acts = policy.act(obs)
+            if base is not None:
+                free = obs["free"]
+                changed += int(((acts != base.act(obs)) & free).sum())
+                decisions += int(free.sum())
             for e, k, i in _reservations(policy, obs):
                 reserved[(e, k)] = i
             obs, _, done, info = (
@@ -96,6 +104,7 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int, seed: int) -> dict[s
         "other %": 100 * other / total,
         "expired %": 100 * expired / total,
         "waited": float(np.mean(waited)) if waited else float("nan"),
+        "changed %": 100 * changed / decisions if decisions else float("nan"),
         "seconds": seconds,
     }
 

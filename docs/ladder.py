@@ -3,6 +3,10 @@
     stagrl --threads 1 reproduce table2 --policy ... --out results/availability
     python docs/ladder.py results/availability      # markdown on stdout
 
+Prints three tables: TCR (mean ± 95 % CI) per allocator and cell; the share of the
+``hungarian-dl`` -> clairvoyant gap each allocator closes; each cell's wall time (s, the
+sum of its shards' own wall times, as `stagrl reproduce` records it).
+
 Reads every cell of ``table2`` and ``table3`` under the results folder (per-episode
 metrics, as `stagrl reproduce` writes them). The clairvoyant reference is taken from the
 folder when it has that cell, else from the committed Table 2/3 block of docs/results.md
@@ -127,7 +131,23 @@ def ladder(results: Path) -> str:
                 + " | ".join(shares)
                 + " |"
             )
-    return "\n".join(lines) + "\n\n" + "\n".join(gaps) + "\n"
+    timed = [n for n in LADDER if n != "clairvoyant"]
+    walls = [
+        "| N | λ | " + " | ".join(timed) + " |",
+        "|---|---|" + "---|" * len(timed),
+    ]
+    for n, rate in scenarios:
+        row = []
+        for name in timed:
+            c = cells.get((name, n, rate))
+            if c is None:
+                row.append("—")
+                continue
+            cnt = len(c["per_episode"]["tcr"])
+            row.append(f"{c['seconds']:.0f}" + ("" if cnt >= 500 else f" ({cnt} ep.)"))
+        walls.append(f"| {n} | {rate:g} | " + " | ".join(row) + " |")
+    parts = [lines, gaps, walls]
+    return "\n\n".join("\n".join(p) for p in parts) + "\n"
 
 
 if __name__ == "__main__":
