@@ -16,7 +16,9 @@ allocator, mean over episodes of:
 - ``waited`` (s): for tasks served by the agent that reserved them, arrival -> service
   start;
 - ``changed %`` (``greedy-eta`` only): of the free agents' decisions, those that differ
-  from ``greedy-intent``'s on the same observation (the ``service_intent`` rule at work).
+  from ``greedy-intent``'s on the same observation (the ``service_intent`` rule at work);
+- ``seconds``: wall time of the run; ``solve ms``, ``capped`` (``rolling-vrptw`` only):
+  mean wall time of one re-plan's solve and how many solves the time limit cut.
 """
 
 from __future__ import annotations
@@ -48,8 +50,10 @@ def _reservations(policy, obs) -> list[tuple[int, int, int]]:
     return out
 
 
-def diagnose(name: str, cfg: ScenarioConfig, episodes: int, seed: int) -> dict[str, float]:
-    policy = make_policy(name, cfg)
+def diagnose(
+    name: str, cfg: ScenarioConfig, episodes: int, seed: int, **options
+) -> dict[str, float]:
+    policy = make_policy(name, cfg, **options)
     env = SwarmEnv(policy.env_config(cfg), num_envs=episodes)
     obs = env.reset(seeds=list(range(seed, seed + episodes)))
     policy.reset(episodes, env.seeds)
@@ -79,6 +83,10 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int, seed: int) -> dict[s
             idle += float((~has & ~obs["in_service"]).sum())
             busy += float(tgt.numel())
     seconds = time.perf_counter() - t0
+    solver = {"solve ms": float("nan"), "capped": float("nan")}
+    if hasattr(policy, "solver_stats"):  # rolling-vrptw: mean solve time, capped solves
+        stats = policy.solver_stats()
+        solver = {"solve ms": 1000 * stats["solve_seconds"], "capped": stats["hit_time_limit"]}
     ep = info["episode"]
     done_ = env.status == COMPLETED
     arrival = env.tasks.arrival
@@ -106,6 +114,7 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int, seed: int) -> dict[s
         "waited": float(np.mean(waited)) if waited else float("nan"),
         "changed %": 100 * changed / decisions if decisions else float("nan"),
         "seconds": seconds,
+        **solver,
     }
 
 
@@ -116,10 +125,16 @@ def main() -> None:
     p.add_argument("--rate", type=float, default=0.6)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1_000_000)
+    p.add_argument("--opt", action="append", default=[], help="KEY=INT option of the last --policy")
     args = p.parse_args()
     torch.set_num_threads(1)
     cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
-    rows = {n: diagnose(n, cfg, args.episodes, args.seed) for n in args.policy}
+    options = dict((k, int(v)) for k, v in (o.split("=") for o in args.opt))
+    rows = {}
+    for i, n in enumerate(args.policy):
+        opts = options if i == len(args.policy) - 1 else {}
+        label = n + "".join(f" {k}={v}" for k, v in opts.items())
+        rows[label] = diagnose(n, cfg, args.episodes, args.seed, **opts)
     keys = list(next(iter(rows.values())))
     print(f"N = {args.agents}, λ = {args.rate:g}, {args.episodes} episodes from {args.seed}")
     print("| allocator | " + " | ".join(keys) + " |")

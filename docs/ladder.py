@@ -2,6 +2,7 @@
 
     stagrl --threads 1 reproduce table2 --policy ... --out results/availability
     python docs/ladder.py results/availability      # markdown on stdout
+    python docs/ladder.py results/availability --write   # into docs/results.md's block
 
 Prints three tables: TCR (mean ± 95 % CI) per allocator and cell; the share of the
 ``hungarian-dl`` -> clairvoyant gap each allocator closes; each cell's wall time (s, the
@@ -150,5 +151,34 @@ def ladder(results: Path) -> str:
     return "\n\n".join("\n".join(p) for p in parts) + "\n"
 
 
+BEGIN, END = "<!-- availability:begin -->", "<!-- availability:end -->"
+
+
+def write_block(results: Path) -> None:
+    """Rewrite docs/results.md between the availability markers: the folder's Table 2 and
+    Table 3 (verbatim, headings demoted two levels) and the three ladder tables."""
+    parts = [BEGIN, ""]
+    for name in ("table2", "table3"):
+        text = (results / f"{name}.md").read_text().strip().splitlines()
+        parts += ["##" + line if line.startswith("#") else line for line in text] + [""]
+    parts += [
+        "### Ladder, gap closed and wall time per cell (`python docs/ladder.py`)",
+        "",
+        ladder(results).strip(),
+        "",
+        END,
+    ]
+    path = Path(__file__).parent / "results.md"
+    text = path.read_text()
+    head, _, rest = text.partition(BEGIN)
+    _, _, tail = rest.partition(END)
+    path.write_text(head + "\n".join(parts) + tail)
+
+
 if __name__ == "__main__":
-    print(ladder(Path(sys.argv[1] if len(sys.argv) > 1 else "results")))
+    args = [a for a in sys.argv[1:] if a != "--write"]
+    folder = Path(args[0] if args else "results")
+    if "--write" in sys.argv[1:]:
+        write_block(folder)
+    else:
+        print(ladder(folder))
