@@ -63,14 +63,19 @@ def test_observation_matches_its_spec() -> None:
     greedy.reset(3)
     for _ in range(25):
         obs, _, _, _ = env.step(greedy.act(obs))
-    assert set(obs) == {key.name for key in OBS_SPEC}
+    assert set(obs) == {key.name for key in OBS_SPEC if not key.optional}
+    obs_opt = SwarmEnv(cfg.replace(service_intent=True), num_envs=3, seed=2).reset()
+    assert set(obs_opt) == {key.name for key in OBS_SPEC}
     e, n = 3, cfg.num_agents
     k, a = obs["task_mask"].shape[-1], obs["global_task_mask"].shape[-1]
     assert k > 0 and a > 0
     slot_pad = ~obs["task_mask"]  # [E, N, K]
     task_pad = ~obs["global_task_mask"]  # [E, A]
     for key in OBS_SPEC:
-        x = obs[key.name]
+        x = obs[key.name] if not key.optional else obs_opt[key.name]
+        if key.optional:
+            assert x.dtype == key.dtype and x.shape[-1] == key.width, key.name
+            continue
         assert x.dtype == key.dtype, key.name
         assert tuple(x.shape) == key.shape(e, n, k, a), key.name
         pad = {"slot": slot_pad, "task": task_pad}.get(key.scope)

@@ -37,7 +37,9 @@ class ObsKey:
     ``scope``: ``"agent"`` ``[E, N]``, ``"slot"`` ``[E, N, K]`` (the observed-task slots),
     ``"action"`` ``[E, N, K+1]``, ``"task"`` ``[E, A]`` (the global task columns), ``"env"``
     ``[E]``; then ``width`` trailing features (None: none). ``pad``: the value of padding
-    slots / columns (and what buffers pad with). ``local``: read by decentralised actors."""
+    slots / columns (and what buffers pad with). ``local``: read by decentralised actors.
+    ``optional``: present only when a scenario option asks for it (no model reads it, and
+    the training buffers do not store it)."""
 
     name: str
     scope: str
@@ -46,6 +48,7 @@ class ObsKey:
     pad: bool | int | float
     local: bool
     doc: str
+    optional: bool = False
 
     def shape(self, e: int, n: int, k: int, a: int) -> tuple[int, ...]:
         lead = {"agent": (e, n), "slot": (e, n, k), "action": (e, n, k + 1), "task": (e, a),
@@ -82,16 +85,20 @@ OBS_SPEC: tuple[ObsKey, ...] = (
     ObsKey("global_target", "agent", torch.long, None, -1, False,
            "column of global_tasks targeted (-1 none)"),
     ObsKey("time", "env", torch.float32, None, 0.0, False, "simulation time t (s)"),
+    ObsKey("service_intent", "slot", torch.float32, SERVICE_INTENT_FEATURES, 0.0, True,
+           "heard busy agents' next tasks (ours; ScenarioConfig.service_intent)", optional=True),
 )  # fmt: skip
 OBS_KEYS = {key.name: key for key in OBS_SPEC}
-LOCAL_KEYS = tuple(key.name for key in OBS_SPEC if key.local)  # what actors read
-SLOT_KEYS = tuple(key.name for key in OBS_SPEC if key.scope in ("slot", "action"))
-GLOBAL_SLOT_KEYS = tuple(key.name for key in OBS_SPEC if key.scope == "task")
+_ALWAYS = tuple(key for key in OBS_SPEC if not key.optional)
+LOCAL_KEYS = tuple(key.name for key in _ALWAYS if key.local)  # what actors read
+SLOT_KEYS = tuple(key.name for key in _ALWAYS if key.scope in ("slot", "action"))
+GLOBAL_SLOT_KEYS = tuple(key.name for key in _ALWAYS if key.scope == "task")
 
 
 def obs_layout() -> dict[str, int]:
-    """Feature widths of the observation (recorded in checkpoints)."""
-    return {key.name: key.width for key in OBS_SPEC if key.width is not None}
+    """Feature widths of the observation (recorded in checkpoints; optional keys are not
+    read by any model and are left out)."""
+    return {key.name: key.width for key in _ALWAYS if key.width is not None}
 
 
 def _use_kernels(backend: str) -> bool:
