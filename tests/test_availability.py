@@ -302,3 +302,12 @@ def test_release_for_agents_without_a_feasible_task() -> None:
     # one free agent, one task it cannot reach in time: released
     obs = make_obs([(0.0, 0.0)], [(1900.0, 1900.0, 60.0, 20.0, -1)], [False], 0.0)
     assert HungarianETAPolicy(CFG).act(obs).tolist() == [[RELEASE]]
+
+
+def test_default_comparison_caps_both_planners(capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["evaluate", "--agents", "3", "--episodes", "3", "--offline-episodes", "1"]
+    assert main([*args, "--set", "horizon=5", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    for name in ("rolling-vrptw", "clairvoyant"):
+        assert f"{name}: first 1 episodes only (OR-Tools planner" in out
+    assert "hungarian-eta: first" not in out
