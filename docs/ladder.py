@@ -4,9 +4,10 @@
     python docs/ladder.py results/availability      # markdown on stdout
     python docs/ladder.py results/availability --write   # into docs/results.md's block
 
-Prints three tables: TCR (mean ± 95 % CI) per allocator and cell; the share of the
+Prints four tables: TCR (mean ± 95 % CI) per allocator and cell; the share of the
 ``hungarian-dl`` -> clairvoyant gap each allocator closes; each cell's wall time (s, the
-sum of its shards' own wall times, as `stagrl reproduce` records it).
+sum of its shards' own wall times, as `stagrl reproduce` records it); TCR, ART and ACR
+(± 95 % CI) of the availability-aware allocators in every cell.
 
 Reads every cell of ``table2`` and ``table3`` under the results folder (per-episode
 metrics, as `stagrl reproduce` writes them). The clairvoyant reference is taken from the
@@ -147,7 +148,21 @@ def ladder(results: Path) -> str:
             cnt = len(c["per_episode"]["tcr"])
             row.append(f"{c['seconds']:.0f}" + ("" if cnt >= 500 else f" ({cnt} ep.)"))
         walls.append(f"| {n} | {rate:g} | " + " | ".join(row) + " |")
-    parts = [lines, gaps, walls]
+    new = ("greedy-eta", "hungarian-eta", "rolling-vrptw")
+    metrics = [
+        "| N | λ | allocator | episodes | TCR (%) | ART (s) | ACR (%) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for n, rate in scenarios:
+        for name in new:
+            c = cells.get((name, n, rate))
+            if c is None:
+                continue
+            s = c["summary"]
+            vals = [f"{s[m]['mean']:.1f} ± {s[m]['ci95']:.2f}" for m in ("tcr", "art", "acr")]
+            cnt = len(c["per_episode"]["tcr"])
+            metrics.append(f"| {n} | {rate:g} | {name} | {cnt} | " + " | ".join(vals) + " |")
+    parts = [lines, gaps, walls, metrics]
     return "\n\n".join("\n".join(p) for p in parts) + "\n"
 
 
