@@ -13,12 +13,14 @@ CSV = (
 )
 
 
-def test_plot_training_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("x", ["wall", "env_steps", "both"])
+def test_plot_training_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture[str], x) -> None:
     run = tmp_path / "run"
     run.mkdir()
     (run / "progress.csv").write_text(CSV)
     out = tmp_path / "fig" / "curve.png"
-    rc = main(["plot", "training", str(run), "--out", str(out), "--reference", "ha=55"])
+    argv = ["plot", "training", str(run), "--out", str(out), "--reference", "ha=55", "--x", x]
+    rc = main(argv)
     assert rc == 0, capsys.readouterr().err
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     log = read_progress(run)

@@ -107,8 +107,10 @@ def training_curve(
         ax.set_xlabel("training wall time (min)" if which == "wall" else "env steps (millions)")
         ax.set_ylabel("TCR (%)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+    # one legend under the panels: it never hides a curve
+    handles, names = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, fontsize=7, loc="lower center", ncol=2, frameon=False)
+    fig.tight_layout(rect=(0, 0.06 + 0.035 * len(runs), 1, 1))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     return atomic_write(out, lambda fh: fig.savefig(fh, format="png"), binary=True)

@@ -508,7 +508,7 @@ def print_progress(
     done = row["iteration"] / iterations if iterations else None
     if minutes:
         done = max(done or 0.0, row["wall_s"] / (60.0 * minutes))
-    eta = f"{row['wall_s'] * (1 - done) / done / 60:.1f} min" if done else "?"
+    eta = f"{max(0.0, row['wall_s'] * (1 - done) / done / 60):.1f} min" if done else "?"
     print(
         f"{algo}: iteration {row['iteration']}, {row['env_steps']:,} env-steps, "
         f"{row['wall_s'] / 60:.1f} min, ETA {eta}; train TCR {row.get('tcr', math.nan):.1f}%, "
