@@ -36,7 +36,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env import KEEP, RELEASE
 from stagrl.policies.base import Policy
 from stagrl.policies.clairvoyant import service_steps
-from stagrl.policies.hungarian import assign_batch, travel_time
+from stagrl.policies.hungarian import assign_batch, pair_distances, travel_time
 
 
 class ServiceClock:
@@ -91,16 +91,8 @@ def eta_costs(
     (task in service or not open, agent grounded when ``config.ground_when_empty``, or
     ``ETA_ij > tau_rem_j``); ``agents`` marks the agents that may be matched.
     """
-    agent = obs["agent"].numpy()  # [E, N, 6]
-    feats = obs["global_tasks"].numpy()  # [E, A, 6]
-    agents = np.ones(agent.shape[:2], dtype=bool)  # [E, N] every agent, in service too
-    if config.ground_when_empty:
-        agents &= agent[..., 5] > 0
-    tasks = obs["global_task_mask"].numpy() & (feats[..., 5] == 0)  # [E, A]
-    scale = np.float32(config.world_size)
-    dx = (agent[:, :, None, 0] - feats[:, None, :, 0]) * scale  # [E, N, A]
-    dy = (agent[:, :, None, 1] - feats[:, None, :, 1]) * scale  # [E, N, A]
-    dist = np.sqrt(dx * dx + dy * dy)  # [E, N, A] metres (float32, as the observation)
+    every = np.ones(obs["agent"].shape[:2], dtype=bool)  # [E, N] every agent, in service too
+    agent, feats, agents, tasks, dist = pair_distances(obs, config, every)
     ready = left.astype(np.float64) * config.dt  # [E, N] s until free
     eta = ready[:, :, None] + travel_time(dist, config.v_max, config.a_max)  # [E, N, A] s
     remaining = feats[..., 3] * np.float32(max(config.deadline_max, config.service_max))

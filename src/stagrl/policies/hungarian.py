@@ -82,6 +82,24 @@ def travel_time(dist: np.ndarray, v_max: float, a_max: float) -> np.ndarray:
     return dist / v_max + v_max / a_max
 
 
+def pair_distances(
+    obs: dict[str, torch.Tensor], config: ScenarioConfig, agents: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(agent [E, N, 6], global task features [E, A, 6], agents [E, N], tasks [E, A],
+    dist [E, N, A])``: the agents that may be matched (``agents``, less the grounded ones
+    when ``config.ground_when_empty``), the open tasks nobody serves, and agent-task
+    distances in metres (float32, as the observation)."""
+    agent = obs["agent"].numpy()  # [E, N, 6]
+    feats = obs["global_tasks"].numpy()  # [E, A, 6]
+    if config.ground_when_empty:
+        agents = agents & (agent[..., 5] > 0)
+    tasks = obs["global_task_mask"].numpy() & (feats[..., 5] == 0)  # [E, A]
+    scale = np.float32(config.world_size)
+    dx = (agent[:, :, None, 0] - feats[:, None, :, 0]) * scale  # [E, N, A]
+    dy = (agent[:, :, None, 1] - feats[:, None, :, 1]) * scale  # [E, N, A]
+    return agent, feats, agents, tasks, np.sqrt(dx * dx + dy * dy)
+
+
 def global_costs(
     obs: dict[str, torch.Tensor], config: ScenarioConfig, deadline_aware: bool
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -93,16 +111,8 @@ def global_costs(
     ``config.ground_when_empty``). With ``deadline_aware`` a pair whose :func:`travel_time`
     exceeds the task's tau_rem is forbidden too.
     """
-    agent = obs["agent"].numpy()  # [E, N, 6]
-    feats = obs["global_tasks"].numpy()  # [E, A, 6]
     agents = ~obs["in_service"].numpy()  # [E, N]
-    if config.ground_when_empty:
-        agents &= agent[..., 5] > 0
-    tasks = obs["global_task_mask"].numpy() & (feats[..., 5] == 0)  # [E, A]
-    scale = np.float32(config.world_size)
-    dx = (agent[:, :, None, 0] - feats[:, None, :, 0]) * scale  # [E, N, A]
-    dy = (agent[:, :, None, 1] - feats[:, None, :, 1]) * scale  # [E, N, A]
-    dist = np.sqrt(dx * dx + dy * dy)  # [E, N, A] metres (float32, as the observation)
+    agent, feats, agents, tasks, dist = pair_distances(obs, config, agents)
     allowed = agents[:, :, None] & tasks[:, None]  # [E, N, A]
     if deadline_aware:
         time_scale = max(config.deadline_max, config.service_max)
