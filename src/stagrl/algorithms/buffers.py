@@ -23,7 +23,7 @@ from torch import Tensor
 from stagrl.env.observation import GLOBAL_SLOT_KEYS, LOCAL_KEYS, SLOT_KEYS
 
 
-def _fill(dtype: torch.dtype) -> bool | int | float:
+def pad_value(dtype: torch.dtype) -> bool | int | float:
     """Padding value: ``False`` for bool, ``-1`` for integers (ids), ``0`` for floats."""
     if dtype == torch.bool:
         return False
@@ -41,7 +41,7 @@ def pad_stack(tensors: list[Tensor]) -> Tensor:
     shape = [max(t.shape[d] for t in tensors) for d in range(first.dim())]
     if all(list(t.shape) == shape for t in tensors):
         return torch.stack(tensors)
-    out = first.new_full((len(tensors), *shape), _fill(first.dtype))
+    out = first.new_full((len(tensors), *shape), pad_value(first.dtype))
     for i, t in enumerate(tensors):
         out[(i, *(slice(0, s) for s in t.shape))] = t
     return out
@@ -52,7 +52,7 @@ def _pad_time(x: Tensor, length: int, fill: bool | int | float | None = None) ->
     :func:`pad_stack` fill)."""
     if x.shape[0] == length:
         return x
-    fill = _fill(x.dtype) if fill is None else fill
+    fill = pad_value(x.dtype) if fill is None else fill
     tail = x.new_full((length - x.shape[0], *x.shape[1:]), fill)
     return torch.cat([x, tail])
 

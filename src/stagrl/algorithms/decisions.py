@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from stagrl.algorithms.buffers import GLOBAL_SLOT_KEYS, LOCAL_KEYS, SLOT_KEYS, _fill
+from stagrl.algorithms.buffers import pad_value
+from stagrl.env.observation import GLOBAL_SLOT_KEYS, LOCAL_KEYS, SLOT_KEYS
 
 
 def pad_cat(tensors: list[Tensor]) -> Tensor:
@@ -37,7 +38,7 @@ def pad_cat(tensors: list[Tensor]) -> Tensor:
     shape = [max(t.shape[d] for t in tensors) for d in range(1, first.dim())]
     if all(list(t.shape[1:]) == shape for t in tensors):
         return torch.cat(tensors)
-    out = first.new_full((sum(t.shape[0] for t in tensors), *shape), _fill(first.dtype))
+    out = first.new_full((sum(t.shape[0] for t in tensors), *shape), pad_value(first.dtype))
     row = 0
     for t in tensors:
         out[(slice(row, row + t.shape[0]), *(slice(0, s) for s in t.shape[1:]))] = t
@@ -92,7 +93,6 @@ class DecisionRollout:
 
     def dense(self, x: Tensor) -> Tensor:
         """Scatter a per-decision ``[D]`` tensor into ``[T, E, N]`` (0 elsewhere)."""
-        t, e = self.rewards.shape[:2]
         out = x.new_zeros(self.rewards.shape)
         out[self.step, self.env, self.agent] = x
         return out
