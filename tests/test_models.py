@@ -420,6 +420,30 @@ def test_critic_padding_task_nodes_change_nothing():
     assert_close(net(padded), values)
 
 
+def test_critic_propagation_is_the_normalised_adjacency_at_any_padding():
+    # eq. 24 written block by block equals D^-1/2 (A_hat + I) D^-1/2 of adjacency(); its
+    # entries do not depend on padded task columns, and passing it precomputed changes nothing
+    net = critic()
+    obs = global_obs(3, 5, 4)
+    obs["global_target"] = torch.tensor([[0, 0, 2, -1, 0], [1, -1, -1, 1, 3], [-1] * 5])
+    adj = net.adjacency(obs) + torch.eye(9)
+    dinv = adj.sum(-1).rsqrt()
+    prop = net.propagation(obs)
+    assert_close(prop, dinv.unsqueeze(-1) * adj * dinv.unsqueeze(-2))
+    padded = dict(obs)
+    padded["global_tasks"] = torch.cat([obs["global_tasks"], torch.randn(3, 3, 6)], 1)
+    padded["global_task_mask"] = torch.cat(
+        [obs["global_task_mask"], torch.zeros(3, 3, dtype=torch.bool)], 1
+    )
+    wide = net.propagation(padded)
+    assert torch.equal(wide[:, :9, :9], prop)
+    assert torch.equal(wide[:, 9:, 9:], torch.eye(3).expand(3, 3, 3))
+    assert not wide[:, 9:, :9].any() and not wide[:, :9, 9:].any()
+    assert torch.equal(net({**obs, "propagation": prop}), net(obs))
+    with pytest.raises(ValueError, match="propagation"):
+        net({**obs, "propagation": wide})
+
+
 def test_critic_permuting_agents_permutes_values():
     net = critic()
     obs = global_obs(2, 5, 4)

@@ -196,76 +196,79 @@ class STGGAActor(nn.Module):
         self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None,
         b: int, n: int,
     ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:  # fmt: skip
-        """Rows sorted once by bucket, each bucket a contiguous slice trimmed to its own K
-        (and gate width), the outputs padded back, concatenated and unsorted once."""
+        """Each bucket's rows gathered from the slots it uses only (its own K and gate
+        width), run as one padded batch and written into outputs allocated once at the
+        full width (padding: what one padded batch would hold there)."""
         cfg, bn = self.cfg, b * n
         k = obs["task_mask"].shape[-1]
         count = obs["task_mask"].reshape(bn, k).sum(-1)  # [BN] observed tasks per row
-        bucket = torch.bucketize(count, torch.tensor(BUCKET_EDGES, device=count.device))
+        edges = torch.tensor(BUCKET_EDGES, device=count.device)
+        bucket = torch.bucketize(count, edges)  # [BN]
         order = torch.argsort(bucket, stable=True)  # [BN]
         sizes = torch.bincount(bucket, minlength=len(BUCKET_EDGES) + 1).tolist()
-        rows_obs = {
-            key: obs[key].reshape(bn, 1, *obs[key].shape[2:])[order]
-            for key in LOCAL_KEYS
-            if key in obs
+        flat_obs = {
+            key: obs[key].reshape(bn, *obs[key].shape[2:]) for key in LOCAL_KEYS if key in obs
         }
-        rows_state = {key: v.reshape(bn, 1, *v.shape[2:])[order] for key, v in state.items()}
+        flat_state = {key: v.reshape(bn, *v.shape[2:]) for key, v in state.items()}
+        kp = flat_state["gate_ids"].shape[-1]
+        # per row: observed slots, and gate slots in use (1 + the last remembered one)
+        cols = torch.arange(1, kp + 1, device=count.device)
+        used = torch.where(flat_state["gate_ids"] >= 0, cols, 0).amax(-1) if kp else count * 0
+        widths = torch.zeros(2, len(sizes), dtype=count.dtype, device=count.device)
+        widths[0].scatter_reduce_(0, bucket, count, "amax")
+        widths[1].scatter_reduce_(0, bucket, used.to(count.dtype), "amax")
+        kbs, kpbs = widths.tolist()
         if reset is not None:
             reset = reset.bool()
             reset = (reset.unsqueeze(1).expand(b, n) if reset.dim() == 1 else reset).reshape(bn)
-            reset = reset[order]
         # the new gate state is as wide as one padded batch's would be: its slot count
         width = (k if cfg.masking else cfg.pad_width) if cfg.gate else 0
-        parts: dict[str, list[Tensor]] = {
-            "logits": [], "gru": [], "gate": [], "gate_ids": [], "attention": [],
-            "gate_out": [], "scale": [],
-        }  # fmt: skip
+        dtype = self.query.weight.dtype
+        logits = torch.full((bn, k + 1), MASKED_LOGIT, dtype=dtype, device=count.device)
+        gru = logits.new_empty(bn, cfg.gru_hidden)
+        gate = logits.new_zeros(bn, width, cfg.hidden)
+        gate_ids = flat_state["gate_ids"].new_full((bn, width), -1)
+        attention = logits.new_zeros(bn, cfg.heads, k)
+        scale = logits.new_full((bn, cfg.heads, k), 0.0 if cfg.gate else 1.0)
+        own_gate_out = not (cfg.gate and cfg.masking)  # else the extra is the new gate state
+        gate_out = logits.new_zeros(bn, k, cfg.hidden) if own_gate_out else gate
         start = 0
-        for size in sizes:
+        for size, kb, kpb in zip(sizes, kbs, kpbs, strict=True):
             if size == 0:
                 continue
-            sl = slice(start, start + size)
+            rows = order[start : start + size]  # [R], this bucket's rows
             start += size
-            kb = int(count[order[sl]].max())  # this bucket's largest K
-            sub = {key: v[sl] for key, v in rows_obs.items()}
-            for key in SLOT_KEYS:
-                if key in sub:
-                    sub[key] = sub[key][:, :, : kb + 1 if key == "action_mask" else kb]
-            st = {key: v[sl] for key, v in rows_state.items()}
-            used = (st["gate_ids"] >= 0).flatten(0, 1).any(0).nonzero()
-            kpb = int(used.max()) + 1 if used.numel() else 0
-            st["gate"], st["gate_ids"] = st["gate"][:, :, :kpb], st["gate_ids"][:, :, :kpb]
-            out, new, extra = self._forward(sub, st, None if reset is None else reset[sl])
-            parts["logits"].append(F.pad(out, (0, k - kb), value=MASKED_LOGIT))
-            parts["gru"].append(new["gru"])
-            pad_gate = width - new["gate_ids"].shape[-1]
-            parts["gate"].append(F.pad(new["gate"], (0, 0, 0, pad_gate)))
-            parts["gate_ids"].append(F.pad(new["gate_ids"], (0, pad_gate), value=-1))
-            parts["attention"].append(F.pad(extra["attention"], (0, k - kb)))
-            if not (cfg.gate and cfg.masking):  # else the extra is the new gate state
-                parts["gate_out"].append(F.pad(extra["gate"], (0, 0, 0, k - kb)))
-            parts["scale"].append(
-                F.pad(extra["gate_scale"], (0, k - kb), value=0.0 if cfg.gate else 1.0)
-            )
-        inverse = torch.empty_like(order)
-        inverse[order] = torch.arange(bn, device=order.device)
-
-        def merged(key: str, *shape: int) -> Tensor:
-            return torch.cat(parts[key])[inverse].reshape(b, n, *shape)
-
+            sub = {}
+            for key, v in flat_obs.items():
+                if key in SLOT_KEYS:  # trim before gathering: copy only the slots in use
+                    v = v[:, : kb + 1 if key == "action_mask" else kb]
+                sub[key] = v[rows].unsqueeze(1)
+            st = {
+                "gru": flat_state["gru"][rows].unsqueeze(1),
+                "gate": flat_state["gate"][:, :kpb][rows].unsqueeze(1),
+                "gate_ids": flat_state["gate_ids"][:, :kpb][rows].unsqueeze(1),
+            }
+            out, new, extra = self._forward(sub, st, None if reset is None else reset[rows])
+            logits[rows, : kb + 1] = out.squeeze(1)
+            gru[rows] = new["gru"].squeeze(1)
+            w = new["gate_ids"].shape[-1]
+            gate[rows, :w] = new["gate"].squeeze(1)
+            gate_ids[rows, :w] = new["gate_ids"].squeeze(1)
+            attention[rows, :, :kb] = extra["attention"].squeeze(1)
+            scale[rows, :, :kb] = extra["gate_scale"].squeeze(1)
+            if own_gate_out:
+                gate_out[rows, :kb] = extra["gate"].squeeze(1)
         new_state = {
-            "gru": merged("gru", cfg.gru_hidden),
-            "gate": merged("gate", width, cfg.hidden),
-            "gate_ids": merged("gate_ids", width),
+            "gru": gru.view(b, n, cfg.gru_hidden),
+            "gate": gate.view(b, n, width, cfg.hidden),
+            "gate_ids": gate_ids.view(b, n, width),
         }
         extras = {
-            "attention": merged("attention", cfg.heads, k),
-            "gate": new_state["gate"]
-            if cfg.gate and cfg.masking
-            else merged("gate_out", k, cfg.hidden),
-            "gate_scale": merged("scale", cfg.heads, k),
+            "attention": attention.view(b, n, cfg.heads, k),
+            "gate": gate_out.view(b, n, k, cfg.hidden),
+            "gate_scale": scale.view(b, n, cfg.heads, k),
         }
-        return merged("logits", k + 1), new_state, extras
+        return logits.view(b, n, k + 1), new_state, extras
 
     def _forward(
         self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None

@@ -11,6 +11,7 @@ key                     shape             use
 ``global_tasks``        [B, A, 6]  f32    task node features (eq. 11 + [in_service])
 ``global_task_mask``    [B, A] bool       real task node (padding changes no output)
 ``global_target``       [B, N] long       column of ``global_tasks`` targeted (-1 none)
+``propagation``         [B, N+A, N+A]     optional: ``propagation(obs)``, precomputed
 ======================  ================  =============================================
 
 Output: per-agent values V_i [B, N]. Design choices are in docs/models-notes.md.
@@ -28,6 +29,7 @@ from stagrl.env.observation import AGENT_FEATURES, GLOBAL_TASK_FEATURES
 from stagrl.utils import (
     ConfigBase,
     check_global_obs,
+    check_shape,
     doc_field,
     is_num,
 )
@@ -117,15 +119,60 @@ class TopologyAwareCritic(nn.Module):
         bottom = torch.cat([a_at.transpose(1, 2), agent.new_zeros(b, a, a)], -1)  # [B, A, N+A]
         return torch.cat([top, bottom], 1)  # [B, N+A, N+A]
 
-    def forward(self, obs: dict[str, Tensor]) -> Tensor:
-        """Per-agent values ``[B, N]``."""
-        agent = obs["agent"]
+    def _clean(self, obs: dict[str, Tensor]) -> tuple[dict[str, Tensor], int, int, int]:
+        """``obs`` with bool task mask and targets outside the A columns as -1; ``(B, N, A)``."""
         b, n, a = check_global_obs(obs, AGENT_FEATURES, GLOBAL_TASK_FEATURES)
-        tasks = obs["global_tasks"]
-        tmask = obs["global_task_mask"].bool()
         target = obs["global_target"]
         target = torch.where((target >= 0) & (target < a), target, -1)
-        obs = {**obs, "global_target": target, "global_task_mask": tmask}
+        tmask = obs["global_task_mask"].bool()
+        return {**obs, "global_target": target, "global_task_mask": tmask}, b, n, a
+
+    def propagation(self, obs: dict[str, Tensor]) -> Tensor:
+        """The GCN's propagation matrix D^-1/2 (A_hat + I) D^-1/2 (eq. 24; A_hat of eq.
+        22-23 as in :meth:`adjacency`): ``[B, N+A, N+A]``. Parameter-free, a function of the
+        observation only (``obs["propagation"]`` passes a precomputed one to :meth:`forward`).
+        Written block by block into one zero matrix; each entry does not depend on the
+        padding width A (padded task nodes: 1 on the diagonal, 0 elsewhere)."""
+        obs, b, n, a = self._clean(obs)
+        agent, tasks = obs["agent"], obs["global_tasks"]
+        tmask, target = obs["global_task_mask"], obs["global_target"]
+        apos = agent[..., :2] * self.world_size  # [B, N, 2] metres
+        tpos = tasks[..., :2] * self.world_size  # [B, A, 2] metres
+        # base bipartite adjacency: task within R_obs of the agent, or the agent's target
+        d2 = ((apos.unsqueeze(2) - tpos.unsqueeze(1)) ** 2).sum(-1)  # [B, N, A]
+        aimed = target.unsqueeze(-1) == torch.arange(a, device=agent.device)  # [B, N, A]
+        a_at = ((d2 <= self.obs_radius**2) | aimed) & tmask.unsqueeze(1)  # [B, N, A]
+        a_at = a_at.to(agent.dtype)
+        # eq. 22: agents p != q with the same target; decay on the agents' distance
+        same = (target.unsqueeze(2) == target.unsqueeze(1)) & (target >= 0).unsqueeze(2)
+        same &= ~torch.eye(n, dtype=torch.bool, device=agent.device)  # [B, N, N]
+        dd2 = ((apos.unsqueeze(2) - apos.unsqueeze(1)) ** 2).sum(-1)  # [B, N, N]
+        conflict = self.cfg.beta * (
+            same.to(agent.dtype) * torch.exp(-dd2 / (2 * self.cfg.sigma_c**2))
+        )
+        # eq. 24: degrees of A_hat + I (the 0/1 agent-task block sums exactly in any order)
+        deg = torch.cat([conflict.sum(-1) + a_at.sum(-1), a_at.sum(1)], 1) + 1.0  # [B, N+A]
+        dinv = deg.rsqrt()  # [B, N+A]; >= 1 from the self-loop
+        da, dt = dinv[:, :n], dinv[:, n:]
+        # eq. 23 blocks [beta C, A_at; A_at^T, 0] + I, each scaled as D^-1/2 . D^-1/2
+        out = agent.new_zeros(b, n + a, n + a)
+        out[:, :n, :n] = da.unsqueeze(-1) * conflict * da.unsqueeze(-2)
+        at = da.unsqueeze(-1) * a_at * dt.unsqueeze(-2)  # [B, N, A]
+        out[:, :n, n:] = at
+        out[:, n:, :n] = dt.unsqueeze(-1) * a_at.transpose(1, 2) * da.unsqueeze(-2)
+        out.diagonal(dim1=1, dim2=2).copy_(dinv * dinv)
+        return out
+
+    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        """Per-agent values ``[B, N]``. ``obs["propagation"]``, when given, is
+        :meth:`propagation` of the same observation (not recomputed)."""
+        agent = obs["agent"]
+        clean, b, n, a = self._clean(obs)
+        tasks, tmask, target = (
+            clean["global_tasks"],
+            clean["global_task_mask"],
+            clean["global_target"],
+        )
 
         # node features, projected to a common width
         has_target = (target >= 0).to(agent.dtype).unsqueeze(-1)
@@ -134,10 +181,12 @@ class TopologyAwareCritic(nn.Module):
         x_task = self.task_in(tasks.masked_fill(~tmask.unsqueeze(-1), 0.0))  # [B, A, d]
         h = torch.cat([x_agent, x_task], 1)  # [B, N+A, d]
 
-        # eq. 24: symmetric normalisation of (A_hat + I)
-        adj = self.adjacency(obs) + torch.eye(n + a, dtype=agent.dtype, device=agent.device)
-        dinv = adj.sum(-1).rsqrt()  # [B, N+A]; >= 1 from the self-loop
-        norm = dinv.unsqueeze(-1) * adj * dinv.unsqueeze(-2)  # [B, N+A, N+A]
+        # eq. 24: symmetric normalisation of (A_hat + I), then the GCN layers
+        norm = obs.get("propagation")
+        if norm is None:
+            norm = self.propagation(obs)
+        else:
+            check_shape("obs['propagation']", norm, (b, n + a, n + a))
         for layer in self.gcn:
             h = torch.relu(torch.bmm(norm, layer(h)))  # [B, N+A, d]
 
