@@ -19,7 +19,8 @@ again to what each minibatch uses.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -74,7 +75,7 @@ class DecisionRollout:
     resets: Tensor  # [D] bool, the step starts an episode
     actions: Tensor  # [D] long
     logp: Tensor  # [D] log pi_old
-    values: Tensor  # [D] V(S_t) of the deciding agent, return units
+    values: Tensor  # [D] V(S_t) of the deciding agent, return units (evaluate_graphs)
     step: Tensor  # [D] long, t
     env: Tensor  # [D] long, e
     agent: Tensor  # [D] long, i
@@ -126,12 +127,27 @@ class DecisionRollout:
         rollout's largest graph everywhere; ``index`` lists the part's graphs in chunk order
         (the critic's outputs of the chunks, concatenated, line up with it)."""
         order = torch.randperm(self.graph_decides.shape[0], generator=generator)
-        sizes = self.graph_obs["global_task_mask"].sum(-1)  # [G]
         for idx in order.tensor_split(num_minibatches):
             if idx.numel() == 0:
                 continue
-            idx = idx[torch.argsort(sizes[idx], stable=True)]
+            idx = self.by_size(idx)
             yield [self.graph_obs_at(part) for part in idx.split(chunk)], idx
+
+    def by_size(self, idx: Tensor) -> Tensor:
+        """Graphs ``idx`` ordered by their number of open tasks (stable)."""
+        sizes = self.graph_obs["global_task_mask"][idx].sum(-1)
+        return idx[torch.argsort(sizes, stable=True)]
+
+    def evaluate_graphs(self, critic: Callable[[dict[str, Tensor]], Tensor],
+                        chunk: int = 256) -> None:  # fmt: skip
+        """Set :attr:`values` from ``critic(obs) -> [B, N]`` (return units) run once over
+        every graph, in chunks of similar size: the rollout's actions never read the
+        critic, so its values can wait for the end of the rollout."""
+        idx = self.by_size(torch.arange(self.graph_decides.shape[0]))
+        values = torch.cat([critic(self.graph_obs_at(part)) for part in idx.split(chunk)])
+        graph_values = torch.empty_like(values)  # [G, N]
+        graph_values[idx] = values
+        self.values = graph_values[self.graph, self.agent]
 
 
 class DecisionBuffer:
@@ -160,11 +176,10 @@ class DecisionBuffer:
         decides: Tensor,
         actions: Tensor,
         logp: Tensor,
-        values: Tensor,
     ) -> None:
         """Store step t's decisions: ``decides [E, N]`` bool, the actor ``state`` the actions
-        were computed from (before ``reset [E]`` is applied), ``actions``/``logp`` ``[E, N]``
-        and ``values [G_t, N]`` of the graphs ``decides.any(1)`` (in env order)."""
+        were computed from (before ``reset [E]`` is applied), ``actions``/``logp`` ``[E, N]``;
+        the graphs ``decides.any(1)`` are kept for :meth:`DecisionRollout.evaluate_graphs`."""
         t = len(self._rewards)
         e_idx, a_idx = decides.nonzero(as_tuple=True)  # [D_t] each
         graphs = decides.any(1)  # [E]
@@ -177,7 +192,6 @@ class DecisionBuffer:
                     "resets": reset[e_idx].bool(),
                     "actions": actions[e_idx, a_idx],
                     "logp": logp[e_idx, a_idx],
-                    "values": values[(g_of_env[e_idx] - self._num_graphs), a_idx],
                     "step": torch.full_like(e_idx, t),
                     "env": e_idx,
                     "agent": a_idx,
@@ -216,7 +230,7 @@ class DecisionBuffer:
             resets=dec["resets"],
             actions=dec["actions"],
             logp=dec["logp"],
-            values=dec["values"],
+            values=torch.full(dec["logp"].shape, math.nan),
             step=dec["step"],
             env=dec["env"],
             agent=dec["agent"],

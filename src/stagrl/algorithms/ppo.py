@@ -43,6 +43,10 @@ class PPOConfig(ConfigBase):
     gamma: float = doc_field("discount gamma", default=0.99)
     gae_lambda: float = doc_field("GAE lambda (eq. 26)", default=0.95)
     epochs: int = doc_field("passes over each rollout", default=4)
+    critic_epochs: int = doc_field(
+        "passes of the critic over each rollout, the first ones of the epochs (0 = epochs)",
+        default=0,
+    )
     num_minibatches: int = doc_field(
         "minibatches per epoch (of decisions and of graphs; of data chunks for 'step')", default=4
     )
@@ -72,6 +76,13 @@ class PPOConfig(ConfigBase):
             and self.grad_penalty_graphs >= 0,
             f"grad_penalty_graphs must be an integer >= 0, got {self.grad_penalty_graphs!r}",
         )
+        need(
+            isinstance(self.critic_epochs, int)
+            and not isinstance(self.critic_epochs, bool)
+            and 0 <= self.critic_epochs <= self.epochs,
+            f"critic_epochs must be an integer in [0, epochs={self.epochs}], "
+            f"got {self.critic_epochs!r}",
+        )
         for name in ("lr", "critic_lr", "adam_eps", "clip"):
             value = getattr(self, name)
             need(is_num(value) and value > 0, f"{name} must be a number > 0, got {value!r}")
@@ -90,6 +101,11 @@ class PPOConfig(ConfigBase):
 
 
 ENGINES = ("decision", "step")
+
+
+def critic_epochs(cfg: PPOConfig) -> int:
+    """Epochs in which the critic takes its steps (the first ones)."""
+    return cfg.critic_epochs or cfg.epochs
 
 
 class NonFiniteError(ValueError):
@@ -271,19 +287,22 @@ def ppo_update(
             )
 
             # -- critic: every valid step of every agent, targets normalised (eq. 30)
-            length, b = mb.actions.shape[:2]
-            values = critic(mb.critic_obs()).reshape(length, b, -1)  # [L, B, N]
-            valid = mb.valid.unsqueeze(-1)  # [L, B, 1]
-            critic_terms = value_loss(values, value_norm.normalize(mb.returns), valid)
-            critic_terms["loss_grad_penalty"] = gradient_penalty(
-                masked_mean(values, valid), critic.parameters(), cfg.grad_penalty_coef
-            )
+            steps, critic_terms = [], {}
+            if epoch < critic_epochs(cfg):
+                length, b = mb.actions.shape[:2]
+                values = critic(mb.critic_obs()).reshape(length, b, -1)  # [L, B, N]
+                valid = mb.valid.unsqueeze(-1)  # [L, B, 1]
+                critic_terms = value_loss(values, value_norm.normalize(mb.returns), valid)
+                critic_terms["loss_grad_penalty"] = gradient_penalty(
+                    masked_mean(values, valid), critic.parameters(), cfg.grad_penalty_coef
+                )
             terms = {**actor_terms, **critic_terms}
             _check_finite(terms, f"in epoch {epoch + 1}")
 
-            steps = [(critic, critic_optim, "critic")]
-            critic_optim.zero_grad(set_to_none=True)
-            (critic_terms["loss_value"] + critic_terms["loss_grad_penalty"]).backward()
+            if critic_terms:
+                steps.append((critic, critic_optim, "critic"))
+                critic_optim.zero_grad(set_to_none=True)
+                (critic_terms["loss_value"] + critic_terms["loss_grad_penalty"]).backward()
             if decides:
                 steps.append((actor, actor_optim, "actor"))
                 actor_optim.zero_grad(set_to_none=True)
@@ -402,6 +421,8 @@ def decision_update(
             step(actor, actor_optim, terms["loss_policy"] + terms["loss_entropy"], "actor", epoch)
             record(terms)
         # -- critic: the deciding agents of each graph, targets normalised (eq. 30)
+        if epoch >= critic_epochs(cfg):
+            continue
         for chunks, idx in rollout.critic_minibatches(cfg.num_minibatches, generator):
             values = torch.cat([critic(obs) for obs in chunks])  # [B, N], rows as idx
             decides = rollout.graph_decides[idx]  # [B, N]

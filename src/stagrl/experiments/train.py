@@ -92,7 +92,6 @@ def apply_ablation(
     return actor_config, type(critic_config).from_dict({**critic_config.to_dict(), **changes})
 
 
-
 # ---------------------------------------------------------------------- the trainer
 def train(
     algo: str = "stagrl",
@@ -210,14 +209,14 @@ def collect_decisions(
 ) -> tuple[DecisionRollout, dict[str, torch.Tensor]]:
     """Roll out one batch of episodes (actions sampled from the actor, the same draws as
     :func:`collect`) keeping only the decision points; the critic runs only on the graphs
-    where some agent decides. Returns the :class:`DecisionRollout` and ``info["episode"]``."""
+    where some agent decides, once after the last step. Returns the :class:`DecisionRollout`
+    and ``info["episode"]``."""
     actor, critic, value_norm = learner.actor, learner.critic, learner.value_norm
     obs = env.reset(seeds=seeds)
     e, n = obs["agent"].shape[:2]
     state = actor.initial_state(e, n)
     reset = torch.ones(e, dtype=torch.bool)  # [E]
     buffer = DecisionBuffer()
-    keys = DecisionBuffer.graph_keys(obs)
     info: dict[str, Any] = {}
     actor.eval()
     critic.eval()
@@ -227,22 +226,18 @@ def collect_decisions(
             probs = torch.softmax(logits, -1).reshape(e * n, -1)
             actions = torch.multinomial(probs, 1, generator=learner.generator).reshape(e, n)
             logp, _ = log_prob_entropy(logits, actions)  # [E, N]
-            decides = decision_mask(obs)  # [E, N]
-            graphs = decides.any(1)  # [E]
-            if bool(graphs.any()):
-                values = value_norm.denormalize(critic({k: obs[k][graphs] for k in keys}))
-            else:
-                values = logp.new_zeros(0, n)  # [G_t, N]
-            buffer.add(obs, state, reset, decides, actions, logp, values)
+            buffer.add(obs, state, reset, decision_mask(obs), actions, logp)
             next_obs, reward, done, info = env.step(actions)
             buffer.add_step(reward, done)
             obs, state, reset = next_obs, next_state, done
             if bool(done.all()):
                 break
-    if "episode" not in info:
-        raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
-    return buffer.finish(), info["episode"]
-
+        if "episode" not in info:
+            raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
+        rollout = buffer.finish()
+        # V(S_t) of the graphs with a decision, once at the end in size-sorted chunks
+        rollout.evaluate_graphs(lambda graph_obs: value_norm.denormalize(critic(graph_obs)))
+    return rollout, info["episode"]
 
 
 @dataclass
@@ -289,5 +284,3 @@ class Learner:
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.value_norm.load_state_dict(state["value_norm"])
         set_rng(state["rng"], self.generator)
-
-
