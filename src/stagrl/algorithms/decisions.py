@@ -107,14 +107,14 @@ class DecisionRollout:
         for idx in order.tensor_split(num_minibatches):
             if idx.numel() == 0:
                 continue
-            obs = {k: v[idx] for k, v in self.obs.items()}
+            obs = {k: v.index_select(0, idx) for k, v in self.obs.items()}
             _trim(obs, "task_mask", SLOT_KEYS, 2)
-            states = {k: v[idx] for k, v in self.states.items()}
+            states = {k: v.index_select(0, idx) for k, v in self.states.items()}
             yield obs, states, self.resets[idx], idx
 
     def graph_obs_at(self, idx: Tensor) -> dict[str, Tensor]:
         """The critic observation of graphs ``idx``, trimmed to their largest A."""
-        obs = {k: v[idx] for k, v in self.graph_obs.items()}
+        obs = {k: v.index_select(0, idx) for k, v in self.graph_obs.items()}
         _trim(obs, "global_task_mask", GLOBAL_SLOT_KEYS, 1)
         return obs
 

@@ -256,7 +256,7 @@ class ReplayBuffer:
         if self.size == 0:
             raise RuntimeError("sample from an empty replay buffer")
         idx = torch.randint(self.size, (batch_size,), generator=generator)
-        return {k: v[idx] for k, v in self.data.items()}
+        return {k: v.index_select(0, idx) for k, v in self.data.items()}  # one copy a row
 
     def state_dict(self) -> dict[str, Any]:
         """The filled rows and the write position (for exact resume)."""

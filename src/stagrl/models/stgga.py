@@ -242,13 +242,14 @@ class STGGAActor(nn.Module):
             for key, v in flat_obs.items():
                 if key in SLOT_KEYS:  # trim before gathering: copy only the slots in use
                     v = v[:, : kb + 1 if key == "action_mask" else kb]
-                sub[key] = v[rows].unsqueeze(1)
+                sub[key] = v.index_select(0, rows).unsqueeze(1)
             st = {
-                "gru": flat_state["gru"][rows].unsqueeze(1),
-                "gate": flat_state["gate"][:, :kpb][rows].unsqueeze(1),
-                "gate_ids": flat_state["gate_ids"][:, :kpb][rows].unsqueeze(1),
+                "gru": flat_state["gru"].index_select(0, rows).unsqueeze(1),
+                "gate": flat_state["gate"][:, :kpb].index_select(0, rows).unsqueeze(1),
+                "gate_ids": flat_state["gate_ids"][:, :kpb].index_select(0, rows).unsqueeze(1),
             }
-            out, new, extra = self._forward(sub, st, None if reset is None else reset[rows])
+            reset_rows = None if reset is None else reset.index_select(0, rows)
+            out, new, extra = self._forward(sub, st, reset_rows)
             logits[rows, : kb + 1] = out.squeeze(1)
             gru[rows] = new["gru"].squeeze(1)
             w = new["gate_ids"].shape[-1]
@@ -384,13 +385,16 @@ class STGGAActor(nn.Module):
         if rows.numel():
             parts = [m_emb] + ([e_emb] if cfg.edge_features else [])
             parts += [c_emb] if cfg.intent else []
-            feats = torch.cat([x[rows] for x in [*parts, e_hat.transpose(1, 2)]], -1)
+            feats = torch.cat(
+                [x.index_select(0, rows) for x in [*parts, e_hat.transpose(1, 2)]], -1
+            )
             key = self.key(feats)  # [R, S, d']
-            h_rows = h[rows]  # [R, H]
+            h_rows = h.index_select(0, rows)  # [R, H]
             query = self.query(h_rows)  # [R, d']
             pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
             head = torch.cat([self.idle(h_rows), pointer], -1)  # [R, S+1]
-            s_logits = s_logits.index_copy(0, rows, head.masked_fill(~s_amask[rows], MASKED_LOGIT))
+            legal = s_amask.index_select(0, rows)  # [R, S+1]
+            s_logits = s_logits.index_copy(0, rows, head.masked_fill(~legal, MASKED_LOGIT))
 
         if cfg.masking:
             logits, attention, gate_out, scale_out = s_logits, alpha, g, scale
