@@ -117,6 +117,8 @@ def test_table_shows_paper_numbers_for_primary_cell() -> None:
         "tcr": [70.0, 72.0],
         "art": [30.0, 31.0],
         "acr": [20.0, 22.0],
+        "completion_rate": [40.0, 41.0],
+        "on_time_rate": [60.0, 61.0],
         "latency": [80.0, 82.0],
         "conflict_steps": [50.0, 52.0],
     }
@@ -132,6 +134,7 @@ def test_table_shows_paper_numbers_for_primary_cell() -> None:
         assert f"| {number}" in hungarian
     assert other.count("—") == 3
     assert "71.0 ± " in greedy  # our mean with its CI
+    assert "40.5 ± " in greedy and "60.5 ± " in greedy  # completed/arrived, on time
     assert "Table 2" in table and "seeds 1000000..1000001" in table
 
 

@@ -308,9 +308,12 @@ def p_urgent(actor: torch.nn.Module, episodes: int = 64) -> float:
     return float((probs * (obs["task_id"][:, 0] == 0)).sum(-1).mean())
 
 
-@pytest.mark.parametrize("engine", ["decision", "step"])
-def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch, engine: str) -> None:
+@pytest.mark.parametrize(
+    ("engine", "reward"), [("decision", "paper"), ("step", "paper"), ("decision", "tcr")]
+)
+def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch, engine: str, reward: str) -> None:
     monkeypatch.setattr(swarm_env, "sample_episode", probe_episode)
+    probe = PROBE.replace(reward=reward)
     # the probe is as intended: urgent first completes both tasks, the other order one
     env = SwarmEnv(PROBE, num_envs=2)
     obs = env.reset(seed=1)
@@ -325,9 +328,9 @@ def test_ppo_learns_the_probe_task(tmp_path: Path, monkeypatch, engine: str) -> 
     torch.manual_seed(0)
     assert p_urgent(make_actor()) < 0.6  # untrained: about 1/3
     cfg = PPOConfig(num_envs=32, epochs=4, num_minibatches=2, engine=engine)
-    train(scenario=PROBE, ppo_config=cfg, out_dir=tmp_path, iterations=50, eval_every=0,
+    train(scenario=probe, ppo_config=cfg, out_dir=tmp_path, iterations=50, eval_every=0,
           progress=False)  # fmt: skip
-    learned = LearnedPolicy(PROBE, checkpoint=tmp_path / "checkpoint.pt")
+    learned = LearnedPolicy(probe, checkpoint=tmp_path / "checkpoint.pt")
     assert p_urgent(learned.actor) > 0.9
 
 

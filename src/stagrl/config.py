@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
+REWARDS = ("paper", "tcr")  # stagrl.env.reward
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,11 @@ class ScenarioConfig(ConfigBase):
     energy_per_metre: float = doc_field("energy spent per metre flown", default=1e-4)
     ground_when_empty: bool = doc_field(
         "an agent with no energy left stops and takes no tasks", default=False
+    )
+    reward: str = doc_field(
+        "reward preset: 'paper' (eq. 7-10) or 'tcr' (ours: w_comp at service start, each "
+        "expiry charged w_exp/N to every agent; docs/scenario.md)",
+        default="paper",
     )
     w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)
     w_dist: float = doc_field(
@@ -123,6 +129,10 @@ class ScenarioConfig(ConfigBase):
         need(
             0 < self.service_min <= self.service_max,
             f"service range [{self.service_min}, {self.service_max}] is empty or not > 0",
+        )
+        need(
+            self.reward in REWARDS,
+            f"reward must be one of {REWARDS}, got {self.reward!r}",
         )
         need(
             isinstance(self.service_intent, bool),

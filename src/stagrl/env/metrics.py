@@ -6,6 +6,10 @@ Per episode:
   (arrived, neither completed nor expired) are reported as ``open``, not counted.
 - **ART** = mean over completed tasks of (service start - arrival), in s. ``latency`` is the
   mean of (completion - arrival).
+- **completion_rate** = completed / arrived, in %: deferring work cannot raise it.
+- **on_time_rate** = of the arrived tasks whose deadline has passed (all of them resolved:
+  started in time or expired), the % started in time. Neither counts open tasks as lost or
+  won by choice of horizon the way TCR's exclusion does.
 - **ACR** = of agent-steps in which an agent is travelling to a target task, the % whose
   target is shared with another agent. ``conflict_steps`` = % of steps with any conflict.
 
@@ -30,6 +34,8 @@ METRICS = (
     "expired",
     "open",
     "arrived",
+    "completion_rate",
+    "on_time_rate",
     "return",
 )
 
@@ -59,8 +65,16 @@ class MetricAccumulator:
     def add(self, key: str, value: torch.Tensor) -> None:
         self.sums[key] += value.to(torch.float64)
 
-    def episode(self, open_tasks: torch.Tensor, arrived: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Per-env episode metrics ``[E]`` (float64; NaN where undefined)."""
+    def episode(
+        self,
+        open_tasks: torch.Tensor,
+        arrived: torch.Tensor,
+        due: torch.Tensor | None = None,
+        due_started: torch.Tensor | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Per-env episode metrics ``[E]`` (float64; NaN where undefined). ``due`` = arrived
+        tasks whose deadline has passed, ``due_started`` = those of them that were started
+        in time (``on_time_rate``; NaN without them)."""
         s = self.sums
         nan = torch.full_like(s["completed"], math.nan)
         resolved = s["completed"] + s["expired"]
@@ -76,6 +90,12 @@ class MetricAccumulator:
             "expired": s["expired"].clone(),
             "open": open_tasks.to(torch.float64),
             "arrived": arrived.to(torch.float64),
+            "completion_rate": torch.where(
+                arrived > 0, 100.0 * s["completed"] / arrived.to(torch.float64), nan
+            ),
+            "on_time_rate": nan.clone()
+            if due is None
+            else torch.where(due > 0, 100.0 * due_started.to(torch.float64) / due, nan),
             "dropped_obs": s["dropped"].clone(),
             "return": s["return"].clone(),
         }

@@ -52,6 +52,8 @@ import torch
 
 from stagrl.config import ScenarioConfig
 from stagrl.env import observation as ob
+from stagrl.env import reward as rw
+from stagrl.env import tasks as lifecycle
 from stagrl.env.dynamics import integrate
 from stagrl.env.metrics import MetricAccumulator
 from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, sample_episode
@@ -213,6 +215,8 @@ class SwarmEnv:
 
     # ------------------------------------------------------------------ dynamics
     def _advance(self, target: torch.Tensor, waypoint: torch.Tensor | None = None):
+        """One step t -> t + dt, stage by stage as docs/scenario.md orders them (stage 1,
+        the arrivals, happened when the observation the actions refer to was built)."""
         cfg, tk = self.cfg, self.tasks
         e, n = self.num_envs, self.num_agents
         sink = self.num_task_slots - 1  # padding column that absorbs masked scatters
@@ -225,17 +229,15 @@ class SwarmEnv:
         has = target >= 0
         tgt = torch.where(has, target, sink)  # [E, N] task slot (sink when none)
 
-        # -- conflicts on the targets that drive this step's motion (ACR)
+        # -- 2. decisions: conflicts on the targets that drive this step's motion (ACR)
         travelling = has & ~self.in_service  # [E, N]
-        tslot = torch.where(travelling, tgt, sink)
-        per_task = torch.zeros(e, sink + 1).scatter_add_(1, tslot, travelling.float())
-        shared = travelling & (per_task.gather(1, tslot) >= 2)  # [E, N]
+        shared = lifecycle.shared_targets(travelling, tgt, sink + 1)  # [E, N]
         self.metrics.add("targeting", travelling.sum(1))
         self.metrics.add("shared", shared.sum(1))
         self.metrics.add("conflict_steps", shared.any(1))
         self.metrics.add("steps", self._ones)
 
-        # -- motion (eq. 4-5) toward the target task, or home when idle
+        # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         home = self.home  # [E, N, 2] where idle agents fly
         if waypoint is not None:  # step_global's TOWARD actions (task ids, -1 none)
             wpos = tk.pos[self._rows, waypoint.clamp_min(0)]  # [E, N, 2]
@@ -261,55 +263,58 @@ class SwarmEnv:
             moving, torch.atan2(self.vel[..., 1], self.vel[..., 0]), self.heading
         )
         self.energy = (self.energy - cfg.energy_per_metre * flown).clamp_min(0.0)
-        reward = -cfg.w_dist * flown  # eq. 9
 
-        # -- arrival / service start: the lowest-index arriving agent wins a task
-        t_status = self.status.gather(1, tgt)  # [E, N]
-        t_deadline = tk.deadline.gather(1, tgt)
+        # -- 4. arrival / service start: the lowest-index arriving agent wins a task
+        t_deadline = tk.deadline.gather(1, tgt)  # [E, N] of each agent's target
         t_arrival = tk.arrival.gather(1, tgt)
         t_service = tk.service.gather(1, tgt)
-        cand = travelling & arrived & (t_status == ACTIVE) & (t_deadline >= t_new)
-        cslot = torch.where(cand, tgt, sink)
-        first = torch.full((e, sink + 1), n, dtype=torch.long).scatter_reduce_(
-            1, cslot, torch.where(cand, agent_idx, n), reduce="amin"
-        )
-        starts = cand & (first.gather(1, cslot) == agent_idx)  # [E, N]
+        unstarted = self.status.gather(1, tgt) == ACTIVE
+        cand = travelling & arrived & unstarted & (t_deadline >= t_new)
+        starts = lifecycle.service_starts(cand, tgt, sink + 1, agent_idx)  # [E, N]
         sslot = torch.where(starts, tgt, sink)
         self.status.scatter_(1, sslot, IN_SERVICE)
         self.start_time.scatter_(1, sslot, t_new)
         self.server.scatter_(1, sslot, agent_idx)
         self.in_service = self.in_service | starts
 
-        # -- service progress / completion (eq. 8): on site for tau_req
+        # -- 5. service progress / completion (eq. 8): on site for tau_req
         t_start = self.start_time.gather(1, tgt)
-        done_srv = self.in_service & ~starts & (t_new - t_start >= t_service - 1e-4)
+        done_srv = lifecycle.service_done(self.in_service, starts, t_new - t_start, t_service)
         dslot = torch.where(done_srv, tgt, sink)
         self.status.scatter_(1, dslot, COMPLETED)
         self.end_time.scatter_(1, dslot, t_new)
-        margin = (t_deadline - t_start) / t_service  # tau_rem at service start / tau_req
-        reward = reward + cfg.w_comp * torch.where(done_srv, 1.0 + margin, 0.0)
         self.in_service = self.in_service & ~done_srv
         latency = torch.where(done_srv, t_new - t_arrival, 0.0).sum(1)
         response = torch.where(done_srv, t_start - t_arrival, 0.0).sum(1)  # ART
         n_done = done_srv.sum(1)
 
-        # -- expiry (eq. 6): unstarted tasks past their deadline leave; eq. 10 penalty
-        expired = (self.status == ACTIVE) & (tk.deadline < t_new) & (tk.arrival <= self.t)
+        # -- 6. expiry (eq. 6): unstarted tasks past their deadline leave
+        expired = lifecycle.expiring(self.status, tk.deadline, tk.arrival, self.t, t_new)  # [E, M]
         n_exp = expired.sum(1)  # [E]
-        if bool(n_exp.any()):
+        any_exp = bool(n_exp.any())
+        if any_exp:
             self.status.masked_fill_(expired, EXPIRED)
             self.end_time.masked_fill_(expired, t_new)
-            eidx, evalid = ob.compact(expired, self.backend)  # [E, X]
-            epos = tk.pos[self._rows, eidx]  # [E, X, 2]
-            d2 = ((self.pos.unsqueeze(2) - epos.unsqueeze(1)) ** 2).sum(-1)  # [E, N, X]
-            seen = (d2 <= cfg.obs_radius**2) & evalid.unsqueeze(1)
-            reward = reward - cfg.w_exp * seen.sum(-1)  # eq. 10
 
-        # -- targets that disappeared (served by another agent, expired, done) free agents
+        # -- the step's reward (eq. 7-10, or the tcr preset; stagrl.env.reward)
+        r_exp = None
+        if cfg.reward == "paper":
+            margin = (t_deadline - t_start) / t_service  # tau_rem at service start / tau_req
+            r_comp = rw.r_comp(done_srv, margin)  # eq. 8
+            if any_exp:  # eq. 10: agents within R_obs of an expiring task
+                eidx, evalid = ob.compact(expired, self.backend)  # [E, X]
+                epos = tk.pos[self._rows, eidx]  # [E, X, 2]
+                r_exp = rw.r_exp(self.pos, epos, evalid, cfg.obs_radius)
+        else:  # "tcr": pay the service start, share expiries over the team
+            r_comp = rw.r_start(starts)
+            if any_exp:
+                r_exp = rw.r_exp_team(n_exp, n)
+        reward = rw.combine(rw.r_dist(flown), r_comp, r_exp, cfg)  # eq. 7, [E, N]
+
+        # -- 7. metrics: targets that disappeared (served by another, expired, done) free agents
         keep = self.in_service | (has & (self.status.gather(1, tgt) == ACTIVE))
         self.target = torch.where(keep, target, -1)
 
-        # -- metrics
         self.metrics.add("completed", n_done)
         self.metrics.add("expired", n_exp)
         self.metrics.add("response", response)
@@ -330,7 +335,12 @@ class SwarmEnv:
         """Per-env metrics of the current episodes so far (``[E]`` float64 each)."""
         arrived_mask = self.tasks.arrival <= self.t
         open_tasks = (arrived_mask & ((self.status == ACTIVE) | (self.status == IN_SERVICE))).sum(1)
-        return self.metrics.episode(open_tasks, arrived_mask.sum(1))
+        # deadline passed: every such task is resolved (started in time, or expired)
+        due = arrived_mask & (self.tasks.deadline < self.t)
+        started = (self.status == IN_SERVICE) | (self.status == COMPLETED)
+        return self.metrics.episode(
+            open_tasks, arrived_mask.sum(1), due.sum(1), (due & started).sum(1)
+        )
 
     def _log(self, sslot, dslot, expired, t_new, decided, travelling) -> None:
         """Event log for tests and figures (slow; only with ``record_events=True``)."""

@@ -99,3 +99,45 @@ class TaskTable:
             torch.from_numpy(service),
             count,
         )
+
+
+# ---------------------------------------------------------------------- lifecycle stages
+# Pure functions of one step (docs/scenario.md, *Order of operations*): masks in, masks
+# out. ``tgt [E, N]`` is each agent's target column of the task table (the padding sink
+# column ``M`` when it has none); ``SwarmEnv._advance`` applies the results to its state.
+
+
+def shared_targets(travelling: torch.Tensor, tgt: torch.Tensor, width: int) -> torch.Tensor:
+    """ACR: travelling agents ``[E, N]`` whose target another travelling agent shares."""
+    sink = width - 1
+    tslot = torch.where(travelling, tgt, sink)  # [E, N]
+    per_task = torch.zeros(tgt.shape[0], width).scatter_add_(1, tslot, travelling.float())
+    return travelling & (per_task.gather(1, tslot) >= 2)
+
+
+def service_starts(
+    candidates: torch.Tensor, tgt: torch.Tensor, width: int, agent_idx: torch.Tensor
+) -> torch.Tensor:
+    """Service start: of the agents ``candidates [E, N]`` that reached an unstarted target
+    in time this step, the lowest-index one per task starts it (the others lose it)."""
+    n = tgt.shape[1]
+    cslot = torch.where(candidates, tgt, width - 1)  # [E, N]
+    first = torch.full((tgt.shape[0], width), n, dtype=torch.long).scatter_reduce_(
+        1, cslot, torch.where(candidates, agent_idx, n), reduce="amin"
+    )  # [E, M+1] lowest arriving agent per task
+    return candidates & (first.gather(1, cslot) == agent_idx)
+
+
+def service_done(
+    in_service: torch.Tensor, starts: torch.Tensor, elapsed: torch.Tensor, tau_req: torch.Tensor
+) -> torch.Tensor:
+    """Completion (eq. 8): agents in service since an earlier step whose time on site
+    ``elapsed`` reached their task's ``tau_req`` (1e-4 s tolerance for float steps)."""
+    return in_service & ~starts & (elapsed >= tau_req - 1e-4)
+
+
+def expiring(
+    status: torch.Tensor, deadline: torch.Tensor, arrival: torch.Tensor, t: float, t_new: float
+) -> torch.Tensor:
+    """Expiry (eq. 6): arrived, unstarted tasks ``[E, M]`` whose deadline is before t + dt."""
+    return (status == ACTIVE) & (deadline < t_new) & (arrival <= t)

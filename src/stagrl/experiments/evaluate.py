@@ -44,6 +44,8 @@ TABLE_METRICS = (
     ("tcr", "TCR (%)"),
     ("art", "ART (s)"),
     ("acr", "ACR (%)"),
+    ("completion_rate", "completed/arrived (%)"),
+    ("on_time_rate", "on time (%)"),
     ("latency", "latency (s)"),
     ("conflict_steps", "conflict steps (%)"),
 )
@@ -52,7 +54,7 @@ PAPER_METRICS = ("tcr", "art", "acr")
 # Fields that may differ from the defaults without making the paper's numbers
 # inapplicable: the table axes themselves, and reward weights (they change training, not
 # what an allocator does at evaluation).
-_NOT_SCENARIO = frozenset({"num_agents", "arrival_rate", "w_comp", "w_dist", "w_exp"})
+_NOT_SCENARIO = frozenset({"num_agents", "arrival_rate", "reward", "w_comp", "w_dist", "w_exp"})
 
 
 # ---------------------------------------------------------------------- running episodes
@@ -243,7 +245,8 @@ def format_table(
     seed: int | None = None,
 ) -> str:
     """Markdown table: policy | TCR ± 95% CI | paper | ART ± CI | paper | ACR ± CI | paper |
-    latency ± CI | conflict steps ± CI, with "—" where the paper has no number.
+    completed/arrived ± CI | on time ± CI | latency ± CI | conflict steps ± CI, with "—"
+    where the paper has no number.
 
     ``results`` maps policy names to dicts with a ``"summary"`` as returned by
     :func:`evaluate`. ``episodes`` / ``seed`` only label the header (and flag metrics

@@ -92,7 +92,6 @@ def apply_ablation(
     return actor_config, type(critic_config).from_dict({**critic_config.to_dict(), **changes})
 
 
-
 # ---------------------------------------------------------------------- the trainer
 def train(
     algo: str = "stagrl",
@@ -244,7 +243,6 @@ def collect_decisions(
     return buffer.finish(), info["episode"]
 
 
-
 @dataclass
 class Learner:
     """What training changes: the networks, their optimisers, the value normaliser and the
@@ -289,5 +287,3 @@ class Learner:
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.value_norm.load_state_dict(state["value_norm"])
         set_rng(state["rng"], self.generator)
-
-
