@@ -373,3 +373,43 @@ def test_sigterm_writes_the_last_iteration_and_resume_matches_a_straight_run(tmp
             assert torch.equal(tensor, b[key][name]), f"{key}.{name}"
     config = json.loads((killed / "config.json").read_text())
     assert config["seed"] == 0 and config["ppo"]["epochs"] == 1 and config["stagrl_version"]
+
+
+def test_imitation_phase_reproduces_its_teacher_on_held_out_observations(tmp_path) -> None:
+    """Behaviour cloning from least-slack (DAgger mixing): the actor's most likely action
+    equals the teacher's at >= 85 % of the decisions of held-out episodes."""
+    from stagrl.algorithms.decisions import decision_mask
+    from stagrl.policies import make_policy
+
+    cfg = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=120)
+    ppo = PPOConfig(num_envs=16, bc_teacher="least-slack", bc_iterations=16, epochs=8)
+    train(scenario=cfg, ppo_config=ppo, out_dir=tmp_path, iterations=16, eval_every=0,
+          progress=False)  # fmt: skip
+    actor = LearnedPolicy(cfg, checkpoint=tmp_path / "checkpoint.pt").actor
+    teacher = make_policy("least-slack", cfg)
+    env = SwarmEnv(cfg, num_envs=8)
+    obs = env.reset(seed=2_000_000)
+    state = actor.initial_state(8, cfg.num_agents)  # held-out episodes
+    reset = torch.ones(8, dtype=torch.bool)
+    agree = total = 0
+    with torch.no_grad():
+        for _ in range(cfg.horizon):
+            logits, state, _ = actor(obs, state, reset)
+            label = teacher.act(obs)
+            decides = decision_mask(obs)
+            agree += int((logits.argmax(-1) == label)[decides].sum())
+            total += int(decides.sum())
+            obs, _, _, _ = env.step(label)
+            reset = torch.zeros(8, dtype=torch.bool)
+    assert total > 100 and agree / total >= 0.85, (agree, total)
+    progress = (tmp_path / "progress.csv").read_text()
+    assert "bc/agreement" in progress.splitlines()[0]
+
+
+def test_imitation_needs_a_local_fixed_teacher(tmp_path) -> None:
+    with pytest.raises(ValueError, match="both or neither"):
+        PPOConfig(bc_teacher="least-slack")
+    ppo = PPOConfig(num_envs=2, bc_teacher="hungarian", bc_iterations=1)
+    with pytest.raises(ValueError, match="local, fixed allocator"):
+        train(scenario=ScenarioConfig(num_agents=2, horizon=5), ppo_config=ppo,
+              out_dir=tmp_path, iterations=1, eval_every=0, progress=False)  # fmt: skip

@@ -61,10 +61,35 @@ class PPOConfig(ConfigBase):
         "subset; 0 = every graph of the minibatch)",
         default=16,
     )
+    bc_teacher: str = doc_field(
+        "decision engine: a local allocator to imitate first (e.g. 'least-slack'; '' = "
+        "none): behaviour cloning with DAgger mixing, then PPO (ours)",
+        default="",
+    )
+    bc_iterations: int = doc_field(
+        "iterations of the imitation phase before PPO (with bc_teacher)", default=0
+    )
 
     def __post_init__(self) -> None:
         need = self.need
         self.need_positive_ints("num_envs", "epochs", "num_minibatches", "chunk_length")
+        need(
+            isinstance(self.bc_teacher, str), f"bc_teacher must be a name, got {self.bc_teacher!r}"
+        )
+        need(
+            isinstance(self.bc_iterations, int)
+            and not isinstance(self.bc_iterations, bool)
+            and self.bc_iterations >= 0,
+            f"bc_iterations must be an integer >= 0, got {self.bc_iterations!r}",
+        )
+        need(
+            (self.bc_iterations > 0) == bool(self.bc_teacher),
+            "bc_teacher and bc_iterations > 0 go together (both or neither)",
+        )
+        need(
+            not self.bc_teacher or self.engine == "decision",
+            "the imitation phase (bc_teacher) needs engine='decision'",
+        )
         need(self.engine in ENGINES, f"engine must be one of {ENGINES}, got {self.engine!r}")
         need(
             isinstance(self.grad_penalty_graphs, int)

@@ -84,6 +84,8 @@ OBS_SPEC: tuple[ObsKey, ...] = (
     ObsKey("global_task_id", "task", torch.long, None, -1, False, "(-1 in padding)"),
     ObsKey("global_target", "agent", torch.long, None, -1, False,
            "column of global_tasks targeted (-1 none)"),
+    ObsKey("service_left", "agent", torch.float32, None, 0.0, False,
+           "service time left / time scale (0 unless in service; critics, ours)"),
     ObsKey("time", "env", torch.float32, None, 0.0, False, "simulation time t (s)"),
     ObsKey("service_intent", "slot", torch.float32, SERVICE_INTENT_FEATURES, 0.0, True,
            "heard busy agents' next tasks (ours; ScenarioConfig.service_intent)", optional=True),

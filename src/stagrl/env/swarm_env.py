@@ -21,6 +21,8 @@ key                           shape            meaning
 ``global_task_mask``          [E, A] bool
 ``global_task_id``            [E, A] long      (-1 in padding)
 ``global_target``             [E, N] long      column of ``global_tasks`` targeted (-1 none)
+``service_left``              [E, N] f32       service time left / time scale (0 unless in
+                                               service; read by critics, ours)
 ``time``                      [E] f32          simulation time t (s)
 ``service_intent``            [E, N, K, 2] f32 only with ``ScenarioConfig.service_intent``:
                                                heard busy agents' next tasks (ours)
@@ -445,10 +447,10 @@ class SwarmEnv:
         if cfg.ground_when_empty:
             free &= self.energy > 0
         extra = {}
+        tslot = self.target.clamp_min(0)
+        ends = self.start_time.gather(1, tslot) + tk.service.gather(1, tslot)  # [E, N]
+        left = torch.where(self.in_service, (ends - self.t).clamp_min(0.0), 0.0)  # [E, N] s
         if cfg.service_intent:  # optional (ours): what heard agents in service do next
-            tslot = self.target.clamp_min(0)
-            ends = self.start_time.gather(1, tslot) + tk.service.gather(1, tslot)  # [E, N]
-            left = torch.where(self.in_service, (ends - self.t).clamp_min(0.0), 0.0)
             extra["service_intent"] = ob.service_intent(
                 self.pos,
                 self.in_service,
@@ -486,6 +488,7 @@ class SwarmEnv:
             "global_task_mask": gvalid,
             "global_task_id": gid_p[:, :width],
             "global_target": gtarget,
+            "service_left": left / self.time_scale,
             "time": torch.full((e,), self.t),
             **extra,
         }

@@ -54,6 +54,7 @@ COLUMNS = (
     "tcr",
     "art",
     "acr",
+    "completion_rate",
     "loss/policy",
     "loss/value",
     "loss/entropy",
@@ -72,6 +73,10 @@ COLUMNS = (
     "eval/art",
     "eval/acr",
     "eval/return",
+    "eval/completion_rate",
+    "loss/bc",
+    "bc/agreement",
+    "bc/teacher_fraction",
 )
 CHECKPOINT = "checkpoint.pt"
 PROGRESS = "progress.csv"
@@ -300,11 +305,13 @@ def train_seeds(seed: int, iteration: int, num_envs: int) -> list[int]:
 def evaluate_actor(
     actor: torch.nn.Module, scenario: ScenarioConfig, episodes: int
 ) -> dict[str, float]:
-    """Greedy (argmax) episodes on seeds ``EVAL_SEED, ...``: mean tcr, art, acr, return."""
+    """Greedy (argmax) episodes on seeds ``EVAL_SEED, ...``: mean tcr, art, acr, return
+    and completion_rate."""
     policy = LearnedPolicy.from_actor(scenario, actor, deterministic=True)
     actor.eval()
     res = run_episodes(policy, scenario, episodes, EVAL_SEED, num_envs=episodes, progress=False)
-    return {k: _nanmean(torch.from_numpy(res[k])) for k in ("tcr", "art", "acr", "return")}
+    keys = ("tcr", "art", "acr", "return", "completion_rate")
+    return {k: _nanmean(torch.from_numpy(res[k])) for k in keys}
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike[str]) -> Path:
@@ -520,6 +527,7 @@ def print_progress(
 def _episode_means(episode: dict[str, torch.Tensor]) -> dict[str, float]:
     """Training-episode means for the CSV (``episode_return``: the team return)."""
     keys = {"episode_return": "return", "tcr": "tcr", "art": "art", "acr": "acr"}
+    keys["completion_rate"] = "completion_rate"
     return {k: _nanmean(episode[m]) for k, m in keys.items()}
 
 

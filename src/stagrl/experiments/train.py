@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from stagrl.algorithms import get_algorithm
+from stagrl.algorithms.bc import bc_update
 from stagrl.algorithms.buffers import Rollout, RolloutBuffer
 from stagrl.algorithms.decisions import DecisionBuffer, DecisionRollout, decision_mask
 from stagrl.algorithms.ppo import (
@@ -46,6 +47,7 @@ from stagrl.experiments.run_loop import (
     set_rng,
     train_seeds,
 )
+from stagrl.policies.base import Policy
 
 __all__ = [
     "ABLATIONS",
@@ -140,12 +142,44 @@ class PPOTrainer:
             torch.Generator().manual_seed(seed),
         )
         self.cfg = cfg
+        self.imitating = False
+        if cfg.bc_teacher:
+            self.teacher(scenario)  # a bad teacher name fails before any work
         if saved is not None:
             learner.load_state_dict(saved)
         return learner
 
+    def teacher(self, scenario: ScenarioConfig) -> Policy:
+        """The imitation phase's teacher: a local allocator that reads only the observation
+        the env already builds (its labels are actions of eq. 3)."""
+        from stagrl.policies import make_policy
+
+        teacher = make_policy(self.cfg.bc_teacher, scenario)
+        if teacher.mode != "local" or teacher.learned:
+            raise ValueError(
+                f"bc_teacher {self.cfg.bc_teacher!r} must be a local, fixed allocator "
+                "(e.g. least-slack, greedy-intent)"
+            )
+        if teacher.env_config(scenario) != scenario:
+            raise ValueError(
+                f"bc_teacher {self.cfg.bc_teacher!r} reads an observation option the training "
+                "scenario lacks; turn it on with --set (see its description)"
+            )
+        return teacher
+
     def collect(self, env, learner, seeds, env_steps):
         pop_counters(learner.actor)  # actor-side counters (zero-padding drops): this rollout's
+        it = env_steps // (env.cfg.horizon * env.num_envs)
+        self.imitating = it < self.cfg.bc_iterations
+        if self.imitating:
+            # DAgger mixing: the teacher acts in a share of the envs that falls from 1 to 0
+            share = 1.0 - it / self.cfg.bc_iterations
+            teacher_envs = round(share * env.num_envs)
+            rollout, episode = collect_decisions(
+                env, learner, seeds, self.teacher(env.cfg), teacher_envs
+            )
+            extras = pop_counters(learner.actor)
+            return rollout, episode, {**extras, "bc/teacher_fraction": teacher_envs / env.num_envs}
         if self.cfg.engine == "decision":
             rollout, episode = collect_decisions(env, learner, seeds)
         else:
@@ -156,6 +190,9 @@ class PPOTrainer:
         # GAE (eq. 26-27; per decision or per step), value and advantage normalisation,
         # then PPO epochs (eq. 25-30)
         cfg = self.cfg
+        if self.imitating:  # behaviour cloning, the critic fits the behaviour's returns
+            diag = prepare_decisions(rollout, learner.value_norm, cfg)
+            return {**bc_update(rollout, *learner.parts(), cfg), **diag}
         if cfg.engine == "decision":
             diag = prepare_decisions(rollout, learner.value_norm, cfg)
             return {**decision_update(rollout, *learner.parts(), cfg), **diag}
@@ -205,11 +242,19 @@ def collect(
 
 
 def collect_decisions(
-    env: SwarmEnv, learner: Learner, seeds: list[int]
+    env: SwarmEnv,
+    learner: Learner,
+    seeds: list[int],
+    teacher: Policy | None = None,
+    teacher_envs: int = 0,
 ) -> tuple[DecisionRollout, dict[str, torch.Tensor]]:
     """Roll out one batch of episodes (actions sampled from the actor, the same draws as
     :func:`collect`) keeping only the decision points; the critic runs only on the graphs
-    where some agent decides. Returns the :class:`DecisionRollout` and ``info["episode"]``."""
+    where some agent decides. Returns the :class:`DecisionRollout` and ``info["episode"]``.
+
+    With a ``teacher`` (imitation, :mod:`~stagrl.algorithms.bc`) the stored actions are the
+    teacher's labels, and the teacher acts in the first ``teacher_envs`` envs (DAgger
+    mixing: the actor acts in the others)."""
     actor, critic, value_norm = learner.actor, learner.critic, learner.value_norm
     obs = env.reset(seeds=seeds)
     e, n = obs["agent"].shape[:2]
@@ -220,6 +265,9 @@ def collect_decisions(
     info: dict[str, Any] = {}
     actor.eval()
     critic.eval()
+    if teacher is not None:
+        teacher.reset(e, seeds)
+        by_teacher = (torch.arange(e) < teacher_envs).unsqueeze(1)  # [E, 1]
     with torch.inference_mode():
         for _ in range(env.cfg.horizon):
             logits, next_state, _ = actor(obs, state, reset)  # [E, N, K+1]
@@ -227,13 +275,17 @@ def collect_decisions(
             actions = torch.multinomial(probs, 1, generator=learner.generator).reshape(e, n)
             logp, _ = log_prob_entropy(logits, actions)  # [E, N]
             decides = decision_mask(obs)  # [E, N]
+            acted = actions
+            if teacher is not None:  # label every decision; the teacher acts in some envs
+                actions = teacher.act(obs)  # [E, N]
+                acted = torch.where(by_teacher, actions, acted)
             graphs = decides.any(1)  # [E]
             if bool(graphs.any()):
                 values = value_norm.denormalize(critic({k: obs[k][graphs] for k in keys}))
             else:
                 values = logp.new_zeros(0, n)  # [G_t, N]
             buffer.add(obs, state, reset, decides, actions, logp, values)
-            next_obs, reward, done, info = env.step(actions)
+            next_obs, reward, done, info = env.step(acted)
             buffer.add_step(reward, done)
             obs, state, reset = next_obs, next_state, done
             if bool(done.all()):

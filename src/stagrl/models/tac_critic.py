@@ -11,6 +11,8 @@ key                     shape             use
 ``global_tasks``        [B, A, 6]  f32    task node features (eq. 11 + [in_service])
 ``global_task_mask``    [B, A] bool       real task node (padding changes no output)
 ``global_target``       [B, N] long       column of ``global_tasks`` targeted (-1 none)
+``service_left``        [B, N]  f32       with ``choice``: service time left (scaled)
+``time``                [B]     f32       with ``time_to_go``: simulation time t (s)
 ======================  ================  =============================================
 
 Output: per-agent values V_i [B, N]. Design choices are in docs/models-notes.md.
@@ -33,6 +35,9 @@ from stagrl.utils import (
 )
 
 AGENT_NODE_FEATURES = AGENT_FEATURES + 2  # s_i^a + [has_target, in_service]
+# with CriticConfig.choice (ours): the agent's target task's eq. 11 features, its distance
+# to it / R_obs and the service time it has left
+CHOICE_FEATURES = GLOBAL_TASK_FEATURES + 2
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,15 @@ class CriticConfig(ConfigBase):
     global_pool: bool = doc_field(
         "append a masked mean-pool of all nodes to each agent's value input", default=True
     )
+    choice: bool = doc_field(
+        "agent nodes also carry their target task's features, distance and service time "
+        "left, so V_i sees the agent's choice (ours; off = the paper's critic)",
+        default=False,
+    )
+    time_to_go: bool = doc_field(
+        "agent nodes also carry the time left in the episode, (T - t) / T (ours)",
+        default=False,
+    )
 
     def __post_init__(self) -> None:
         need = self.need
@@ -63,7 +77,7 @@ class CriticConfig(ConfigBase):
             is_num(self.sigma_c) and self.sigma_c > 0,
             f"sigma_c must be a finite number > 0, got {self.sigma_c!r}",
         )
-        self.need_bools("global_pool")
+        self.need_bools("global_pool", "choice", "time_to_go")
 
 
 class TopologyAwareCritic(nn.Module):
@@ -82,9 +96,11 @@ class TopologyAwareCritic(nn.Module):
         self.cfg = cfg
         self.world_size = float(scn.world_size)
         self.obs_radius = float(scn.obs_radius)
+        self.episode_s = float(scn.horizon * scn.dt)
         d = cfg.hidden
         # separate input projections put both node types in one width
-        self.agent_in = nn.Linear(AGENT_NODE_FEATURES, d)
+        width = AGENT_NODE_FEATURES + CHOICE_FEATURES * cfg.choice + int(cfg.time_to_go)
+        self.agent_in = nn.Linear(width, d)
         self.task_in = nn.Linear(GLOBAL_TASK_FEATURES, d)
         self.gcn = nn.ModuleList(nn.Linear(d, d, bias=False) for _ in range(cfg.layers))
         head_in = 2 * d if cfg.global_pool else d
@@ -117,6 +133,23 @@ class TopologyAwareCritic(nn.Module):
         bottom = torch.cat([a_at.transpose(1, 2), agent.new_zeros(b, a, a)], -1)  # [B, A, N+A]
         return torch.cat([top, bottom], 1)  # [B, N+A, N+A]
 
+    def choice_features(self, obs: dict[str, Tensor]) -> Tensor:
+        """``[B, N, CHOICE_FEATURES]``: each agent's target task's features (zeros without a
+        target), its distance to it / R_obs and its service time left (ours)."""
+        agent, tasks, target = obs["agent"], obs["global_tasks"], obs["global_target"]
+        has = (target >= 0).unsqueeze(-1)  # [B, N, 1]
+        col = target.clamp_min(0).unsqueeze(-1)  # [B, N, 1]
+        if tasks.shape[1]:
+            chosen = tasks.gather(1, col.expand(-1, -1, tasks.shape[-1]))  # [B, N, F]
+        else:
+            chosen = tasks.new_zeros(*target.shape, tasks.shape[-1])
+        chosen = chosen * has
+        apos = agent[..., :2] * self.world_size  # [B, N, 2] metres
+        dist = torch.linalg.vector_norm(apos - chosen[..., :2] * self.world_size, dim=-1)
+        dist = dist.unsqueeze(-1) * has / self.obs_radius  # [B, N, 1]
+        left = obs["service_left"].to(agent.dtype).unsqueeze(-1)  # [B, N, 1]
+        return torch.cat([chosen, dist, left], -1)
+
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
         """Per-agent values ``[B, N]``."""
         agent = obs["agent"]
@@ -130,7 +163,13 @@ class TopologyAwareCritic(nn.Module):
         # node features, projected to a common width
         has_target = (target >= 0).to(agent.dtype).unsqueeze(-1)
         busy = obs["in_service"].to(agent.dtype).unsqueeze(-1)
-        x_agent = self.agent_in(torch.cat([agent, has_target, busy], -1))  # [B, N, d]
+        parts = [agent, has_target, busy]
+        if self.cfg.choice:
+            parts.append(self.choice_features(obs))
+        if self.cfg.time_to_go:
+            left = 1.0 - obs["time"].to(agent.dtype) / self.episode_s  # [B]
+            parts.append(left.view(b, 1, 1).expand(b, n, 1))
+        x_agent = self.agent_in(torch.cat(parts, -1))  # [B, N, d]
         x_task = self.task_in(tasks.masked_fill(~tmask.unsqueeze(-1), 0.0))  # [B, A, d]
         h = torch.cat([x_agent, x_task], 1)  # [B, N+A, d]
 

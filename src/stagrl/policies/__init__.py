@@ -7,7 +7,12 @@ from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
 from stagrl.policies.clairvoyant import ClairvoyantPolicy
 from stagrl.policies.eta import HungarianETAPolicy
-from stagrl.policies.greedy import GreedyETAPolicy, GreedyIntentPolicy, GreedyPolicy
+from stagrl.policies.greedy import (
+    GreedyETAPolicy,
+    GreedyIntentPolicy,
+    GreedyPolicy,
+    LeastSlackPolicy,
+)
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
 from stagrl.policies.learned import LearnedPolicy, MADDPGPolicy, MAPPOPolicy
 from stagrl.policies.rolling import RollingVRPTWPolicy
@@ -16,6 +21,7 @@ _CLASSES = (
     GreedyPolicy,
     GreedyIntentPolicy,
     GreedyETAPolicy,
+    LeastSlackPolicy,
     HungarianPolicy,
     DeadlineHungarianPolicy,
     HungarianETAPolicy,

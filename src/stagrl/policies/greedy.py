@@ -84,3 +84,35 @@ class GreedyETAPolicy(GreedyIntentPolicy):
         if ok.shape[-1] == 0:
             return ok
         return ok & ~(obs["service_intent"][..., 0] > 0)  # [E, N, K]
+
+
+def flight_time(dist: torch.Tensor, v_max: float, a_max: float) -> torch.Tensor:
+    """Shortest rest-to-rest flight time (s) over ``dist`` metres under the speed and
+    acceleration limits (eq. 4-5): a trapezoidal speed profile, triangular when short."""
+    ramp = v_max * v_max / a_max  # distance spent accelerating and braking at full speed
+    return torch.where(dist >= ramp, dist / v_max + v_max / a_max, 2.0 * torch.sqrt(dist / a_max))
+
+
+class LeastSlackPolicy(GreedyIntentPolicy):
+    """Least slack first (ours): of the observed tasks that ``greedy-intent`` allows and
+    that the agent can still reach before their deadline, the one with the least slack
+    (``tau_rem`` minus the flight time); idle when none is reachable. Urgent tasks are
+    served while they can be, nearer ones wait: an earliest-deadline rule on the same
+    local observation and neighbour intent the learned actors get (no service intent)."""
+
+    name = "least-slack"
+    mode = "local"
+    description = "greedy-intent's tasks, least slack first among the reachable"
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        ok = self.allowed(obs)  # [E, N, K]
+        if ok.shape[-1] == 0:
+            return torch.zeros(ok.shape[:2], dtype=torch.long)
+        cfg = self.cfg
+        time_scale = max(cfg.deadline_max, cfg.service_max)  # eq. 11 normalisation
+        remaining = obs["tasks"][..., 3] * time_scale  # [E, N, K] tau_rem (s)
+        eta = flight_time(obs["edges"][..., 2] * cfg.obs_radius, cfg.v_max, cfg.a_max)
+        slack = remaining - eta  # [E, N, K]
+        ok = ok & (slack >= 0)
+        best = slack.masked_fill(~ok, float("inf")).argmin(-1)  # [E, N]
+        return torch.where(ok.any(-1), best + 1, 0)
