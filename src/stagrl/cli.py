@@ -640,7 +640,14 @@ def _add_train_parser(sub: Any) -> None:
         help=f"train an ablated model: one of {', '.join(ABLATIONS)}",
     )
     tr.add_argument(
-        "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (8)"
+        "--recipe",
+        default=None,
+        metavar="NAME",
+        help="ALGO stagrl: 'paper' (the paper's observation, reward and training) or 'ours' "
+        "(docs/training-notes.md); --set/--ppo still override it",
+    )
+    tr.add_argument(
+        "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (64)"
     )
     tr.add_argument("--seed", type=int, default=0, metavar="S", help="training seed (default 0)")
     tr.add_argument(
@@ -687,6 +694,21 @@ def cmd_train(args: argparse.Namespace) -> int:
     spec = get_algorithm(args.algo)
     if args.out.exists() and not args.out.is_dir():
         raise ValueError(f"--out {args.out} is a file; expected a folder")
+    chosen = None
+    if args.recipe is not None:
+        from stagrl.experiments.train import recipe
+
+        if args.algo != "stagrl":
+            raise ValueError(f"--recipe applies to stagrl, not {args.algo}")
+        chosen = recipe(args.recipe)
+        # the recipe's settings, except those the user's --set / --ppo give
+        for flag, given, changes in (
+            ("set", args.set, chosen.scenario),
+            ("ppo", args.ppo, chosen.ppo),
+        ):
+            mine = set(parse_set(given or []))
+            extra = [f"{k}={v}" for k, v in changes.items() if k not in mine]
+            setattr(args, flag, extra + list(given or []))
     # on --resume, what is not given comes from the checkpoint (None)
     scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
     scenario = build_config(args) if scenario_given or not args.resume else None
@@ -709,8 +731,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         ppo_changes["num_envs"] = args.num_envs
     ppo = config_cls.from_dict(ppo_changes) if ppo_changes or not args.resume else None
     actor_cfg = critic_cfg = None
-    if args.ablation is not None or not args.resume:
-        actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
+    if args.ablation is not None or not args.resume or chosen is not None:
+        actor_cfg, critic_cfg = spec.actor_config(), spec.critic_config()
+        if chosen is not None:
+            actor_cfg = actor_cfg.replace(**chosen.actor)
+            critic_cfg = critic_cfg.replace(**chosen.critic)
+        actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation, actor_cfg, critic_cfg)
     if args.checkpoint_minutes <= 0:
         raise ValueError(f"--checkpoint-minutes must be > 0, got {args.checkpoint_minutes}")
     # a bar on a terminal; one line per iteration in a log (nohup ... > log)

@@ -52,15 +52,18 @@ from stagrl.policies.base import Policy
 __all__ = [
     "ABLATIONS",
     "CHECKPOINT",
+    "RECIPES",
     "COLUMNS",
     "PROGRESS",
     "Learner",
     "PPOTrainer",
+    "Recipe",
     "apply_ablation",
     "checkpoint_payload",
     "collect",
     "collect_decisions",
     "evaluate_actor",
+    "recipe",
     "save_checkpoint",
     "train",
     "train_seeds",
@@ -74,6 +77,45 @@ ABLATIONS: dict[str, tuple[str, dict[str, Any]]] = {
     "zero-padding": ("actor", {"masking": False}),
     "no-intent": ("actor", {"intent": False}),  # the paper's observation (no obs["claims"])
 }
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """Field changes a training recipe makes to each config (before the user's own)."""
+
+    description: str
+    scenario: dict[str, Any]
+    ppo: dict[str, Any]
+    actor: dict[str, Any]
+    critic: dict[str, Any]
+
+
+# the two STA-GRL rows of the tables (docs/training-notes.md, *Recipes*)
+RECIPES: dict[str, Recipe] = {
+    "paper": Recipe(
+        "the paper's observation (no neighbour intent), reward (eq. 7-10), critic and "
+        "per-step GAE (eq. 26-27)",
+        scenario={"reward": "paper"},
+        ppo={"engine": "step"},
+        actor={"intent": False},
+        critic={"choice": False, "time_to_go": False},
+    ),
+    "ours": Recipe(
+        "neighbour intent, the tcr reward with an expiry as costly as a start, a critic that "
+        "sees each agent's choice and the time to go, per-decision GAE, and 10 iterations "
+        "imitating least-slack before PPO",
+        scenario={"reward": "tcr", "w_exp": 1.0},
+        ppo={"engine": "decision", "bc_teacher": "least-slack", "bc_iterations": 10},
+        actor={"intent": True},
+        critic={"choice": True, "time_to_go": True},
+    ),
+}
+
+
+def recipe(name: str) -> Recipe:
+    if name not in RECIPES:
+        raise ValueError(f"unknown recipe {name!r}; known: {', '.join(RECIPES)}")
+    return RECIPES[name]
 
 
 def apply_ablation(
