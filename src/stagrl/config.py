@@ -45,6 +45,12 @@ class ScenarioConfig(ConfigBase):
         "turns it on); changes nothing else",
         default=False,
     )
+    relay_hops: int = doc_field(
+        "relayed information (ours, docs/scenario.md): an agent's star graph also holds the "
+        "tasks that agents within this many comm_radius hops observe, flagged in "
+        "obs['relayed']; 0 = the paper's pure-local observation",
+        default=0,
+    )
     deadline_min: float = doc_field("deadline after arrival, lower bound (s)", default=40.0)
     deadline_max: float = doc_field("deadline after arrival, upper bound (s)", default=120.0)
     service_min: float = doc_field("service duration tau_req, lower bound (s)", default=40.0)
@@ -127,6 +133,10 @@ class ScenarioConfig(ConfigBase):
         need(
             isinstance(self.service_intent, bool),
             f"service_intent must be a bool, got {self.service_intent!r}",
+        )
+        need(
+            is_int(self.relay_hops) and self.relay_hops >= 0,
+            f"relay_hops must be a non-negative integer, got {self.relay_hops!r}",
         )
         need(
             isinstance(self.ground_when_empty, bool),

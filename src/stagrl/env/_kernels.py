@@ -42,11 +42,80 @@ def near_lists(pos, upos, ucount, radius, order, dist):  # pragma: no cover - co
 
 
 @njit(cache=True)
-def fill_slots(
-    pos, order, dist, counts, k, ucol, gfeat, gpos, gid, radius, tasks, edges, mask, task_id
+def relay_lists(
+    pos, upos, ucount, counts, comm_radius, hops, order, dist, level, queue, stamp
 ):  # pragma: no cover - compiled
+    """Relayed information (ours): append to each agent's own list ``order[e, i, :c]`` the
+    tasks that the agents within ``hops`` hops of the comm graph (edges: ``|p_i - p_j| <=
+    comm_radius``) observe and i does not, nearest first (ties by column), with their
+    squared distances from i in ``dist``; returns the new counts ``[E, N]``. Reads the
+    own lists of ``near_lists`` (``counts``), which stay the prefix of each list. Work
+    buffers: ``level``, ``queue [N]``, ``stamp [U]``."""
+    e_n, n_n = pos.shape[0], pos.shape[1]
+    total = counts.copy()
+    rc2 = comm_radius * comm_radius
+    for e in range(e_n):
+        for u in range(ucount[e]):
+            stamp[u] = -1
+        for i in range(n_n):
+            # breadth-first search of the comm graph up to `hops` hops from i
+            for j in range(n_n):
+                level[j] = -1
+            level[i] = 0
+            queue[0] = i
+            head, tail = 0, 1
+            while head < tail:
+                a = queue[head]
+                head += 1
+                if level[a] >= hops:
+                    continue
+                for b in range(n_n):
+                    if level[b] < 0:
+                        dx = pos[e, a, 0] - pos[e, b, 0]
+                        dy = pos[e, a, 1] - pos[e, b, 1]
+                        if dx * dx + dy * dy <= rc2:
+                            level[b] = level[a] + 1
+                            queue[tail] = b
+                            tail += 1
+            own = counts[e, i]
+            for s in range(own):
+                stamp[order[e, i, s]] = i
+            c = own
+            px, py = pos[e, i, 0], pos[e, i, 1]
+            for q in range(1, tail):
+                j = queue[q]
+                for s in range(counts[e, j]):
+                    u = order[e, j, s]
+                    if stamp[u] == i:
+                        continue
+                    stamp[u] = i
+                    dx = px - upos[e, u, 0]
+                    dy = py - upos[e, u, 1]
+                    d2 = dx * dx + dy * dy
+                    # insertion keeps (distance, column) ascending after the own tasks
+                    m = c
+                    while m > own and (
+                        dist[e, i, m - 1] > d2
+                        or (dist[e, i, m - 1] == d2 and order[e, i, m - 1] > u)
+                    ):
+                        dist[e, i, m] = dist[e, i, m - 1]
+                        order[e, i, m] = order[e, i, m - 1]
+                        m -= 1
+                    dist[e, i, m] = d2
+                    order[e, i, m] = u
+                    c += 1
+            total[e, i] = c
+    return total
+
+
+@njit(cache=True)
+def fill_slots(
+    pos, order, dist, counts, own, k, ucol, gfeat, gpos, gid, radius, tasks, edges, mask,
+    task_id, relayed,
+):  # pragma: no cover - compiled  # fmt: skip
     """Write the first ``k`` slots of each agent's list: eq. 11 task features from
-    ``gfeat``, eq. 12 edge features, the mask and the task ids (zeros / -1 in padding)."""
+    ``gfeat``, eq. 12 edge features, the mask, the task ids (zeros / -1 in padding) and
+    the relayed flag (slots past the ``own`` observed ones)."""
     e_n, n_n = pos.shape[0], pos.shape[1]
     for e in range(e_n):
         for i in range(n_n):
@@ -64,6 +133,7 @@ def fill_slots(
                     edges[e, i, s, 2] = d / radius
                     mask[e, i, s] = True
                     task_id[e, i, s] = gid[e, col]
+                    relayed[e, i, s] = s >= own[e, i]
                 else:
                     for f in range(5):
                         tasks[e, i, s, f] = 0.0
@@ -71,6 +141,7 @@ def fill_slots(
                         edges[e, i, s, f] = 0.0
                     mask[e, i, s] = False
                     task_id[e, i, s] = -1
+                    relayed[e, i, s] = False
 
 
 @njit(cache=True)

@@ -14,7 +14,9 @@ Local observation of agent i, ``[6 + 12K]`` float32 (all entries normalised as i
     [6 + 11K + j]         1.0 if slot j holds an observed task, else 0.0 (features are 0)
 
 with L the world side and S = max(deadline_max, service_max) (s). Slots are nearest first;
-tasks beyond the K nearest are dropped (the env counts them).
+tasks beyond the K nearest are dropped (the env counts them). With
+``ScenarioConfig.relay_hops`` (ours) relayed slots are ordinary slots here, told apart by
+their distance: ``d/R_obs > 1`` (up to float32 rounding; ``obs["relayed"]`` is exact).
 
 Action mask of agent i, ``[K + 1]`` bool: index 0 (idle) always; slot k+1 where slot k holds
 a task *and* the agent is free (a committed agent's choice is ignored by the env, so only 0
@@ -63,6 +65,10 @@ def obs_bounds(cfg: ScenarioConfig, max_obs_tasks: int) -> tuple[np.ndarray, np.
     agent_hi = [1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
     # tau_rem of an observed (unstarted, unexpired) task is in [0, deadline_max]
     slot_lo = [0.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, -1.0, 0.0]
+    # d/R_obs: at most 1, or, for a relayed task, R_obs + hops * comm_radius (and the
+    # world's diagonal) over R_obs
+    reach = cfg.obs_radius + cfg.relay_hops * cfg.comm_radius
+    d_hi = min(reach, 2**0.5 * cfg.world_size) / cfg.obs_radius if cfg.relay_hops else 1.0
     slot_hi = [
         1.0,
         1.0,
@@ -71,7 +77,7 @@ def obs_bounds(cfg: ScenarioConfig, max_obs_tasks: int) -> tuple[np.ndarray, np.
         cfg.deadline_max / cfg.service_min,
         1.0,
         1.0,
-        1.0,
+        max(d_hi, 1.0),
         1.0,
         1.0,
         1.0,

@@ -68,7 +68,10 @@ OBS_SPEC: tuple[ObsKey, ...] = (
            "eq. 12 edge features [unit(p_i-p_k), d/R_obs]"),
     ObsKey("claims", "slot", torch.float32, CLAIM_FEATURES, 0.0, True,
            "neighbour intent [claimed, lead, nearer_free] (ours)"),
-    ObsKey("task_mask", "slot", torch.bool, None, False, True, "slot holds an observed task"),
+    ObsKey("task_mask", "slot", torch.bool, None, False, True,
+           "slot holds an observed (or relayed) task"),
+    ObsKey("relayed", "slot", torch.bool, None, False, True,
+           "task heard from a neighbour, not seen (ours; ScenarioConfig.relay_hops)"),
     ObsKey("task_id", "slot", torch.long, None, -1, True,
            "episode-unique task id (-1 in padding)"),
     ObsKey("action_mask", "action", torch.bool, None, False, True,
@@ -195,33 +198,68 @@ def local_graphs(
     obs_radius: float,
     cap: int | None,
     backend: str = "auto",
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Each agent's star graph (eq. 2): the unserved open tasks within R_obs, nearest first.
+    comm_radius: float = 0.0,
+    relay_hops: int = 0,
+) -> tuple[torch.Tensor, ...]:
+    """Each agent's star graph (eq. 2): the unserved open tasks within R_obs, nearest first,
+    then (``relay_hops > 0``, ours) the relayed ones, nearest first.
 
     Inputs: agent positions ``pos [E, N, 2]`` (m); the unserved tasks as global-list
     columns ``ucol [E, U]`` (valid where ``uvalid``) with positions ``upos [E, U, 2]``;
     the global list's eq. 11 features ``gfeat [E, A+1, 6]``, positions ``gpos [E, A+1, 2]``
     and ids ``gid [E, A+1]`` (row A is padding). Returns ``(tasks [E, N, K, 5],
-    edges [E, N, K, 3], mask [E, N, K], task_id [E, N, K], counts [E, N])`` with K the
-    largest count (at most ``cap``); padding slots are zero with id -1. ``backend`` is
-    ``"numba"``, ``"torch"`` or ``"auto"`` (numba when installed).
+    edges [E, N, K, 3], mask [E, N, K], task_id [E, N, K], relayed [E, N, K],
+    counts [E, N])`` with K the largest count (at most ``cap``); padding slots are zero
+    with id -1. ``backend`` is ``"numba"``, ``"torch"`` or ``"auto"`` (numba when
+    installed).
+
+    Relayed information (ours, docs/scenario.md): with ``relay_hops = h > 0`` agent i's
+    graph also holds every such task that an agent j != i within h hops of the comm graph
+    (edges between agents with ``|p_i - p_j|^2 <= comm_radius^2``) has within its R_obs and
+    i has not; ``relayed`` flags those slots. They are farther from i than R_obs, so the
+    own tasks come first and the whole list is nearest first; their eq. 12 edge features
+    are from i itself, with ``d / R_obs > 1``.
     """
+    args = (pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops)
     if _use_kernels(backend):
-        return _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap)
-    return _local_graphs_torch(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap)
+        return _local_graphs_numba(*args)
+    return _local_graphs_torch(*args)
 
 
-def _local_graphs_torch(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap):
+def _reach(pos: torch.Tensor, comm_radius: float, hops: int) -> torch.Tensor:
+    """``[E, N, N]`` bool: j != i is within ``hops`` hops of i in the comm graph."""
+    n = pos.shape[1]
+    dx = pos[:, :, None, 0] - pos[:, None, :, 0]  # [E, N, N]
+    dy = pos[:, :, None, 1] - pos[:, None, :, 1]
+    link = (dx * dx + dy * dy <= comm_radius * comm_radius).float()  # [E, N, N]
+    reach = link
+    for _ in range(hops - 1):
+        reach = ((reach + reach @ link) > 0).float()
+    return (reach > 0) & ~torch.eye(n, dtype=torch.bool)
+
+
+def _local_graphs_torch(
+    pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops
+):
     e, n = pos.shape[:2]
     width = gfeat.shape[1] - 1  # row A is padding
     upos = upos.masked_fill(~uvalid.unsqueeze(-1), FAR)
     dist = torch.cdist(pos, upos, compute_mode="donot_use_mm_for_euclid_dist")  # [E, N, U]
-    counts = (dist <= obs_radius).sum(-1)  # [E, N]
+    own = dist <= obs_radius  # [E, N, U]
+    if relay_hops:
+        heard = _reach(pos, comm_radius, relay_hops)  # [E, N, N]
+        relay = (torch.bmm(heard.float(), own.float()) > 0) & ~own  # [E, N, U]
+        seen = own | relay
+        dist = dist.masked_fill(~seen, math.inf)
+    else:
+        seen = own
+    counts = seen.sum(-1)  # [E, N]
     k = int(counts.max()) if counts.numel() else 0
     if cap is not None:
         k = min(k, cap)
     near_d, near = torch.topk(dist, k, dim=-1, largest=False, sorted=True)  # [E, N, K]
-    mask = near_d <= obs_radius
+    mask = seen.gather(-1, near)
+    relayed = relay.gather(-1, near) & mask if relay_hops else torch.zeros_like(mask)
     col = torch.where(mask, ucol.gather(1, near.reshape(e, n * k)).reshape(e, n, k), width)
     col = col.reshape(e, n * k)  # [E, N*K] global-list column (A = padding row)
     lid = gid.gather(1, col).reshape(e, n, k)
@@ -229,7 +267,7 @@ def _local_graphs_torch(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, c
     lpos = gpos.gather(1, col.unsqueeze(-1).expand(-1, -1, 2)).reshape(e, n, k, 2)
     near_d = torch.where(mask, near_d, math.inf)  # padding: unit vector 0, distance 0
     edges = edge_features(pos.unsqueeze(2) - lpos, near_d, obs_radius)
-    return lfeat, edges, mask, lid, counts
+    return lfeat, edges, mask, lid, relayed, counts
 
 
 _SCRATCH: dict[str, torch.Tensor] = {}
@@ -244,16 +282,26 @@ def _scratch(name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Ten
     return buf[:size].view(shape)
 
 
-def _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap):
+def _local_graphs_numba(
+    pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops
+):
     e, n = pos.shape[:2]
     u = max(upos.shape[1], 1)
     ucount = uvalid.sum(1).numpy()  # valid columns are left-aligned
     order = _scratch("order", (e, n, u), torch.int32).numpy()
     dist2 = _scratch("dist2", (e, n, u), torch.float32).numpy()
     pos_np = pos.contiguous().numpy()
-    counts = _kernels.near_lists(
-        pos_np, upos.contiguous().numpy(), ucount, float(obs_radius), order, dist2
-    )
+    upos_np = upos.contiguous().numpy()
+    own = _kernels.near_lists(pos_np, upos_np, ucount, float(obs_radius), order, dist2)
+    counts = own
+    if relay_hops:
+        level = _scratch("relay_level", (n,), torch.int64).numpy()
+        queue = _scratch("relay_queue", (n,), torch.int64).numpy()
+        stamp = _scratch("relay_stamp", (u,), torch.int64).numpy()
+        counts = _kernels.relay_lists(
+            pos_np, upos_np, ucount, own, float(comm_radius), int(relay_hops), order, dist2,
+            level, queue, stamp,
+        )  # fmt: skip
     k = int(counts.max()) if counts.size else 0
     if cap is not None:
         k = min(k, cap)
@@ -261,11 +309,13 @@ def _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, c
     edges = torch.empty(e, n, k, EDGE_FEATURES)
     mask = torch.empty(e, n, k, dtype=torch.bool)
     lid = torch.empty(e, n, k, dtype=torch.long)
+    relayed = torch.empty(e, n, k, dtype=torch.bool)
     _kernels.fill_slots(
         pos_np,
         order,
         dist2,
         counts,
+        own,
         k,
         ucol.numpy(),
         gfeat.contiguous().numpy(),
@@ -276,8 +326,9 @@ def _local_graphs_numba(pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, c
         edges.numpy(),
         mask.numpy(),
         lid.numpy(),
+        relayed.numpy(),
     )
-    return tasks, edges, mask, lid, torch.from_numpy(counts)
+    return tasks, edges, mask, lid, relayed, torch.from_numpy(counts)
 
 
 def claims(

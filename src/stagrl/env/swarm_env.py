@@ -11,7 +11,9 @@ key                           shape            meaning
 ``tasks``                     [E, N, K, 5] f32 eq. 11 node features of observed tasks
 ``edges``                     [E, N, K, 3] f32 eq. 12 edge features [unit(p_i-p_k), d/R_obs]
 ``claims``                    [E, N, K, 3] f32 neighbour intent [claimed, lead, nearer_free] (ours)
-``task_mask``                 [E, N, K] bool   slot holds an observed task
+``task_mask``                 [E, N, K] bool   slot holds an observed (or relayed) task
+``relayed``                   [E, N, K] bool   task heard from a neighbour, not seen (ours;
+                                               all False unless ``relay_hops``)
 ``task_id``                   [E, N, K] long   episode-unique task id (-1 in padding)
 ``action_mask``               [E, N, K+1] bool index 0 (idle) always valid
 ``free``                      [E, N] bool      agent may choose this step (no committed task)
@@ -28,8 +30,12 @@ key                           shape            meaning
 
 The table is ``stagrl.env.observation.OBS_SPEC`` (which buffers, models and checkpoints
 read; a test holds the env and this table to it). Observed tasks (eq. 2) are the arrived
-tasks that nobody serves with ``|p_i - p_k| <= R_obs``, nearest first. K is the largest
-count in the batch (or ``max_obs_tasks`` if set; what the cap drops is counted in
+tasks that nobody serves with ``|p_i - p_k| <= R_obs``, nearest first. With
+``ScenarioConfig.relay_hops = h > 0`` (ours, docs/scenario.md, *Relayed information*) the
+slots after them hold the tasks that agents within h hops of ``comm_radius`` observe and
+agent i does not (nearest first, ``relayed`` True, edge ``d/R_obs > 1``); they are real
+slots (claims, action mask: an agent may commit to one). K is the largest count in the
+batch (or ``max_obs_tasks`` if set; what the cap drops is counted in
 ``info["dropped_obs_tasks"]``).
 
 Actions (eq. 3, :meth:`SwarmEnv.step`): ``LongTensor [E, N]``; a free agent's ``0`` = idle
@@ -389,7 +395,8 @@ class SwarmEnv:
             gvalid & ~gbusy[:, :width], self.backend
         )  # [E, U] global-list columns
         upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
-        lfeat, edges, mask, lid, counts = ob.local_graphs(
+        # (ours) with relay_hops: then the tasks heard from neighbours, flagged relayed
+        lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
             self.pos,
             upos,
             uvalid,
@@ -400,6 +407,8 @@ class SwarmEnv:
             cfg.obs_radius,
             cfg.max_obs_tasks,
             self.backend,
+            cfg.comm_radius,
+            cfg.relay_hops,
         )
         k = mask.shape[-1]
         self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
@@ -467,6 +476,7 @@ class SwarmEnv:
             "edges": edges,
             "claims": claim,
             "task_mask": mask,
+            "relayed": relayed,
             "task_id": lid,
             "action_mask": torch.cat([torch.ones(e, n, 1, dtype=torch.bool), mask], -1),
             "free": free,

@@ -107,7 +107,7 @@ _COST = {
 }
 # scenario options that only add an observation key: left out of a cell's spec while off,
 # so cells cached before the option existed stay valid (they change no metric)
-_OBSERVATION_ONLY = ("service_intent",)
+_OBSERVATION_ONLY = ("service_intent", "relay_hops")
 
 
 # ---------------------------------------------------------------------- small helpers

@@ -13,6 +13,8 @@ key                shape               use
 ``tasks``          [B, N, K, 5] f32    h_k^m, eq. 11 task node features
 ``edges``          [B, N, K, 3] f32    E_ik, eq. 12 edge features
 ``claims``         [B, N, K, 3] f32    neighbour intent (ours; read when ``intent``)
+``relayed``        [B, N, K] bool      relayed slot (ours; read when ``relay``, as a 4th
+                                       edge feature)
 ``task_mask``      [B, N, K] bool      slot holds an observed task
 ``task_id``        [B, N, K] long      episode-unique id (-1 padding): follows the gate
 ``action_mask``    [B, N, K+1] bool    legal actions; index 0 = idle
@@ -78,6 +80,12 @@ class ActorConfig(ConfigBase):
         "pointer head; False = the paper's observation only",
         default=True,
     )
+    relay: bool = doc_field(
+        "read obs['relayed'] (relayed information, ours: ScenarioConfig.relay_hops) as one "
+        "more edge feature of E_ik; False = the edge width of eq. 12 (checkpoints without "
+        "it load unchanged)",
+        default=False,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -89,7 +97,11 @@ class ActorConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "heads", "head_dim", "gru_hidden", "pad_width")
-        self.need_bools("gate", "edge_features", "intent", "masking")
+        self.need_bools("gate", "edge_features", "intent", "relay", "masking")
+        self.need(
+            self.edge_features or not self.relay,
+            "relay needs edge_features: the relayed flag is read as an edge feature",
+        )
         slope = self.negative_slope
         self.need(
             isinstance(slope, int | float) and not isinstance(slope, bool) and 0 <= slope < 1,
@@ -114,7 +126,8 @@ class STGGAActor(nn.Module):
         self.att_a = nn.Linear(d, heads, bias=False)
         self.att_m = nn.Linear(d, heads, bias=False)
         if cfg.edge_features:
-            self.w_e = nn.Linear(EDGE_FEATURES, d, bias=False)
+            # ours: with relay, E_ik gets one more column, the relayed flag
+            self.w_e = nn.Linear(EDGE_FEATURES + int(cfg.relay), d, bias=False)
             self.att_e = nn.Linear(d, heads, bias=False)
         if cfg.intent:
             # ours: neighbour intent enters eq. 13 beside E_ik, as one more partial score
@@ -282,6 +295,8 @@ class STGGAActor(nn.Module):
         check_shape("obs['task_id']", obs["task_id"], (b, n, k))
         if cfg.intent:
             check_shape("obs['claims']", obs["claims"], (b, n, k, CLAIM_FEATURES))
+        if cfg.relay:
+            check_shape("obs['relayed']", obs["relayed"], (b, n, k))
         check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
         gru, gate, gate_ids = self._reset(state, reset, b, n)
 
@@ -289,7 +304,11 @@ class STGGAActor(nn.Module):
         b_mask = mask.reshape(bn, k)  # [BN, K]
         b_valid = b_mask.unsqueeze(-1)
         b_tasks = obs["tasks"].reshape(bn, k, TASK_FEATURES).masked_fill(~b_valid, 0.0)
-        b_edges = obs["edges"].reshape(bn, k, EDGE_FEATURES).masked_fill(~b_valid, 0.0)
+        b_edges = obs["edges"].reshape(bn, k, EDGE_FEATURES)
+        if cfg.relay:  # ours: [unit(p_i - p_k), d/R_obs, relayed]
+            flag = obs["relayed"].reshape(bn, k, 1).to(b_edges.dtype)
+            b_edges = torch.cat([b_edges, flag], -1)
+        b_edges = b_edges.masked_fill(~b_valid, 0.0)  # [BN, K, 3 (+1)]
         b_claims = (
             obs["claims"].reshape(bn, k, CLAIM_FEATURES).masked_fill(~b_valid, 0.0)
             if cfg.intent

@@ -126,6 +126,8 @@ class LearnedPolicy(Policy):
         path = resolve_checkpoint(checkpoint, self.default_checkpoint)
         data = read_checkpoint(path, algo=self.algo)
         self.checkpoint = path
+        # the observation options the actor was trained with (ours: relayed information)
+        self._relay_hops = int(data.get("scenario", {}).get("relay_hops", 0))
         self._setup(build_actor(data, f"checkpoint {path}"), deterministic)
 
     @classmethod
@@ -141,8 +143,16 @@ class LearnedPolicy(Policy):
         policy = cls.__new__(cls)
         Policy.__init__(policy, config)
         policy.checkpoint = None
+        policy._relay_hops = config.relay_hops
         policy._setup(actor, deterministic)
         return policy
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
+        """``config`` with the relay option the checkpoint was trained with, if it had one
+        and ``config`` has none (ours: ``ScenarioConfig.relay_hops``)."""
+        if self._relay_hops and not config.relay_hops:
+            return config.replace(relay_hops=self._relay_hops)
+        return config
 
     def _setup(self, actor: nn.Module, deterministic: bool) -> None:
         if not isinstance(deterministic, bool):

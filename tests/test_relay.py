@@ -1,0 +1,214 @@
+"""Relayed information (ours, ``ScenarioConfig.relay_hops``): relayed tasks appear exactly
+when an agent within ``comm_radius`` hops observes them, the kernels agree with the torch
+reference, and the option changes nothing else (no dynamics, no own slot)."""
+
+import math
+
+import pytest
+import torch
+from conftest import SMALL, random_actions
+from torch.testing import assert_close
+
+from stagrl import ScenarioConfig, SwarmEnv
+from stagrl.env import observation as ob
+from stagrl.models import ActorConfig, make_actor
+from stagrl.policies import make_policy
+
+BACKENDS = ["torch", "numba"] if ob._kernels is not None else ["torch"]
+
+
+def graphs(agents, tasks, hops, backend, obs_radius=400.0, comm_radius=800.0, cap=None):
+    """``local_graphs`` on one env with agents and unserved tasks at hand-made positions
+    (task ids = their index)."""
+    pos = torch.tensor([agents], dtype=torch.float32)  # [1, N, 2]
+    upos = torch.tensor([tasks], dtype=torch.float32).view(1, len(tasks), 2)  # [1, U, 2]
+    u = upos.shape[1]
+    uvalid = torch.ones(1, u, dtype=torch.bool)
+    ucol = torch.arange(u).unsqueeze(0)
+    gpos = torch.cat([upos, torch.zeros(1, 1, 2)], 1)  # [1, U+1, 2]; row U = padding
+    gfeat = torch.zeros(1, u + 1, ob.GLOBAL_TASK_FEATURES)
+    gfeat[0, :u, 0:2] = upos[0] / 2000.0
+    gid = torch.cat([torch.arange(u), torch.tensor([-1])]).unsqueeze(0)
+    return ob.local_graphs(
+        pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, backend, comm_radius, hops
+    )
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_relayed_exactly_when_a_heard_neighbour_observes(backend):
+    """On a line: agent 0 at 0 m sees task 0 (at -300 m). Agent 1 at 700 m (heard by 0)
+    sees task 1 (1000 m); agent 2 at 1500 m (1500 m from agent 0: not heard; 800 m from
+    agent 1: heard by it) sees task 2 (1800 m). Task 3 (at 3000 m) is seen by nobody."""
+    agents = [[0.0, 0.0], [700.0, 0.0], [1500.0, 0.0]]
+    tasks = [[-300.0, 0.0], [1000.0, 0.0], [1800.0, 0.0], [3000.0, 0.0]]
+    tasks_, edges, mask, tid, relayed, counts = graphs(agents, tasks, 0, backend)
+    assert not relayed.any()
+    assert [tid[0, i][mask[0, i]].tolist() for i in range(3)] == [[0], [1], [2]]
+    # one hop: agent 0 hears agent 1 only -> task 1; agent 1 hears 0 and 2 -> tasks 0
+    # (1000 m) and 2 (1100 m); agent 2 hears 1 -> task 1
+    tasks_, edges, mask, tid, relayed, counts = graphs(agents, tasks, 1, backend)
+    rows = [(tid[0, i][mask[0, i]].tolist(), relayed[0, i][mask[0, i]].tolist()) for i in range(3)]
+    assert rows[0] == ([0, 1], [False, True])
+    assert rows[1] == ([1, 0, 2], [False, True, True])
+    assert rows[2] == ([2, 1], [False, True])
+    assert counts[0].tolist() == [2, 3, 2]
+    # edge features of a relayed slot are from the agent itself: d / R_obs = 1000 / 400 > 1
+    assert_close(edges[0, 0, 1], torch.tensor([-1.0, 0.0, 2.5]), atol=1e-5, rtol=0)
+    # two hops: agent 0 now hears agent 2 through agent 1 -> task 2 at 1800 m as well
+    tasks_, edges, mask, tid, relayed, counts = graphs(agents, tasks, 2, backend)
+    assert tid[0, 0][mask[0, 0]].tolist() == [0, 1, 2]
+    assert relayed[0, 0][mask[0, 0]].tolist() == [False, True, True]
+    assert 3 not in tid.tolist()[0][0] + tid.tolist()[0][1] + tid.tolist()[0][2]
+    # the cap keeps the nearest: the own task first
+    tasks_, edges, mask, tid, relayed, counts = graphs(agents, tasks, 2, backend, cap=1)
+    assert tid[0, 0].tolist() == [0] and not relayed.any() and counts[0, 0] == 3
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_no_relay_beyond_comm_radius(backend):
+    # agent 1 is 801 m away: what it sees is never relayed to agent 0, at any hop count
+    agents = [[0.0, 0.0], [801.0, 0.0]]
+    tasks = [[100.0, 0.0], [1100.0, 0.0]]
+    for hops in (1, 3):
+        _, _, mask, tid, relayed, _ = graphs(agents, tasks, hops, backend)
+        assert tid[0, 0][mask[0, 0]].tolist() == [0]
+        assert tid[0, 1][mask[0, 1]].tolist() == [1]
+        assert not relayed.any()
+
+
+def brute_force(pos, upos, obs_radius, comm_radius, hops):
+    """Set of (own, relayed) task columns per agent, by plain Python loops."""
+    n, u = len(pos), len(upos)
+
+    def d2(a, b):
+        return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2
+
+    own = [{t for t in range(u) if math.sqrt(d2(pos[i], upos[t])) <= obs_radius} for i in range(n)]
+    out = []
+    for i in range(n):
+        reached, frontier = {i}, {i}
+        for _ in range(hops):
+            frontier = {
+                b for a in frontier for b in range(n)
+                if b not in reached and d2(pos[a], pos[b]) <= comm_radius**2
+            }  # fmt: skip
+            reached |= frontier
+        heard = set().union(*(own[j] for j in reached - {i})) if len(reached) > 1 else set()
+        out.append((own[i], heard - own[i]))
+    return out
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("hops", [1, 2])
+def test_relayed_sets_match_brute_force(backend, hops):
+    gen = torch.Generator().manual_seed(5)
+    for trial in range(20):
+        n, u = 8, 25
+        agents = (torch.rand(n, 2, generator=gen) * 2000).round().tolist()
+        tasks = (torch.rand(u, 2, generator=gen) * 2000).round().tolist()
+        _, edges, mask, tid, relayed, counts = graphs(agents, tasks, hops, backend)
+        expect = brute_force(agents, tasks, 400.0, 800.0, hops)
+        for i, (own, heard) in enumerate(expect):
+            got = tid[0, i][mask[0, i]].tolist()
+            flag = relayed[0, i][mask[0, i]].tolist()
+            assert {t for t, r in zip(got, flag, strict=True) if not r} == own, (trial, i)
+            assert {t for t, r in zip(got, flag, strict=True) if r} == heard, (trial, i)
+            assert flag == sorted(flag)  # own tasks first
+            d = edges[0, i, : len(got), 2].tolist()
+            assert d == sorted(d)  # nearest first overall
+            assert int(counts[0, i]) == len(own) + len(heard)
+
+
+@pytest.mark.parametrize("hops", [1, 2])
+def test_whole_episodes_backends_agree_with_relay(hops):
+    pytest.importorskip("numba")
+    cfg = SMALL.replace(relay_hops=hops, comm_radius=600.0)
+    envs = {b: SwarmEnv(cfg, num_envs=3, seed=4, backend=b) for b in ("numba", "torch")}
+    obs = {b: env.reset() for b, env in envs.items()}
+    gen = torch.Generator().manual_seed(2)
+    relayed = 0
+    for _ in range(cfg.horizon):
+        act = random_actions(obs["torch"], gen)
+        out = {b: env.step(act) for b, env in envs.items()}
+        obs = {b: o[0] for b, o in out.items()}
+        for key in ("task_mask", "task_id", "relayed", "action_mask", "free", "target"):
+            assert torch.equal(obs["numba"][key], obs["torch"][key]), key
+        for key in ("tasks", "edges", "claims"):
+            assert torch.allclose(obs["numba"][key], obs["torch"][key], atol=1e-4), key
+        assert torch.allclose(out["numba"][1], out["torch"][1], atol=1e-4)
+        relayed += int(obs["numba"]["relayed"].sum())
+    assert relayed > 0
+
+
+def test_relay_changes_no_own_slot_and_no_dynamics():
+    """With relay on, the own slots are the relay-off observation's (a prefix) and the
+    same actions give the same episode: the option is observation-only."""
+    cfg = SMALL
+    envs = [SwarmEnv(cfg.replace(relay_hops=h), num_envs=3, seed=11) for h in (0, 1)]
+    obs = [env.reset() for env in envs]
+    policy = make_policy("greedy-intent", cfg)
+    for _ in range(cfg.horizon):
+        off, on = obs
+        assert not off["relayed"].any()
+        k = off["task_mask"].shape[-1]
+        own = on["task_mask"] & ~on["relayed"]
+        assert torch.equal(own[..., :k], off["task_mask"]) and not own[..., k:].any()
+        for key in ("tasks", "edges", "task_id"):
+            assert torch.equal(on[key][:, :, :k][off["task_mask"]], off[key][off["task_mask"]])
+        for key in ("agent", "free", "target", "in_service", "global_tasks", "global_target"):
+            assert torch.equal(on[key], off[key]), key
+        actions = policy.act(off)  # slots of the relay-off view: the same tasks in both
+        steps = [env.step(actions) for env in envs]
+        obs = [s[0] for s in steps]
+        assert torch.equal(steps[0][1], steps[1][1])
+    for key, value in steps[0][3]["episode"].items():
+        assert torch.equal(value, steps[1][3]["episode"][key]), key
+
+
+def test_agent_may_commit_to_a_relayed_task():
+    cfg = SMALL.replace(relay_hops=1)
+    env = SwarmEnv(cfg, num_envs=4, seed=3)
+    obs = env.reset()
+    for _ in range(cfg.horizon):
+        pick = obs["relayed"] & obs["free"].unsqueeze(-1)  # [E, N, K]
+        if bool(pick.any()):
+            e, i, s = (int(v) for v in pick.nonzero()[0])
+            actions = torch.zeros(4, cfg.num_agents, dtype=torch.long)
+            actions[e, i] = s + 1
+            task = int(obs["task_id"][e, i, s])
+            obs, *_ = env.step(actions)
+            assert int(env.target[e, i]) == task
+            return
+        obs, *_ = env.step(torch.zeros(4, cfg.num_agents, dtype=torch.long))
+    pytest.fail("no relayed task seen")
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "1"])
+def test_invalid_relay_hops(value):
+    with pytest.raises(ValueError, match="relay_hops"):
+        ScenarioConfig(relay_hops=value)
+
+
+def test_actor_relay_flag_is_option_gated():
+    base = ActorConfig(hidden=16, heads=2, head_dim=8, gru_hidden=16)
+    off = make_actor(base, SMALL)
+    on = make_actor(base.replace(relay=True), SMALL)
+    shapes = {k: tuple(v.shape) for k, v in off.state_dict().items()}
+    assert shapes["w_e.weight"] == (16, ob.EDGE_FEATURES)  # shipped checkpoints load
+    assert tuple(on.state_dict()["w_e.weight"].shape) == (16, ob.EDGE_FEATURES + 1)
+    with pytest.raises(ValueError, match="relay needs edge_features"):
+        base.replace(relay=True, edge_features=False)
+    env = SwarmEnv(SMALL.replace(relay_hops=1), num_envs=2, seed=3)
+    obs = env.reset()
+    for _ in range(40):
+        obs, *_ = env.step(make_policy("greedy", SMALL).act(obs))
+    assert obs["relayed"].any()
+    obs = {k: v for k, v in obs.items() if k != "free"}  # every row with a choice decides
+    logits = on(obs, on.initial_state(2, SMALL.num_agents))[0]
+    flipped = {**obs, "relayed": obs["relayed"] ^ obs["task_mask"]}
+    other = on(flipped, on.initial_state(2, SMALL.num_agents))[0]
+    assert torch.isfinite(logits).all() and not torch.allclose(logits, other)
+    # the actor without the option never reads the key
+    bare = {k: v for k, v in obs.items() if k != "relayed"}
+    state = off.initial_state(2, SMALL.num_agents)
+    assert_close(off(bare, state)[0], off(obs, state)[0])
