@@ -181,26 +181,18 @@ def bench_train(
     import tempfile
     from pathlib import Path
 
-    from stagrl.algorithms import get_algorithm
+    from stagrl.experiments.train import train as run
+    from stagrl.experiments.trainers import config_class
 
     if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations <= 0:
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
-    spec = get_algorithm(algo)
+    config_cls = config_class(algo)
     scenario = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
     fields_ = dict(changes or {})
     if num_envs is not None:
         fields_["num_envs"] = num_envs
-    if spec.trainer == "maddpg":
-        from stagrl.algorithms.maddpg import MADDPGConfig
-        from stagrl.experiments.train_maddpg import train_maddpg as run
-
-        cfg: object = MADDPGConfig.from_dict(fields_)
-    else:
-        from stagrl.algorithms.ppo import PPOConfig
-        from stagrl.experiments.train import train as run
-
-        cfg = PPOConfig.from_dict(fields_)
-    e = cfg.num_envs  # type: ignore[attr-defined]
+    cfg = config_cls.from_dict(fields_)
+    e = cfg.num_envs
     say = print_fn if print_fn is not None else (lambda _line: None)
     with tempfile.TemporaryDirectory(prefix="stagrl-bench-") as tmp:
         cpu0, wall0 = time.process_time(), time.perf_counter()

@@ -116,6 +116,14 @@ def run_episodes(
     return {key: np.concatenate(parts) for key, parts in chunks.items()}
 
 
+def episodes_for(name: str, episodes: int, offline_episodes: int | None) -> int:
+    """Episodes of allocator ``name`` in a comparison of ``episodes``: a slow planner
+    (``Policy.slow``) runs on the first ``offline_episodes`` only (None: all of them)."""
+    if offline_episodes is not None and POLICIES[name].slow:
+        return min(episodes, offline_episodes)
+    return episodes
+
+
 def evaluate(
     policy_names: Sequence[str],
     config: ScenarioConfig,
@@ -124,13 +132,18 @@ def evaluate(
     num_envs: int = 250,
     progress: bool = True,
     policy_kwargs: Mapping[str, Mapping[str, Any]] | None = None,
+    offline_episodes: int | None = None,
 ) -> dict[str, dict[str, Any]]:
     """Evaluate each named allocator on the same episodes (``policy_kwargs[name]`` is
     passed to its constructor, e.g. a learned policy's ``checkpoint``).
 
+    ``offline_episodes``: a planner that takes seconds per episode (``Policy.slow``: the
+    OR-Tools planners) runs on the first ``offline_episodes`` episodes only, the same seeds
+    as everyone's first ones (:func:`episodes_for`); None: every policy runs ``episodes``.
+
     Returns ``{name: {"per_episode": {metric: ndarray}, "summary": {metric: {"mean",
-    "ci95", "n"}}, "seconds": float}}`` in the order given (duplicates dropped). Every name
-    is checked, and every policy built, before any episode runs.
+    "ci95", "n"}}, "seconds": float, "episodes": int}}`` in the order given (duplicates
+    dropped). Every name is checked, and every policy built, before any episode runs.
     """
     names = list(dict.fromkeys(policy_names))
     if not names:
@@ -138,19 +151,23 @@ def evaluate(
     unknown = [n for n in names if n not in POLICIES]
     if unknown:
         raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
+    if offline_episodes is not None:
+        _check_count("offline_episodes", offline_episodes)
     kwargs = policy_kwargs or {}
     policies = {name: make_policy(name, config, **kwargs.get(name, {})) for name in names}
     out: dict[str, dict[str, Any]] = {}
     for name, policy in policies.items():
+        count = episodes_for(name, episodes, offline_episodes)
         t0 = time.perf_counter()
-        per_episode = run_episodes(policy, config, episodes, seed, num_envs, progress)
+        per_episode = run_episodes(policy, config, count, seed, num_envs, progress)
         out[name] = {
             "per_episode": per_episode,
             "summary": summarize(per_episode),
             "seconds": time.perf_counter() - t0,
+            "episodes": count,
         }
         if hasattr(policy, "plan_metrics"):  # offline planners: the plan's own numbers
-            plan = policy.plan_metrics(list(range(seed, seed + episodes)))
+            plan = policy.plan_metrics(list(range(seed, seed + count)))
             out[name]["plan"] = {
                 "predicted_tcr": float(plan["predicted_tcr"].mean()),
                 "solve_seconds": float(plan["solve_seconds"].mean()),

@@ -92,7 +92,6 @@ def apply_ablation(
     return actor_config, type(critic_config).from_dict({**critic_config.to_dict(), **changes})
 
 
-
 # ---------------------------------------------------------------------- the trainer
 def train(
     algo: str = "stagrl",
@@ -111,15 +110,19 @@ def train(
     eval_episodes: int = 16,
     checkpoint_every_s: float = 300.0,
 ) -> dict[str, Any]:
-    """Train ``algo`` with PPO until ``iterations`` iterations or ``minutes`` of training in
-    all (both None: until interrupted); the run settings are those of
+    """Train ``algo`` with its registered trainer (PPO; MADDPG for ``"maddpg"``, whose
+    config then goes in ``ppo_config``) until ``iterations`` iterations or ``minutes`` of
+    training in all (both None: until interrupted); the run settings are those of
     :class:`~stagrl.experiments.run_loop.RunConfig`. Returns ``{"iteration", "env_steps",
     "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off."""
+    from stagrl.experiments.trainers import trainer_for  # the registry imports this module
+
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
         eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
     )  # fmt: skip
-    return run(PPOTrainer(), algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
+    plugin = trainer_for(algo)()
+    return run(plugin, algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
 
 
 class PPOTrainer:
@@ -244,7 +247,6 @@ def collect_decisions(
     return buffer.finish(), info["episode"]
 
 
-
 @dataclass
 class Learner:
     """What training changes: the networks, their optimisers, the value normaliser and the
@@ -289,5 +291,3 @@ class Learner:
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.value_norm.load_state_dict(state["value_norm"])
         set_rng(state["rng"], self.generator)
-
-

@@ -37,7 +37,8 @@ from stagrl.algorithms.maddpg import (
 )
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
-from stagrl.experiments.run_loop import RunConfig, rng_state, run, save_checkpoint, set_rng
+from stagrl.experiments.run_loop import rng_state, save_checkpoint, set_rng
+from stagrl.experiments.train import train
 from stagrl.models.mlp import global_input, local_dim, local_input, state_dim
 
 REPLAY = "replay.pt"
@@ -93,24 +94,12 @@ def train_maddpg(
     actor_config: Any = None,
     critic_config: Any = None,
     out_dir: str | os.PathLike[str] = "runs/maddpg",
-    minutes: float | None = None,
-    iterations: int | None = None,
-    seed: int = 0,
-    resume: bool = False,
-    progress: bool | str = True,
-    *,
-    eval_every: int = 10,
-    eval_episodes: int = 16,
-    checkpoint_every_s: float = 300.0,
+    **run_options: Any,
 ) -> dict[str, Any]:
-    """Train MADDPG until ``iterations`` iterations or ``minutes`` in all (as
-    :func:`stagrl.experiments.train.train`, whose return value this mirrors)."""
-    rc = RunConfig(
-        minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
-        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
-    )  # fmt: skip
-    plugin = MADDPGTrainer()
-    return run(plugin, algo, scenario, maddpg_config, actor_config, critic_config, out_dir, rc)
+    """Train MADDPG until ``iterations`` iterations or ``minutes`` in all:
+    :func:`stagrl.experiments.train.train` (the same run options and return value) with
+    ``maddpg_config`` as the trainer config."""
+    return train(algo, scenario, maddpg_config, actor_config, critic_config, out_dir, **run_options)
 
 
 class MADDPGTrainer:

@@ -1,0 +1,112 @@
+"""The ``stagrl`` command.
+
+::
+
+    stagrl evaluate [--policy NAME ...] [--agents N] [--rate L] [--episodes K] [--seed S]
+                    [--num-envs E] [--json PATH] [--set key=value ...]
+    stagrl render --policy NAME --out episode.gif [--agents N] [--rate L] [--seed S]
+                  [--steps K] [--fps F]
+    stagrl bench env [--num-envs E ...] [--steps K] [--torchrl]
+    stagrl bench train ALGO [--num-envs E] [--iterations K]
+    stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
+                 [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
+                 [--maddpg key=value ...]
+    stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
+                     [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
+    stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
+                     [--frames F] [--num-envs E] [--eval-episodes K] [--seed S]
+                     [--evaluate-checkpoint PT]
+
+One module per command (``stagrl/cli/<command>.py``) holds its ``add_parser(sub)`` and its
+``run(args) -> exit status``; :data:`COMMANDS` lists them in ``--help`` order. Handlers
+check flags and call library functions (``stagrl.experiments``). Bad input of any kind
+ends with one line ``stagrl: error: <message>`` on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+from collections.abc import Sequence
+from types import ModuleType
+
+import torch
+
+from stagrl import __version__
+from stagrl.cli import bench, benchmarl, evaluate, plot, render, reproduce, train
+from stagrl.cli.common import (
+    EXIT_USAGE,
+    PROG,
+    Parser,
+    UsageError,
+    build_config,
+    parse_policy_opts,
+    parse_set,
+    parse_value,
+)
+
+# command name -> its module (add_parser, run), in the order of ``stagrl --help``
+COMMANDS: dict[str, ModuleType] = {
+    "evaluate": evaluate,
+    "render": render,
+    "plot": plot,
+    "bench": bench,
+    "train": train,
+    "reproduce": reproduce,
+    "benchmarl": benchmarl,
+}
+
+
+def build_parser() -> Parser:
+    parser = Parser(prog=PROG, description="STA-GRL UAV-swarm task allocation simulator")
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        metavar="T",
+        help="torch intra-op threads (default 1: the batched ops here are small, and extra "
+        "threads spin-wait badly when other jobs share the cores)",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in COMMANDS.values():
+        module.add_parser(sub)
+    return parser
+
+
+def _one_line(message: str) -> str:
+    return re.sub(r"\s*\n\s*", " ", str(message)).strip()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the ``stagrl`` command; returns the exit status (2 for bad input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        args = build_parser().parse_args(argv)
+        args.argv = argv
+        if args.threads <= 0:
+            raise ValueError(f"--threads must be a positive integer, got {args.threads}")
+        torch.set_num_threads(args.threads)
+        return COMMANDS[args.command].run(args)
+    except SystemExit as exc:  # --help / --version
+        return exc.code if isinstance(exc.code, int) else 0
+    except (UsageError, ValueError) as exc:
+        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+__all__ = [
+    "COMMANDS",
+    "EXIT_USAGE",
+    "PROG",
+    "UsageError",
+    "build_config",
+    "build_parser",
+    "main",
+    "parse_policy_opts",
+    "parse_set",
+    "parse_value",
+]

@@ -1,0 +1,88 @@
+"""``stagrl benchmarl``: BenchMARL's MAPPO on the stagrl/swarm task, scored on held-out
+seeds (needs ``stagrl[benchmarl]``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from stagrl.cli.common import check_out_dir
+
+
+def add_parser(sub: Any) -> None:
+    bm = sub.add_parser(
+        "benchmarl",
+        help="train BenchMARL's MAPPO on the stagrl/swarm task, score it on held-out seeds",
+        description="BenchMARL's MAPPO (its default hyperparameters, MLP actor and critic) on "
+        "the batched TorchRL env; then argmax actions on held-out episode seeds 1000000+i. "
+        "Needs stagrl[benchmarl].",
+    )
+    bm.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    bm.add_argument("--preset", default="paper-n30-l0.6", metavar="NAME", help="scenario preset")
+    bm.add_argument("--agents", type=int, default=None, metavar="N", help="override N")
+    bm.add_argument("--rate", type=float, default=None, metavar="L", help="override lambda")
+    bm.add_argument("--horizon", type=int, default=None, metavar="T", help="override horizon")
+    bm.add_argument("--max-obs-tasks", type=int, default=16, metavar="K", help="slots (16)")
+    bm.add_argument(
+        "--max-global-tasks", type=int, default=128, metavar="A", help="state task slots (128)"
+    )
+    bm.add_argument(
+        "--frames", type=int, default=96_000, metavar="F", help="training frames (96000)"
+    )
+    bm.add_argument(
+        "--num-envs",
+        type=int,
+        default=20,
+        metavar="E",
+        help="batched envs; a batch is one horizon of each (20)",
+    )
+    bm.add_argument(
+        "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"
+    )
+    bm.add_argument("--seed", type=int, default=0, metavar="S", help="training seed")
+    bm.add_argument(
+        "--evaluate-checkpoint",
+        type=Path,
+        default=None,
+        metavar="PT",
+        help="no training: score this checkpoint of an earlier run, write DIR/eval.json",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    import importlib.util
+
+    if importlib.util.find_spec("benchmarl") is None:
+        raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
+    from stagrl.experiments.benchmarl import evaluate_checkpoint, scenario_of, train_mappo
+
+    for flag, value in (
+        ("--frames", args.frames),
+        ("--num-envs", args.num_envs),
+        ("--eval-episodes", args.eval_episodes),
+    ):
+        if value <= 0:
+            raise ValueError(f"{flag} must be a positive integer, got {value}")
+    check_out_dir(args.out)
+    if args.evaluate_checkpoint is not None:
+        evaluate_checkpoint(args.evaluate_checkpoint, args.out, eval_episodes=args.eval_episodes)
+        return 0
+    task = {
+        "preset": args.preset,
+        "num_agents": args.agents,
+        "arrival_rate": args.rate,
+        "horizon": args.horizon,
+        "max_obs_tasks": args.max_obs_tasks,
+        "max_global_tasks": args.max_global_tasks,
+    }
+    scenario_of(task)  # bad preset or override: fail before BenchMARL starts
+    train_mappo(
+        task,
+        args.out,
+        frames=args.frames,
+        num_envs=args.num_envs,
+        eval_episodes=args.eval_episodes,
+        seed=args.seed,
+    )
+    return 0

@@ -1,0 +1,157 @@
+"""``stagrl evaluate``: rank allocators on held-out episodes beside the paper's numbers."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+from stagrl.cli.common import (
+    add_learned_args,
+    add_scenario_args,
+    build_config,
+    check_out_path,
+    check_policies,
+    fields_epilog,
+    learned_kwargs,
+    parse_policy_opts,
+    progress_mode,
+)
+from stagrl.experiments.evaluate import (
+    EVAL_SEED,
+    OFFLINE_EPISODES,
+    evaluate,
+    format_table,
+    results_payload,
+    write_json,
+)
+from stagrl.policies import POLICIES, default_policies
+
+
+def add_parser(sub: Any) -> None:
+    ev = sub.add_parser(
+        "evaluate",
+        help="rank allocators on held-out episodes beside the paper's numbers",
+        description="Evaluate allocators on episodes seed, seed+1, ... and print TCR / ART / "
+        "ACR with 95%% CIs beside the paper's Table 2 / Table 3 numbers where they exist.",
+        epilog=fields_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ev.add_argument(
+        "--policy",
+        action="append",
+        default=None,
+        metavar="NAME",
+        help=f"allocator (repeatable; default: every available one of {', '.join(POLICIES)})",
+    )
+    add_scenario_args(ev)
+    ev.add_argument(
+        "--episodes",
+        type=int,
+        default=500,
+        metavar="K",
+        help="episodes per policy (default 500, as in the paper)",
+    )
+    ev.add_argument(
+        "--seed",
+        type=int,
+        default=EVAL_SEED,
+        metavar="S",
+        help=f"first episode seed (default {EVAL_SEED}; training uses seeds below)",
+    )
+    ev.add_argument(
+        "--num-envs",
+        type=int,
+        default=250,
+        metavar="E",
+        help="episodes run side by side (default 250)",
+    )
+    ev.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="also write per-episode and aggregate metrics here (atomically)",
+    )
+    add_learned_args(ev)
+    ev.add_argument(
+        "--policy-opt",
+        action="append",
+        default=[],
+        metavar="NAME.KEY=VALUE",
+        help="constructor option of one allocator (repeatable), e.g. "
+        "clairvoyant.time_limit=10, cbba.comm_radius=600, hungarian.interval=5",
+    )
+    ev.add_argument(
+        "--offline-episodes",
+        type=int,
+        default=OFFLINE_EPISODES,
+        metavar="K",
+        help="episodes for the OR-Tools planners (clairvoyant, rolling-vrptw) when they run "
+        f"as part of the default comparison (default {OFFLINE_EPISODES}; name one with "
+        "--policy for all --episodes)",
+    )
+    ev.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = build_config(args)
+    names = args.policy if args.policy else default_policies()
+    check_policies(names)
+    if args.json is not None:
+        check_out_path(args.json, "--json")
+    progress = progress_mode(args)
+    if args.offline_episodes <= 0:
+        raise ValueError(f"--offline-episodes must be > 0, got {args.offline_episodes}")
+    t0 = time.perf_counter()
+    kwargs = learned_kwargs(args, names)
+    for name, opts in parse_policy_opts(args.policy_opt, names).items():
+        kwargs.setdefault(name, {}).update(opts)
+    # a planner named with --policy runs on all --episodes; in the default comparison on
+    # the first --offline-episodes only
+    offline = None if args.policy else args.offline_episodes
+    results = evaluate(
+        names, config, args.episodes, args.seed, args.num_envs, progress,
+        policy_kwargs=kwargs, offline_episodes=offline,
+    )  # fmt: skip
+    wall = time.perf_counter() - t0
+    print(format_table(results, config, args.episodes, args.seed))
+    for n, r in results.items():
+        if r["episodes"] < args.episodes:
+            print(
+                f"{n}: first {r['episodes']} episodes only (OR-Tools planner; "
+                f"`--policy {n}` evaluates all {args.episodes})"
+            )
+    for n, r in results.items():
+        plan = r.get("plan")
+        if plan:
+            print(
+                f"{n}: plan's own predicted TCR {plan['predicted_tcr']:.1f}%, solver "
+                f"{plan['solve_seconds']:.2f} s per episode, time limit hit in "
+                f"{plan['hit_time_limit']:.0f} episodes"
+            )
+        solver = r.get("solver")
+        if solver:
+            print(
+                f"{n}: {solver['solves']:.0f} re-plans, {solver['solve_seconds']:.3f} s each "
+                f"on average (max {solver['max_solve_seconds']:.2f} s), time limit hit in "
+                f"{solver['hit_time_limit']:.0f}"
+            )
+    times = ", ".join(f"{name} {r['seconds']:.1f} s" for name, r in results.items())
+    print(f"wall time: {times}; total {wall:.1f} s")
+    if args.json is not None:
+        payload = results_payload(
+            results,
+            config,
+            args.episodes,
+            args.seed,
+            args.num_envs,
+            extra={"argv": list(args.argv)},
+        )
+        try:
+            write_json(args.json, payload)
+        except OSError as exc:
+            raise ValueError(f"cannot write --json {args.json}: {exc}") from exc
+        print(f"wrote {args.json}")
+    return 0

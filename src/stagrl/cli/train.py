@@ -1,0 +1,155 @@
+"""``stagrl train``: train a learned allocator with its registered trainer (PPO or MADDPG;
+``stagrl.experiments.trainers.TRAINERS``)."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from stagrl.algorithms import ALGORITHMS
+from stagrl.cli.common import (
+    add_scenario_args,
+    build_config,
+    check_out_dir,
+    fields_epilog,
+    fields_help,
+    parse_set,
+    progress_mode,
+)
+
+
+def _trainer_options() -> list[tuple[str, type, str]]:
+    """(checkpoint key = flag name, config class, which algorithms) per registered trainer."""
+    from stagrl.experiments.trainers import TRAINERS
+
+    out = []
+    for name, cls in TRAINERS.items():
+        _label, key, config_cls = cls.config
+        algos = " or ".join(a for a, spec in ALGORITHMS.items() if spec.trainer == name)
+        out.append((key, config_cls, algos))
+    return out
+
+
+def add_parser(sub: Any) -> None:
+    from stagrl.experiments.train import ABLATIONS
+
+    options = _trainer_options()
+    epilog: list[str] = []
+    for key, config_cls, algos in options:
+        width = max(18, *(len(f.name) for f in fields(config_cls)))
+        title = f"{config_cls.__name__} fields for --{key} key=value (ALGO {algos}; default in "
+        epilog += fields_help(title + "brackets):", config_cls, width)
+    tr = sub.add_parser(
+        "train",
+        help="train a learned allocator with PPO or MADDPG (checkpoint, progress.csv, TB)",
+        description="Train ALGO on batched episodes; writes DIR/checkpoint.pt (atomically, "
+        "every few minutes and at the end), DIR/progress.csv and DIR/tb. --minutes and "
+        "--iterations count the whole run, including what ran before a --resume. One "
+        "iteration is num_envs episodes, whatever the trainer.",
+        epilog="\n".join(epilog) + "\n\n" + fields_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    tr.add_argument("algo", metavar="ALGO", help=f"algorithm: one of {', '.join(ALGORITHMS)}")
+    tr.add_argument("--out", required=True, type=Path, metavar="DIR", help="run folder")
+    add_scenario_args(tr)
+    budget = tr.add_mutually_exclusive_group()
+    budget.add_argument(
+        "--minutes", type=float, default=None, metavar="M", help="train for M minutes in all"
+    )
+    budget.add_argument(
+        "--iterations", type=int, default=None, metavar="K", help="train K iterations in all"
+    )
+    tr.add_argument(
+        "--ablation",
+        default=None,
+        metavar="NAME",
+        help=f"train an ablated model: one of {', '.join(ABLATIONS)}",
+    )
+    tr.add_argument(
+        "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (8)"
+    )
+    tr.add_argument("--seed", type=int, default=0, metavar="S", help="training seed (default 0)")
+    for key, config_cls, algos in options:
+        tr.add_argument(
+            f"--{key}",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help=f"override any {config_cls.__name__} field (ALGO {algos}; repeatable; list below)",
+        )
+    tr.add_argument(
+        "--eval-every", type=int, default=10, metavar="K", help="evaluate every K iterations"
+    )
+    tr.add_argument(
+        "--eval-episodes", type=int, default=16, metavar="K", help="episodes per evaluation"
+    )
+    tr.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=5.0,
+        metavar="M",
+        help="write the checkpoint at least every M minutes (default 5)",
+    )
+    tr.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in DIR; omitted scenario/PPO/ablation options are taken from "
+        "its checkpoint, given ones must match it",
+    )
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from stagrl.experiments.train import apply_ablation, train
+    from stagrl.experiments.trainers import TRAINERS, trainer_for
+
+    key, config_cls = trainer_for(args.algo).config[1:]
+    check_out_dir(args.out)
+    # on --resume, what is not given comes from the checkpoint (None)
+    scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
+    scenario = build_config(args) if scenario_given or not args.resume else None
+    # the trainer's own config: --ppo (PPO algorithms) or --maddpg (MADDPG)
+    flag = f"--{key}"
+    for cls in TRAINERS.values():
+        other = cls.config[1]
+        if other != key and getattr(args, other):
+            raise ValueError(f"--{other} does not apply to {args.algo}; use {flag}")
+    changes = parse_set(getattr(args, key) or [])
+    if args.num_envs is not None:
+        if "num_envs" in changes and changes["num_envs"] != args.num_envs:
+            raise ValueError(f"--num-envs {args.num_envs} conflicts with {flag} num_envs=...")
+        changes["num_envs"] = args.num_envs
+    algo_config = config_cls.from_dict(changes) if changes or not args.resume else None
+    actor_cfg = critic_cfg = None
+    if args.ablation is not None or not args.resume:
+        actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
+    if args.checkpoint_minutes <= 0:
+        raise ValueError(f"--checkpoint-minutes must be > 0, got {args.checkpoint_minutes}")
+    result = train(
+        args.algo,
+        scenario,
+        algo_config,
+        actor_cfg,
+        critic_cfg,
+        args.out,
+        minutes=args.minutes,
+        iterations=args.iterations,
+        seed=args.seed,
+        resume=args.resume,
+        progress=progress_mode(args),
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        checkpoint_every_s=60.0 * args.checkpoint_minutes,
+    )
+    last = result["last"]
+    line = f"iteration {result['iteration']}, {result['env_steps']} env-steps, "
+    line += f"{result['wall_s'] / 60:.1f} min"
+    if "tcr" in last:
+        line += f"; train TCR {last['tcr']:.1f}%"
+    if "eval/tcr" in last:
+        line += f"; eval TCR {last['eval/tcr']:.1f}%"
+    print(line)
+    print(f"wrote {result['checkpoint']}")
+    return 0
