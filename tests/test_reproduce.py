@@ -105,6 +105,21 @@ def test_quick_tables_are_well_formed(quick: Path) -> None:
         assert rows and len({x.count("|") for x in rows}) <= 2  # one width per table
 
 
+# per-episode metrics of every cell of `stagrl reproduce all --quick`, as the code wrote them
+# before reproduce.py was split into experiments/sweep/ (JSON floats round-trip exactly)
+REFERENCE = Path(__file__).parent / "data" / "reproduce_quick_cells.json"
+
+
+def test_quick_cells_equal_the_reference_bit_for_bit(quick: Path) -> None:
+    ref = json.loads(REFERENCE.read_text("utf-8"))
+    got = {f"{t}/{key}": per for t in rp.TABLES for key, per in _per_episode(quick, t).items()}
+    assert got and set(got) <= set(ref), sorted(set(got) - set(ref))
+    if all(_available(n) for n, _ in rp.ALLOCATORS):
+        assert set(got) == set(ref)
+    for key, per in got.items():
+        assert per == ref[key], key
+
+
 def test_quick_figures_and_manifest(quick: Path) -> None:
     for fig in ("fig1.png", "fig2.png"):
         data = (quick / fig).read_bytes()
