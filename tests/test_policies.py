@@ -232,6 +232,32 @@ def test_registry():
         make_policy("nope", SMALL)
 
 
+def test_policy_metadata_matches_the_paper_data():
+    # the paper's labels live on the classes; a subclass must not inherit its parent's
+    from stagrl.experiments.evaluate import paper_results
+
+    labels = {cls.paper_label: name for name, cls in POLICIES.items() if cls.paper_label}
+    assert labels == paper_results()["allocators"]
+    assert all(cls.cost > 0 for cls in POLICIES.values())
+    assert POLICIES["rolling-vrptw"].cost > POLICIES["stagrl"].cost > POLICIES["greedy"].cost
+    for name, cls in POLICIES.items():
+        if cls.learned:
+            assert cls.default_checkpoint.startswith("checkpoints/"), name
+
+
+def test_live_actor_policy_is_built_by_its_constructor():
+    from stagrl.policies.learned import ActorPolicy, MAPPOPolicy
+
+    if not MAPPOPolicy.available():
+        pytest.skip("no shipped MAPPO checkpoint")
+    actor = make_policy("mappo", SMALL).actor
+    live = MAPPOPolicy.from_actor(SMALL, actor, deterministic=False)
+    assert isinstance(live, ActorPolicy) and live.name == "mappo" and live.checkpoint is None
+    assert live.actor is actor and not live.deterministic
+    with pytest.raises(ValueError, match="deterministic must be a bool"):
+        ActorPolicy(SMALL, actor, deterministic=1)
+
+
 @pytest.mark.parametrize("cls", [HungarianPolicy, DeadlineHungarianPolicy])
 @pytest.mark.parametrize("interval", [0, -3, 2.0, True, None])
 def test_invalid_interval(cls, interval):

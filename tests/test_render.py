@@ -62,7 +62,14 @@ def test_gif_of_a_tiny_episode(tmp_path) -> None:
     assert math.isfinite(metrics["return"])
 
     metrics_sub = render_episode(
-        TINY, "greedy", seed=0, out_path=str(out), max_steps=10, every=3, fps=4, progress=False
+        TINY,
+        make_policy("greedy", TINY),
+        seed=0,
+        out_path=str(out),
+        max_steps=10,
+        every=3,
+        fps=4,
+        progress=False,
     )
     assert iio.imread(out, index=None).shape[0] == 1 + 10 // 3
     assert os.listdir(tmp_path) == ["episode.gif"]
@@ -93,5 +100,18 @@ def test_bad_arguments(tmp_path) -> None:
     out = str(tmp_path / "x.gif")
     for kwargs in ({"every": 0}, {"fps": 0}, {"max_steps": 0}):
         with pytest.raises(ValueError):
-            render_episode(TINY, "greedy", seed=0, out_path=out, progress=False, **kwargs)
+            greedy = make_policy("greedy", TINY)
+            render_episode(TINY, greedy, seed=0, out_path=out, progress=False, **kwargs)
     assert os.listdir(tmp_path) == []
+
+
+def test_rendering_imports_nothing_above_the_env() -> None:
+    import ast
+    from pathlib import Path
+
+    import stagrl.env.render as render
+
+    tree = ast.parse(Path(render.__file__).read_text("utf-8"))
+    names = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    names += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert not [m for m in names if m.startswith(("stagrl.policies", "stagrl.experiments"))]

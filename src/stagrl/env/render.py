@@ -21,8 +21,10 @@ from __future__ import annotations
 import math
 import os
 import tempfile
+from typing import Protocol
 
 import numpy as np
+import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection, LineCollection
 from matplotlib.figure import Figure
@@ -32,7 +34,20 @@ from PIL import Image
 from stagrl.config import ScenarioConfig
 from stagrl.env.swarm_env import SwarmEnv
 from stagrl.env.tasks import ACTIVE, IN_SERVICE
-from stagrl.policies.base import Policy
+
+
+class Allocator(Protocol):
+    """What rendering needs of an allocator (``stagrl.policies.Policy`` has it): the
+    scenario its env is built with, a per-episode reset, ``act`` and which env entry point
+    its actions are for (``mode``: ``"local"`` for ``step``, ``"global"`` for
+    ``step_global``)."""
+
+    mode: str
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig: ...
+    def reset(self, num_envs: int, seeds: list[int] | None = None) -> None: ...
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor: ...
+
 
 AGENT_COLOURS = np.array(
     [
@@ -272,7 +287,7 @@ def frame(env: SwarmEnv, index: int = 0) -> np.ndarray:
 
 def render_episode(
     config: ScenarioConfig,
-    policy: Policy | str,
+    policy: Allocator,
     seed: int,
     out_path: str,
     max_steps: int | None = None,
@@ -282,24 +297,22 @@ def render_episode(
 ) -> dict[str, float]:
     """Run one episode (``num_envs=1``, seed ``seed``) of ``policy`` and save it as a GIF.
 
-    ``policy`` is a :class:`stagrl.policies.Policy` (or a registered policy name), stepped
-    with :func:`stagrl.policies.apply`. The episode runs ``max_steps`` steps (default and
-    cap: the horizon). Frames are the initial state and the state after every ``every``-th
-    step, so the GIF has ``1 + steps // every`` frames, shown at ``fps`` frames per second.
-    The GIF is written to a temporary file next to ``out_path`` and renamed onto it, so
-    ``out_path`` is either the old file or the complete new one. Returns the episode
-    metrics of :meth:`SwarmEnv.episode_metrics` as floats (NaN where undefined) over the
-    steps run.
+    ``policy`` is an allocator (:class:`Allocator`, e.g. ``stagrl.policies.make_policy(name,
+    config)``), stepped through the env entry point of its ``mode``. The episode runs
+    ``max_steps`` steps (default and cap: the horizon). Frames are the initial state and the
+    state after every ``every``-th step, so the GIF has ``1 + steps // every`` frames, shown
+    at ``fps`` frames per second. The GIF is written to a temporary file next to
+    ``out_path`` and renamed onto it, so ``out_path`` is either the old file or the complete
+    new one. Returns the episode metrics of :meth:`SwarmEnv.episode_metrics` as floats (NaN
+    where undefined) over the steps run.
     """
     import imageio.v3 as iio
     from tqdm import tqdm
 
-    from stagrl.policies import apply, make_policy
-
     if not isinstance(config, ScenarioConfig):
         raise ValueError(f"config must be a ScenarioConfig, got {type(config).__name__}")
     if isinstance(policy, str):
-        policy = make_policy(policy, config)
+        raise ValueError(f"policy must be an allocator (make_policy({policy!r}, config))")
     if max_steps is not None and (not isinstance(max_steps, int) or max_steps <= 0):
         raise ValueError(f"max_steps must be None or a positive integer, got {max_steps!r}")
     if not isinstance(fps, int | float) or not math.isfinite(fps) or fps <= 0:
@@ -317,6 +330,7 @@ def render_episode(
         env = SwarmEnv(policy.env_config(config), num_envs=1)  # + any key the policy reads
         obs = env.reset(seed=seed)
         policy.reset(1, [seed])
+        env_step = env.step_global if policy.mode == "global" else env.step
         with (
             FrameRenderer(config) as renderer,
             iio.imopen(tmp, "w", extension=".gif") as gif,
@@ -346,7 +360,7 @@ def render_episode(
 
             emit()
             for step in range(1, steps + 1):
-                obs = apply(env, policy, obs)[0]
+                obs = env_step(policy.act(obs))[0]
                 if step % every == 0:
                     emit()
                 bar.update(1)
@@ -362,4 +376,4 @@ def render_episode(
     return metrics
 
 
-__all__ = ["FrameRenderer", "frame", "render_episode"]
+__all__ = ["Allocator", "FrameRenderer", "frame", "render_episode"]

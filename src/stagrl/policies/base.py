@@ -29,6 +29,9 @@ class Policy:
     # seconds per episode (an offline or rolling planner): a default comparison runs it on
     # its first --offline-episodes episodes only
     slow: ClassVar[bool] = False
+    paper_label: ClassVar[str | None] = None  # its name in the paper's tables (None: not there)
+    # relative cost per episode-agent (1 = a greedy step): sweeps start the slow shards first
+    cost: ClassVar[float] = 1.0
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config

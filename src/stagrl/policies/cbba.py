@@ -144,6 +144,7 @@ class CBBAPolicy(Policy):
     """
 
     name = "cbba"
+    cost = 5.0
     mode = "local"
     description = "CBAA: local auctions, max-consensus over agents within 2 R_obs"
 

@@ -353,6 +353,7 @@ class ClairvoyantPolicy(Policy):
     """
 
     name = "clairvoyant"
+    cost = 3.0
     offline = True
     slow = True
     mode = "global"

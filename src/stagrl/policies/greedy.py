@@ -16,6 +16,7 @@ class GreedyPolicy(Policy):
     """
 
     name = "greedy"
+    paper_label = "GD"
     mode = "local"
     description = "GD: nearest observed task, no coordination"
 
@@ -42,6 +43,7 @@ class GreedyIntentPolicy(GreedyPolicy):
     heuristic a learner with neighbour intent has to beat."""
 
     name = "greedy-intent"
+    paper_label = None
     mode = "local"
     description = "GD + neighbour intent: nearest task no nearer neighbour takes"
 

@@ -131,6 +131,7 @@ class HungarianPolicy(Policy):
     """
 
     name = "hungarian"
+    paper_label = "HA"
     mode = "global"
     description = "HA: omniscient min-distance matching every 10 steps"
     deadline_aware: ClassVar[bool] = False
@@ -163,6 +164,7 @@ class DeadlineHungarianPolicy(HungarianPolicy):
     """
 
     name = "hungarian-dl"
+    paper_label = None
     description = "HA every step, pairs that would miss the deadline excluded"
     deadline_aware = True
 

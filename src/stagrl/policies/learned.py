@@ -102,53 +102,30 @@ def build_actor(data: dict[str, Any], source: str = "checkpoint") -> nn.Module:
     return actor.eval()
 
 
-class LearnedPolicy(Policy):
-    """Decentralised trained allocator: the actor's greedy (or sampled) action per agent.
+class ActorPolicy(Policy):
+    """A live actor as a decentralised allocator: its greedy (or sampled) action per agent
+    on the local observation. The recurrent state is kept across :meth:`act` calls and
+    cleared by :meth:`reset`; it is rebuilt whenever the batch shape changes. ``name``
+    labels it (progress bars) as the registered policy it stands for."""
 
-    ``checkpoint`` defaults to :data:`DEFAULT_CHECKPOINT`, resolved against the repository
-    root. The recurrent state is kept across :meth:`act` calls and cleared by
-    :meth:`reset`; it is rebuilt whenever the batch shape changes."""
-
-    name = "stagrl"
     learned = True
     mode = "local"
-    algo = "stagrl"  # the checkpoint's algorithm (ALGORITHMS key)
-    default_checkpoint = DEFAULT_CHECKPOINT
-    description = "STA-GRL: trained STGGA actor (decentralised, local observations)"
 
     def __init__(
         self,
         config: ScenarioConfig,
-        checkpoint: str | Path | None = None,
+        actor: nn.Module,
         deterministic: bool = True,
+        name: str | None = None,
     ) -> None:
         super().__init__(config)
-        path = resolve_checkpoint(checkpoint, self.default_checkpoint)
-        data = read_checkpoint(path, algo=self.algo)
-        self.checkpoint = path
-        self._setup(build_actor(data, f"checkpoint {path}"), deterministic)
-
-    @classmethod
-    def available(cls) -> bool:
-        """True when the default checkpoint exists."""
-        return resolve_checkpoint(None, cls.default_checkpoint).is_file()
-
-    @classmethod
-    def from_actor(
-        cls, config: ScenarioConfig, actor: nn.Module, deterministic: bool = True
-    ) -> LearnedPolicy:
-        """Wrap a live actor (used for evaluation during training)."""
-        policy = cls.__new__(cls)
-        Policy.__init__(policy, config)
-        policy.checkpoint = None
-        policy._setup(actor, deterministic)
-        return policy
-
-    def _setup(self, actor: nn.Module, deterministic: bool) -> None:
         if not isinstance(deterministic, bool):
             raise ValueError(f"deterministic must be a bool, got {deterministic!r}")
+        if name is not None:
+            self.name = name
         self.actor = actor
         self.deterministic = deterministic
+        self.checkpoint: Path | None = None
         self._state: dict[str, torch.Tensor] | None = None
         self._shape: tuple[int, int] | None = None
 
@@ -179,10 +156,50 @@ class LearnedPolicy(Policy):
         return torch.minimum(pick, last)  # guards u above a cdf that rounds below 1
 
 
+class LearnedPolicy(ActorPolicy):
+    """Decentralised trained allocator: the :class:`ActorPolicy` of a checkpoint's actor.
+
+    ``checkpoint`` defaults to ``default_checkpoint`` (:data:`DEFAULT_CHECKPOINT`),
+    resolved against the repository root; ``paper_label``, ``cost`` and
+    ``default_checkpoint`` are the metadata tables and sweeps read."""
+
+    name = "stagrl"
+    paper_label = "STA-GRL"
+    cost = 6.0
+    algo = "stagrl"  # the checkpoint's algorithm (ALGORITHMS key)
+    default_checkpoint = DEFAULT_CHECKPOINT
+    description = "STA-GRL: trained STGGA actor (decentralised, local observations)"
+
+    def __init__(
+        self,
+        config: ScenarioConfig,
+        checkpoint: str | Path | None = None,
+        deterministic: bool = True,
+    ) -> None:
+        path = resolve_checkpoint(checkpoint, self.default_checkpoint)
+        data = read_checkpoint(path, algo=self.algo)
+        super().__init__(config, build_actor(data, f"checkpoint {path}"), deterministic)
+        self.checkpoint = path
+
+    @classmethod
+    def available(cls) -> bool:
+        """True when the default checkpoint exists."""
+        return resolve_checkpoint(None, cls.default_checkpoint).is_file()
+
+    @classmethod
+    def from_actor(
+        cls, config: ScenarioConfig, actor: nn.Module, deterministic: bool = True
+    ) -> ActorPolicy:
+        """Wrap a live actor (used for evaluation during training)."""
+        return ActorPolicy(config, actor, deterministic, name=cls.name)
+
+
 class MAPPOPolicy(LearnedPolicy):
     """MAPPO baseline (section 4.2): trained zero-padded MLP actor, argmax (or sampled)."""
 
     name = "mappo"
+    paper_label = "MAPPO"
+    cost = 4.0
     algo = "mappo"
     default_checkpoint = "checkpoints/mappo-n30-l0.6.pt"
     description = "MAPPO: trained zero-padded MLP actor (decentralised, local observations)"
@@ -193,6 +210,8 @@ class MADDPGPolicy(LearnedPolicy):
     index by argmax (``deterministic=False`` samples it: Gumbel-max, as in training)."""
 
     name = "maddpg"
+    paper_label = "MADDPG"
+    cost = 4.0
     algo = "maddpg"
     default_checkpoint = "checkpoints/maddpg-n30-l0.6.pt"
     description = "MADDPG: trained zero-padded MLP actor, argmax over its output"

@@ -56,6 +56,7 @@ class RollingVRPTWPolicy(Policy):
     """
 
     name = "rolling-vrptw"
+    cost = 8.0
     mode = "global"
     slow = True
     description = "re-plan a VRPTW over the arrived tasks every few steps (OR-Tools)"
