@@ -413,3 +413,27 @@ def test_imitation_needs_a_local_fixed_teacher(tmp_path) -> None:
     with pytest.raises(ValueError, match="local, fixed allocator"):
         train(scenario=ScenarioConfig(num_agents=2, horizon=5), ppo_config=ppo,
               out_dir=tmp_path, iterations=1, eval_every=0, progress=False)  # fmt: skip
+
+
+def test_generalist_draws_each_iterations_cell_from_the_ranges(tmp_path) -> None:
+    """``agents_range`` / ``rate_range``: iteration i's N and lambda are a pure function of
+    (seed, i), inside the ranges; they are recorded and a resume keeps them."""
+    import json
+
+    from stagrl.experiments.run_loop import draw_cell
+
+    base = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=20)
+    ranges = {"agents": [4, 9], "rate": [0.2, 0.5]}
+    cells = [draw_cell(base, ranges, 0, it) for it in range(30)]
+    assert cells == [draw_cell(base, ranges, 0, it) for it in range(30)]
+    assert all(4 <= c.num_agents <= 9 and 0.2 <= c.arrival_rate <= 0.5 for c in cells)
+    assert len({c.num_agents for c in cells}) >= 4 and cells != [draw_cell(base, ranges, 1, 0)]
+    ppo = PPOConfig(num_envs=2, epochs=1)
+    train(scenario=base, ppo_config=ppo, out_dir=tmp_path, iterations=2, eval_every=0,
+          progress=False, agents_range=(4, 9), rate_range=(0.2, 0.5))  # fmt: skip
+    assert json.loads((tmp_path / "config.json").read_text())["ranges"] == ranges
+    train(scenario=base, ppo_config=ppo, out_dir=tmp_path, iterations=3, eval_every=0,
+          progress=False, resume=True)  # fmt: skip
+    with pytest.raises(ValueError, match="trained with ranges"):
+        train(scenario=base, ppo_config=ppo, out_dir=tmp_path, iterations=4, eval_every=0,
+              progress=False, resume=True, agents_range=(5, 9))  # fmt: skip

@@ -68,6 +68,23 @@ def add_parser(sub: Any) -> None:
         help=f"train an ablated model: one of {', '.join(ABLATIONS)}",
     )
     tr.add_argument(
+        "--agents-range",
+        type=int,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="generalist (ALGO stagrl): each iteration draws N from [LO, HI]; evaluation "
+        "stays on --agents",
+    )
+    tr.add_argument(
+        "--rate-range",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("LO", "HI"),
+        help="generalist (ALGO stagrl): each iteration draws lambda from [LO, HI]",
+    )
+    tr.add_argument(
         "--recipe",
         default=None,
         metavar="NAME",
@@ -168,6 +185,8 @@ def run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         checkpoint_every_s=60.0 * args.checkpoint_minutes,
+        **({"agents_range": tuple(args.agents_range)} if args.agents_range else {}),
+        **({"rate_range": tuple(args.rate_range)} if args.rate_range else {}),
     )
     last = result["last"]
     line = f"iteration {result['iteration']}, {result['env_steps']} env-steps, "

@@ -44,7 +44,7 @@ from stagrl.policies.learned import (
     obs_layout,
     read_checkpoint,
 )
-from stagrl.utils import ConfigBase, atomic_write, doc_field, is_int
+from stagrl.utils import ConfigBase, atomic_write, doc_field, is_int, is_num
 
 COLUMNS = (
     "iteration",
@@ -97,11 +97,26 @@ class RunConfig(ConfigBase):
     eval_every: int = doc_field("held-out evaluation every K iterations (0: never)", default=10)
     eval_episodes: int = doc_field("held-out episodes per evaluation", default=16)
     checkpoint_every_s: float = doc_field("seconds between checkpoints on disk", default=300.0)
+    agents_range: tuple[int, int] | None = doc_field(
+        "generalist training (ours): each iteration draws N uniformly from [lo, hi]", default=None
+    )
+    rate_range: tuple[float, float] | None = doc_field(
+        "generalist training (ours): each iteration draws lambda uniformly from [lo, hi]",
+        default=None,
+    )
 
     def __post_init__(self) -> None:
         _check_budget(self.minutes, self.iterations, self.seed, self.eval_every,
                       self.eval_episodes, self.checkpoint_every_s)  # fmt: skip
         self.need_bools("resume")
+        for name, kind in (("agents_range", int), ("rate_range", float)):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            ok = len(value) == 2 and all(is_num(v) for v in value) and 0 < value[0] <= value[1]
+            if kind is int:
+                ok = ok and all(float(v).is_integer() for v in value)
+            self.need(ok, f"{name} must be two numbers 0 < lo <= hi, got {value!r}")
         self.need(
             self.progress in (True, False, "lines"),
             f"progress must be True, False or 'lines', got {self.progress!r}",
@@ -162,6 +177,14 @@ def run(
         out, rc.resume, algo, rc.seed, spec, scenario, algo_config, actor_config, critic_config,
         plugin.config,
     )  # fmt: skip
+    ranges = {k: list(v) for k, v in (("agents", rc.agents_range), ("rate", rc.rate_range)) if v}
+    if ranges and algo != "stagrl":
+        raise ValueError(f"generalist ranges need a size-free model (stagrl), not {algo}")
+    if saved is not None:  # resume: the run's ranges, unless others are given
+        before = saved.get("ranges", {})
+        if ranges and ranges != before:
+            raise ValueError(f"--resume: the run was trained with ranges {before}, not {ranges}")
+        ranges = before
     torch.manual_seed(rc.seed)
     learner = plugin.make_learner(
         spec, scenario, cfg, actor_config, critic_config, rc.seed, out, saved
@@ -177,6 +200,8 @@ def run(
         "actor_config": actor_config.to_dict(),
         "critic_config": critic_config.to_dict(),
     }
+    if ranges:  # generalist: each iteration's cell is drawn from the ranges
+        configs["ranges"] = ranges
     log = RunLog(out, csv_path, it, env_steps, rc.resume)
     write_run_config(out, configs)
     env = SwarmEnv(scenario, num_envs=cfg.num_envs)
@@ -211,6 +236,8 @@ def run(
             # -- collect: E episodes, the whole horizon
             t0 = time.perf_counter()
             seeds = train_seeds(rc.seed, it, cfg.num_envs)
+            if ranges:
+                env = SwarmEnv(draw_cell(scenario, ranges, rc.seed, it), num_envs=cfg.num_envs)
             data, episode, extras = plugin.collect(env, learner, seeds, env_steps)
             t1 = time.perf_counter()
 
@@ -282,6 +309,23 @@ def run(
         "checkpoint": str(ckpt_path),
         "last": row,
     }
+
+
+def draw_cell(
+    scenario: ScenarioConfig, ranges: dict[str, list[float]], seed: int, iteration: int
+) -> ScenarioConfig:
+    """Generalist training: iteration ``iteration``'s scenario, N and lambda drawn uniformly
+    from ``ranges`` (``{"agents": [lo, hi], "rate": [lo, hi]}``) by a generator seeded with
+    ``(seed, iteration)``, so a resumed run draws the same cells."""
+    rng = np.random.default_rng([seed, iteration, 0x5EED])
+    changes: dict[str, Any] = {}
+    if "agents" in ranges:
+        lo, hi = (int(v) for v in ranges["agents"])
+        changes["num_agents"] = int(rng.integers(lo, hi + 1))
+    if "rate" in ranges:
+        lo, hi = ranges["rate"]
+        changes["arrival_rate"] = round(float(rng.uniform(lo, hi)), 3)
+    return scenario.replace(**changes)
 
 
 def _sigterm_as_interrupt():

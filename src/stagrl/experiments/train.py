@@ -153,17 +153,22 @@ def train(
     eval_every: int = 10,
     eval_episodes: int = 16,
     checkpoint_every_s: float = 300.0,
+    agents_range: tuple[int, int] | None = None,
+    rate_range: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
     """Train ``algo`` with its registered trainer (PPO; MADDPG for ``"maddpg"``, whose
     config then goes in ``ppo_config``) until ``iterations`` iterations or ``minutes`` of
     training in all (both None: until interrupted); the run settings are those of
     :class:`~stagrl.experiments.run_loop.RunConfig`. Returns ``{"iteration", "env_steps",
-    "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off."""
+    "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off.
+    ``agents_range`` / ``rate_range`` train a generalist: each iteration's N / lambda are
+    drawn from them (evaluation stays on ``scenario``)."""
     from stagrl.experiments.trainers import trainer_for  # the registry imports this module
 
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
         eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
+        agents_range=agents_range, rate_range=rate_range,
     )  # fmt: skip
     plugin = trainer_for(algo)()
     return run(plugin, algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
