@@ -11,6 +11,7 @@
     stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
                  [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
                  [--maddpg key=value ...]
+    stagrl sweep train --seeds S ... --out DIR [--workers W] [--ray ADDRESS] -- TRAIN_ARGS
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
     stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
@@ -33,7 +34,7 @@ from types import ModuleType
 import torch
 
 from stagrl import __version__
-from stagrl.cli import bench, benchmarl, evaluate, plot, render, reproduce, train
+from stagrl.cli import bench, benchmarl, evaluate, plot, render, reproduce, sweep, train
 from stagrl.cli.common import (
     EXIT_USAGE,
     PROG,
@@ -52,6 +53,7 @@ COMMANDS: dict[str, ModuleType] = {
     "plot": plot,
     "bench": bench,
     "train": train,
+    "sweep": sweep,
     "reproduce": reproduce,
     "benchmarl": benchmarl,
 }
