@@ -42,3 +42,26 @@ def test_plot_errors(argv: list[str], capsys: pytest.CaptureFixture[str], tmp_pa
     rc = main(argv)
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1
+
+
+def test_seed_bands_draws_groups_of_runs(tmp_path) -> None:
+    import csv
+
+    from stagrl.experiments.plots import seed_bands
+
+    runs = []
+    for seed in range(3):
+        run = tmp_path / f"s{seed}"
+        run.mkdir()
+        with (run / "progress.csv").open("w", newline="") as fh:
+            w = csv.DictWriter(fh, ["iteration", "env_steps", "eval/tcr", "bc/agreement"])
+            w.writeheader()
+            for it in range(1, 7):
+                w.writerow({"iteration": it, "env_steps": 100 * it,
+                            "eval/tcr": 70 + seed + it if it % 2 == 0 else "",
+                            "bc/agreement": 0.9 if it <= 2 else ""})  # fmt: skip
+        runs.append(run)
+    out = seed_bands({"ours": runs}, tmp_path / "fig" / "seeds.png", {"ref": 72.0})
+    assert out.stat().st_size > 10_000
+    with pytest.raises(ValueError, match="no column"):
+        seed_bands({"ours": runs}, tmp_path / "x.png", metric="eval/nothing")

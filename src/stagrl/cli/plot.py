@@ -28,8 +28,46 @@ def add_parser(sub: Any) -> None:
         help="x-axis: training wall time, env steps, or both side by side (default wall)",
     )  # fmt: skip
 
+    ps = psub.add_parser(
+        "seeds", help="held-out TCR of each recipe's training seeds: mean and band"
+    )
+    ps.add_argument(
+        "--group",
+        action="append",
+        required=True,
+        metavar="LABEL=RUN,RUN,...",
+        help="one recipe's seed run folders (repeatable)",
+    )
+    ps.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
+    ps.add_argument(
+        "--reference", action="append", default=[], metavar="NAME=TCR",
+        help="horizontal reference line (repeatable)",
+    )  # fmt: skip
+
+
+def _references(items) -> dict[str, float]:
+    refs = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
+        refs[name] = float(parse_value(value))
+    return refs
+
 
 def run(args: argparse.Namespace) -> int:
+    if args.figure == "seeds":
+        from stagrl.experiments.plots import seed_bands
+
+        groups = {}
+        for item in args.group:
+            label, sep, runs = item.partition("=")
+            if not sep or not runs:
+                raise ValueError(f"--group expects LABEL=RUN,RUN,..., got {item!r}")
+            groups[label] = runs.split(",")
+        path = seed_bands(groups, args.out, references=_references(args.reference))
+        print(f"wrote {path}")
+        return 0
     from stagrl.experiments.plots import training_curve
 
     refs = {}

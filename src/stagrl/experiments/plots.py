@@ -226,3 +226,54 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
     top.set_title(title or "Figure 2: attention of one agent to three tasks", fontsize=9)
     fig.tight_layout()
     return _save_png(fig, out)
+
+
+def seed_bands(
+    groups: Mapping[str, Sequence[str | Path]],
+    out: str | Path,
+    references: Mapping[str, float] | None = None,
+    metric: str = "eval/tcr",
+) -> Path:
+    """Held-out evaluation ``metric`` against env steps for groups of runs (one group =
+    one recipe's training seeds): the mean over the seeds with the band between the lowest
+    and the highest seed, and each seed as a thin line. Iterations where not every seed of
+    a group has a value are left out of its mean and band."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7.5, 4.4), dpi=110)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for (label, runs), color in zip(groups.items(), ("C0", "C1", "C2", "C3", "C4"), strict=False):
+        logs = [read_progress(r) for r in runs]
+        if any(metric not in log for log in logs):
+            raise ValueError(f"{label}: a run's progress.csv has no column {metric!r}")
+        series = []
+        for log in logs:
+            ok = np.isfinite(log[metric])
+            series.append(dict(zip(log["env_steps"][ok], log[metric][ok], strict=True)))
+            ax.plot(log["env_steps"][ok] / 1e6, log[metric][ok], color=color, lw=0.7, alpha=0.35)
+        bc = [log["env_steps"][np.isfinite(log["bc/agreement"])] for log in logs
+              if "bc/agreement" in log]  # fmt: skip
+        last_bc = max((float(b.max()) for b in bc if b.size), default=0.0)
+        if last_bc:  # the imitation phase (iterations with a bc/ value)
+            ax.axvspan(0, last_bc / 1e6, color=color, alpha=0.07, lw=0,
+                       label=f"{label}: imitation phase")  # fmt: skip
+        shared = sorted(set.intersection(*(set(s) for s in series)))
+        if shared:
+            ys = np.array([[s[x] for x in shared] for s in series])  # [seeds, points]
+            xs = np.array(shared) / 1e6
+            ax.fill_between(xs, ys.min(0), ys.max(0), color=color, alpha=0.18, lw=0)
+            name = f"{label}: mean of {len(runs)} seeds (band: lowest to highest)"
+            ax.plot(xs, ys.mean(0), "o-", color=color, ms=3, label=name)
+    styles = ("--", ":", "-.", "--")
+    for (name, value), style in zip((references or {}).items(), styles, strict=False):
+        ax.axhline(value, ls=style, color="0.35", lw=1, label=f"{name} ({value:.1f})")
+    ax.set_xlabel("env steps (millions)")
+    ax.set_ylabel(f"held-out {metric.split('/')[-1].upper()} (%, argmax actions)")
+    ax.grid(alpha=0.3)
+    handles, names = ax.get_legend_handles_labels()
+    fig.legend(handles, names, fontsize=7, loc="lower center", ncol=2, frameon=False)
+    rows = math.ceil(len(names) / 2)
+    fig.tight_layout(rect=(0, 0.04 + 0.04 * rows, 1, 1))
+    return _save_png(fig, out)
