@@ -1,0 +1,90 @@
+"""Learned allocators over their training seeds beside the fixed rules (docs/results.md).
+
+    python docs/seed_table.py --group "STA-GRL=runs/ours-n30-l0.6-s0,..." \\
+        --group "STA-GRL (paper)=runs/paper-n30-l0.6-s0" --rates 0.4 0.6 0.8 1.0 \\
+        --episodes 500 --other-episodes 100 --json results/seeds.json
+
+For every cell (N = 30, each λ of ``--rates``): the fixed rules of ``--rules`` and every
+seed's final checkpoint (``RUN/checkpoint.pt``, argmax actions) on the same held-out
+episodes (seeds 1,000,000…; ``--episodes`` at λ = 0.6, ``--other-episodes`` elsewhere),
+one thread. Prints per cell: each rule's TCR, completed/arrived, on-time rate and ACR
+(mean ± 95 % CI over episodes), and for each group the mean over its seeds ± the 95 %
+Student-t CI over the seeds' means, with the per-seed TCRs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stagrl import ScenarioConfig
+from stagrl.env.metrics import mean_ci
+from stagrl.experiments.evaluate import evaluate
+
+METRICS = ("tcr", "completion_rate", "on_time_rate", "acr")
+
+
+def _cell(x: dict) -> str:
+    return f"{x['mean']:.1f} ± {x['ci95']:.2f}"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--group", action="append", required=True, metavar="LABEL=RUN,...")
+    ap.add_argument("--rates", type=float, nargs="+", default=[0.6])
+    ap.add_argument("--agents", type=int, default=30)
+    ap.add_argument("--rules", nargs="+", default=["greedy-intent", "least-slack", "hungarian-dl",
+                                                   "hungarian-eta"])  # fmt: skip
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--other-episodes", type=int, default=100)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    groups = {}
+    for item in args.group:
+        label, _, runs = item.partition("=")
+        groups[label] = [Path(r) for r in runs.split(",")]
+    out: dict = {}
+    for rate in args.rates:
+        cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=rate)
+        episodes = args.episodes if rate == 0.6 else args.other_episodes
+        cell = out.setdefault(f"N={args.agents},rate={rate:g}", {"episodes": episodes})
+        rules = evaluate(args.rules, cfg, episodes, progress=False)
+        cell["rules"] = {n: {m: r["summary"][m] for m in METRICS} for n, r in rules.items()}
+        for label, runs in groups.items():
+            seeds = []
+            for run in runs:
+                kw = {"stagrl": {"checkpoint": run / "checkpoint.pt"}}
+                r = evaluate(["stagrl"], cfg, episodes, progress=False, policy_kwargs=kw)
+                seeds.append({m: r["stagrl"]["summary"][m] for m in METRICS} | {"run": str(run)})
+            across = {}
+            for m in METRICS:
+                mean, half, n = mean_ci(np.array([s[m]["mean"] for s in seeds]))
+                across[m] = {"mean": mean, "ci95": half, "n": n}
+            cell[label] = {"seeds": seeds, "across_seeds": across}
+        print(f"\n### N = {args.agents}, λ = {rate:g} ({episodes} episodes)\n")
+        print(
+            "| allocator | TCR (%) | completed/arrived (%) | on time (%) | ACR (%) | per seed TCR |"
+        )
+        print("| --- | --- | --- | --- | --- | --- |")
+        for name, r in cell["rules"].items():
+            print(f"| {name} | " + " | ".join(_cell(r[m]) for m in METRICS) + " | |")
+        for label in groups:
+            a = cell[label]["across_seeds"]
+            per = ", ".join(f"{s['tcr']['mean']:.1f}" for s in cell[label]["seeds"])
+            row = " | ".join(
+                f"{a[m]['mean']:.1f} ± {a[m]['ci95']:.2f}" if a[m]["n"] > 1 else
+                f"{a[m]['mean']:.1f}" for m in METRICS
+            )  # fmt: skip
+            print(f"| {label} ({len(groups[label])} seeds) | {row} | {per} |")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
