@@ -1,0 +1,81 @@
+"""``stagrl plot``: figures from training logs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from stagrl.cli.common import parse_value
+
+
+def add_parser(sub: Any) -> None:
+    pl = sub.add_parser("plot", help="figures from training logs")
+    psub = pl.add_subparsers(dest="figure", required=True, metavar="FIGURE")
+    pt = psub.add_parser("training", help="TCR against training wall time")
+    pt.add_argument("runs", nargs="+", metavar="RUN", help="run folders (with progress.csv)")
+    pt.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
+    pt.add_argument("--label", action="append", default=None, help="legend label per run")
+    pt.add_argument(
+        "--reference",
+        action="append",
+        default=[],
+        metavar="NAME=TCR",
+        help="horizontal reference line, e.g. hungarian=70.7 (repeatable)",
+    )
+    pt.add_argument(
+        "--x", choices=("wall", "env_steps", "both"), default="wall",
+        help="x-axis: training wall time, env steps, or both side by side (default wall)",
+    )  # fmt: skip
+
+    ps = psub.add_parser(
+        "seeds", help="held-out TCR of each recipe's training seeds: mean and band"
+    )
+    ps.add_argument(
+        "--group",
+        action="append",
+        required=True,
+        metavar="LABEL=RUN,RUN,...",
+        help="one recipe's seed run folders (repeatable)",
+    )
+    ps.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
+    ps.add_argument(
+        "--reference", action="append", default=[], metavar="NAME=TCR",
+        help="horizontal reference line (repeatable)",
+    )  # fmt: skip
+
+
+def _references(items) -> dict[str, float]:
+    refs = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
+        refs[name] = float(parse_value(value))
+    return refs
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.figure == "seeds":
+        from stagrl.experiments.plots import seed_bands
+
+        groups = {}
+        for item in args.group:
+            label, sep, runs = item.partition("=")
+            if not sep or not runs:
+                raise ValueError(f"--group expects LABEL=RUN,RUN,..., got {item!r}")
+            groups[label] = runs.split(",")
+        path = seed_bands(groups, args.out, references=_references(args.reference))
+        print(f"wrote {path}")
+        return 0
+    from stagrl.experiments.plots import training_curve
+
+    refs = {}
+    for item in args.reference:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
+        refs[name] = float(parse_value(value))
+    path = training_curve(args.runs, args.out, labels=args.label, references=refs, x=args.x)
+    print(f"wrote {path}")
+    return 0
