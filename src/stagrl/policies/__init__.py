@@ -14,7 +14,13 @@ from stagrl.policies.greedy import (
     LeastSlackPolicy,
 )
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
-from stagrl.policies.learned import LearnedPolicy, MADDPGPolicy, MAPPOPolicy
+from stagrl.policies.learned import (
+    LearnedPolicy,
+    MADDPGPolicy,
+    MAPPOPolicy,
+    STAGRLOursPolicy,
+    STAGRLPaperPolicy,
+)
 from stagrl.policies.rolling import RollingVRPTWPolicy
 
 _CLASSES = (
@@ -29,6 +35,8 @@ _CLASSES = (
     RollingVRPTWPolicy,
     ClairvoyantPolicy,
     LearnedPolicy,
+    STAGRLOursPolicy,
+    STAGRLPaperPolicy,
     MAPPOPolicy,
     MADDPGPolicy,
 )

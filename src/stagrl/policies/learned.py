@@ -204,6 +204,26 @@ class LearnedPolicy(ActorPolicy):
         return ActorPolicy(config, actor, deterministic, name=cls.name)
 
 
+class STAGRLOursPolicy(LearnedPolicy):
+    """STA-GRL trained with our recipe (``stagrl train stagrl --recipe ours``: neighbour
+    intent, the ``tcr`` reward, a critic that sees each choice, imitation warm start)."""
+
+    name = "stagrl-ours"
+    paper_label = None
+    default_checkpoint = "checkpoints/stagrl-ours-n30-l0.6.pt"
+    description = "STA-GRL, our recipe (docs/training-notes.md, Recipes)"
+
+
+class STAGRLPaperPolicy(LearnedPolicy):
+    """STA-GRL trained with the paper's recipe (``--recipe paper``: the paper's
+    observation, eq. 7-10 reward, critic and per-step GAE)."""
+
+    name = "stagrl-paper"
+    paper_label = None
+    default_checkpoint = "checkpoints/stagrl-paper-n30-l0.6.pt"
+    description = "STA-GRL, the paper's recipe (observation, reward, training)"
+
+
 class MAPPOPolicy(LearnedPolicy):
     """MAPPO baseline (section 4.2): trained zero-padded MLP actor, argmax (or sampled)."""
 
