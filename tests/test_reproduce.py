@@ -16,6 +16,7 @@ import torch
 from stagrl.cli import main
 from stagrl.experiments import reproduce as rp
 from stagrl.experiments.evaluate import EVAL_SEED, paper_results
+from stagrl.experiments.sweep import cells as sweep_cells
 from stagrl.experiments.train import ABLATIONS
 from stagrl.policies import POLICIES, make_policy
 from stagrl.policies.learned import DEFAULT_CHECKPOINT, repo_root
@@ -112,10 +113,15 @@ REFERENCE = Path(__file__).parent / "data" / "reproduce_quick_cells.json"
 
 def test_quick_cells_equal_the_reference_bit_for_bit(quick: Path) -> None:
     ref = json.loads(REFERENCE.read_text("utf-8"))
-    got = {f"{t}/{key}": per for t in rp.TABLES for key, per in _per_episode(quick, t).items()}
-    assert got and set(got) <= set(ref), sorted(set(got) - set(ref))
-    if all(_available(n) for n, _ in rp.ALLOCATORS):
-        assert set(got) == set(ref)
+    got = {}
+    for table in rp.TABLES:
+        for key, cell in _cells(quick, table).items():
+            # the OR-Tools planners' search stops at a wall-clock time limit, which binds
+            # on a loaded machine: their plans depend on its speed (docs of
+            # stagrl.policies.clairvoyant), so only the other cells are pinned
+            if not POLICIES[cell["spec"]["policy"]].slow:
+                got[f"{table}/{key}"] = cell["per_episode"]
+    assert len(got) >= 80 and set(got) <= set(ref), sorted(set(got) - set(ref))
     for key, per in got.items():
         assert per == ref[key], key
 
@@ -201,7 +207,7 @@ def test_interrupted_sweep_resumes(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
         calls.append(args)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(rp, "run_shard", dying)
+    monkeypatch.setattr(sweep_cells, "run_shard", dying)
     with pytest.raises(KeyboardInterrupt):
         rp.reproduce(["table2"], out, **kw)
     assert len(_cells(out, "table2")) == 3 and not (out / "table2.csv").exists()
@@ -211,7 +217,7 @@ def test_interrupted_sweep_resumes(monkeypatch: pytest.MonkeyPatch, tmp_path: Pa
     first = sorted((out / "table2" / "cells").glob("*.json"))[0]
     first.write_text("{not json")
     calls.clear()
-    monkeypatch.setattr(rp, "run_shard", lambda *a, **k: calls.append(a) or real(*a, **k))
+    monkeypatch.setattr(sweep_cells, "run_shard", lambda *a, **k: calls.append(a) or real(*a, **k))
     manifest = rp.reproduce(["table2"], out, **kw)
     assert len(calls) == 8 - 2 and manifest["last_run"]["sweep"]["resumed"] == 2
     assert _per_episode(out, "table2") == _per_episode(tmp_path / "clean", "table2")
