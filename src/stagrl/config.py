@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
+REWARDS = ("paper", "tcr")  # stagrl.env.reward
 
 
 @dataclass(frozen=True)
@@ -45,6 +46,12 @@ class ScenarioConfig(ConfigBase):
         "turns it on); changes nothing else",
         default=False,
     )
+    relay_hops: int = doc_field(
+        "relayed information (ours, docs/scenario.md): an agent's star graph also holds the "
+        "tasks that agents within this many comm_radius hops observe, flagged in "
+        "obs['relayed']; 0 = the paper's pure-local observation",
+        default=0,
+    )
     deadline_min: float = doc_field("deadline after arrival, lower bound (s)", default=40.0)
     deadline_max: float = doc_field("deadline after arrival, upper bound (s)", default=120.0)
     service_min: float = doc_field("service duration tau_req, lower bound (s)", default=40.0)
@@ -53,6 +60,11 @@ class ScenarioConfig(ConfigBase):
     energy_per_metre: float = doc_field("energy spent per metre flown", default=1e-4)
     ground_when_empty: bool = doc_field(
         "an agent with no energy left stops and takes no tasks", default=False
+    )
+    reward: str = doc_field(
+        "reward preset: 'paper' (eq. 7-10) or 'tcr' (ours: w_comp at service start, each "
+        "expiry charged w_exp/N to every agent; docs/scenario.md)",
+        default="paper",
     )
     w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)
     w_dist: float = doc_field(
@@ -125,8 +137,16 @@ class ScenarioConfig(ConfigBase):
             f"service range [{self.service_min}, {self.service_max}] is empty or not > 0",
         )
         need(
+            self.reward in REWARDS,
+            f"reward must be one of {REWARDS}, got {self.reward!r}",
+        )
+        need(
             isinstance(self.service_intent, bool),
             f"service_intent must be a bool, got {self.service_intent!r}",
+        )
+        need(
+            is_int(self.relay_hops) and self.relay_hops >= 0,
+            f"relay_hops must be a non-negative integer, got {self.relay_hops!r}",
         )
         need(
             isinstance(self.ground_when_empty, bool),

@@ -15,7 +15,8 @@ from stagrl.experiments.sweep.files import display
 from stagrl.experiments.sweep.plan import TABLE2_RATES, TABLE3_AGENTS, TABLE3_RATE, Row
 from stagrl.utils import atomic_write
 
-METRICS = tuple(key for key, _title in TABLE_METRICS)
+# the tables' columns (headers: experiments.evaluate.TABLE_METRICS); the paper's three first
+METRICS = ("tcr", "art", "acr", "latency", "conflict_steps")
 HEADERS = dict(TABLE_METRICS)
 
 
