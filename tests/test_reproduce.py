@@ -122,8 +122,8 @@ def test_quick_cells_equal_the_reference_bit_for_bit(quick: Path) -> None:
             if not POLICIES[cell["spec"]["policy"]].slow:
                 got[f"{table}/{key}"] = cell["per_episode"]
     assert len(got) >= 80 and set(got) <= set(ref), sorted(set(got) - set(ref))
-    for key, per in got.items():
-        assert per == ref[key], key
+    for key, per in got.items():  # metrics added since are not pinned
+        assert {m: per.get(m) for m in ref[key]} == ref[key], key
 
 
 def test_quick_figures_and_manifest(quick: Path) -> None:
