@@ -122,7 +122,7 @@ def _sweep_local(cmds, logs, workers: int, log) -> dict[int, int]:
 
 
 def _sweep_ray(cmds, logs, address: str, log) -> dict[int, int]:
-    from stagrl.experiments.reproduce import import_ray
+    from stagrl.experiments.distributed import import_ray
 
     ray = import_ray()
     if not ray.is_initialized():
