@@ -13,7 +13,7 @@ from stagrl import ScenarioConfig
 from stagrl.cli import main
 from stagrl.env import SwarmEnv
 from stagrl.env.dynamics import integrate
-from stagrl.env.swarm_env import TOWARD
+from stagrl.env.swarm_env import RELEASE
 from stagrl.policies import POLICIES, apply, default_policies, make_policy
 from stagrl.policies.clairvoyant import (
     ClairvoyantPolicy,
@@ -203,22 +203,25 @@ def test_plan_is_cached_and_metrics_report_the_prediction() -> None:
         assert metrics["predicted_tcr"][k] == pytest.approx(100.0 * p.completed / resolved)
 
 
-# ----------------------------------------------------------------- the TOWARD waypoint
-def test_toward_flies_to_a_future_task_without_committing() -> None:
+# ----------------------------------------------------------------- the waypoint
+def test_waypoint_flies_to_a_future_task_without_committing() -> None:
     env = SwarmEnv(SMALL, num_envs=1)
     obs = env.reset(seeds=[3])
     future = int(torch.nonzero(env.tasks.arrival[0] > 30.0)[0])
     goal = env.tasks.pos[0, future]
     start = torch.linalg.vector_norm(env.pos[0] - goal, dim=-1)
     for _ in range(10):
-        assignment = torch.full((1, SMALL.num_agents), TOWARD - future)
-        obs, *_ = env.step_global(assignment)
+        assignment = torch.full((1, SMALL.num_agents), RELEASE)
+        obs, *_ = env.step_global(assignment, waypoint=torch.full_like(assignment, future))
         assert (obs["target"] == -1).all() and obs["free"].all()
     assert (torch.linalg.vector_norm(env.pos[0] - goal, dim=-1) < start).all()
     assert float(env.metrics.sums["targeting"][0]) == 0.0  # waypoints are not targets
-    bad = torch.full((1, SMALL.num_agents), TOWARD - int(env.tasks.count[0]))
-    with pytest.raises(ValueError, match="TOWARD - k for a task id k"):
-        env.step_global(bad)
+    release = torch.full((1, SMALL.num_agents), RELEASE)
+    bad = torch.full((1, SMALL.num_agents), int(env.tasks.count[0]))
+    with pytest.raises(ValueError, match="waypoint .* invalid"):
+        env.step_global(release, waypoint=bad)
+    with pytest.raises(ValueError, match="for a released agent"):
+        env.step_global(torch.full_like(release, -2), waypoint=torch.zeros_like(release))
 
 
 # ----------------------------------------------------------------- registry and options

@@ -360,7 +360,8 @@ def render_episode(
 
             emit()
             for step in range(1, steps + 1):
-                obs = env_step(policy.act(obs))[0]
+                actions = policy.act(obs)  # a planner may add waypoints: (assignment, waypoint)
+                obs = (env_step(*actions) if isinstance(actions, tuple) else env_step(actions))[0]
                 if step % every == 0:
                     emit()
                 bar.update(1)

@@ -68,9 +68,6 @@ from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, 
 
 KEEP = -2  # step_global: leave the agent as it is
 RELEASE = -1  # step_global: drop any travelling target and idle
-# step_global: TOWARD - k (<= -3) = idle like RELEASE, but fly to the position of episode task
-# id k (arrived or not) instead of home: the waypoint of offline planners (clairvoyant)
-TOWARD = -3
 
 
 class SwarmEnv:
@@ -168,19 +165,18 @@ class SwarmEnv:
         new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
         return self._advance(new_target)
 
-    def step_global(self, assignment: torch.Tensor):
+    def step_global(self, assignment: torch.Tensor, waypoint: torch.Tensor | None = None):
         """Advance one step with a centralised assignment ``[E, N]``: ``j >= 0`` sends the
         agent to column j of ``obs["global_tasks"]`` (re-targeting a travelling agent is
-        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is, and
-        ``TOWARD - k`` (``<= -3``) makes it idle flying to the position of task id ``k`` of
-        the episode (arrived or not) instead of home. Agents in service are never changed."""
+        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is. Agents in
+        service are never changed. ``waypoint [E, N]`` (optional): a task id ``k >= 0`` of
+        the episode (arrived or not) makes a released agent idle flying to that task's
+        position instead of home (the waypoint of offline planners, e.g. clairvoyant); -1
+        = home."""
         obs = self._require_obs()
         assignment = self._check_actions(assignment)
         width = obs["global_task_id"].shape[1]
-        toward = assignment <= TOWARD  # [E, N] waypoint actions
-        bad = assignment >= width
-        if bool(toward.any()):
-            bad |= toward & (TOWARD - assignment >= self.tasks.count.unsqueeze(1))
+        bad = (assignment >= width) | (assignment < KEEP)
         col = assignment.clamp(0, max(width - 1, 0))
         if width:
             gid = obs["global_task_id"].gather(1, col)  # [E, N]
@@ -193,17 +189,27 @@ class SwarmEnv:
             ei, ai = (int(v) for v in bad.nonzero()[0])
             raise ValueError(
                 f"global assignment {int(assignment[ei, ai])} invalid for env {ei} agent {ai}:"
-                f" expected -2, -1, a column of an unserved task in 0..{width - 1} or"
-                f" TOWARD - k for a task id k in 0..{int(self.tasks.count[ei]) - 1}"
+                f" expected -2, -1 or a column of an unserved task in 0..{width - 1}"
             )
         new_target = torch.where(
             assignment >= 0, gid, torch.where(assignment == RELEASE, -1, self.target)
         )
         new_target = torch.where(self.in_service, self.target, new_target)
+        if waypoint is None:
+            return self._advance(new_target)
+        waypoint = self._check_actions(waypoint)
+        toward = (waypoint >= 0) & ~self.in_service  # [E, N]
+        wrong = (waypoint >= 0) & (assignment != RELEASE)
+        wrong |= (waypoint < -1) | (waypoint >= self.tasks.count.unsqueeze(1))
+        if bool(wrong.any()):
+            ei, ai = (int(v) for v in wrong.nonzero()[0])
+            raise ValueError(
+                f"waypoint {int(waypoint[ei, ai])} invalid for env {ei} agent {ai}: expected -1"
+                f" or a task id in 0..{int(self.tasks.count[ei]) - 1} for a released agent"
+            )
         if not bool(toward.any()):
             return self._advance(new_target)
-        new_target = torch.where(toward & ~self.in_service, -1, new_target)
-        return self._advance(new_target, torch.where(toward, TOWARD - assignment, -1))
+        return self._advance(new_target, torch.where(toward, waypoint, -1))
 
     def _require_obs(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
@@ -247,7 +253,7 @@ class SwarmEnv:
 
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         home = self.home  # [E, N, 2] where idle agents fly
-        if waypoint is not None:  # step_global's TOWARD actions (task ids, -1 none)
+        if waypoint is not None:  # step_global's waypoints (task ids, -1 none)
             wpos = tk.pos[self._rows, waypoint.clamp_min(0)]  # [E, N, 2]
             home = torch.where((waypoint >= 0).unsqueeze(-1), wpos, home)
         goal = torch.where(has.unsqueeze(-1), tk.pos[self._rows, tgt], home)  # [E, N, 2]

@@ -54,7 +54,8 @@ class Policy:
         ``seeds`` so that an episode is the same whatever batch it runs in."""
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``LongTensor [E, N]`` of actions for the observation ``obs``."""
+        """``LongTensor [E, N]`` of actions for the observation ``obs`` (a ``"global"``
+        planner may return ``(assignment, waypoint)``: :meth:`SwarmEnv.step_global`)."""
         raise NotImplementedError
 
 
@@ -62,5 +63,6 @@ def apply(env, policy: Policy, obs: dict[str, torch.Tensor]):
     """Ask ``policy`` for actions and step ``env`` through the matching entry point."""
     actions = policy.act(obs)
     if policy.mode == "global":
-        return env.step_global(actions)
+        # a planner may also return waypoints for its released agents
+        return env.step_global(*actions) if isinstance(actions, tuple) else env.step_global(actions)
     return env.step(actions)

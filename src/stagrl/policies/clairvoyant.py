@@ -40,7 +40,8 @@ optimistic travel, not a proven optimum.
 Execution (:meth:`ClairvoyantPolicy.act`, ``mode = "global"``): each agent walks its route.
 Its next task, once it has appeared, is its target (a column of ``obs["global_tasks"]``);
 before it appears the agent flies to the task's position and waits there
-(:data:`~stagrl.env.swarm_env.TOWARD`, the env's waypoint action); a route task that has
+(the ``waypoint`` of :meth:`~stagrl.env.swarm_env.SwarmEnv.step_global`: ``act`` returns
+``(assignment, waypoint)``); a route task that has
 gone (expired because the agent was late) or can no longer be reached before its deadline
 even at full speed is skipped; an agent whose route is done idles (flies home). Energy is
 not modelled (with ``ground_when_empty`` an agent that runs dry drops out of its route).
@@ -58,7 +59,7 @@ import numpy as np
 import torch
 
 from stagrl.config import ScenarioConfig
-from stagrl.env.swarm_env import KEEP, RELEASE, TOWARD
+from stagrl.env.swarm_env import KEEP, RELEASE
 from stagrl.env.tasks import sample_episode
 from stagrl.policies.base import Policy
 
@@ -496,6 +497,8 @@ class ClairvoyantPolicy(Policy):
         task = self._route[er, nr, self._step]  # [E, N]
         safe = np.maximum(task, 0)
         tcol = column[er, safe]
-        out = np.where(task >= 0, np.where(tcol >= 0, tcol, TOWARD - safe), RELEASE)
+        out = np.where((task >= 0) & (tcol >= 0), tcol, RELEASE)
         out = np.where(serving, KEEP, out)
-        return torch.from_numpy(out.astype(np.int64))
+        # a route task not yet arrived: idle, flying to where it will appear
+        toward = np.where((task >= 0) & (tcol < 0) & ~serving, safe, -1)
+        return torch.from_numpy(out.astype(np.int64)), torch.from_numpy(toward.astype(np.int64))
