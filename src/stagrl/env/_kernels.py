@@ -113,35 +113,26 @@ def fill_slots(
     pos, order, dist, counts, own, k, ucol, gfeat, gpos, gid, radius, tasks, edges, mask,
     task_id, relayed,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Write the first ``k`` slots of each agent's list: eq. 11 task features from
-    ``gfeat``, eq. 12 edge features, the mask, the task ids (zeros / -1 in padding) and
-    the relayed flag (slots past the ``own`` observed ones)."""
+    """Write the first ``k`` slots of each agent's list into zero-filled outputs (``task_id``
+    filled with -1): eq. 11 task features from ``gfeat``, eq. 12 edge features, the mask,
+    the task ids and the relayed flag (slots past the ``own`` observed ones)."""
     e_n, n_n = pos.shape[0], pos.shape[1]
     for e in range(e_n):
         for i in range(n_n):
             c = min(counts[e, i], k)
-            for s in range(k):
-                if s < c:
-                    col = ucol[e, order[e, i, s]]
-                    for f in range(5):
-                        tasks[e, i, s, f] = gfeat[e, col, f]
-                    dx = pos[e, i, 0] - gpos[e, col, 0]
-                    dy = pos[e, i, 1] - gpos[e, col, 1]
-                    d = np.sqrt(dist[e, i, s])
-                    edges[e, i, s, 0] = dx / (d + 1e-6)
-                    edges[e, i, s, 1] = dy / (d + 1e-6)
-                    edges[e, i, s, 2] = d / radius
-                    mask[e, i, s] = True
-                    task_id[e, i, s] = gid[e, col]
-                    relayed[e, i, s] = s >= own[e, i]
-                else:
-                    for f in range(5):
-                        tasks[e, i, s, f] = 0.0
-                    for f in range(3):
-                        edges[e, i, s, f] = 0.0
-                    mask[e, i, s] = False
-                    task_id[e, i, s] = -1
-                    relayed[e, i, s] = False
+            for s in range(c):
+                col = ucol[e, order[e, i, s]]
+                for f in range(5):
+                    tasks[e, i, s, f] = gfeat[e, col, f]
+                dx = pos[e, i, 0] - gpos[e, col, 0]
+                dy = pos[e, i, 1] - gpos[e, col, 1]
+                d = np.sqrt(dist[e, i, s])
+                edges[e, i, s, 0] = dx / (d + 1e-6)
+                edges[e, i, s, 1] = dy / (d + 1e-6)
+                edges[e, i, s, 2] = d / radius
+                mask[e, i, s] = True
+                task_id[e, i, s] = gid[e, col]
+                relayed[e, i, s] = s >= own[e, i]
 
 
 @njit(cache=True)
@@ -207,25 +198,35 @@ def claims(
     obs_radius,
     head,
     nxt,
+    free,
     heard,
     out,
 ):  # pragma: no cover - compiled
     """Neighbour intent per slot (``observation.claims``): ``out[e, i, s] = [claimed,
-    lead, nearer_free]``. Claimants of each task are chained in ``head``/``nxt`` (one pass
-    over the agents), so the claim part costs one lookup per slot; the free agents agent i
-    hears are listed once per agent (``heard``), not once per slot."""
+    lead, nearer_free]``, written into a zero-filled ``out``. Claimants of each task are
+    chained in ``head``/``nxt`` (one pass over the agents), so the claim part costs one
+    lookup per slot; the free agents are listed once per env (``free``) and those agent i
+    hears once per agent (``heard``), not once per slot. Slots are left-aligned, so a row
+    ends at its first padding slot."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     rc2 = comm_radius * comm_radius
     for e in range(e_n):
+        nf = 0
         for j in range(n_n):
             t = target[e, j]
             if t >= 0:
                 nxt[j] = head[t]
                 head[t] = j
+            else:
+                free[nf] = j
+                nf += 1
         for i in range(n_n):
+            if k_n == 0 or task_id[e, i, 0] < 0:
+                continue
             nh = 0  # the free agents i hears, in index order
-            for j in range(n_n):
-                if j == i or target[e, j] >= 0:
+            for f in range(nf):
+                j = free[f]
+                if j == i:
                     continue
                 dx = pos[e, i, 0] - pos[e, j, 0]
                 dy = pos[e, i, 1] - pos[e, j, 1]
@@ -233,12 +234,9 @@ def claims(
                     heard[nh] = j
                     nh += 1
             for s in range(k_n):
-                out[e, i, s, 0] = 0.0
-                out[e, i, s, 1] = 0.0
-                out[e, i, s, 2] = 0.0
                 t = task_id[e, i, s]
                 if t < 0:
-                    continue
+                    break
                 best = np.inf
                 j = head[t]
                 while j >= 0:
@@ -252,6 +250,8 @@ def claims(
                     out[e, i, s, 0] = 1.0
                     lead = (slot_dist[e, i, s] - best) / obs_radius
                     out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+                if nh == 0:
+                    continue
                 # a heard free agent nearer to the task (ties: the lower index is nearer)
                 px, py = task_pos[e, t, 0], task_pos[e, t, 1]
                 kx = pos[e, i, 0] - px
@@ -341,3 +341,70 @@ def service_intent(
         for j in range(n_n):
             if next_id[j] >= 0:
                 head[next_id[j]] = -1
+
+
+@njit(cache=True)
+def open_counts(status, arrival, t, busy_code):  # pragma: no cover - compiled
+    """Per env: arrived open tasks (``status <= busy_code``, ``arrival <= t``) and those of
+    them nobody serves; ``t`` float32, as torch compares a float32 tensor with a scalar."""
+    e_n, m_n = status.shape
+    n_open = np.zeros(e_n, dtype=np.int64)
+    n_free = np.zeros(e_n, dtype=np.int64)
+    for e in range(e_n):
+        for m in range(m_n):
+            st = status[e, m]
+            if st <= busy_code and arrival[e, m] <= t:
+                n_open[e] += 1
+                if st != busy_code:
+                    n_free[e] += 1
+    return n_open, n_free
+
+
+@njit(cache=True)
+def global_list(
+    status, arrival, deadline, service, task_pos, target, t, world, scale, busy_code,
+    gidx, gvalid, gfeat, gpos, gid, ucol, upos, gtarget, where,
+):  # pragma: no cover - compiled  # fmt: skip
+    """The global list of arrived open tasks in index order (``SwarmEnv._observe``'s torch
+    code): column ids ``gidx``/``gid``, eq. 11 features + [in_service] ``gfeat``,
+    positions ``gpos``, the unserved columns ``ucol`` with positions ``upos``, and each
+    agent's target column ``gtarget``. Outputs are zero-filled (``gid``, ``gtarget`` -1)
+    and written only where valid; float32 arithmetic as torch's (``t``, ``world`` and
+    ``scale`` are float32). ``where [M]`` is a work buffer filled with -1."""
+    e_n, m_n = status.shape
+    one = np.float32(1.0)
+    for e in range(e_n):
+        a = 0
+        u = 0
+        for m in range(m_n):
+            st = status[e, m]
+            if st > busy_code or not arrival[e, m] <= t:
+                continue
+            px, py = task_pos[e, m, 0], task_pos[e, m, 1]
+            gidx[e, a] = m
+            gvalid[e, a] = True
+            gid[e, a] = m
+            gpos[e, a, 0] = px
+            gpos[e, a, 1] = py
+            srv = service[e, m]
+            rem = deadline[e, m] - t
+            gfeat[e, a, 0] = px / world
+            gfeat[e, a, 1] = py / world
+            gfeat[e, a, 2] = srv / scale
+            gfeat[e, a, 3] = rem / scale
+            gfeat[e, a, 4] = rem / srv
+            if st == busy_code:
+                gfeat[e, a, 5] = one
+            else:
+                ucol[e, u] = a
+                upos[e, u, 0] = px
+                upos[e, u, 1] = py
+                u += 1
+            where[m] = a
+            a += 1
+        for j in range(target.shape[1]):
+            k = target[e, j]
+            if k >= 0:
+                gtarget[e, j] = where[k]
+        for c in range(a):
+            where[gidx[e, c]] = -1

@@ -11,6 +11,7 @@ import math
 import os
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 try:  # the compiled kernels are optional: torch computes the same observation
@@ -305,11 +306,11 @@ def _local_graphs_numba(
     k = int(counts.max()) if counts.size else 0
     if cap is not None:
         k = min(k, cap)
-    tasks = torch.empty(e, n, k, TASK_FEATURES)
-    edges = torch.empty(e, n, k, EDGE_FEATURES)
-    mask = torch.empty(e, n, k, dtype=torch.bool)
-    lid = torch.empty(e, n, k, dtype=torch.long)
-    relayed = torch.empty(e, n, k, dtype=torch.bool)
+    tasks = torch.zeros(e, n, k, TASK_FEATURES)  # padding: zeros (the kernel skips it)
+    edges = torch.zeros(e, n, k, EDGE_FEATURES)
+    mask = torch.zeros(e, n, k, dtype=torch.bool)
+    lid = torch.full((e, n, k), -1, dtype=torch.long)
+    relayed = torch.zeros(e, n, k, dtype=torch.bool)
     _kernels.fill_slots(
         pos_np,
         order,
@@ -329,6 +330,89 @@ def _local_graphs_numba(
         relayed.numpy(),
     )
     return tasks, edges, mask, lid, relayed, torch.from_numpy(counts)
+
+
+def global_list(
+    status: torch.Tensor,
+    arrival: torch.Tensor,
+    deadline: torch.Tensor,
+    service: torch.Tensor,
+    task_pos: torch.Tensor,
+    target: torch.Tensor,
+    t: float,
+    world_size: float,
+    time_scale: float,
+    busy_code: int,
+    backend: str = "auto",
+) -> dict[str, torch.Tensor]:
+    """The global list: every arrived open task (``status <= busy_code``, ``arrival <= t``;
+    ``busy_code`` = in service), in task-index order, and its unserved part.
+
+    Inputs: the task table ``status``, ``arrival``, ``deadline``, ``service`` ``[E, M]``
+    and ``task_pos [E, M, 2]`` (m), the agents' targets ``target [E, N]`` (task id, -1
+    none; always an open task) and the time ``t`` (s). Returns a dict: ``gidx`` /
+    ``gvalid [E, A]`` (task index of each column, 0 in padding), with one padding column
+    A: ``gfeat [E, A+1, 6]`` (eq. 11 + [in_service], zeros in padding), ``gpos [E, A+1,
+    2]`` (m), ``gid [E, A+1]`` (-1 in padding); the unserved columns ``ucol`` / ``uvalid
+    [E, U]`` and their positions ``upos [E, U, 2]``; ``gtarget [E, N]`` (column of each
+    agent's target, -1 none). ``backend``: one numba kernel (two passes: counts, then the
+    columns) or the torch reference below it."""
+    e = status.shape[0]
+    if _use_kernels(backend):
+        tf = float(torch.tensor(t, dtype=torch.float32))  # torch compares in float32
+        st_np, arr_np = status.numpy(), arrival.numpy()
+        n_open, n_free = _kernels.open_counts(st_np, arr_np, np.float32(tf), busy_code)
+        width = int(n_open.max()) if e else 0
+        u = int(n_free.max()) if e else 0
+        out = {
+            "gidx": torch.zeros(e, width, dtype=torch.long),
+            "gvalid": torch.zeros(e, width, dtype=torch.bool),
+            "gfeat": torch.zeros(e, width + 1, GLOBAL_TASK_FEATURES),
+            "gpos": torch.zeros(e, width + 1, 2),
+            "gid": torch.full((e, width + 1), -1, dtype=torch.long),
+            "ucol": torch.zeros(e, u, dtype=torch.long),
+            "upos": torch.zeros(e, u, 2),
+            "gtarget": torch.full(target.shape, -1, dtype=torch.long),
+        }
+        where = _scratch("global_where", (status.shape[1],), torch.int64).numpy()
+        where.fill(-1)
+        _kernels.global_list(
+            st_np, arr_np, deadline.numpy(), service.numpy(), task_pos.contiguous().numpy(),
+            target.contiguous().numpy(), np.float32(tf), np.float32(world_size),
+            np.float32(time_scale), busy_code, *(out[k].numpy() for k in (
+                "gidx", "gvalid", "gfeat", "gpos", "gid", "ucol", "upos", "gtarget")),
+            where,
+        )  # fmt: skip
+        out["uvalid"] = torch.arange(u).unsqueeze(0) < torch.from_numpy(n_free).unsqueeze(1)
+        return out
+    rows = torch.arange(e).unsqueeze(1)  # [E, 1]
+    open_ = (status <= busy_code) & (arrival <= t)  # [E, M]
+    gidx, gvalid = compact(open_, backend)  # [E, A]
+    width = gidx.shape[1]
+    # one padding row at column A (zero features, id -1) that padded slots point to
+    gidx_p = torch.cat([gidx, torch.zeros(e, 1, dtype=torch.long)], 1)  # [E, A+1]
+    gvalid_p = torch.cat([gvalid, torch.zeros(e, 1, dtype=torch.bool)], 1)
+    gpos = task_pos[rows, gidx_p] * gvalid_p.unsqueeze(-1)  # [E, A+1, 2] metres
+    gbusy = (status.gather(1, gidx_p) == busy_code) & gvalid_p  # [E, A+1]
+    gserv = service.gather(1, gidx_p)
+    grem = deadline.gather(1, gidx_p) - t
+    gfeat = torch.empty(e, width + 1, GLOBAL_TASK_FEATURES)  # [E, A+1, 6]
+    task_features(gpos, gserv, grem, world_size, time_scale, out=gfeat[..., :5])
+    gfeat[..., 5] = gbusy
+    gfeat.mul_(gvalid_p.unsqueeze(-1))
+    gid_p = torch.where(gvalid_p, gidx_p, -1)  # [E, A+1]
+    ucol, uvalid = compact(gvalid & ~gbusy[:, :width], backend)  # [E, U] global-list columns
+    upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
+    # where each agent's target sits in the global list
+    m = status.shape[1]
+    where = torch.full((e, m), -1, dtype=torch.long)
+    where.scatter_(1, torch.where(gvalid, gidx, m - 1), torch.arange(width).expand_as(gidx))
+    where[:, -1] = -1
+    gtarget = torch.where(target >= 0, where.gather(1, target.clamp_min(0)), -1)
+    return {
+        "gidx": gidx, "gvalid": gvalid, "gfeat": gfeat, "gpos": gpos, "gid": gid_p,
+        "ucol": ucol, "uvalid": uvalid, "upos": upos, "gtarget": gtarget,
+    }  # fmt: skip
 
 
 def claims(
@@ -358,9 +442,10 @@ def claims(
     ``task_pos [E, M, 2]`` (m) indexed by task id; task ids are below ``num_task_ids``."""
     e, n, k = task_id.shape
     if _use_kernels(backend):
-        out = torch.empty(e, n, k, CLAIM_FEATURES)
+        out = torch.zeros(e, n, k, CLAIM_FEATURES)
         head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
         nxt = _scratch("claim_next", (n,), torch.int64).numpy()
+        free = _scratch("claim_free", (n,), torch.int64).numpy()
         heard = _scratch("claim_heard", (n,), torch.int64).numpy()
         head.fill(-1)  # numpy: the buffer may have been made under torch.inference_mode
         _kernels.claims(
@@ -374,6 +459,7 @@ def claims(
             float(obs_radius),
             head,
             nxt,
+            free,
             heard,
             out.numpy(),
         )

@@ -374,33 +374,29 @@ class SwarmEnv:
         e, n = self.num_envs, self.num_agents
         rows = self._rows
         # global list: every arrived task that is open (unstarted or in service)
-        open_ = (self.status <= IN_SERVICE) & (tk.arrival <= self.t)  # [E, M]
-        gidx, gvalid = ob.compact(open_, self.backend)  # [E, A]
-        width = gidx.shape[1]
-        # one padding row at column A (zero features, id -1) that padded slots point to
-        gidx_p = torch.cat([gidx, torch.zeros(e, 1, dtype=torch.long)], 1)  # [E, A+1]
-        gvalid_p = torch.cat([gvalid, torch.zeros(e, 1, dtype=torch.bool)], 1)
-        gpos = tk.pos[rows, gidx_p] * gvalid_p.unsqueeze(-1)  # [E, A+1, 2] metres
-        gbusy = (self.status.gather(1, gidx_p) == IN_SERVICE) & gvalid_p  # [E, A+1]
-        gserv = tk.service.gather(1, gidx_p)
-        grem = tk.deadline.gather(1, gidx_p) - self.t
-        gfeat = torch.empty(e, width + 1, ob.GLOBAL_TASK_FEATURES)  # [E, A+1, 6]
-        ob.task_features(gpos, gserv, grem, cfg.world_size, self.time_scale, out=gfeat[..., :5])
-        gfeat[..., 5] = gbusy
-        gfeat.mul_(gvalid_p.unsqueeze(-1))
-        gid_p = torch.where(gvalid_p, gidx_p, -1)  # [E, A+1]
+        gl = ob.global_list(
+            self.status,
+            tk.arrival,
+            tk.deadline,
+            tk.service,
+            tk.pos,
+            self.target,
+            self.t,
+            cfg.world_size,
+            self.time_scale,
+            IN_SERVICE,
+            self.backend,
+        )
+        gvalid, gfeat, gpos, gid_p = gl["gvalid"], gl["gfeat"], gl["gpos"], gl["gid"]
+        width = gvalid.shape[1]
 
-        # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first
-        ucol, uvalid = ob.compact(
-            gvalid & ~gbusy[:, :width], self.backend
-        )  # [E, U] global-list columns
-        upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
-        # (ours) with relay_hops: then the tasks heard from neighbours, flagged relayed
+        # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
+        # (ours) with relay_hops, then the tasks heard from neighbours, flagged relayed
         lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
             self.pos,
-            upos,
-            uvalid,
-            ucol,
+            gl["upos"],
+            gl["uvalid"],
+            gl["ucol"],
             gfeat,
             gpos,
             gid_p,
@@ -414,15 +410,7 @@ class SwarmEnv:
         self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
         self.metrics.add("dropped", self._dropped)
 
-        # where each agent's target sits in the global list
-        where = torch.full((e, self.num_task_slots), -1, dtype=torch.long)
-        where.scatter_(
-            1,
-            torch.where(gvalid, gidx, self.num_task_slots - 1),
-            self._arange(width).expand_as(gidx),
-        )
-        where[:, -1] = -1
-        gtarget = torch.where(self.target >= 0, where.gather(1, self.target.clamp_min(0)), -1)
+        gtarget = gl["gtarget"]  # where each agent's target sits in the global list
 
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
         tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]
