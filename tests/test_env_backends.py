@@ -3,6 +3,7 @@
 import pytest
 import torch
 from conftest import SMALL, random_actions
+from torch.testing import assert_close
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.env import observation as ob
@@ -89,3 +90,45 @@ def test_claims_hand_made(backend: str):
     out = run(task_id)
     assert out[0, 1, 0].tolist() == [0.0, 0.0, 0.0]
     assert out[0, 1, 1].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_global_list_backends_agree_bit_for_bit():
+    """The global-list kernel reproduces the torch reference exactly (float32 arithmetic
+    as torch's, also with a step and a world side that float32 cannot hold)."""
+    cfg = SMALL.replace(dt=0.3, world_size=1155.3, arrival_rate=1.0)
+    env = SwarmEnv(cfg, num_envs=4, seed=9, backend="torch")
+    obs = env.reset()
+    gen = torch.Generator().manual_seed(3)
+    for _ in range(cfg.horizon):
+        tk = env.tasks
+        args = (env.status, tk.arrival, tk.deadline, tk.service, tk.pos, env.target, env.t,
+                cfg.world_size, env.time_scale, 1)  # fmt: skip
+        a, b = ob.global_list(*args, "numba"), ob.global_list(*args, "torch")
+        width, u = a["gvalid"].shape[1], a["ucol"].shape[1]
+        assert b["gvalid"].shape[1] == width and b["ucol"].shape[1] == u
+        for key in ("gidx", "gvalid", "gid", "ucol", "uvalid", "gtarget", "gpos"):
+            assert torch.equal(a[key], b[key]), key
+        assert torch.equal(a["gfeat"], b["gfeat"])  # (padding: +0 against the reference's -0)
+        valid = b["uvalid"].unsqueeze(-1)
+        assert torch.equal(a["upos"] * valid, b["upos"] * valid)
+        obs, *_ = env.step(random_actions(obs, gen))
+
+
+def test_claims_kernel_equals_reference_on_episodes():
+    """The claims kernel (free agents listed once per env, padding skipped) gives the
+    torch reference's flags exactly on whole episodes, committed agents included (the
+    lead to float32 rounding: the kernel divides in float64)."""
+    env = SwarmEnv(SMALL.replace(num_agents=12, arrival_rate=0.8), num_envs=3, seed=6)
+    obs = env.reset()
+    gen = torch.Generator().manual_seed(4)
+    for _ in range(100):
+        tk = env.tasks
+        tpos = env.task_positions(env.target.clamp_min(0))
+        tdist = torch.linalg.vector_norm(env.pos - tpos, dim=-1)
+        args = (env.pos, env.target, tdist, obs["task_id"], tk.pos,
+                obs["edges"][..., 2] * SMALL.obs_radius, SMALL.comm_radius, SMALL.obs_radius,
+                env.num_task_slots)  # fmt: skip
+        a, b = ob.claims(*args, "numba"), ob.claims(*args, "torch")
+        assert torch.equal(a[..., [0, 2]], b[..., [0, 2]])
+        assert_close(a[..., 1], b[..., 1], atol=1e-6, rtol=0)
+        obs, *_ = env.step(random_actions(obs, gen))

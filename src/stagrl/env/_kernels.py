@@ -13,20 +13,29 @@ from numba import njit
 
 
 @njit(cache=True)
-def near_lists(pos, upos, ucount, radius, order, dist):  # pragma: no cover - compiled
+def near_lists(pos, upos, ucount, radius, order, dist, work):  # pragma: no cover - compiled
     """Per (e, i): columns of the tasks within ``radius`` in ``order[e, i, :c]`` (nearest
-    first) and their distances in ``dist``; returns counts ``[E, N]``."""
+    first) and their distances in ``dist``; returns counts ``[E, N]``. ``work [3, U]``
+    float32: the env's task coordinates and one agent's squared distances, so the distance
+    pass is a branch-free loop over contiguous arrays."""
     e_n, n_n = pos.shape[0], pos.shape[1]
     counts = np.zeros((e_n, n_n), dtype=np.int64)
     r2 = radius * radius
+    ux, uy, d2s = work[0], work[1], work[2]
     for e in range(e_n):
+        uc = ucount[e]
+        for u in range(uc):
+            ux[u] = upos[e, u, 0]
+            uy[u] = upos[e, u, 1]
         for i in range(n_n):
             px, py = pos[e, i, 0], pos[e, i, 1]
+            for u in range(uc):
+                dx = px - ux[u]
+                dy = py - uy[u]
+                d2s[u] = dx * dx + dy * dy
             c = 0
-            for u in range(ucount[e]):
-                dx = px - upos[e, u, 0]
-                dy = py - upos[e, u, 1]
-                d2 = dx * dx + dy * dy
+            for u in range(uc):
+                d2 = d2s[u]
                 if d2 <= r2:
                     # insertion keeps (distance, column) ascending
                     j = c

@@ -295,7 +295,8 @@ def _local_graphs_numba(
     dist2 = _scratch("dist2", (e, n, u), torch.float32).numpy()
     pos_np = pos.contiguous().numpy()
     upos_np = upos.contiguous().numpy()
-    own = _kernels.near_lists(pos_np, upos_np, ucount, float(obs_radius), order, dist2)
+    work = _scratch("near_work", (3, u), torch.float32).numpy()
+    own = _kernels.near_lists(pos_np, upos_np, ucount, float(obs_radius), order, dist2, work)
     counts = own
     if relay_hops:
         level = _scratch("relay_level", (n,), torch.int64).numpy()
