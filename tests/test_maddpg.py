@@ -146,6 +146,70 @@ def test_replay_buffer_wraps_around() -> None:
         ReplayBuffer(0, 2, 3, 1, 4)
 
 
+def test_replay_buffer_rollback_undoes_adds_since_mark() -> None:
+    buf = ReplayBuffer(capacity=5, num_agents=1, local_dim=1, k_pad=1, state_dim=1)
+
+    def batch(start: int, e: int = 2) -> dict[str, torch.Tensor]:
+        ids = torch.arange(start, start + e, dtype=torch.float32)
+        out = {
+            "local": ids.view(e, 1, 1), "amask": torch.ones(e, 1, 2, dtype=bool),
+            "free": torch.ones(e, 1, dtype=bool), "state": ids.view(e, 1),
+            "action": torch.ones(e, 1, dtype=torch.long), "reward": ids.view(e, 1),
+            "done": torch.zeros(e, dtype=bool),
+        }  # fmt: skip
+        out.update({f"next_{k}": out[k] for k in ReplayBuffer.NEXT})
+        return out
+
+    buf.add(batch(0))
+    buf.add(batch(2))
+    buf.rollback()  # no mark: nothing to undo
+    assert (len(buf), buf.pos) == (4, 4)
+    before = {k: v.clone() for k, v in buf.data.items()}
+    buf.mark()
+    buf.add(batch(4))  # wraps: overwrites row 0
+    buf.add(batch(6))  # overwrites rows 1 and 2
+    buf.rollback()
+    assert (len(buf), buf.pos) == (4, 4)
+    assert all(torch.equal(before[k][:4], v[:4]) for k, v in buf.data.items())
+
+
+def test_interrupt_mid_iteration_resumes_to_a_straight_run(tmp_path: Path, monkeypatch) -> None:
+    real_step, calls = tm.maddpg_step, []
+
+    def interrupted(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2 * TINY_MADDPG.updates_per_iteration + 1:  # in iteration 3
+            raise KeyboardInterrupt("SIGTERM")
+        return real_step(*args, **kwargs)
+
+    monkeypatch.setattr(tm, "maddpg_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        fit(tmp_path / "a", 5, checkpoint_every_s=1e9)
+    monkeypatch.setattr(tm, "maddpg_step", real_step)
+    saved = read_checkpoint(tmp_path / "a" / "checkpoint.pt", algo="maddpg")
+    assert saved["iteration"] == 2
+    replay = torch.load(tmp_path / "a" / "replay.pt", weights_only=True)
+    assert replay["iteration"] == 2 and replay["buffer"]["size"] == 2 * 2 * TINY.horizon
+    fit(tmp_path / "a", 3, resume=True)
+    fit(tmp_path / "b", 3)
+    a = read_checkpoint(tmp_path / "a" / "checkpoint.pt", algo="maddpg")
+    b = read_checkpoint(tmp_path / "b" / "checkpoint.pt", algo="maddpg")
+    for key in ("actor", "critic", "target_actor", "target_critic"):
+        for name, tensor in a[key].items():
+            assert torch.equal(tensor, b[key][name]), f"{key}.{name}"
+
+
+def test_resume_without_its_replay_is_an_error_unless_allowed(tmp_path: Path) -> None:
+    fit(tmp_path, 1)
+    torch.save({"iteration": 0, "buffer": {}}, tmp_path / "replay.pt")
+    with pytest.raises(ValueError, match="from iteration 0, the checkpoint from 1.*--allow-emp"):
+        fit(tmp_path, 2, resume=True)
+    (tmp_path / "replay.pt").unlink()
+    with pytest.raises(ValueError, match="replay.pt is missing; --allow-empty-replay"):
+        fit(tmp_path, 2, resume=True)
+    assert fit(tmp_path, 2, resume=True, allow_empty_replay=True)["iteration"] == 2
+
+
 # ----------------------------------------------------------------- training machinery
 def test_run_writes_checkpoint_csv_and_resumes_exactly(tmp_path: Path) -> None:
     result = fit(tmp_path / "a", 2)

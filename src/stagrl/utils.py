@@ -109,7 +109,11 @@ def atomic_write(
     rename it into place: a failure never leaves a half-written file, and the old one
     stays until replaced."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    # the writer's pid in the name: a later start removes it only once this process is gone
+    # (stagrl.outputs.remove_stale_temps)
+    fd, tmp = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp"
+    )
     try:
         umask = os.umask(0)
         os.umask(umask)

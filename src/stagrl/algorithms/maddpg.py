@@ -199,7 +199,11 @@ class ReplayBuffer:
     [C, N, K_pad+1], ``free`` [C, N], ``state`` [C, S] zero-padded global state, ``action``
     [C, N], ``reward`` [C, N], ``done`` [C], and ``next_local``, ``next_amask``,
     ``next_free``, ``next_state``. :meth:`add` writes a batch of E rows at the write
-    position and wraps around, overwriting the oldest."""
+    position and wraps around, overwriting the oldest.
+
+    :meth:`mark` starts a journal of what later :meth:`add` calls overwrite, and
+    :meth:`rollback` undoes them: an interrupted iteration's transitions are taken out
+    again, so the buffer written beside the checkpoint is the checkpoint's."""
 
     FIELDS = ("local", "amask", "free", "state", "action", "reward", "done")
     NEXT = ("local", "amask", "free", "state")
@@ -225,6 +229,21 @@ class ReplayBuffer:
         self.capacity = capacity
         self.pos = 0  # next row to write
         self.size = 0  # rows holding data
+        self._journal: tuple[int, int, list[tuple[Tensor, dict[str, Tensor]]]] | None = None
+
+    def mark(self) -> None:
+        """Remember the buffer as it is now (:meth:`rollback` returns to it)."""
+        self._journal = (self.pos, self.size, [])
+
+    def rollback(self) -> None:
+        """Undo every :meth:`add` since :meth:`mark` (no-op without a mark)."""
+        if self._journal is None:
+            return
+        pos, size, undo = self._journal
+        for rows, old in reversed(undo):
+            for key, value in old.items():
+                self.data[key][rows] = value
+        self.pos, self.size, self._journal = pos, size, None
 
     def __len__(self) -> int:
         return self.size
@@ -245,7 +264,12 @@ class ReplayBuffer:
                     f"replay field {key}: expected shape {[e, *store.shape[1:]]}, "
                     f"got {list(value.shape)}"
                 )
-            store[rows] = value.to(store.dtype)
+        if self._journal is not None:  # keep the rows about to be overwritten
+            filled = rows[rows < self.size]
+            old = {k: v[filled].clone() for k, v in self.data.items()}
+            self._journal[2].append((filled, old))
+        for key, store in self.data.items():
+            store[rows] = batch[key].to(store.dtype)
         self.pos = (self.pos + e) % self.capacity
         self.size = min(self.size + e, self.capacity)
 

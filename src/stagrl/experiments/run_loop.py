@@ -37,6 +37,8 @@ from stagrl.algorithms.ppo import NonFiniteError, PPOConfig, check_parameters
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.experiments.evaluate import EVAL_SEED, run_episodes
+from stagrl.limits import check_memory, env_bytes
+from stagrl.outputs import prepare_dir
 from stagrl.policies.learned import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -111,7 +113,9 @@ class Trainer(Protocol):
     ``state_dict``/``load_state_dict``); ``collect`` rolls out one iteration's episodes and
     returns ``(data, info["episode"], row extras)``; ``update`` learns from the data and
     returns the row's loss terms and diagnostics; ``after_save(snapshot, out, complete)``
-    writes what goes beside the checkpoint (``complete``: the learner's data matches it)."""
+    writes what goes beside the checkpoint (``complete``: the learner's data matches it);
+    ``memory`` estimates the bytes its collect and update hold (``{what drives it: bytes}``,
+    :mod:`stagrl.limits`), checked before anything is allocated or written."""
 
     trainer: str
     config: tuple[str, str, type]
@@ -121,6 +125,7 @@ class Trainer(Protocol):
     def update(self, data, learner): ...
     def after_eval(self, learner) -> None: ...
     def after_save(self, snapshot, out, complete) -> None: ...
+    def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]: ...
 
 
 def rng_state(generator: torch.Generator) -> dict[str, Any]:
@@ -157,6 +162,18 @@ def run(
         out, rc.resume, algo, rc.seed, spec, scenario, algo_config, actor_config, critic_config,
         plugin.config,
     )  # fmt: skip
+    # -- bounds: refuse what cannot fit before any file or tensor is made
+    check_memory(
+        {
+            "--num-envs, --agents, --rate or horizon": env_bytes(cfg.num_envs, scenario),
+            **plugin.memory(scenario, cfg, actor_config, critic_config),
+            "--eval-episodes": env_bytes(rc.eval_episodes, scenario) if rc.eval_every else 0,
+        },
+        "this training run",
+    )
+    created = not out.exists()
+    new_folder = created or not any(out.iterdir())
+    prepare_dir(out, "--out")  # creates it; removes temps of an interrupted write
     torch.manual_seed(rc.seed)
     learner = plugin.make_learner(
         spec, scenario, cfg, actor_config, critic_config, rc.seed, out, saved
@@ -172,9 +189,14 @@ def run(
         "actor_config": actor_config.to_dict(),
         "critic_config": critic_config.to_dict(),
     }
-    log = RunLog(out, csv_path, it, env_steps, rc.resume)
-    write_run_config(out, configs)
-    env = SwarmEnv(scenario, num_envs=cfg.num_envs)
+    try:
+        log = RunLog(out, csv_path, it, env_steps, rc.resume)
+        write_run_config(out, configs)
+        env = SwarmEnv(scenario, num_envs=cfg.num_envs)
+    except BaseException:
+        if new_folder:
+            _discard_new_run(out, created)
+        raise
     t_start = time.perf_counter()
 
     def wall() -> float:
@@ -198,6 +220,7 @@ def run(
         dynamic_ncols=True,
     )  # fmt: skip
     restore = _sigterm_as_interrupt()
+    failed = False
     try:
         while not over():
             check_parameters(learner.nets, f" before iteration {it + 1}")
@@ -260,14 +283,26 @@ def run(
             f"training stopped: {exc}; last good checkpoint {ckpt_path} "
             f"(iteration {snapshot['iteration']})"
         ) from None
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         if snapshot["iteration"] > on_disk or not ckpt_path.exists():
             save(snapshot, complete)
+        why = f" by {exc.args[0]}" if exc.args else ""
+        print(
+            f"stagrl: interrupted{why}: wrote {ckpt_path} (iteration {snapshot['iteration']});"
+            " the same command with --resume continues the run",
+            file=sys.stderr, flush=True,
+        )  # fmt: skip
+        raise
+    except BaseException:
+        failed = True
         raise
     finally:
         restore()
         bar.close()
         log.close(configs, row)
+        if failed and new_folder and not ckpt_path.exists():
+            # nothing half-written: a new run that made no checkpoint
+            _discard_new_run(out, created)
     if snapshot["iteration"] > on_disk or not ckpt_path.exists():
         save(snapshot, True)
     return {
@@ -286,10 +321,24 @@ def _sigterm_as_interrupt():
         return lambda: None
 
     def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
+        raise KeyboardInterrupt(signal.Signals(signum).name)
 
     previous = signal.signal(signal.SIGTERM, handler)
     return lambda: signal.signal(signal.SIGTERM, previous)
+
+
+def _discard_new_run(out: Path, created: bool) -> None:
+    """Remove what a new run wrote before it failed (no checkpoint: nothing to resume)."""
+    import shutil
+
+    for name in (PROGRESS, "config.json", f".{PROGRESS}.tmp"):
+        (out / name).unlink(missing_ok=True)
+    shutil.rmtree(out / "tb", ignore_errors=True)
+    if created:
+        try:
+            out.rmdir()  # only if empty
+        except OSError:
+            pass
 
 
 def train_seeds(seed: int, iteration: int, num_envs: int) -> list[int]:
@@ -357,7 +406,7 @@ def resolve_configs(
 ):  # fmt: skip
     """The run's checkpoint (``None`` for a new run) and its configs: taken from the
     checkpoint on resume (given ones must match), defaults otherwise, input widths
-    calibrated for a new run of an algorithm that needs it; creates ``out``.
+    calibrated for a new run of an algorithm that needs it.
     ``algo_config``: (name, checkpoint key, class) of the trainer's own config."""
     ckpt_path = out / CHECKPOINT
     saved: dict[str, Any] | None = None
@@ -388,7 +437,6 @@ def resolve_configs(
     ):
         if not isinstance(value, want):
             raise ValueError(f"{name} must be a {want.__name__}, got {type(value).__name__}")
-    out.mkdir(parents=True, exist_ok=True)
     return saved, scenario, cfg, actor_config, critic_config
 
 

@@ -46,6 +46,7 @@ from stagrl.experiments.run_loop import (
     set_rng,
     train_seeds,
 )
+from stagrl.limits import rollout_bytes
 
 __all__ = [
     "ABLATIONS",
@@ -90,7 +91,6 @@ def apply_ablation(
     if which == "actor":
         return type(actor_config).from_dict({**actor_config.to_dict(), **changes}), critic_config
     return actor_config, type(critic_config).from_dict({**critic_config.to_dict(), **changes})
-
 
 
 # ---------------------------------------------------------------------- the trainer
@@ -169,6 +169,9 @@ class PPOTrainer:
     def after_save(self, snapshot, out, complete) -> None:
         pass
 
+    def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]:
+        return {"--num-envs (the rollout)": rollout_bytes(cfg.num_envs, scenario)}
+
 
 # ---------------------------------------------------------------------- collect / evaluate
 def collect(
@@ -244,7 +247,6 @@ def collect_decisions(
     return buffer.finish(), info["episode"]
 
 
-
 @dataclass
 class Learner:
     """What training changes: the networks, their optimisers, the value normaliser and the
@@ -289,5 +291,3 @@ class Learner:
         self.critic_optim.load_state_dict(state["critic_optim"])
         self.value_norm.load_state_dict(state["value_norm"])
         set_rng(state["rng"], self.generator)
-
-

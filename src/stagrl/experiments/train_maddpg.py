@@ -10,10 +10,16 @@ So ``iterations`` counts the same env steps as PPO: 64 iterations x 8 envs x 300
 
 Checkpoint: the ``stagrl-checkpoint`` format with ``maddpg`` (the MADDPGConfig) in place
 of ``ppo`` and the target networks ``target_actor`` / ``target_critic`` beside the nets.
-The replay buffer is too large for it (up to ~2.5 GB at the defaults), so it goes to
-``out_dir/replay.pt`` whenever the checkpoint is written to disk; ``resume`` reloads it when
-it belongs to the checkpoint's iteration (otherwise it says so and starts with an empty
-buffer, filled again before updates resume).
+The replay buffer is too large for it (:func:`stagrl.limits.replay_bytes`: about 2.6 GB,
+2.4 GiB, for N = 30 at the defaults: ``buffer_size`` x ~51 kB), so it goes to
+``out_dir/replay.pt`` whenever the checkpoint is written to disk, the checkpoint first.
+An interrupt (SIGINT, SIGTERM) or a NaN in mid-iteration takes that iteration's
+transitions out of the buffer again (:meth:`ReplayBuffer.rollback`) before writing it, so
+the pair always matches.
+``resume`` reloads it and requires that it belongs to the checkpoint's iteration: only a
+kill between the two writes can break that, and then resuming is an error unless
+``allow_empty_replay`` (``--allow-empty-replay``) accepts an empty buffer, filled again
+before updates resume.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ from stagrl.algorithms.maddpg import (
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.experiments.run_loop import RunConfig, rng_state, run, save_checkpoint, set_rng
+from stagrl.limits import replay_bytes
 from stagrl.models.mlp import global_input, local_dim, local_input, state_dim
 
 REPLAY = "replay.pt"
@@ -102,14 +109,17 @@ def train_maddpg(
     eval_every: int = 10,
     eval_episodes: int = 16,
     checkpoint_every_s: float = 300.0,
+    allow_empty_replay: bool = False,
 ) -> dict[str, Any]:
     """Train MADDPG until ``iterations`` iterations or ``minutes`` in all (as
-    :func:`stagrl.experiments.train.train`, whose return value this mirrors)."""
+    :func:`stagrl.experiments.train.train`, whose return value this mirrors).
+    ``allow_empty_replay``: on resume, a missing or mismatched ``replay.pt`` starts an
+    empty buffer instead of being an error."""
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
         eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
     )  # fmt: skip
-    plugin = MADDPGTrainer()
+    plugin = MADDPGTrainer(allow_empty_replay)
     return run(plugin, algo, scenario, maddpg_config, actor_config, critic_config, out_dir, rc)
 
 
@@ -120,6 +130,17 @@ class MADDPGTrainer:
 
     trainer = "maddpg"
     config = ("MADDPG config", "maddpg", MADDPGConfig)
+
+    def __init__(self, allow_empty_replay: bool = False) -> None:
+        self.allow_empty_replay = allow_empty_replay
+
+    def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]:
+        n, k_pad = scenario.num_agents, actor_config.k_pad
+        full = replay_bytes(cfg.buffer_size, n, local_dim(k_pad), k_pad,
+                            state_dim(n, critic_config.task_cap))  # fmt: skip
+        # the buffer, its copy while replay.pt is written, one iteration's undo journal
+        journal = full * min(1.0, cfg.num_envs * scenario.horizon / cfg.buffer_size)
+        return {"--maddpg buffer_size (the replay)": int(2 * full + journal)}
 
     def make_learner(self, spec, scenario, cfg, actor_config, critic_config, seed, out, saved):
         actor = spec.make_actor(actor_config, scenario)
@@ -141,10 +162,13 @@ class MADDPGTrainer:
         )
         if saved is not None:
             learner.load_state_dict(saved)
-            _load_replay(self.buffer, Path(out) / REPLAY, saved["iteration"])
+            _load_replay(
+                self.buffer, Path(out) / REPLAY, saved["iteration"], self.allow_empty_replay
+            )
         return learner
 
     def collect(self, env, learner, seeds, env_steps):
+        self.buffer.mark()  # an interrupted iteration's transitions can be taken out again
         episode, diag = collect(
             env, learner, self.buffer, seeds, env_steps, self.cfg, self.k_pad, self.cap
         )
@@ -157,10 +181,12 @@ class MADDPGTrainer:
         learner.actor.pop_counters()
 
     def after_save(self, snapshot, out, complete) -> None:
-        # the replay goes with the checkpoint only when it holds exactly its data
-        if complete:
-            payload = {"iteration": snapshot["iteration"], "buffer": self.buffer.state_dict()}
-            save_checkpoint(payload, Path(out) / REPLAY)
+        # the replay goes with the checkpoint holding exactly its data: an interrupted
+        # iteration's transitions are taken out first
+        if not complete:
+            self.buffer.rollback()
+        payload = {"iteration": snapshot["iteration"], "buffer": self.buffer.state_dict()}
+        save_checkpoint(payload, Path(out) / REPLAY)
 
 
 # ---------------------------------------------------------------------- collect / update
@@ -247,9 +273,13 @@ def _update(
     return out
 
 
-def _load_replay(buffer: ReplayBuffer, path: Path, iteration: int) -> None:
-    """Refill ``buffer`` from ``path`` when it was written with the checkpoint."""
+def _load_replay(buffer: ReplayBuffer, path: Path, iteration: int, allow_empty: bool) -> None:
+    """Refill ``buffer`` from ``path``, written with the checkpoint of ``iteration``; a
+    missing or mismatched file is an error unless ``allow_empty``."""
+    accept = "--allow-empty-replay resumes with an empty replay buffer"
     if not path.is_file():
+        if not allow_empty:
+            raise ValueError(f"replay buffer {path} is missing; {accept}")
         print(f"stagrl: {path} not found; resuming with an empty replay buffer", file=sys.stderr)
         return
     try:
@@ -257,6 +287,11 @@ def _load_replay(buffer: ReplayBuffer, path: Path, iteration: int) -> None:
     except Exception as exc:
         raise ValueError(f"replay buffer {path} is corrupt ({type(exc).__name__})") from exc
     if data.get("iteration") != iteration:
+        if not allow_empty:
+            raise ValueError(
+                f"replay buffer {path} is from iteration {data.get('iteration')}, the "
+                f"checkpoint from {iteration} (killed between the two writes); {accept}"
+            )
         print(
             f"stagrl: {path} is from iteration {data.get('iteration')}, the checkpoint from "
             f"{iteration}; resuming with an empty replay buffer",
