@@ -110,16 +110,26 @@ def train(
     eval_every: int = 10,
     eval_episodes: int = 16,
     checkpoint_every_s: float = 300.0,
+    allow_empty_replay: bool = False,
 ) -> dict[str, Any]:
-    """Train ``algo`` with PPO until ``iterations`` iterations or ``minutes`` of training in
-    all (both None: until interrupted); the run settings are those of
+    """Train ``algo`` with its registered trainer (PPO; MADDPG for ``"maddpg"``, whose
+    config then goes in ``ppo_config``) until ``iterations`` iterations or ``minutes`` of
+    training in all (both None: until interrupted); the run settings are those of
     :class:`~stagrl.experiments.run_loop.RunConfig`. Returns ``{"iteration", "env_steps",
-    "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off."""
+    "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off.
+    ``allow_empty_replay`` (MADDPG): resume even when ``replay.pt`` is missing or belongs to
+    another iteration, with an empty replay buffer."""
+    from stagrl.experiments.trainers import trainer_for  # the registry imports this module
+
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
         eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
     )  # fmt: skip
-    return run(PPOTrainer(), algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
+    cls = trainer_for(algo)
+    if allow_empty_replay and cls.trainer != "maddpg":
+        raise ValueError(f"--allow-empty-replay applies to maddpg, not {algo}")
+    plugin = cls(allow_empty_replay) if cls.trainer == "maddpg" else cls()
+    return run(plugin, algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
 
 
 class PPOTrainer:
