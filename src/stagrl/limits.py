@@ -139,15 +139,15 @@ def fmt_seconds(s: float) -> str:
 
 def check_memory(parts: Mapping[str, int], what: str) -> int:
     """``ValueError`` naming the largest part unless the sum fits :func:`memory_limit`.
-    ``parts``: ``{"the flag or field that drives it": bytes}``."""
+    ``parts``: ``{"the flags or fields that drive it": bytes}``."""
     total = sum(parts.values())
     limit = memory_limit()
     if total > limit:
         worst = max(parts, key=parts.__getitem__)
         raise ValueError(
-            f"{what} needs about {fmt_bytes(total)} of memory ({worst}: "
-            f"{fmt_bytes(parts[worst])}), above the limit of {fmt_bytes(limit)} "
-            f"(80% of the available memory, or {MEMORY_ENV}); lower {worst}"
+            f"{what} needs about {fmt_bytes(total)} of memory ({fmt_bytes(parts[worst])} "
+            f"from {worst}), above the limit of {fmt_bytes(limit)} (80% of the memory "
+            f"available now; {MEMORY_ENV} sets it); lower {worst}"
         )
     return total
 

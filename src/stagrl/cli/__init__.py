@@ -78,6 +78,14 @@ def _one_line(message: str) -> str:
     return re.sub(r"\s*\n\s*", " ", str(message)).strip()
 
 
+_LOWER = "lower --num-envs, --episodes, --agents, --rate or horizon"
+
+
+def _error(message: str) -> int:
+    print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+    return EXIT_USAGE
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``stagrl`` command; returns the exit status (2 for bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -91,8 +99,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help / --version
         return exc.code if isinstance(exc.code, int) else 0
     except (UsageError, ValueError) as exc:
-        print(f"{PROG}: error: {_one_line(str(exc))}", file=sys.stderr)
-        return EXIT_USAGE
+        return _error(str(exc))
+    except MemoryError as exc:  # the estimate (stagrl.limits) let it through: last resort
+        return _error(f"out of memory ({_one_line(str(exc)) or 'MemoryError'}); {_LOWER}")
+    except RuntimeError as exc:
+        if "alloc" not in str(exc).lower():
+            raise
+        return _error(f"out of memory ({_one_line(str(exc))[:200]}); {_LOWER}")
+    except OSError as exc:  # a file we were given or told to write
+        where = f"{exc.filename}: " if exc.filename else ""
+        return _error(f"{where}{exc.strerror or _one_line(str(exc))}")
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return 130

@@ -7,6 +7,8 @@ from typing import Any
 
 from stagrl.algorithms import ALGORITHMS
 from stagrl.cli.common import check_policies, parse_set
+from stagrl.config import ScenarioConfig
+from stagrl.limits import check_memory, check_time, env_bytes
 
 
 def add_parser(sub: Any) -> None:
@@ -62,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.target == "policy":
         check_policies([args.policy])
+        config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+        check_memory({"--agents or --rate": env_bytes(1, config)}, "this benchmark")
         bench_policy(
             args.policy, args.agents, args.rate, repeats=args.repeats, checkpoint=args.checkpoint
         )
@@ -71,6 +75,12 @@ def run(args: argparse.Namespace) -> int:
 
         if importlib.util.find_spec("torchrl") is None:
             raise ValueError("--torchrl needs the torchrl package: pip install 'stagrl[torchrl]'")
+    config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+    for e in args.num_envs:
+        if e <= 0:
+            raise ValueError(f"--num-envs must be positive integers, got {e}")
+        check_memory({"--num-envs": env_bytes(e, config)}, f"--num-envs {e}")
+        check_time(float(e) * args.steps * args.agents, f"--num-envs {e}", "--num-envs or --steps")
     bench_env(
         num_envs=args.num_envs,
         steps=args.steps,

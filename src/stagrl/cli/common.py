@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import math
 import sys
 from collections.abc import Sequence
 from dataclasses import fields
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from stagrl.config import ScenarioConfig
+from stagrl.outputs import check_dir, prepare_file
 from stagrl.policies import POLICIES
 
 PROG = "stagrl"
@@ -172,18 +174,27 @@ def learned_kwargs(args: argparse.Namespace, names: Sequence[str]) -> dict[str, 
 
 
 def check_out_path(path: Path, flag: str) -> None:
-    """Fail before a long run, not after it, when the output cannot be written there."""
-    if path.is_dir():
-        raise ValueError(f"{flag} {path} is a directory; expected a file path")
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise ValueError(f"{flag} {path}: folder {parent} does not exist")
+    """Fail before a long run, not after it, when the output cannot be written there: the
+    one output rule (:mod:`stagrl.outputs`): missing parent folders are created, then the
+    folder must be writable."""
+    prepare_file(path, flag)
 
 
-def check_out_dir(path: Path) -> None:
-    """``--out`` names a run folder: a file there is an error."""
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"--out {path} is a file; expected a folder")
+def check_out_dir(path: Path, flag: str = "--out") -> None:
+    """``--out`` names a folder: it, or its nearest existing parent, must be a writable
+    folder (created when the run starts)."""
+    check_dir(path, flag)
+
+
+def check_positive(args: argparse.Namespace, *flags: str, zero: bool = False) -> None:
+    """``ValueError`` naming the first ``--flag`` whose value is not > 0 (>= 0: ``zero``)."""
+    for flag in flags:
+        value = getattr(args, flag.lstrip("-").replace("-", "_"))
+        if value is None:
+            continue
+        bad = value < 0 if zero else value <= 0
+        if bad or (isinstance(value, float) and not math.isfinite(value)):
+            raise ValueError(f"{flag} must be {'>= 0' if zero else '> 0'}, got {value}")
 
 
 def progress_mode(args: argparse.Namespace) -> bool | str:

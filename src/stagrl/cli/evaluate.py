@@ -13,6 +13,7 @@ from stagrl.cli.common import (
     build_config,
     check_out_path,
     check_policies,
+    check_positive,
     fields_epilog,
     learned_kwargs,
     parse_policy_opts,
@@ -26,6 +27,7 @@ from stagrl.experiments.evaluate import (
     results_payload,
     write_json,
 )
+from stagrl.limits import check_evaluation
 from stagrl.policies import POLICIES, default_policies
 
 
@@ -34,7 +36,7 @@ def add_parser(sub: Any) -> None:
         "evaluate",
         help="rank allocators on held-out episodes beside the paper's numbers",
         description="Evaluate allocators on episodes seed, seed+1, ... and print TCR / ART / "
-        "ACR with 95%% CIs beside the paper's Table 2 / Table 3 numbers where they exist.",
+        "ACR with 95% CIs beside the paper's Table 2 / Table 3 numbers where they exist.",
         epilog=fields_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -99,11 +101,12 @@ def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     names = args.policy if args.policy else default_policies()
     check_policies(names)
+    check_positive(args, "--episodes", "--num-envs", "--offline-episodes")
+    check_positive(args, "--seed", zero=True)
+    check_evaluation(config, args.episodes, args.num_envs, policies=len(set(names)))
     if args.json is not None:
         check_out_path(args.json, "--json")
     progress = progress_mode(args)
-    if args.offline_episodes <= 0:
-        raise ValueError(f"--offline-episodes must be > 0, got {args.offline_episodes}")
     t0 = time.perf_counter()
     kwargs = learned_kwargs(args, names)
     for name, opts in parse_policy_opts(args.policy_opt, names).items():

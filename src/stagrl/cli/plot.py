@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import parse_value
+from stagrl.cli.common import check_out_path, parse_value
 
 
 def add_parser(sub: Any) -> None:
@@ -37,7 +37,11 @@ def run(args: argparse.Namespace) -> int:
         name, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
-        refs[name] = float(parse_value(value))
+        number = parse_value(value)
+        if not isinstance(number, int | float) or isinstance(number, bool):
+            raise ValueError(f"--reference {item}: TCR must be a number, got {value!r}")
+        refs[name] = float(number)
+    check_out_path(args.out, "--out")
     path = training_curve(args.runs, args.out, labels=args.label, references=refs, x=args.x)
     print(f"wrote {path}")
     return 0

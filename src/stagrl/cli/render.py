@@ -17,6 +17,7 @@ from stagrl.cli.common import (
     progress_mode,
 )
 from stagrl.experiments.evaluate import EVAL_SEED
+from stagrl.limits import check_evaluation
 from stagrl.policies import POLICIES, make_policy
 
 
@@ -54,6 +55,7 @@ def add_parser(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     check_policies([args.policy])
+    check_evaluation(config, 1, 1, what="this episode")
     policy = make_policy(
         args.policy, config, **learned_kwargs(args, [args.policy]).get(args.policy, {})
     )

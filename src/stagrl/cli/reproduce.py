@@ -7,8 +7,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_policies
+from stagrl.cli.common import check_policies, check_positive
+from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import EVAL_SEED, OFFLINE_EPISODES
+from stagrl.limits import check_memory, check_time, env_bytes
+from stagrl.outputs import prepare_dir
 
 
 def add_parser(sub: Any) -> None:
@@ -112,13 +115,25 @@ def run(args: argparse.Namespace) -> int:
         print(line, file=sys.stderr if line.startswith("stagrl: notice") else sys.stdout)
 
     check_policies(args.policy or [])
+    check_positive(args, "--episodes", "--offline-episodes", "--shard-size", "--workers")
+    workers = default_workers() if args.workers is None else args.workers
+    # the largest cell (Table 3: N = 60, lambda = 0.8), one shard in each worker at once
+    episodes = args.episodes or 500
+    shard = min(args.shard_size, episodes)
+    largest = ScenarioConfig(num_agents=60, arrival_rate=0.8)
+    check_memory(
+        {"--shard-size x --workers": min(workers, 64) * env_bytes(shard, largest)},
+        "this sweep",
+    )
+    check_time(float(episodes) * largest.horizon * largest.num_agents, "one cell", "--episodes")
+    prepare_dir(args.out, "--out")
     reproduce(
         [args.target],
         out=args.out,
         episodes=args.episodes,
         quick=args.quick,
         seed=args.seed,
-        workers=default_workers() if args.workers is None else args.workers,
+        workers=workers,
         shard_size=args.shard_size,
         ray_address=args.ray,
         checkpoint=args.checkpoint,

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from stagrl.cli.common import (
     add_scenario_args,
     build_config,
     check_out_dir,
+    check_positive,
     fields_epilog,
     fields_help,
     parse_set,
@@ -46,8 +48,9 @@ def add_parser(sub: Any) -> None:
         help="train a learned allocator with PPO or MADDPG (checkpoint, progress.csv, TB)",
         description="Train ALGO on batched episodes; writes DIR/checkpoint.pt (atomically, "
         "every few minutes and at the end), DIR/progress.csv and DIR/tb. --minutes and "
-        "--iterations count the whole run, including what ran before a --resume. One "
-        "iteration is num_envs episodes, whatever the trainer.",
+        "--iterations count the whole run, including what ran before a --resume; with "
+        "neither it runs until interrupted. SIGINT and SIGTERM write the last completed "
+        "iteration. One iteration is num_envs episodes, whatever the trainer.",
         epilog="\n".join(epilog) + "\n\n" + fields_epilog(),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -98,6 +101,13 @@ def add_parser(sub: Any) -> None:
         help="continue the run in DIR; omitted scenario/PPO/ablation options are taken from "
         "its checkpoint, given ones must match it",
     )
+    tr.add_argument(
+        "--allow-empty-replay",
+        action="store_true",
+        help="ALGO maddpg with --resume: go on with an empty replay buffer when DIR/replay.pt "
+        "is missing or from another iteration (otherwise an error). replay.pt is "
+        "buffer_size x ~51 kB at N = 30 (about 2.6 GB at the defaults; docs/training-notes.md)",
+    )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -107,6 +117,10 @@ def run(args: argparse.Namespace) -> int:
 
     key, config_cls = trainer_for(args.algo).config[1:]
     check_out_dir(args.out)
+    check_positive(args, "--minutes", "--iterations", "--checkpoint-minutes", "--eval-episodes")
+    check_positive(args, "--eval-every", "--seed", zero=True)
+    if args.allow_empty_replay and key != "maddpg":
+        raise ValueError(f"--allow-empty-replay applies to maddpg, not {args.algo}")
     # on --resume, what is not given comes from the checkpoint (None)
     scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
     scenario = build_config(args) if scenario_given or not args.resume else None
@@ -125,8 +139,12 @@ def run(args: argparse.Namespace) -> int:
     actor_cfg = critic_cfg = None
     if args.ablation is not None or not args.resume:
         actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
-    if args.checkpoint_minutes <= 0:
-        raise ValueError(f"--checkpoint-minutes must be > 0, got {args.checkpoint_minutes}")
+    if args.minutes is None and args.iterations is None:
+        print(
+            "stagrl: notice: neither --minutes nor --iterations: training runs until "
+            "interrupted (Ctrl-C or SIGTERM writes the last completed iteration)",
+            file=sys.stderr, flush=True,
+        )  # fmt: skip
     result = train(
         args.algo,
         scenario,
@@ -142,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         checkpoint_every_s=60.0 * args.checkpoint_minutes,
+        allow_empty_replay=args.allow_empty_replay,
     )
     last = result["last"]
     line = f"iteration {result['iteration']}, {result['env_steps']} env-steps, "

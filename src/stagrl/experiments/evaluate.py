@@ -17,6 +17,7 @@ import datetime
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from functools import lru_cache
@@ -68,13 +69,15 @@ def run_episodes(
     episodes: int,
     seed: int,
     num_envs: int = 250,
-    progress: bool = True,
+    progress: bool | str = True,
 ) -> dict[str, np.ndarray]:
     """Run episodes ``seed + i`` for ``i = 0 .. episodes - 1`` in batches of ``num_envs``.
 
     ``policy`` is a :class:`Policy` or a registered name. Returns ``{metric: [episodes]}``
     (float64, episode order = seed order; NaN where a metric is undefined, e.g. TCR of an
     episode in which no task was resolved), with the keys of ``info["episode"]``.
+    ``progress``: True, a bar; ``"lines"``, one line per batch of ``num_envs`` episodes on
+    stderr (done, ETA, TCR so far) for logs; False, quiet.
     """
     if not isinstance(config, ScenarioConfig):
         raise ValueError(f"config must be a ScenarioConfig, got {type(config).__name__}")
@@ -91,10 +94,12 @@ def run_episodes(
         desc=policy.name or type(policy).__name__,
         unit="env-step",
         unit_scale=True,
-        disable=not progress,
+        disable=progress is not True,
         leave=False,
     )
     env_config = policy.env_config(config)  # config itself unless it reads an optional key
+    name = policy.name or type(policy).__name__
+    t0 = time.perf_counter()
     with bar, torch.inference_mode():
         for start in range(0, episodes, num_envs):
             batch = min(num_envs, episodes - start)
@@ -113,6 +118,8 @@ def run_episodes(
                 )
             for key, value in info["episode"].items():
                 chunks.setdefault(key, []).append(value.detach().cpu().double().numpy())
+            if progress == "lines":
+                _progress_line(name, start + batch, episodes, time.perf_counter() - t0, chunks)
     return {key: np.concatenate(parts) for key, parts in chunks.items()}
 
 
@@ -124,13 +131,28 @@ def episodes_for(name: str, episodes: int, offline_episodes: int | None) -> int:
     return episodes
 
 
+def _progress_line(
+    name: str, done: int, episodes: int, seconds: float, chunks: Mapping[str, list[np.ndarray]]
+) -> None:
+    """One line on stderr after each batch (``progress="lines"``: stderr is a log, not a
+    terminal): episodes done, elapsed time, ETA and the TCR so far."""
+    eta = seconds * (episodes - done) / done
+    tcr = np.concatenate(chunks["tcr"]) if "tcr" in chunks else np.array([np.nan])
+    mean = float(np.nanmean(tcr)) if np.isfinite(tcr).any() else math.nan
+    print(
+        f"{name}: {done}/{episodes} episodes, {seconds:.1f} s, ETA {eta:.1f} s; "
+        f"TCR so far {mean:.1f}%",
+        file=sys.stderr, flush=True,
+    )  # fmt: skip
+
+
 def evaluate(
     policy_names: Sequence[str],
     config: ScenarioConfig,
     episodes: int,
     seed: int = EVAL_SEED,
     num_envs: int = 250,
-    progress: bool = True,
+    progress: bool | str = True,
     policy_kwargs: Mapping[str, Mapping[str, Any]] | None = None,
     offline_episodes: int | None = None,
 ) -> dict[str, dict[str, Any]]:

@@ -88,6 +88,15 @@ def apply_ablation(
     if name not in ABLATIONS:
         raise ValueError(f"unknown ablation {name!r}; known: {', '.join(ABLATIONS)}")
     which, changes = ABLATIONS[name]
+    base = actor_config if which == "actor" else critic_config
+    missing = [k for k in changes if k not in base.to_dict()]
+    if missing:
+        known = {"actor": actor_config.to_dict(), "critic": critic_config.to_dict()}
+        fits = [n for n, (w, c) in ABLATIONS.items() if all(k in known[w] for k in c)]
+        raise ValueError(
+            f"--ablation {name} does not apply to {algo} (its {which} has no {missing[0]}); "
+            f"ablations of {algo}: {', '.join(fits) or 'none'}"
+        )
     if which == "actor":
         return type(actor_config).from_dict({**actor_config.to_dict(), **changes}), critic_config
     return actor_config, type(critic_config).from_dict({**critic_config.to_dict(), **changes})
@@ -180,7 +189,7 @@ class PPOTrainer:
         pass
 
     def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]:
-        return {"--num-envs (the rollout)": rollout_bytes(cfg.num_envs, scenario)}
+        return {"--num-envs": rollout_bytes(cfg.num_envs, scenario)}
 
 
 # ---------------------------------------------------------------------- collect / evaluate

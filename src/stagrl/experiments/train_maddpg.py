@@ -127,7 +127,7 @@ class MADDPGTrainer:
                             state_dim(n, critic_config.task_cap))  # fmt: skip
         # the buffer, its copy while replay.pt is written, one iteration's undo journal
         journal = full * min(1.0, cfg.num_envs * scenario.horizon / cfg.buffer_size)
-        return {"--maddpg buffer_size (the replay)": int(2 * full + journal)}
+        return {"--maddpg buffer_size": int(2 * full + journal)}
 
     def make_learner(self, spec, scenario, cfg, actor_config, critic_config, seed, out, saved):
         actor = spec.make_actor(actor_config, scenario)
