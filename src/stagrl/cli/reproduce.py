@@ -7,11 +7,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_policies, check_positive
+from stagrl.cli.common import check_out_dir, check_policies, check_positive, progress_mode
 from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import EVAL_SEED, OFFLINE_EPISODES
 from stagrl.limits import check_memory, check_time, env_bytes
-from stagrl.outputs import prepare_dir
 
 
 def add_parser(sub: Any) -> None:
@@ -109,7 +108,7 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stagrl.experiments.reproduce import default_workers, reproduce
+    from stagrl.experiments.reproduce import default_workers
 
     def log(line: str) -> None:
         print(line, file=sys.stderr if line.startswith("stagrl: notice") else sys.stdout)
@@ -122,11 +121,27 @@ def run(args: argparse.Namespace) -> int:
     shard = min(args.shard_size, episodes)
     largest = ScenarioConfig(num_agents=60, arrival_rate=0.8)
     check_memory(
-        {"--shard-size x --workers": min(workers, 64) * env_bytes(shard, largest)},
+        {"--shard-size x --workers": workers * env_bytes(shard, largest)},
         "this sweep",
     )
     check_time(float(episodes) * largest.horizon * largest.num_agents, "one cell", "--episodes")
-    prepare_dir(args.out, "--out")
+    check_out_dir(args.out)
+    try:
+        _reproduce(args, workers, log)
+    except KeyboardInterrupt as exc:
+        why = f" by {exc.args[0]}" if exc.args else ""
+        print(
+            f"stagrl: interrupted{why}: the finished cells are kept in {args.out}/<table>/cells "
+            "and the workers stopped; the same command goes on from there",
+            file=sys.stderr, flush=True,
+        )  # fmt: skip
+        raise
+    return 0
+
+
+def _reproduce(args: argparse.Namespace, workers: int, log: Any) -> None:
+    from stagrl.experiments.reproduce import reproduce
+
     reproduce(
         [args.target],
         out=args.out,
@@ -139,10 +154,9 @@ def run(args: argparse.Namespace) -> int:
         checkpoint=args.checkpoint,
         checkpoint_dir=args.checkpoint_dir,
         threads=args.threads,
-        progress=not args.no_progress and sys.stderr.isatty(),
+        progress=progress_mode(args),
         command="stagrl " + " ".join(args.argv),
         log=log,
         offline_episodes=args.offline_episodes,
         policies=args.policy,
     )
-    return 0

@@ -1,4 +1,9 @@
-"""Worker processes that end with their parent.
+"""Processes that end cleanly: SIGTERM handled as SIGINT, and workers that end with their
+parent.
+
+:func:`sigterm_as_interrupt`: while a long command runs, SIGTERM (what ``timeout``,
+Docker and Slurm send) raises ``KeyboardInterrupt`` as Ctrl-C does, so the same code
+writes what is finished and stops the workers.
 
 A worker pool's processes outlive a parent killed with SIGKILL (nothing runs in the parent
 to stop them), each holding its envs and models. :func:`die_with_parent` is the pool's
@@ -22,6 +27,21 @@ import threading
 import time
 
 POLL_S = 0.5
+
+
+def sigterm_as_interrupt():
+    """Handle SIGTERM as SIGINT (``KeyboardInterrupt("SIGTERM")``) until the returned
+    function is called; a no-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
 PR_SET_PDEATHSIG = 1
 
 

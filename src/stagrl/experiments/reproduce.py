@@ -56,6 +56,8 @@ from stagrl.experiments.evaluate import (
     run_episodes,
     write_json,
 )
+from stagrl.experiments.lifecycle import die_with_parent, sigterm_as_interrupt
+from stagrl.outputs import remove_stale_temps
 from stagrl.policies import POLICIES, make_policy
 from stagrl.policies.learned import DEFAULT_CHECKPOINT, read_checkpoint, repo_root
 from stagrl.utils import atomic_write
@@ -436,7 +438,8 @@ def _run_inline(cells, shards, threads, done) -> None:
         done(s, run_shard(*_shard_args(cells[s.cell], s, threads)))
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent: int) -> None:
+    die_with_parent(parent)  # also when the parent is killed with SIGKILL
     torch.set_num_threads(threads)
 
 
@@ -446,7 +449,7 @@ def _run_pool(cells, shards, threads, done, workers: int) -> None:
 
     ctx = mp.get_context("spawn")  # no fork of a parent holding torch/OpenMP threads
     pool = ProcessPoolExecutor(
-        workers, mp_context=ctx, initializer=_init_worker, initargs=(threads,)
+        workers, mp_context=ctx, initializer=_init_worker, initargs=(threads, os.getpid())
     )
     try:
         futures = {
@@ -556,10 +559,13 @@ def run_cells(
     workers: int = 1,
     ray_address: str | None = None,
     threads: int = 1,
-    progress: bool = False,
+    progress: bool | str = False,
 ) -> dict[str, Any]:
     """Evaluate every cell of ``tables`` not already written under ``out`` and attach the
-    results to the rows. Returns sweep statistics for the manifest."""
+    results to the rows. Returns sweep statistics for the manifest. ``progress``: True, a
+    bar; ``"lines"``, one line per finished cell on stderr (for logs); False, quiet."""
+    for table in tables:  # temps of cells being written when a run was killed
+        remove_stale_temps(out / table / "cells")
     unique: dict[str, Cell] = {}
     where: dict[str, list[tuple[str, Row]]] = {}
     for table, rows in tables.items():
@@ -585,9 +591,10 @@ def run_cells(
         total=sum(c.episodes for c in todo),
         desc="reproduce",
         unit="episode",
-        disable=not progress,
+        disable=progress is not True,
         dynamic_ncols=True,
     )
+    total_eps, done_eps, t_start = sum(c.episodes for c in todo), [0], time.perf_counter()
 
     def write(ident: str, payload: dict) -> None:
         for table, row in where[ident]:
@@ -609,6 +616,18 @@ def run_cells(
         write(idents[s.cell], _cell_payload(cell, per, seconds))  # atomic, per cell
         results[idents[s.cell]] = {"per_episode": per, "seconds": seconds, "resumed": False}
         del parts[s.cell]
+        done_eps[0] += cell.episodes
+        if progress == "lines":
+            elapsed = time.perf_counter() - t_start
+            eta = elapsed * (total_eps - done_eps[0]) / done_eps[0]
+            tcr = per.get("tcr", np.array([np.nan]))
+            mean = float(np.nanmean(tcr)) if np.isfinite(tcr).any() else float("nan")
+            print(
+                f"reproduce: cell {cell.key} done ({len(results)}/{len(unique)} cells, "
+                f"{done_eps[0]}/{total_eps} episodes computed), {elapsed / 60:.1f} min, ETA "
+                f"{eta / 60:.1f} min; TCR {mean:.1f}%",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
 
     t0 = time.perf_counter()
     with bar:
@@ -1116,7 +1135,7 @@ def reproduce(
     checkpoint: str | Path | None = None,
     checkpoint_dir: str | Path | None = None,
     threads: int = 1,
-    progress: bool = False,
+    progress: bool | str = False,
     policies: Sequence[str] | None = None,
     command: str | None = None,
     log: Callable[[str], None] = print,
@@ -1166,13 +1185,18 @@ def reproduce(
     if "fig2" in targets and not ckpt.is_file():
         raise ValueError(f"Figure 2 needs an STA-GRL checkpoint; {_display(ckpt)} not found")
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # of tables and figures being written when a run was killed
     for line in notices:
         log(f"stagrl: notice: {line}")
 
     artefacts: dict[str, Any] = {}
     sweep = None
     if tables:
-        sweep = run_cells(tables, out, shard_size, workers, ray_address, threads, progress)
+        restore = sigterm_as_interrupt()  # SIGTERM: finished cells kept, workers stopped
+        try:
+            sweep = run_cells(tables, out, shard_size, workers, ray_address, threads, progress)
+        finally:
+            restore()
     writers = {"table2": table2_md, "table3": table3_md, "table4": table4_md}
     for table, rows in tables.items():
         head, body = _csv_rows(rows, table)

@@ -19,9 +19,7 @@ import csv
 import math
 import os
 import random
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +35,7 @@ from stagrl.algorithms.ppo import NonFiniteError, PPOConfig, check_parameters
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.experiments.evaluate import EVAL_SEED, run_episodes
+from stagrl.experiments.lifecycle import sigterm_as_interrupt
 from stagrl.limits import check_memory, env_bytes
 from stagrl.outputs import prepare_dir
 from stagrl.policies.learned import (
@@ -219,7 +218,7 @@ def run(
         total=rc.iterations, initial=it, unit="it", desc=algo, disable=rc.progress is not True,
         dynamic_ncols=True,
     )  # fmt: skip
-    restore = _sigterm_as_interrupt()
+    restore = sigterm_as_interrupt()  # SIGTERM writes the last iteration too
     failed = False
     try:
         while not over():
@@ -312,19 +311,6 @@ def run(
         "checkpoint": str(ckpt_path),
         "last": row,
     }
-
-
-def _sigterm_as_interrupt():
-    """While the loop runs, SIGTERM (``timeout``, Docker, Slurm) is handled as SIGINT: the
-    last completed iteration is written. Returns the function that restores the handler."""
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt(signal.Signals(signum).name)
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    return lambda: signal.signal(signal.SIGTERM, previous)
 
 
 def _discard_new_run(out: Path, created: bool) -> None:
