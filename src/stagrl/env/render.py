@@ -2,11 +2,13 @@
 
 Drawn per frame (world coordinates in metres, ``[0, L]^2``):
 
-- agents as triangles with a heading arrow, filled by state: grey idle (free, flying home),
-  black travelling to a target, blue serving; a faint circle of radius R_obs around each;
+- agents as triangles filled by state: grey idle (free, flying home), black travelling
+  to a target, a larger blue one serving (inside its task's hollow blue square); a
+  heading arrow in the agent's colour while it flies (none while it serves and hovers);
+  a faint circle of radius R_obs around each;
 - open tasks (arrived, nobody serving) as discs coloured by time to deadline
   tau_rem in ``[0, deadline_max]`` s (red = urgent; colour bar on the right);
-- in-service tasks as blue squares;
+- in-service tasks as hollow blue squares;
 - a line from every agent to its current target task;
 - a title with the time, and completed / expired / open task counts.
 
@@ -56,7 +58,8 @@ AGENT_COLOURS = np.array(
         [0.12, 0.35, 0.85, 1.0],  # serving
     ]
 )
-SERVED_FACE = (0.12, 0.35, 0.85, 0.25)
+SERVED_FACE = (1.0, 1.0, 1.0, 0.0)  # hollow: the serving UAV inside stays visible
+AGENT_SIZES = np.array([30.0, 30.0, 70.0])  # idle, travelling, serving (points^2)
 URGENCY_CMAP = "RdYlGn"  # low tau_rem (urgent) red, high green
 EMPTY = np.zeros((0, 2))
 COLOURS = 255  # GIF palette size; one index stays free for "unchanged pixel" transparency
@@ -114,11 +117,11 @@ class FrameRenderer:
         self.served_tasks = ax.scatter(
             EMPTY[:, 0],
             EMPTY[:, 1],
-            s=110,
+            s=150,
             marker="s",
             facecolors=SERVED_FACE,
             edgecolors=AGENT_COLOURS[2],
-            linewidths=1.0,
+            linewidths=1.3,
             zorder=3,
         )
         self.agents = ax.scatter(
@@ -134,9 +137,9 @@ class FrameRenderer:
             angles="xy",
             scale_units="xy",
             scale=1.0,
-            width=0.004,
+            width=0.003,
             color="k",
-            zorder=5,
+            zorder=3.5,  # under the triangles: an arrow never hides a UAV's state
         )
         self.title = ax.set_title("", fontsize=9)
 
@@ -147,7 +150,38 @@ class FrameRenderer:
         handles = [
             Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[0], label="UAV idle"),
             Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[1], label="UAV to target"),
-            Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[2], label="UAV serving"),
+            Line2D(
+                [],
+                [],
+                ls="",
+                marker="^",
+                ms=8,
+                mec="white",
+                color=AGENT_COLOURS[2],
+                label="UAV serving",
+            ),
+            Line2D(
+                [],
+                [],
+                ls="-",
+                lw=1.2,
+                marker=">",
+                ms=4,
+                markevery=[-1],
+                color=AGENT_COLOURS[1],
+                label="heading (flying UAV)",
+            ),
+            Line2D(
+                [],
+                [],
+                ls="",
+                marker="o",
+                ms=5,
+                mfc=(0.95, 0.55, 0.2),
+                mec="k",
+                mew=0.3,
+                label="open task",
+            ),
             Line2D(
                 [],
                 [],
@@ -217,6 +251,10 @@ class FrameRenderer:
         state = np.where(serving, 2, np.where(target.numpy() >= 0, 1, 0))
         self.agents.set_offsets(pos)
         self.agents.set_facecolor(AGENT_COLOURS[state])
+        self.agents.set_sizes(AGENT_SIZES[state])
+        arrow_colours = AGENT_COLOURS[state].copy()
+        arrow_colours[serving, 3] = 0.0  # a serving UAV hovers: no heading drawn
+        self.headings.set_facecolor(arrow_colours)
         self.headings.set_offsets(pos)
         self.headings.set_UVC(self.arrow * np.cos(heading), self.arrow * np.sin(heading))
         has = (target >= 0).numpy()
