@@ -71,7 +71,14 @@ def add_parser(sub: Any) -> None:
         help=f"train an ablated model: one of {', '.join(ABLATIONS)}",
     )
     tr.add_argument(
-        "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (8)"
+        "--recipe",
+        default=None,
+        metavar="NAME",
+        help="ALGO stagrl: 'paper' (the paper's observation, reward and training) or 'ours' "
+        "(docs/training-notes.md); --set/--ppo still override it",
+    )
+    tr.add_argument(
+        "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (64)"
     )
     tr.add_argument("--seed", type=int, default=0, metavar="S", help="training seed (default 0)")
     for key, config_cls, algos in options:
@@ -112,6 +119,7 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from stagrl.algorithms import get_algorithm
     from stagrl.experiments.train import apply_ablation, train
     from stagrl.experiments.trainers import TRAINERS, trainer_for
 
@@ -121,6 +129,19 @@ def run(args: argparse.Namespace) -> int:
     check_positive(args, "--eval-every", "--seed", zero=True)
     if args.allow_empty_replay and key != "maddpg":
         raise ValueError(f"--allow-empty-replay applies to maddpg, not {args.algo}")
+    chosen = None
+    if args.recipe is not None:
+        from stagrl.experiments.train import recipe
+
+        if args.algo != "stagrl":
+            raise ValueError(f"--recipe applies to stagrl, not {args.algo}")
+        chosen = recipe(args.recipe)
+        # the recipe's settings, except those the user's --set / --ppo give
+        for flag, changes in (("set", chosen.scenario), ("ppo", chosen.ppo)):
+            given = getattr(args, flag) or []
+            mine = set(parse_set(given))
+            extra = [f"{k}={v}" for k, v in changes.items() if k not in mine]
+            setattr(args, flag, extra + list(given))
     # on --resume, what is not given comes from the checkpoint (None)
     scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
     scenario = build_config(args) if scenario_given or not args.resume else None
@@ -137,8 +158,13 @@ def run(args: argparse.Namespace) -> int:
         changes["num_envs"] = args.num_envs
     algo_config = config_cls.from_dict(changes) if changes or not args.resume else None
     actor_cfg = critic_cfg = None
-    if args.ablation is not None or not args.resume:
-        actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation)
+    if args.ablation is not None or not args.resume or chosen is not None:
+        spec = get_algorithm(args.algo)
+        actor_cfg, critic_cfg = spec.actor_config(), spec.critic_config()
+        if chosen is not None:
+            actor_cfg = actor_cfg.replace(**chosen.actor)
+            critic_cfg = critic_cfg.replace(**chosen.critic)
+        actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation, actor_cfg, critic_cfg)
     if args.minutes is None and args.iterations is None:
         print(
             "stagrl: notice: neither --minutes nor --iterations: training runs until "

@@ -126,8 +126,17 @@ class ActorPolicy(Policy):
         self.actor = actor
         self.deterministic = deterministic
         self.checkpoint: Path | None = None
+        # the observation options the actor was trained with (ours: relayed information)
+        self._relay_hops = config.relay_hops
         self._state: dict[str, torch.Tensor] | None = None
         self._shape: tuple[int, int] | None = None
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
+        """``config`` with the relay option the actor was trained with, if it had one and
+        ``config`` has none (ours: ``ScenarioConfig.relay_hops``)."""
+        if self._relay_hops and not config.relay_hops:
+            return config.replace(relay_hops=self._relay_hops)
+        return config
 
     def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
         self._state = None
@@ -180,6 +189,7 @@ class LearnedPolicy(ActorPolicy):
         data = read_checkpoint(path, algo=self.algo)
         super().__init__(config, build_actor(data, f"checkpoint {path}"), deterministic)
         self.checkpoint = path
+        self._relay_hops = int(data.get("scenario", {}).get("relay_hops", 0))
 
     @classmethod
     def available(cls) -> bool:
