@@ -171,58 +171,83 @@ def return_curves(
 def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = "") -> Path:
     """The paper's Figure 2: one agent's attention to three tasks over a window.
 
-    ``trace`` (from :func:`stagrl.experiments.reproduce.attention_trace`): ``step`` [T],
-    ``attention`` and ``distance`` [3, T] (NaN while a task is not observed), ``labels``
-    [3], ``expiry_steps`` / ``service_steps`` (label -> step or None) and
+    ``trace`` (from :func:`stagrl.experiments.sweep.figures.attention_trace`): ``step``
+    [T], ``attention`` and ``distance`` [3, T] (NaN while a task is not observed),
+    ``labels`` [3], ``expiry_steps`` / ``service_steps`` (label -> step or None),
     ``switches`` (list of ``(step, label)``: the agent commits to that task, ``label`` is
-    ``"other"`` for a task outside the three).
+    ``"other"`` for a task outside the three), optionally ``observed`` [T] (tasks the agent
+    observes: uniform attention 1/K is drawn) and ``measure`` (whole-episode statistics
+    of :func:`~stagrl.experiments.sweep.figures.attention_measure`, written under the axes).
+
+    The attention axis is scaled to the data (not to [0, 1]) so that small differences
+    show; the events (expiry, service start) are in the legend, never as text that could
+    overlap, and target changes are labelled in staggered rows.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     step = np.asarray(trace["step"])
     att, dist = np.asarray(trace["attention"]), np.asarray(trace["distance"])
     labels = list(trace["labels"])  # type: ignore[arg-type]
     colors = dict(zip(labels, ("C3", "C0", "C2"), strict=False))
-    fig = Figure(figsize=(7, 5.2), dpi=110)
+    fig = Figure(figsize=(7.5, 6.0), dpi=110)
     FigureCanvasAgg(fig)
     top, bottom = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
     for row, label in enumerate(labels):
         top.plot(step, att[row], color=colors[label], label=label, lw=1.6)
         bottom.plot(step, dist[row], color=colors[label], lw=1.2)
+    if trace.get("observed") is not None:
+        k = np.asarray(trace["observed"], dtype=float)
+        uniform = np.where(k > 0, 1.0 / np.maximum(k, 1.0), np.nan)
+        top.plot(step, uniform, color="0.4", ls=(0, (1, 2)), lw=1.2, label="uniform 1/K")
+    events = []
+    for key, what, style in (("expiry_steps", "expires", "--"), ("service_steps", "reached", ":")):
+        for label, s in dict(trace.get(key, {})).items():  # type: ignore[arg-type]
+            if s is not None:
+                events.append((s, f"{label} {what} (step {s})", colors[label], style))
     for ax in (top, bottom):
-        for label, s in dict(trace.get("expiry_steps", {})).items():  # type: ignore[arg-type]
-            if s is not None:
-                ax.axvline(s, color=colors[label], ls="--", lw=1)
-        for label, s in dict(trace.get("service_steps", {})).items():  # type: ignore[arg-type]
-            if s is not None:
-                ax.axvline(s, color=colors[label], ls=":", lw=1)
+        for s, _text, color, style in events:
+            ax.axvline(s, color=color, ls=style, lw=1.2)
         for s, _label in list(trace.get("switches", [])):  # type: ignore[arg-type]
             ax.axvline(s, color="0.2", ls="-", lw=0.6, alpha=0.6)
         ax.grid(alpha=0.3)
-    marks = [
-        (f"{label} {what}", s, label)
-        for key, what in (("expiry_steps", "expires"), ("service_steps", "reached"))
-        for label, s in dict(trace.get(key, {})).items()  # type: ignore[arg-type]
-        if s is not None
-    ]
-    for i, (text, s, label) in enumerate(marks):  # staggered so that marks never overlap
+    lo, hi = np.nanmin(att), np.nanmax(att)
+    if trace.get("observed") is not None and np.isfinite(uniform).any():
+        lo, hi = min(lo, np.nanmin(uniform)), max(hi, np.nanmax(uniform))
+    pad = max(0.02, 0.12 * (hi - lo))
+    top.set_ylim(max(0.0, lo - pad), min(1.0, hi + 2.5 * pad))
+    for i, (s, label) in enumerate(list(trace.get("switches", []))):  # type: ignore[arg-type]
         top.annotate(
-            text,
-            (s, 1.0 - 0.3 * (i % 3)),
-            fontsize=7,
-            rotation=90,
-            va="top",
-            ha="right",
-            color=colors[label],
-        )
-    for s, label in list(trace.get("switches", [])):  # type: ignore[arg-type]
-        top.annotate(f"→ {label}", (s, 0.02), fontsize=7, color="0.2", ha="left")
-    top.set_ylim(0, 1.05)
+            f"→ {label}", (s, 0.97 - 0.08 * (i % 3)), xycoords=("data", "axes fraction"),
+            fontsize=7, color="0.2", ha="left", va="top",
+        )  # fmt: skip
+    handles, names = top.get_legend_handles_labels()
+    for _s, text, color, style in sorted(events):
+        handles.append(Line2D([], [], color=color, ls=style, lw=1.2))
+        names.append(text)
+    if trace.get("switches"):
+        handles.append(Line2D([], [], color="0.2", lw=0.6, alpha=0.6))
+        names.append("agent commits to a task")
+    # in the distance panel's lower part, which the curves leave empty (up close they end)
+    bottom.legend(handles, names, fontsize=7, loc="lower left", ncol=2, framealpha=0.85)
     top.set_ylabel("attention α (head mean)")
-    top.legend(fontsize=8, loc="upper left")
     bottom.set_ylabel("distance to agent (m)")
     bottom.set_xlabel("step")
     top.set_title(title or "Figure 2: attention of one agent to three tasks", fontsize=9)
-    fig.tight_layout()
+    measure = dict(trace.get("measure") or {})  # type: ignore[call-overload]
+    if measure.get("agent_steps"):
+        fig.text(
+            0.01, 0.01,
+            f"Whole episode, {measure['agent_steps']:,} agent-steps with ≥ 2 observed tasks: "
+            f"the most-attended task is the most urgent one in "
+            f"{measure['top_is_most_urgent']:.0f}%\nand the nearest one in "
+            f"{measure['top_is_nearest']:.0f}% (uniform attention: "
+            f"{measure['uniform']:.0f}%); mean spread max − min α = {measure['spread']:.3f} "
+            f"(mean 1/K = {measure['mean_inverse_k']:.3f}).",
+            fontsize=7, color="0.25", va="bottom",
+        )  # fmt: skip
+        fig.tight_layout(rect=(0, 0.06, 1, 1))
+    else:
+        fig.tight_layout()
     return _save_png(fig, out)

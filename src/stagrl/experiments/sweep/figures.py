@@ -151,6 +151,7 @@ def attention_trace(
                 best = (score, s0, i, [int(j) for j in top])
     if best is None:
         raise ValueError(f"no agent observed three tasks for 5 steps in episode {seed}")
+    measure = attention_measure(att, pos, task_pos, deadline, dt)
     _score, s0, agent, tasks = best
     tasks.sort(key=lambda j: deadline[j])
     labels = ["Task A", "Task B", "Task C"]
@@ -187,6 +188,43 @@ def attention_trace(
         "expiry_steps": expiry,
         "service_steps": service,
         "switches": switches,
+        "observed": np.isfinite(att[sl, agent]).sum(-1),  # [W] tasks the agent observes
+        "measure": measure,
+    }
+
+
+def attention_measure(
+    att: np.ndarray, pos: np.ndarray, task_pos: np.ndarray, deadline: np.ndarray, dt: float
+) -> dict[str, float]:
+    """Does attention tell the observed tasks apart? Over every agent-step with at least
+    two observed tasks (``att`` [T, N, M], NaN = not observed): how often (%) the
+    most-attended task is the most urgent one (least time to deadline) and the nearest
+    one, what uniform attention would give (the mean of 1/K), and the mean spread
+    max - min alpha beside the mean 1/K."""
+    urgent = nearest = chance = spread = 0.0
+    count = 0
+    for t in range(att.shape[0]):
+        for i in range(att.shape[1]):
+            js = np.flatnonzero(np.isfinite(att[t, i]))
+            if len(js) < 2:
+                continue
+            alpha = att[t, i, js]
+            top = js[int(np.argmax(alpha))]
+            urgent += float(top == js[int(np.argmin(deadline[js] - t * dt))])
+            dist = np.linalg.norm(task_pos[js] - pos[t, i], axis=-1)
+            nearest += float(top == js[int(np.argmin(dist))])
+            chance += 1.0 / len(js)
+            spread += float(alpha.max() - alpha.min())
+            count += 1
+    if count == 0:
+        return {"agent_steps": 0}
+    return {
+        "agent_steps": count,
+        "top_is_most_urgent": 100.0 * urgent / count,
+        "top_is_nearest": 100.0 * nearest / count,
+        "uniform": 100.0 * chance / count,
+        "spread": spread / count,
+        "mean_inverse_k": chance / count,
     }
 
 
@@ -221,6 +259,7 @@ def figure2(out: Path, ckpt: Path, seed: int) -> dict[str, Any]:
         "expiry_steps",
         "service_steps",
         "switches",
+        "measure",
     )
     return {
         "png": display(png),
