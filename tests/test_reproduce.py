@@ -267,8 +267,8 @@ def test_table4_uses_the_ablation_checkpoints_present(tmp_path: Path) -> None:
         (["table9"], "invalid choice"),
         (["table2", "--checkpoint", "/no/such/stagrl.pt"], "not found"),
         (["table4", "--checkpoint-dir", "/no/such/folder"], "not a folder"),
-        (["table2", "--episodes", "0"], "positive integer"),
-        (["table2", "--shard-size", "-1"], "positive integer"),
+        (["table2", "--episodes", "0"], "--episodes must be > 0"),
+        (["table2", "--shard-size", "-1"], "--shard-size must be > 0"),
         (["table2", "--seed", "5"], "training uses the seeds below"),
     ],
 )

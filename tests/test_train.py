@@ -266,7 +266,7 @@ def test_cli_train_and_resume(tmp_path: Path, capsys) -> None:
     for argv, match in (
         ([*base, "--iterations", "3", "--resume", "--agents", "4"], "another scenario"),
         ([*base, "--iterations", "3"], "already holds a run"),
-        ([*base, "--iterations", "0", "--resume"], "iterations must be a positive"),
+        ([*base, "--iterations", "0", "--resume"], "--iterations must be > 0"),
         ([*base, "--ablation", "nope"], "unknown ablation"),
         (["train", "nope", "--out", str(out)], "unknown algorithm"),
         ([*base, "--minutes", "1", "--iterations", "2"], "not allowed with argument"),
