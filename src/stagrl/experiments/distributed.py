@@ -6,17 +6,22 @@ run it by reference), optionally with a file it reads (``ship``: path and sha256
 Ray worker on another machine lacks: the Ray executor puts its bytes in the object store
 once per file and passes them as the call's last argument. Each result goes to
 ``done(job, result)`` as it arrives (completion order, not submission order). An
-interrupt stops the running jobs; what ``done`` has recorded is kept.
+interrupt stops the running jobs (pool workers terminated, Ray tasks cancelled); what
+``done`` has recorded is kept. Pool workers also end when the parent is killed outright
+(:func:`stagrl.experiments.lifecycle.die_with_parent`).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import torch
+
+from stagrl.experiments.lifecycle import die_with_parent
 
 Done = Callable[["Job", Any], None]
 
@@ -46,7 +51,8 @@ class InlineExecutor:
             done(job, fn(*job.args))
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, parent: int) -> None:
+    die_with_parent(parent)  # also when the parent is killed with SIGKILL
     torch.set_num_threads(threads)
 
 
@@ -62,7 +68,10 @@ class PoolExecutor:
 
         ctx = mp.get_context("spawn")  # no fork of a parent holding torch/OpenMP threads
         pool = ProcessPoolExecutor(
-            self.workers, mp_context=ctx, initializer=_init_worker, initargs=(self.threads,)
+            self.workers,
+            mp_context=ctx,
+            initializer=_init_worker,
+            initargs=(self.threads, os.getpid()),
         )
         try:
             futures = {pool.submit(fn, *job.args): job for job in jobs}

@@ -43,6 +43,7 @@ import torch
 from stagrl.config import ScenarioConfig
 from stagrl.experiments.distributed import import_ray
 from stagrl.experiments.evaluate import EVAL_SEED, OFFLINE_EPISODES, _jsonable, write_json
+from stagrl.experiments.lifecycle import sigterm_as_interrupt
 from stagrl.experiments.sweep.cells import run_cells, run_shard
 from stagrl.experiments.sweep.figures import FIG1_ALGOS, FIG2_WINDOW, figure1, figure2
 from stagrl.experiments.sweep.files import display, sha256_file
@@ -61,6 +62,7 @@ from stagrl.experiments.sweep.plan import (
     plan_tables,
 )
 from stagrl.experiments.sweep.tables import MARKDOWN, csv_rows, write_csv
+from stagrl.outputs import remove_stale_temps
 from stagrl.policies.learned import DEFAULT_CHECKPOINT, read_checkpoint, repo_root
 from stagrl.utils import atomic_write
 
@@ -140,7 +142,7 @@ def reproduce(
     checkpoint: str | Path | None = None,
     checkpoint_dir: str | Path | None = None,
     threads: int = 1,
-    progress: bool = False,
+    progress: bool | str = False,
     policies: Sequence[str] | None = None,
     command: str | None = None,
     log: Callable[[str], None] = print,
@@ -184,13 +186,18 @@ def reproduce(
     if "fig2" in targets and not ckpt.is_file():
         raise ValueError(f"Figure 2 needs an STA-GRL checkpoint; {display(ckpt)} not found")
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temps(out)  # of tables and figures being written when a run was killed
     for line in notices:
         log(f"stagrl: notice: {line}")
 
     artefacts: dict[str, Any] = {}
     sweep = None
     if tables:
-        sweep = run_cells(tables, out, shard_size, workers, ray_address, threads, progress)
+        restore = sigterm_as_interrupt()  # SIGTERM: finished cells kept, workers stopped
+        try:
+            sweep = run_cells(tables, out, shard_size, workers, ray_address, threads, progress)
+        finally:
+            restore()
     for table, rows in tables.items():
         head, body = csv_rows(rows, table)
         write_csv(out / f"{table}.csv", head, body)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import sys
 import tempfile
 import time
 from collections.abc import Mapping, Sequence
@@ -32,6 +33,7 @@ from stagrl.experiments.distributed import Job, make_executor
 from stagrl.experiments.evaluate import _jsonable, run_episodes, write_json
 from stagrl.experiments.sweep.files import display, sha256_file
 from stagrl.experiments.sweep.plan import Cell, Row
+from stagrl.outputs import remove_stale_temps
 from stagrl.policies import POLICIES, make_policy
 from stagrl.utils import atomic_write
 
@@ -151,10 +153,13 @@ def run_cells(
     workers: int = 1,
     ray_address: str | None = None,
     threads: int = 1,
-    progress: bool = False,
+    progress: bool | str = False,
 ) -> dict[str, Any]:
     """Evaluate every cell of ``tables`` not already written under ``out`` and attach the
-    results to the rows. Returns sweep statistics for the manifest."""
+    results to the rows. Returns sweep statistics for the manifest. ``progress``: True, a
+    bar; ``"lines"``, one line per finished cell on stderr (for logs); False, quiet."""
+    for table in tables:  # temps of cells being written when a run was killed
+        remove_stale_temps(out / table / "cells")
     unique: dict[str, Cell] = {}
     where: dict[str, list[tuple[str, Row]]] = {}
     for table, rows in tables.items():
@@ -180,9 +185,10 @@ def run_cells(
         total=sum(c.episodes for c in todo),
         desc="reproduce",
         unit="episode",
-        disable=not progress,
+        disable=progress is not True,
         dynamic_ncols=True,
     )
+    total_eps, done_eps, t_start = sum(c.episodes for c in todo), [0], time.perf_counter()
 
     def write(ident: str, payload: dict) -> None:
         for table, row in where[ident]:
@@ -205,6 +211,18 @@ def run_cells(
         write(idents[s.cell], cell_payload(cell, per, seconds))  # atomic, per cell
         results[idents[s.cell]] = {"per_episode": per, "seconds": seconds, "resumed": False}
         del parts[s.cell]
+        done_eps[0] += cell.episodes
+        if progress == "lines":
+            elapsed = time.perf_counter() - t_start
+            eta = elapsed * (total_eps - done_eps[0]) / done_eps[0]
+            tcr = per.get("tcr", np.array([np.nan]))
+            mean = float(np.nanmean(tcr)) if np.isfinite(tcr).any() else float("nan")
+            print(
+                f"reproduce: cell {cell.key} done ({len(results)}/{len(unique)} cells, "
+                f"{done_eps[0]}/{total_eps} episodes computed), {elapsed / 60:.1f} min, ETA "
+                f"{eta / 60:.1f} min; TCR {mean:.1f}%",
+                file=sys.stderr, flush=True,
+            )  # fmt: skip
 
     t0 = time.perf_counter()
     with bar:
