@@ -7,8 +7,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_policies
+from stagrl.cli.common import check_out_dir, check_policies, check_positive, progress_mode
+from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import EVAL_SEED, OFFLINE_EPISODES
+from stagrl.limits import check_memory, check_time, env_bytes
 
 
 def add_parser(sub: Any) -> None:
@@ -106,28 +108,55 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stagrl.experiments.reproduce import default_workers, reproduce
+    from stagrl.experiments.reproduce import default_workers
 
     def log(line: str) -> None:
         print(line, file=sys.stderr if line.startswith("stagrl: notice") else sys.stdout)
 
     check_policies(args.policy or [])
+    check_positive(args, "--episodes", "--offline-episodes", "--shard-size", "--workers")
+    workers = default_workers() if args.workers is None else args.workers
+    # the largest cell (Table 3: N = 60, lambda = 0.8), one shard in each worker at once
+    episodes = args.episodes or 500
+    shard = min(args.shard_size, episodes)
+    largest = ScenarioConfig(num_agents=60, arrival_rate=0.8)
+    check_memory(
+        {"--shard-size x --workers": workers * env_bytes(shard, largest)},
+        "this sweep",
+    )
+    check_time(float(episodes) * largest.horizon * largest.num_agents, "one cell", "--episodes")
+    check_out_dir(args.out)
+    try:
+        _reproduce(args, workers, log)
+    except KeyboardInterrupt as exc:
+        why = f" by {exc.args[0]}" if exc.args else ""
+        print(
+            f"stagrl: interrupted{why}: the finished cells are kept in {args.out}/<table>/cells "
+            "and the workers stopped; the same command goes on from there",
+            file=sys.stderr, flush=True,
+        )  # fmt: skip
+        raise
+    return 0
+
+
+def _reproduce(args: argparse.Namespace, workers: int, log: Any) -> None:
+    from stagrl.experiments.reproduce import reproduce
+
     reproduce(
         [args.target],
         out=args.out,
         episodes=args.episodes,
         quick=args.quick,
         seed=args.seed,
-        workers=default_workers() if args.workers is None else args.workers,
+        workers=workers,
         shard_size=args.shard_size,
         ray_address=args.ray,
         checkpoint=args.checkpoint,
         checkpoint_dir=args.checkpoint_dir,
         threads=args.threads,
-        progress=not args.no_progress and sys.stderr.isatty(),
+        progress=progress_mode(args),
         command="stagrl " + " ".join(args.argv),
         log=log,
         offline_episodes=args.offline_episodes,
         policies=args.policy,
     )
-    return 0

@@ -68,9 +68,6 @@ from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, 
 
 KEEP = -2  # step_global: leave the agent as it is
 RELEASE = -1  # step_global: drop any travelling target and idle
-# step_global: TOWARD - k (<= -3) = idle like RELEASE, but fly to the position of episode task
-# id k (arrived or not) instead of home: the waypoint of offline planners (clairvoyant)
-TOWARD = -3
 
 
 class SwarmEnv:
@@ -168,19 +165,18 @@ class SwarmEnv:
         new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
         return self._advance(new_target)
 
-    def step_global(self, assignment: torch.Tensor):
+    def step_global(self, assignment: torch.Tensor, waypoint: torch.Tensor | None = None):
         """Advance one step with a centralised assignment ``[E, N]``: ``j >= 0`` sends the
         agent to column j of ``obs["global_tasks"]`` (re-targeting a travelling agent is
-        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is, and
-        ``TOWARD - k`` (``<= -3``) makes it idle flying to the position of task id ``k`` of
-        the episode (arrived or not) instead of home. Agents in service are never changed."""
+        allowed), ``RELEASE (-1)`` makes it idle, ``KEEP (-2)`` leaves it as it is. Agents in
+        service are never changed. ``waypoint [E, N]`` (optional): a task id ``k >= 0`` of
+        the episode (arrived or not) makes a released agent idle flying to that task's
+        position instead of home (the waypoint of offline planners, e.g. clairvoyant); -1
+        = home."""
         obs = self._require_obs()
         assignment = self._check_actions(assignment)
         width = obs["global_task_id"].shape[1]
-        toward = assignment <= TOWARD  # [E, N] waypoint actions
-        bad = assignment >= width
-        if bool(toward.any()):
-            bad |= toward & (TOWARD - assignment >= self.tasks.count.unsqueeze(1))
+        bad = (assignment >= width) | (assignment < KEEP)
         col = assignment.clamp(0, max(width - 1, 0))
         if width:
             gid = obs["global_task_id"].gather(1, col)  # [E, N]
@@ -193,17 +189,27 @@ class SwarmEnv:
             ei, ai = (int(v) for v in bad.nonzero()[0])
             raise ValueError(
                 f"global assignment {int(assignment[ei, ai])} invalid for env {ei} agent {ai}:"
-                f" expected -2, -1, a column of an unserved task in 0..{width - 1} or"
-                f" TOWARD - k for a task id k in 0..{int(self.tasks.count[ei]) - 1}"
+                f" expected -2, -1 or a column of an unserved task in 0..{width - 1}"
             )
         new_target = torch.where(
             assignment >= 0, gid, torch.where(assignment == RELEASE, -1, self.target)
         )
         new_target = torch.where(self.in_service, self.target, new_target)
+        if waypoint is None:
+            return self._advance(new_target)
+        waypoint = self._check_actions(waypoint)
+        toward = (waypoint >= 0) & ~self.in_service  # [E, N]
+        wrong = (waypoint >= 0) & (assignment != RELEASE)
+        wrong |= (waypoint < -1) | (waypoint >= self.tasks.count.unsqueeze(1))
+        if bool(wrong.any()):
+            ei, ai = (int(v) for v in wrong.nonzero()[0])
+            raise ValueError(
+                f"waypoint {int(waypoint[ei, ai])} invalid for env {ei} agent {ai}: expected -1"
+                f" or a task id in 0..{int(self.tasks.count[ei]) - 1} for a released agent"
+            )
         if not bool(toward.any()):
             return self._advance(new_target)
-        new_target = torch.where(toward & ~self.in_service, -1, new_target)
-        return self._advance(new_target, torch.where(toward, TOWARD - assignment, -1))
+        return self._advance(new_target, torch.where(toward, waypoint, -1))
 
     def _require_obs(self) -> dict[str, torch.Tensor]:
         if self._obs is None:
@@ -247,7 +253,7 @@ class SwarmEnv:
 
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         home = self.home  # [E, N, 2] where idle agents fly
-        if waypoint is not None:  # step_global's TOWARD actions (task ids, -1 none)
+        if waypoint is not None:  # step_global's waypoints (task ids, -1 none)
             wpos = tk.pos[self._rows, waypoint.clamp_min(0)]  # [E, N, 2]
             home = torch.where((waypoint >= 0).unsqueeze(-1), wpos, home)
         goal = torch.where(has.unsqueeze(-1), tk.pos[self._rows, tgt], home)  # [E, N, 2]
@@ -386,33 +392,29 @@ class SwarmEnv:
         e, n = self.num_envs, self.num_agents
         rows = self._rows
         # global list: every arrived task that is open (unstarted or in service)
-        open_ = (self.status <= IN_SERVICE) & (tk.arrival <= self.t)  # [E, M]
-        gidx, gvalid = ob.compact(open_, self.backend)  # [E, A]
-        width = gidx.shape[1]
-        # one padding row at column A (zero features, id -1) that padded slots point to
-        gidx_p = torch.cat([gidx, torch.zeros(e, 1, dtype=torch.long)], 1)  # [E, A+1]
-        gvalid_p = torch.cat([gvalid, torch.zeros(e, 1, dtype=torch.bool)], 1)
-        gpos = tk.pos[rows, gidx_p] * gvalid_p.unsqueeze(-1)  # [E, A+1, 2] metres
-        gbusy = (self.status.gather(1, gidx_p) == IN_SERVICE) & gvalid_p  # [E, A+1]
-        gserv = tk.service.gather(1, gidx_p)
-        grem = tk.deadline.gather(1, gidx_p) - self.t
-        gfeat = torch.empty(e, width + 1, ob.GLOBAL_TASK_FEATURES)  # [E, A+1, 6]
-        ob.task_features(gpos, gserv, grem, cfg.world_size, self.time_scale, out=gfeat[..., :5])
-        gfeat[..., 5] = gbusy
-        gfeat.mul_(gvalid_p.unsqueeze(-1))
-        gid_p = torch.where(gvalid_p, gidx_p, -1)  # [E, A+1]
+        gl = ob.global_list(
+            self.status,
+            tk.arrival,
+            tk.deadline,
+            tk.service,
+            tk.pos,
+            self.target,
+            self.t,
+            cfg.world_size,
+            self.time_scale,
+            IN_SERVICE,
+            self.backend,
+        )
+        gvalid, gfeat, gpos, gid_p = gl["gvalid"], gl["gfeat"], gl["gpos"], gl["gid"]
+        width = gvalid.shape[1]
 
-        # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first
-        ucol, uvalid = ob.compact(
-            gvalid & ~gbusy[:, :width], self.backend
-        )  # [E, U] global-list columns
-        upos = gpos.gather(1, ucol.unsqueeze(-1).expand(-1, -1, 2))  # [E, U, 2]
-        # (ours) with relay_hops: then the tasks heard from neighbours, flagged relayed
+        # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
+        # (ours) with relay_hops, then the tasks heard from neighbours, flagged relayed
         lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
             self.pos,
-            upos,
-            uvalid,
-            ucol,
+            gl["upos"],
+            gl["uvalid"],
+            gl["ucol"],
             gfeat,
             gpos,
             gid_p,
@@ -426,15 +428,7 @@ class SwarmEnv:
         self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
         self.metrics.add("dropped", self._dropped)
 
-        # where each agent's target sits in the global list
-        where = torch.full((e, self.num_task_slots), -1, dtype=torch.long)
-        where.scatter_(
-            1,
-            torch.where(gvalid, gidx, self.num_task_slots - 1),
-            self._arange(width).expand_as(gidx),
-        )
-        where[:, -1] = -1
-        gtarget = torch.where(self.target >= 0, where.gather(1, self.target.clamp_min(0)), -1)
+        gtarget = gl["gtarget"]  # where each agent's target sits in the global list
 
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
         tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]

@@ -47,6 +47,7 @@ from stagrl.experiments.run_loop import (
     set_rng,
     train_seeds,
 )
+from stagrl.limits import rollout_bytes
 from stagrl.policies.base import Policy
 
 __all__ = [
@@ -131,6 +132,15 @@ def apply_ablation(
     if name not in ABLATIONS:
         raise ValueError(f"unknown ablation {name!r}; known: {', '.join(ABLATIONS)}")
     which, changes = ABLATIONS[name]
+    base = actor_config if which == "actor" else critic_config
+    missing = [k for k in changes if k not in base.to_dict()]
+    if missing:
+        known = {"actor": actor_config.to_dict(), "critic": critic_config.to_dict()}
+        fits = [n for n, (w, c) in ABLATIONS.items() if all(k in known[w] for k in c)]
+        raise ValueError(
+            f"--ablation {name} does not apply to {algo} (its {which} has no {missing[0]}); "
+            f"ablations of {algo}: {', '.join(fits) or 'none'}"
+        )
     if which == "actor":
         return type(actor_config).from_dict({**actor_config.to_dict(), **changes}), critic_config
     return actor_config, type(critic_config).from_dict({**critic_config.to_dict(), **changes})
@@ -155,6 +165,7 @@ def train(
     checkpoint_every_s: float = 300.0,
     agents_range: tuple[int, int] | None = None,
     rate_range: tuple[float, float] | None = None,
+    allow_empty_replay: bool = False,
 ) -> dict[str, Any]:
     """Train ``algo`` with its registered trainer (PPO; MADDPG for ``"maddpg"``, whose
     config then goes in ``ppo_config``) until ``iterations`` iterations or ``minutes`` of
@@ -162,7 +173,9 @@ def train(
     :class:`~stagrl.experiments.run_loop.RunConfig`. Returns ``{"iteration", "env_steps",
     "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off.
     ``agents_range`` / ``rate_range`` train a generalist: each iteration's N / lambda are
-    drawn from them (evaluation stays on ``scenario``)."""
+    drawn from them (evaluation stays on ``scenario``).
+    ``allow_empty_replay`` (MADDPG): resume even when ``replay.pt`` is missing or belongs to
+    another iteration, with an empty replay buffer."""
     from stagrl.experiments.trainers import trainer_for  # the registry imports this module
 
     rc = RunConfig(
@@ -170,7 +183,10 @@ def train(
         eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
         agents_range=agents_range, rate_range=rate_range,
     )  # fmt: skip
-    plugin = trainer_for(algo)()
+    cls = trainer_for(algo)
+    if allow_empty_replay and cls.trainer != "maddpg":
+        raise ValueError(f"--allow-empty-replay applies to maddpg, not {algo}")
+    plugin = cls(allow_empty_replay) if cls.trainer == "maddpg" else cls()
     return run(plugin, algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
 
 
@@ -255,6 +271,9 @@ class PPOTrainer:
 
     def after_save(self, snapshot, out, complete) -> None:
         pass
+
+    def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]:
+        return {"--num-envs": rollout_bytes(cfg.num_envs, scenario)}
 
 
 # ---------------------------------------------------------------------- collect / evaluate
