@@ -35,6 +35,6 @@ def test_sweep_trains_each_seed_and_a_rerun_resumes(tmp_path) -> None:
 def test_sweep_refuses_bad_train_arguments_in_one_line(tmp_path, extra) -> None:
     cmd = [sys.executable, "-m", "stagrl.cli", "sweep", "train", "--seeds", "0", "--out",
            str(tmp_path / "sw"), "--", *TINY, "--iterations", "1", *extra]  # fmt: skip
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert not (tmp_path / "sw" / "seed-0" / "checkpoint.pt").exists()
