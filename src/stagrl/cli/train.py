@@ -157,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
         for flag, changes in (("set", chosen.scenario), ("ppo", chosen.ppo)):
             given = getattr(args, flag) or []
             mine = set(parse_set(given))
+            if flag == "ppo" and args.num_envs is not None:
+                mine.add("num_envs")  # --num-envs wins over the recipe's
             extra = [f"{k}={v}" for k, v in changes.items() if k not in mine]
             setattr(args, flag, extra + list(given))
     # on --resume, what is not given comes from the checkpoint (None)

@@ -289,7 +289,8 @@ def seed_bands(
             ys = np.array([[s[x] for x in shared] for s in series])  # [seeds, points]
             xs = np.array(shared) / 1e6
             ax.fill_between(xs, ys.min(0), ys.max(0), color=color, alpha=0.18, lw=0)
-            name = f"{label}: mean of {len(runs)} seeds (band: lowest to highest)"
+            name = (f"{label}: mean of {len(runs)} seeds (band: lowest to highest)"
+                    if len(runs) > 1 else f"{label}: 1 seed")  # fmt: skip
             ax.plot(xs, ys.mean(0), "o-", color=color, ms=3, label=name)
     styles = ("--", ":", "-.", "--")
     for (name, value), style in zip((references or {}).items(), styles, strict=False):

@@ -97,16 +97,21 @@ RECIPES: dict[str, Recipe] = {
         "the paper's observation (no neighbour intent), reward (eq. 7-10), critic and "
         "per-step GAE (eq. 26-27)",
         scenario={"reward": "paper"},
-        ppo={"engine": "step"},
+        ppo={"engine": "step", "num_envs": 16},
         actor={"intent": False},
         critic={"choice": False, "time_to_go": False},
     ),
     "ours": Recipe(
         "neighbour intent, the tcr reward with an expiry as costly as a start, a critic that "
-        "sees each agent's choice and the time to go, per-decision GAE, and 10 iterations "
+        "sees each agent's choice and the time to go, per-decision GAE, and 6 iterations "
         "imitating least-slack before PPO",
         scenario={"reward": "tcr", "w_exp": 1.0},
-        ppo={"engine": "decision", "bc_teacher": "least-slack", "bc_iterations": 10},
+        ppo={
+            "engine": "decision",
+            "num_envs": 16,
+            "bc_teacher": "least-slack",
+            "bc_iterations": 6,
+        },  # fmt: skip
         actor={"intent": True},
         critic={"choice": True, "time_to_go": True},
     ),
