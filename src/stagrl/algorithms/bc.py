@@ -14,8 +14,10 @@ from torch import Tensor, nn
 
 from stagrl.algorithms.decisions import DecisionRollout
 from stagrl.algorithms.ppo import (
+    Means,
     PPOConfig,
     ValueNormalizer,
+    adam_step,
     log_prob_entropy,
     value_loss,
 )
@@ -43,20 +45,10 @@ def bc_update(
     ``rollout.graph_returns`` (critic), ``cfg.num_minibatches`` shuffled parts each. Returns
     the mean terms; ``bc/agreement`` is scored in the first pass, each decision before the
     actor has been trained on it (what it would do on fresh observations)."""
-    sums: dict[str, float] = {}
-    counts: dict[str, int] = {}
-
-    def record(terms: dict[str, Tensor]) -> None:
-        for key, value in terms.items():
-            sums[key] = sums.get(key, 0.0) + float(value.detach())
-            counts[key] = counts.get(key, 0) + 1
+    means = Means()
 
     def step(net: nn.Module, optim: torch.optim.Optimizer, loss: Tensor) -> None:
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.max_grad_norm > 0:
-            nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
-        optim.step()
+        adam_step(net, optim, loss, cfg.max_grad_norm, "in the imitation update")
 
     actor.train()
     critic.train()
@@ -68,13 +60,13 @@ def bc_update(
             if epoch == 0:
                 fresh += float(terms["agreement"]) * idx.numel()
             step(actor, actor_optim, terms["loss_bc"])
-            record({"loss_bc": terms["loss_bc"]})
+            means.add({"loss_bc": terms["loss_bc"]})
         for chunks, idx in rollout.critic_minibatches(cfg.num_minibatches, generator):
             values = torch.cat([critic(obs) for obs in chunks])  # [B, N], rows as idx
             targets = value_norm.normalize(rollout.graph_returns[idx])
             terms = value_loss(values, targets, rollout.graph_decides[idx])
             step(critic, critic_optim, terms["loss_value"])
-            record(terms)
-    out = {key: value / counts[key] for key, value in sums.items()}
+            means.add(terms)
+    out = means.result()
     out["bc/agreement"] = fresh / max(rollout.num_decisions, 1)
     return out

@@ -395,6 +395,38 @@ def prepare_decisions(
     return {"explained_variance": ev, "decision_fraction": rollout.num_decisions / (t * e * n)}
 
 
+class Means:
+    """Running means of an update's scalar loss terms and diagnostics."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, terms: dict[str, Tensor]) -> None:
+        for key, value in terms.items():
+            self.sums[key] = self.sums.get(key, 0.0) + float(value.detach())
+            self.counts[key] = self.counts.get(key, 0) + 1
+
+    def result(self) -> dict[str, float]:
+        return {key: value / self.counts[key] for key, value in self.sums.items()}
+
+
+def adam_step(
+    net: nn.Module, optim: torch.optim.Optimizer, loss: Tensor, max_grad_norm: float, where: str
+) -> Tensor | None:
+    """One optimiser step on ``loss``: backward, gradient-norm clip at ``max_grad_norm``
+    (0: none; a non-finite norm raises :class:`NonFiniteError` before the step), step.
+    Returns the norm before clipping (None without clipping)."""
+    optim.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = None
+    if max_grad_norm > 0:
+        norm = nn.utils.clip_grad_norm_(net.parameters(), max_grad_norm)
+        _check_finite({"grad_norm": norm}, where)
+    optim.step()
+    return norm
+
+
 def decision_update(
     rollout: DecisionRollout,
     actor: nn.Module,
@@ -413,24 +445,15 @@ def decision_update(
     (second term) over a random subset of ``cfg.grad_penalty_graphs`` graphs of the part.
     Returns the means of the loss terms and diagnostics; raises :class:`NonFiniteError`
     before any step that would use a non-finite loss."""
-    sums: dict[str, float] = {}
-    counts: dict[str, int] = {}
+    means = Means()
+    record = means.add
     actor.train()
     critic.train()
 
-    def record(terms: dict[str, Tensor]) -> None:
-        for key, value in terms.items():
-            sums[key] = sums.get(key, 0.0) + float(value.detach())
-            counts[key] = counts.get(key, 0) + 1
-
     def step(net: nn.Module, optim: torch.optim.Optimizer, loss: Tensor, name: str, epoch: int):
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        if cfg.max_grad_norm > 0:
-            norm = nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
-            _check_finite({f"grad_norm_{name}": norm}, f"in epoch {epoch + 1}")
+        norm = adam_step(net, optim, loss, cfg.max_grad_norm, f"in epoch {epoch + 1}")
+        if norm is not None:
             record({f"grad_norm_{name}": norm})
-        optim.step()
 
     for epoch in range(cfg.epochs):
         # -- actor: one replayed step per decision (eq. 25, 28, 29)
@@ -468,4 +491,4 @@ def decision_update(
             step(critic, critic_optim, terms["loss_value"] + terms["loss_grad_penalty"], "critic",
                  epoch)  # fmt: skip
             record(terms)
-    return {key: value / counts[key] for key, value in sums.items()}
+    return means.result()
