@@ -271,6 +271,22 @@ def check_parameters(modules: dict[str, nn.Module], where: str = "") -> None:
                 raise NonFiniteError(f"parameter {name}.{pname} is not finite{where}")
 
 
+class Means:
+    """Running means of an update's scalar loss terms and diagnostics."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, terms: dict[str, Tensor]) -> None:
+        for key, value in terms.items():
+            self.sums[key] = self.sums.get(key, 0.0) + float(value.detach())
+            self.counts[key] = self.counts.get(key, 0) + 1
+
+    def result(self) -> dict[str, float]:
+        return {key: value / self.counts[key] for key, value in self.sums.items()}
+
+
 def ppo_update(
     rollout: Rollout,
     actor: nn.Module,
@@ -286,8 +302,7 @@ def ppo_update(
     Each chunk is replayed from its stored actor state, with ``reset`` at episode starts.
     Returns the minibatch means of the loss terms and diagnostics. Raises
     :class:`NonFiniteError` before any optimiser step that would use a non-finite loss."""
-    sums: dict[str, float] = {}
-    counts: dict[str, int] = {}
+    means = Means()
     actor.train()
     critic.train()
     for epoch in range(cfg.epochs):
@@ -343,10 +358,8 @@ def ppo_update(
                 terms.update(norms)
             for _, optim, _ in steps:
                 optim.step()
-            for key, value in terms.items():
-                sums[key] = sums.get(key, 0.0) + float(value.detach())
-                counts[key] = counts.get(key, 0) + 1
-    return {key: value / counts[key] for key, value in sums.items()}
+            means.add(terms)
+    return means.result()
 
 
 def prepare(rollout: Rollout, value_norm: ValueNormalizer, cfg: PPOConfig) -> dict[str, float]:
@@ -393,22 +406,6 @@ def prepare_decisions(
     rollout.graph_returns = graph_returns
     t, e, n = rollout.rewards.shape
     return {"explained_variance": ev, "decision_fraction": rollout.num_decisions / (t * e * n)}
-
-
-class Means:
-    """Running means of an update's scalar loss terms and diagnostics."""
-
-    def __init__(self) -> None:
-        self.sums: dict[str, float] = {}
-        self.counts: dict[str, int] = {}
-
-    def add(self, terms: dict[str, Tensor]) -> None:
-        for key, value in terms.items():
-            self.sums[key] = self.sums.get(key, 0.0) + float(value.detach())
-            self.counts[key] = self.counts.get(key, 0) + 1
-
-    def result(self) -> dict[str, float]:
-        return {key: value / self.counts[key] for key, value in self.sums.items()}
 
 
 def adam_step(

@@ -20,6 +20,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from stagrl.experiments.lifecycle import sigterm_as_interrupt
 from stagrl.experiments.run_loop import CHECKPOINT
 
 RESERVED = ("--seed", "--out", "--resume")  # set by the sweep, per seed
@@ -81,10 +82,7 @@ def _sweep_local(cmds, logs, workers: int, log) -> dict[int, int]:
     running: dict[int, tuple[subprocess.Popen, object]] = {}
     status: dict[int, int] = {}
 
-    def as_interrupt(signum, frame) -> None:
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, as_interrupt)
+    restore = sigterm_as_interrupt()
     try:
         while pending or running:
             while pending and len(running) < workers:
@@ -117,7 +115,7 @@ def _sweep_local(cmds, logs, workers: int, log) -> dict[int, int]:
             fh.close()
         raise KeyboardInterrupt("sweep interrupted; rerun the same command to resume") from None
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        restore()
     return status
 
 
