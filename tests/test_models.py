@@ -133,6 +133,10 @@ def test_configs_defaults_and_roundtrip():
         {"masking": None},
         {"negative_slope": 1.0},
         {"negative_slope": -0.1},
+        {"slack": 1},
+        {"prior": -1.0},
+        {"prior": True},
+        {"prior": 1.0, "intent": False},
         {"unknown": 3},
     ],
 )
@@ -564,8 +568,71 @@ if __name__ == "__main__":
     benchmark()
 
 
+def test_prior_makes_least_slack_the_most_likely_action() -> None:
+    # ActorConfig.prior adds a logit bonus to least-slack's action (policies/greedy.py): with
+    # a bonus far above the untrained network's logits the argmax is the rule's action at
+    # every decision, whatever the network; with slack inputs too, and at another v_max
+    from stagrl.policies import make_policy
+
+    torch.manual_seed(0)
+    for cfg, changes in [
+        (ScenarioConfig(num_agents=30), {"prior": 100.0}),
+        (ScenarioConfig(num_agents=30, v_max=12.0), {"prior": 100.0, "slack": True}),
+    ]:
+        net = make_actor(ActorConfig(**changes), cfg)
+        env, rule = SwarmEnv(cfg, num_envs=4, seed=5), make_policy("least-slack", cfg)
+        obs = env.reset()
+        state = net.initial_state(4, cfg.num_agents)
+        decisions = 0
+        for _ in range(80):
+            with torch.no_grad():
+                logits, state, _ = net(obs, state)
+            action = rule.act(obs)
+            choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+            assert torch.equal(logits.argmax(-1)[choice], action[choice])
+            decisions += int(choice.sum())
+            obs, _, _, _ = env.step(action)
+        assert decisions > 100
+
+
+def test_prior_and_slack_change_logits_only_as_stated() -> None:
+    # prior = b adds exactly b to one legal logit of each row with a choice; slack inputs
+    # change the pointer and nothing else of the state
+    torch.manual_seed(0)
+    cfg = ScenarioConfig(num_agents=30)
+    env = SwarmEnv(cfg, num_envs=2, seed=1)
+    obs = env.reset()
+    for _ in range(30):
+        obs, _, _, _ = env.step(torch.zeros(2, 30, dtype=torch.long))
+    base = make_actor(ActorConfig(), cfg)
+    with_prior = make_actor(ActorConfig(prior=2.5), cfg)
+    with_prior.load_state_dict(base.state_dict())
+    with torch.no_grad():
+        a, sa, _ = base(obs, base.initial_state(2, 30))
+        b, sb, _ = with_prior(obs, with_prior.initial_state(2, 30))
+    choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+    assert choice.sum() > 0
+    diff = (b - a)[choice]
+    assert_close(diff.sum(-1), torch.full((int(choice.sum()),), 2.5))
+    assert ((diff.abs() > 1e-4).sum(-1) == 1).all()
+    assert torch.equal(a[~choice], b[~choice])
+    assert_close(sa["gru"], sb["gru"])
+    slack = make_actor(ActorConfig(slack=True), cfg)
+    assert slack.key[0].in_features == base.key[0].in_features + 2
+    with torch.no_grad():
+        c, sc, _ = slack(obs, slack.initial_state(2, 30))
+    assert torch.isfinite(c).all() and (c[~choice] == a[~choice]).all()
+
+
 @pytest.mark.parametrize(
-    "changes", [{}, {"gate": False}, {"masking": False, "pad_width": 6}, {"intent": False}]
+    "changes",
+    [
+        {},
+        {"gate": False},
+        {"masking": False, "pad_width": 6},
+        {"intent": False},
+        {"prior": 2.0, "slack": True},
+    ],
 )
 def test_bucketed_forward_equals_one_padded_batch(changes) -> None:
     # forward() runs large batches in buckets by observed-task count; the outputs and the

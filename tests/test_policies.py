@@ -263,3 +263,44 @@ def test_live_actor_policy_is_built_by_its_constructor():
 def test_invalid_interval(cls, interval):
     with pytest.raises(ValueError, match="interval"):
         cls(SMALL, interval=interval)
+
+
+def test_flight_time_and_least_slack_rule_on_hand_made_slots():
+    from stagrl.env.rules import flight_time, intent_lost, least_slack_slot
+
+    # v = 10 m/s, a = 2 m/s^2: 50 m spent ramping; 100 m = 10 + 5 s, 8 m = 2 sqrt(4) s
+    t = flight_time(torch.tensor([100.0, 50.0, 8.0, 0.0]), 10.0, 2.0)
+    torch.testing.assert_close(t, torch.tensor([15.0, 10.0, 4.0, 0.0]))
+    # slots: slack 5 (allowed), 2 (taken by a nearer neighbour), -1 (too late), 9
+    slack = torch.tensor([[5.0, 2.0, -1.0, 9.0]])
+    claims = torch.zeros(1, 4, 3)
+    claims[0, 1] = torch.tensor([1.0, 1.0, 0.0])  # a nearer claimant: lost
+    lost = intent_lost(claims)
+    assert lost.tolist() == [[False, True, False, False]]
+    assert least_slack_slot(~lost, slack).tolist() == [2 - 1]  # action 1 = slot 0
+    claims[0, 0, 2] = 1.0  # a nearer free neighbour: slot 0 lost too -> slot 3
+    assert least_slack_slot(~intent_lost(claims), slack).tolist() == [4]
+    assert least_slack_slot(torch.tensor([[False, False, True, False]]), slack).tolist() == [0]
+    assert least_slack_slot(torch.zeros(2, 0, dtype=torch.bool), torch.zeros(2, 0)).tolist() == [
+        0,
+        0,
+    ]
+
+
+def test_least_slack_policy_takes_the_urgent_reachable_task():
+    cfg = ScenarioConfig(num_agents=2, arrival_rate=0.3)
+    rule = make_policy("least-slack", cfg)
+    scale = max(cfg.deadline_max, cfg.service_max)
+    obs = {
+        "task_mask": torch.tensor([[[True, True, True], [True, False, False]]]),
+        "tasks": torch.zeros(1, 2, 3, 5),
+        "edges": torch.zeros(1, 2, 3, 3),
+        "claims": torch.zeros(1, 2, 3, 3),
+    }
+    # agent 0: near task with 60 s left, farther one with 30 s left, a third it cannot reach
+    obs["tasks"][0, 0, :, 3] = torch.tensor([60.0, 30.0, 5.0]) / scale
+    obs["edges"][0, 0, :, 2] = torch.tensor([50.0, 150.0, 390.0]) / cfg.obs_radius
+    # agent 1: one task it cannot reach in time: idle
+    obs["tasks"][0, 1, 0, 3] = 1.0 / scale
+    obs["edges"][0, 1, 0, 2] = 300.0 / cfg.obs_radius
+    assert rule.act(obs).tolist() == [[2, 0]]

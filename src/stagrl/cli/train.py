@@ -106,6 +106,15 @@ def add_parser(sub: Any) -> None:
             metavar="KEY=VALUE",
             help=f"override any {config_cls.__name__} field (ALGO {algos}; repeatable; list below)",
         )
+    for key in ("actor", "critic"):
+        tr.add_argument(
+            f"--{key}",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help=f"override a field of the algorithm's {key} config (e.g. ActorConfig, "
+            "CriticConfig: docs/models-notes.md; after --recipe and --ablation; repeatable)",
+        )
     tr.add_argument(
         "--eval-every", type=int, default=10, metavar="K", help="evaluate every K iterations"
     )
@@ -177,13 +186,17 @@ def run(args: argparse.Namespace) -> int:
         changes["num_envs"] = args.num_envs
     algo_config = config_cls.from_dict(changes) if changes or not args.resume else None
     actor_cfg = critic_cfg = None
-    if args.ablation is not None or not args.resume or chosen is not None:
+    model_changes = {key: parse_set(getattr(args, key)) for key in ("actor", "critic")}
+    models_given = any(model_changes.values())
+    if args.ablation is not None or not args.resume or chosen is not None or models_given:
         spec = get_algorithm(args.algo)
         actor_cfg, critic_cfg = spec.actor_config(), spec.critic_config()
         if chosen is not None:
             actor_cfg = actor_cfg.replace(**chosen.actor)
             critic_cfg = critic_cfg.replace(**chosen.critic)
         actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation, actor_cfg, critic_cfg)
+        actor_cfg = actor_cfg.replace(**model_changes["actor"])
+        critic_cfg = critic_cfg.replace(**model_changes["critic"])
     if args.minutes is None and args.iterations is None:
         print(
             "stagrl: notice: neither --minutes nor --iterations: training runs until "

@@ -51,6 +51,7 @@ from stagrl.env.observation import (
     SLOT_KEYS,
     TASK_FEATURES,
 )
+from stagrl.env.rules import Kinematics, intent_lost, least_slack_slot, slack_seconds
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
@@ -86,6 +87,17 @@ class ActorConfig(ConfigBase):
         "it load unchanged)",
         default=False,
     )
+    slack: bool = doc_field(
+        "give the pointer key each slot's slack (tau_rem minus the shortest flight time, "
+        "/ the eq. 11 time scale, clipped to [-1, 1]) and whether it is reachable in time "
+        "(ours: computed from eq. 11-12 and the scenario's v_max, a_max)",
+        default=False,
+    )
+    prior: float = doc_field(
+        "logit bonus on least-slack's action (a residual policy over the fixed rule, ours; "
+        "needs intent); 0 = off, the network's logits alone",
+        default=0.0,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -97,7 +109,15 @@ class ActorConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "heads", "head_dim", "gru_hidden", "pad_width")
-        self.need_bools("gate", "edge_features", "intent", "relay", "masking")
+        self.need_bools("gate", "edge_features", "intent", "relay", "slack", "masking")
+        prior = self.prior
+        self.need(
+            isinstance(prior, int | float) and not isinstance(prior, bool) and 0 <= prior < 1e3,
+            f"prior must be a number in [0, 1000), got {prior!r}",
+        )
+        self.need(
+            self.intent or not prior, "prior needs intent: least-slack reads obs['claims']"
+        )
         self.need(
             self.edge_features or not self.relay,
             "relay needs edge_features: the relayed flag is read as an edge feature",
@@ -112,12 +132,16 @@ class ActorConfig(ConfigBase):
 class STGGAActor(nn.Module):
     """Shared decentralised actor (paper section 3.2-3.3). See the module docstring."""
 
-    def __init__(self, config: ActorConfig | None = None) -> None:
+    def __init__(
+        self, config: ActorConfig | None = None, kinematics: Kinematics | None = None
+    ) -> None:
         super().__init__()
         cfg = config if config is not None else ActorConfig()
         if not isinstance(cfg, ActorConfig):
             raise ValueError(f"config must be an ActorConfig, got {type(cfg).__name__}")
         self.cfg = cfg
+        # the scenario constants the slack inputs and the prior read (not parameters)
+        self.kinematics = kinematics if kinematics is not None else Kinematics.of(ScenarioConfig())
         d, heads = cfg.hidden, cfg.heads
         # eq. 13: W_a, W_m, W_e and a_spa = [a_a || a_m || a_e] per head (a linear score
         # of a concatenation is the sum of the three partial scores)
@@ -145,6 +169,7 @@ class STGGAActor(nn.Module):
         self.gru = nn.GRUCell(heads * cfg.head_dim + d, cfg.gru_hidden)
         # policy head: pointer over slots + idle score
         key_in = d + (d if cfg.edge_features else 0) + (d if cfg.intent else 0) + heads
+        key_in += 2 if cfg.slack else 0  # ours: [slack, reachable]
         self.key = nn.Sequential(nn.Linear(key_in, d), nn.ReLU(), nn.Linear(d, d))
         self.query = nn.Linear(cfg.gru_hidden, d)
         self.idle = nn.Sequential(
@@ -404,15 +429,25 @@ class STGGAActor(nn.Module):
         if rows.numel():
             parts = [m_emb] + ([e_emb] if cfg.edge_features else [])
             parts += [c_emb] if cfg.intent else []
-            feats = torch.cat(
-                [x.index_select(0, rows) for x in [*parts, e_hat.transpose(1, 2)]], -1
-            )
+            parts.append(e_hat.transpose(1, 2))
+            if cfg.slack or cfg.prior:
+                slack = slack_seconds(s_tasks, s_edges, self.kinematics)  # [BN, S]
+            if cfg.slack:  # ours: [slack / time scale, reachable]
+                rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
+                parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
+            feats = torch.cat([x.index_select(0, rows) for x in parts], -1)
             key = self.key(feats)  # [R, S, d']
             h_rows = h.index_select(0, rows)  # [R, H]
             query = self.query(h_rows)  # [R, d']
             pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
             head = torch.cat([self.idle(h_rows), pointer], -1)  # [R, S+1]
             legal = s_amask.index_select(0, rows)  # [R, S+1]
+            if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
+                allowed = legal[:, 1:] & ~intent_lost(s_claims.index_select(0, rows))
+                teacher = least_slack_slot(allowed, slack.index_select(0, rows))  # [R]
+                head = head.scatter_add(
+                    1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
+                )
             s_logits = s_logits.index_copy(0, rows, head.masked_fill(~legal, MASKED_LOGIT))
 
         if cfg.masking:
@@ -445,9 +480,10 @@ class STGGAActor(nn.Module):
 def make_actor(
     config: ActorConfig | None = None, scenario: ScenarioConfig | None = None
 ) -> STGGAActor:
-    """Factory for trainers. ``scenario`` is accepted so that every model factory has one
-    signature; the actor needs nothing from it (observations are already normalised and
-    the network is independent of N and K)."""
+    """Factory for trainers. The actor reads from ``scenario`` only the constants of the
+    slack inputs and the least-slack prior (observations are already normalised and the
+    network is independent of N and K); None = the default scenario's."""
     if scenario is not None and not isinstance(scenario, ScenarioConfig):
         raise ValueError(f"scenario must be a ScenarioConfig, got {type(scenario).__name__}")
-    return STGGAActor(config if config is not None else ActorConfig())
+    kinematics = Kinematics.of(scenario) if scenario is not None else None
+    return STGGAActor(config if config is not None else ActorConfig(), kinematics)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 
 from stagrl.config import ScenarioConfig
+from stagrl.env.rules import Kinematics, intent_lost, least_slack_slot, slack_seconds
 from stagrl.policies.base import Policy
 
 
@@ -52,10 +53,7 @@ class GreedyIntentPolicy(GreedyPolicy):
         mask = obs["task_mask"]  # [E, N, K]
         if mask.shape[-1] == 0:
             return mask
-        claims = obs["claims"]  # [E, N, K, 3] = [claimed, lead, nearer_free]
-        lost = (claims[..., 0] > 0) & (claims[..., 1] > 0)  # a claimant is nearer
-        lost |= claims[..., 2] > 0  # or a free neighbour is nearer: leave it to them
-        return mask & ~lost
+        return mask & ~intent_lost(obs["claims"])  # claims [E, N, K, 3]
 
 
 class GreedyETAPolicy(GreedyIntentPolicy):
@@ -88,13 +86,6 @@ class GreedyETAPolicy(GreedyIntentPolicy):
         return ok & ~(obs["service_intent"][..., 0] > 0)  # [E, N, K]
 
 
-def flight_time(dist: torch.Tensor, v_max: float, a_max: float) -> torch.Tensor:
-    """Shortest rest-to-rest flight time (s) over ``dist`` metres under the speed and
-    acceleration limits (eq. 4-5): a trapezoidal speed profile, triangular when short."""
-    ramp = v_max * v_max / a_max  # distance spent accelerating and braking at full speed
-    return torch.where(dist >= ramp, dist / v_max + v_max / a_max, 2.0 * torch.sqrt(dist / a_max))
-
-
 class LeastSlackPolicy(GreedyIntentPolicy):
     """Least slack first (ours): of the observed tasks that ``greedy-intent`` allows and
     that the agent can still reach before their deadline, the one with the least slack
@@ -107,14 +98,5 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     description = "greedy-intent's tasks, least slack first among the reachable"
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        ok = self.allowed(obs)  # [E, N, K]
-        if ok.shape[-1] == 0:
-            return torch.zeros(ok.shape[:2], dtype=torch.long)
-        cfg = self.cfg
-        time_scale = max(cfg.deadline_max, cfg.service_max)  # eq. 11 normalisation
-        remaining = obs["tasks"][..., 3] * time_scale  # [E, N, K] tau_rem (s)
-        eta = flight_time(obs["edges"][..., 2] * cfg.obs_radius, cfg.v_max, cfg.a_max)
-        slack = remaining - eta  # [E, N, K]
-        ok = ok & (slack >= 0)
-        best = slack.masked_fill(~ok, float("inf")).argmin(-1)  # [E, N]
-        return torch.where(ok.any(-1), best + 1, 0)
+        slack = slack_seconds(obs["tasks"], obs["edges"], Kinematics.of(self.cfg))  # [E, N, K]
+        return least_slack_slot(self.allowed(obs), slack)  # [E, N]; 0 = idle

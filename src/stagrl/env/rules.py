@@ -1,0 +1,60 @@
+"""What a local rule reads from one agent's observation (ours): flight time, slack, and
+the neighbour-intent test of ``greedy-intent``. Pure tensor functions on the observation
+slots, shared by the fixed rules (``policies/greedy.py``) and the actor's slack inputs
+and least-slack prior (``models/stgga.py``), so that both compute the same numbers."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from stagrl.config import ScenarioConfig
+
+
+def flight_time(dist: Tensor, v_max: float, a_max: float) -> Tensor:
+    """Shortest rest-to-rest flight time (s) over ``dist`` metres under the speed and
+    acceleration limits (eq. 4-5): a trapezoidal speed profile, triangular when short."""
+    ramp = v_max * v_max / a_max  # distance spent accelerating and braking at full speed
+    return torch.where(dist >= ramp, dist / v_max + v_max / a_max, 2.0 * torch.sqrt(dist / a_max))
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """The scenario constants that turn normalised slot features back into seconds."""
+
+    time_scale: float  # eq. 11 normalisation of tau_rem: max(deadline_max, service_max)
+    obs_radius: float  # eq. 12 normalisation of the distance
+    v_max: float
+    a_max: float
+
+    @classmethod
+    def of(cls, cfg: ScenarioConfig) -> Kinematics:
+        return cls(max(cfg.deadline_max, cfg.service_max), cfg.obs_radius, cfg.v_max, cfg.a_max)
+
+
+def slack_seconds(tasks: Tensor, edges: Tensor, kin: Kinematics) -> Tensor:
+    """``[..., K]`` slack of each slot (s): the task's remaining time ``tau_rem`` minus the
+    shortest flight time to it. ``tasks`` ``[..., K, 5]`` (eq. 11), ``edges`` ``[..., K, 3]``
+    (eq. 12); negative = unreachable before the deadline."""
+    remaining = tasks[..., 3] * kin.time_scale
+    eta = flight_time(edges[..., 2] * kin.obs_radius, kin.v_max, kin.a_max)
+    return remaining - eta
+
+
+def intent_lost(claims: Tensor) -> Tensor:
+    """``[..., K]`` slots ``greedy-intent`` leaves to a neighbour: a heard claimant is nearer,
+    or a heard free neighbour is nearer (``claims`` ``[..., K, 3]`` =
+    [claimed, lead, nearer_free], docs/scenario.md, *Neighbour intent*)."""
+    return ((claims[..., 0] > 0) & (claims[..., 1] > 0)) | (claims[..., 2] > 0)
+
+
+def least_slack_slot(allowed: Tensor, slack: Tensor) -> Tensor:
+    """``[...]`` least-slack's action: 1 + the allowed slot with the least non-negative
+    slack, 0 (idle) when there is none. ``allowed`` and ``slack`` ``[..., K]``."""
+    if allowed.shape[-1] == 0:
+        return torch.zeros(allowed.shape[:-1], dtype=torch.long, device=allowed.device)
+    ok = allowed & (slack >= 0)
+    best = slack.masked_fill(~ok, float("inf")).argmin(-1)
+    return torch.where(ok.any(-1), best + 1, 0)
