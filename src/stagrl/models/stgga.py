@@ -115,9 +115,7 @@ class ActorConfig(ConfigBase):
             isinstance(prior, int | float) and not isinstance(prior, bool) and 0 <= prior < 1e3,
             f"prior must be a number in [0, 1000), got {prior!r}",
         )
-        self.need(
-            self.intent or not prior, "prior needs intent: least-slack reads obs['claims']"
-        )
+        self.need(self.intent or not prior, "prior needs intent: least-slack reads obs['claims']")
         self.need(
             self.edge_features or not self.relay,
             "relay needs edge_features: the relayed flag is read as an edge feature",
