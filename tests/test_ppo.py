@@ -310,3 +310,25 @@ def test_decision_update_changes_policy_and_keeps_kl_small() -> None:
     )
     assert 0 <= stats["approx_kl"] < 0.05 and math.isfinite(stats["loss_value"])
     assert stats["loss_grad_penalty"] >= 0
+
+
+def test_cached_propagation_gives_the_same_critic_values_bit_for_bit() -> None:
+    # collect_decisions caches every graph's eq. 24 matrix once; the critic's minibatch
+    # values with the cache equal those that rebuild the matrix, in any chunking
+    learner, dec, _ = _decisions()
+    assert dec.propagation is not None
+    g = dec.graph_decides.shape[0]
+    cached = dec.propagation
+    dec.propagation = None
+    chunks_of = [torch.arange(g), torch.randperm(g, generator=torch.Generator().manual_seed(2))]
+    with torch.no_grad():
+        fresh = [learner.critic(dec.graph_obs_at(idx)) for idx in chunks_of]
+        matrices = learner.critic.propagation(dec.graph_obs_at(torch.arange(g)))
+        dec.propagation = cached
+        again = [learner.critic(dec.graph_obs_at(idx)) for idx in chunks_of]
+        assert torch.equal(dec.graph_obs_at(torch.arange(g))["propagation"], matrices)
+    for a, b in zip(fresh, again, strict=True):
+        assert torch.equal(a, b)
+    # too large for the budget: not cached, and the values are rebuilt as before
+    assert not dec.cache_propagation(learner.critic.propagation, max_bytes=1)
+    assert dec.propagation is cached

@@ -29,6 +29,10 @@ from torch import Tensor
 from stagrl.algorithms.buffers import pad_value
 from stagrl.env.observation import GLOBAL_SLOT_KEYS, LOCAL_KEYS, SLOT_KEYS
 
+# DecisionRollout.cache_propagation keeps every graph's eq. 24 matrix when they fit in this
+# many bytes (about 0.6 GB at E = 64, N = 30, lambda = 0.6); otherwise each pass rebuilds them
+PROPAGATION_CACHE_BYTES = 1 << 30
+
 
 def pad_cat(tensors: list[Tensor]) -> Tensor:
     """Concatenate along dim 0, padding every other dim to the largest size (fill: ``False``
@@ -87,6 +91,7 @@ class DecisionRollout:
     advantages: Tensor | None = None  # [D], set by prepare
     returns: Tensor | None = None  # [D]
     graph_returns: Tensor | None = None  # [G, N], returns at the deciding agents
+    propagation: Tensor | None = None  # [G, N+A, N+A] eq. 24 per graph (cache_propagation)
 
     @property
     def num_decisions(self) -> int:
@@ -116,7 +121,36 @@ class DecisionRollout:
         """The critic observation of graphs ``idx``, trimmed to their largest A."""
         obs = {k: v.index_select(0, idx) for k, v in self.graph_obs.items()}
         _trim(obs, "global_task_mask", GLOBAL_SLOT_KEYS, 1)
+        if self.propagation is not None:  # the cached matrices, cut to the same width
+            w = obs["agent"].shape[1] + obs["global_task_mask"].shape[1]
+            obs["propagation"] = self.propagation[:, :w, :w].index_select(0, idx)
         return obs
+
+    def cache_propagation(
+        self, build: Callable[[dict[str, Tensor]], Tensor], chunk: int = 256,
+        max_bytes: int = PROPAGATION_CACHE_BYTES,
+    ) -> bool:  # fmt: skip
+        """Build every graph's parameter-free propagation matrix once (``build``, e.g.
+        ``TopologyAwareCritic.propagation``: eq. 24, ``[B, N+A, N+A]``, each entry
+        independent of the padding width, padded task nodes 1 on the diagonal and 0
+        elsewhere) and hand it to the critic in every later :meth:`graph_obs_at`, so the
+        epochs do not rebuild it: the same values bit for bit. Skipped (False) when the
+        matrices would take more than ``max_bytes``."""
+        g, n = self.graph_decides.shape
+        w = n + self.graph_obs["global_task_mask"].shape[1]
+        dtype = self.graph_obs["agent"].dtype
+        if g * w * w * dtype.itemsize > max_bytes:
+            return False
+        self.propagation = None
+        cache = torch.zeros(g, w, w, dtype=dtype)
+        cache.diagonal(dim1=1, dim2=2).fill_(1.0)  # padded task nodes
+        idx = self.by_size(torch.arange(g))
+        for part in idx.split(chunk):
+            matrices = build(self.graph_obs_at(part))  # [c, n + a, n + a], a of the chunk
+            width = matrices.shape[-1]
+            cache[part, :width, :width] = matrices
+        self.propagation = cache
+        return True
 
     def critic_minibatches(
         self, num_minibatches: int, generator: torch.Generator, chunk: int = 256

@@ -364,7 +364,10 @@ def collect_decisions(
             raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
         rollout = buffer.finish()
         # V(S_t) of the graphs with a decision, once at the end in size-sorted chunks
-        rollout.evaluate_graphs(lambda graph_obs: value_norm.denormalize(critic(graph_obs)))
+        with torch.no_grad():
+            if hasattr(critic, "propagation"):  # the topology-aware critic: eq. 24 once
+                rollout.cache_propagation(critic.propagation)
+            rollout.evaluate_graphs(lambda graph_obs: value_norm.denormalize(critic(graph_obs)))
     return rollout, info["episode"]
 
 
