@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
-REWARDS = ("paper", "tcr")  # stagrl.env.reward
+REWARDS = ("paper", "tcr", "team")  # stagrl.env.reward
 
 
 @dataclass(frozen=True)
@@ -62,8 +62,9 @@ class ScenarioConfig(ConfigBase):
         "an agent with no energy left stops and takes no tasks", default=False
     )
     reward: str = doc_field(
-        "reward preset: 'paper' (eq. 7-10) or 'tcr' (ours: w_comp at service start, each "
-        "expiry charged w_exp/N to every agent; docs/scenario.md)",
+        "reward preset: 'paper' (eq. 7-10), 'tcr' (ours: w_comp at service start, each "
+        "expiry charged w_exp/N to every agent) or 'team' (ours: tcr with each start shared "
+        "as w_comp/N too; docs/scenario.md)",
         default="paper",
     )
     w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)

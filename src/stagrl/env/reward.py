@@ -12,6 +12,10 @@ Presets (``ScenarioConfig.reward``; docs/scenario.md *Reward*):
   term, and each expiry charged ``w_exp / N`` to every agent of the team. Summed over the
   team and an episode its return is ``w_comp * started - w_exp * expired - w_dist * flown``,
   which ranks allocators as TCR does (the paper's bonus pays least for urgent tasks).
+- ``"team"`` (ours): ``tcr`` with the start bonus shared too: each start pays ``w_comp / N``
+  to every agent, so every agent's reward is the team's (fully cooperative); the team's
+  return is that of ``tcr``, the credit is not (under ``tcr`` an agent keeps its own start
+  bonus whole but bears 1/N of an expiry).
 """
 
 from __future__ import annotations
@@ -33,6 +37,12 @@ def r_comp(done: torch.Tensor, margin: torch.Tensor) -> torch.Tensor:
 def r_start(starts: torch.Tensor) -> torch.Tensor:
     """``tcr`` preset: 1 for each agent that starts service this step, else 0."""
     return starts.to(torch.float32)
+
+
+def r_start_team(starts: torch.Tensor) -> torch.Tensor:
+    """``team`` preset: each start of the env shared as 1/N by every agent, ``[E, N]``."""
+    n = starts.shape[1]
+    return (starts.to(torch.float32).sum(1, keepdim=True) / n).expand(-1, n)
 
 
 def r_exp(agent_pos: torch.Tensor, expired_pos: torch.Tensor, valid: torch.Tensor, radius: float):

@@ -319,8 +319,8 @@ class SwarmEnv:
                 eidx, evalid = ob.compact(expired, self.backend)  # [E, X]
                 epos = tk.pos[self._rows, eidx]  # [E, X, 2]
                 r_exp = rw.r_exp(self.pos, epos, evalid, cfg.obs_radius)
-        else:  # "tcr": pay the service start, share expiries over the team
-            r_comp = rw.r_start(starts)
+        else:  # "tcr" / "team": pay the service start, share expiries over the team
+            r_comp = rw.r_start(starts) if cfg.reward == "tcr" else rw.r_start_team(starts)
             if any_exp:
                 r_exp = rw.r_exp_team(n_exp, n)
         reward = rw.combine(rw.r_dist(flown), r_comp, r_exp, cfg)  # eq. 7, [E, N]
