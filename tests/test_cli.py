@@ -249,3 +249,20 @@ def test_bench_train_runs(capsys: pytest.CaptureFixture[str]) -> None:
     out = capsys.readouterr().out
     assert "agent-steps/s" in out and "rollout" in out and "simulator" in out
     assert cli.main(["bench", "train", "nope"]) == 2
+
+
+def test_train_recipe_then_model_overrides_reach_the_run(tmp_path: Path) -> None:
+    # --recipe ours sets the residual prior, the slack inputs and the team reward;
+    # --actor / --critic / --ppo override single fields after it; config.json records them
+    out = tmp_path / "run"
+    argv = ["--threads", "1", "train", "stagrl", "--recipe", "ours", "--agents", "4",
+            "--set", "horizon=40", "--num-envs", "2", "--iterations", "1", "--eval-every", "0",
+            "--actor", "prior=1.5", "--critic", "time_to_go=false", "--ppo", "bc_iterations=1",
+            "--no-progress", "--out", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["actor_config"]["prior"] == 1.5 and config["actor_config"]["slack"] is True
+    assert config["critic_config"]["time_to_go"] is False
+    assert config["critic_config"]["choice"] is True
+    assert config["scenario"]["reward"] == "team" and config["scenario"]["w_exp"] == 3.0
+    assert config["ppo"]["bc_iterations"] == 1 and config["ppo"]["lr"] == 3e-3

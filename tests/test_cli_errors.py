@@ -72,6 +72,14 @@ BAD_INPUTS = [
     (["evaluate", "--policy", "stagrl", "--checkpoint", "{tmp}/none.pt", "--episodes", "1"],
      "none.pt not found"),
     (["reproduce", "table2", "--episodes", "0"], "--episodes must be > 0"),
+    (["train", "stagrl", "--out", "{tmp}/run", "--iterations", "1", "--actor", "nope=1"],
+     "unknown field(s) ['nope']"),
+    (["train", "stagrl", "--out", "{tmp}/run", "--iterations", "1", "--actor", "prior=-1"],
+     "prior must be a number in [0, 1000)"),
+    (["train", "stagrl", "--out", "{tmp}/run", "--iterations", "1", "--recipe", "paper",
+      "--actor", "prior=1"], "prior needs intent"),
+    (["train", "stagrl", "--out", "{tmp}/run", "--iterations", "1", "--recipe", "nope"],
+     "unknown recipe 'nope'"),
 ]  # fmt: skip
 
 

@@ -101,10 +101,10 @@ RECIPES: dict[str, Recipe] = {
         actor={"intent": False},
         critic={"choice": False, "time_to_go": False},
     ),
-    "ours": Recipe(
+    "imitation": Recipe(
         "neighbour intent, the tcr reward with an expiry as costly as a start, a critic that "
         "sees each agent's choice and the time to go, per-decision GAE, and 6 iterations "
-        "imitating least-slack before PPO",
+        "imitating least-slack before PPO (the first recipe of ours)",
         scenario={"reward": "tcr", "w_exp": 1.0},
         ppo={
             "engine": "decision",
@@ -113,6 +113,22 @@ RECIPES: dict[str, Recipe] = {
             "bc_iterations": 6,
         },  # fmt: skip
         actor={"intent": True},
+        critic={"choice": True, "time_to_go": True},
+    ),
+    "ours": Recipe(
+        "neighbour intent and slack inputs, a residual policy over least-slack (prior 2), "
+        "the team reward with an expiry priced at 3 starts, a critic that sees each "
+        "agent's choice and the time to go, per-decision GAE, 2 iterations imitating "
+        "least-slack, then PPO at lr 3e-3",
+        scenario={"reward": "team", "w_exp": 3.0},
+        ppo={
+            "engine": "decision",
+            "num_envs": 16,
+            "bc_teacher": "least-slack",
+            "bc_iterations": 2,
+            "lr": 3e-3,
+        },  # fmt: skip
+        actor={"intent": True, "slack": True, "prior": 2.0},
         critic={"choice": True, "time_to_go": True},
     ),
 }
