@@ -212,3 +212,27 @@ def test_actor_relay_flag_is_option_gated():
     bare = {k: v for k, v in obs.items() if k != "relayed"}
     state = off.initial_state(2, SMALL.num_agents)
     assert_close(off(bare, state)[0], off(obs, state)[0])
+
+
+def test_prior_with_relay_is_least_slack_on_the_own_slots():
+    # with relay, the least-slack prior gives its bonus to the rule's action among the
+    # agent's own slots only: relayed tasks are the network's to take
+    from stagrl.env.rules import Kinematics, intent_lost, least_slack_slot, slack_seconds
+
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1)
+    net = make_actor(ActorConfig(relay=True, prior=100.0), cfg)
+    env, rule = SwarmEnv(cfg, num_envs=3, seed=4), make_policy("least-slack", cfg)
+    obs = env.reset()
+    state = net.initial_state(3, 30)
+    differs = 0
+    for _ in range(60):
+        with torch.no_grad():
+            logits, state, _ = net(obs, state)
+        own = obs["task_mask"] & ~obs["relayed"] & ~intent_lost(obs["claims"])
+        slack = slack_seconds(obs["tasks"], obs["edges"], Kinematics.of(cfg))
+        want = least_slack_slot(own, slack)
+        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+        assert torch.equal(logits.argmax(-1)[choice], want[choice])
+        differs += int((rule.act(obs) != want)[choice].sum())
+        obs, *_ = env.step(want)
+    assert differs > 0  # the rule on every slot would take relayed tasks sometimes

@@ -442,6 +442,8 @@ class STGGAActor(nn.Module):
             legal = s_amask.index_select(0, rows)  # [R, S+1]
             if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
                 allowed = legal[:, 1:] & ~intent_lost(s_claims.index_select(0, rows))
+                if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
+                    allowed &= ~(s_edges.index_select(0, rows)[..., EDGE_FEATURES] > 0)
                 teacher = least_slack_slot(allowed, slack.index_select(0, rows))  # [R]
                 head = head.scatter_add(
                     1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
