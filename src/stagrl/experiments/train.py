@@ -91,7 +91,12 @@ class Recipe:
     critic: dict[str, Any]
 
 
-# the two STA-GRL rows of the tables (docs/training-notes.md, *Recipes*)
+# our recipes: the decision engine, E = 16, imitation of least-slack first; the critic that
+# sees each agent's choice and the time to go
+_IMITATE = {"engine": "decision", "num_envs": 16, "bc_teacher": "least-slack"}
+_SEES_CHOICE = {"choice": True, "time_to_go": True}
+
+# the STA-GRL rows of the tables (docs/training-notes.md, *Recipes*)
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe(
         "the paper's observation (no neighbour intent), reward (eq. 7-10), critic and "
@@ -106,14 +111,9 @@ RECIPES: dict[str, Recipe] = {
         "sees each agent's choice and the time to go, per-decision GAE, and 6 iterations "
         "imitating least-slack before PPO (the first recipe of ours)",
         scenario={"reward": "tcr", "w_exp": 1.0},
-        ppo={
-            "engine": "decision",
-            "num_envs": 16,
-            "bc_teacher": "least-slack",
-            "bc_iterations": 6,
-        },  # fmt: skip
+        ppo={**_IMITATE, "bc_iterations": 6},
         actor={"intent": True},
-        critic={"choice": True, "time_to_go": True},
+        critic=_SEES_CHOICE,
     ),
     "ours": Recipe(
         "neighbour intent and slack inputs, a residual policy over least-slack (prior 2), "
@@ -121,15 +121,9 @@ RECIPES: dict[str, Recipe] = {
         "agent's choice and the time to go, per-decision GAE, 2 iterations imitating "
         "least-slack, then PPO at lr 3e-3",
         scenario={"reward": "team", "w_exp": 3.0},
-        ppo={
-            "engine": "decision",
-            "num_envs": 16,
-            "bc_teacher": "least-slack",
-            "bc_iterations": 2,
-            "lr": 3e-3,
-        },  # fmt: skip
+        ppo={**_IMITATE, "bc_iterations": 2, "lr": 3e-3},
         actor={"intent": True, "slack": True, "prior": 2.0},
-        critic={"choice": True, "time_to_go": True},
+        critic=_SEES_CHOICE,
     ),
 }
 
