@@ -91,9 +91,9 @@ def add_parser(sub: Any) -> None:
         "--recipe",
         default=None,
         metavar="NAME",
-        help="ALGO stagrl: 'paper' (the paper's observation, reward and training), 'ours' "
-        "or 'imitation' (our first recipe; docs/training-notes.md); --set/--ppo/--actor/"
-        "--critic still override it",
+        help="ALGO stagrl: 'paper' (the paper's observation, reward and training), 'ours', "
+        "'ours-relay' (ours on relayed information) or 'imitation' (our first recipe); "
+        "docs/training-notes.md; --set/--ppo/--actor/--critic still override it",
     )
     tr.add_argument(
         "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (64)"

@@ -125,6 +125,15 @@ RECIPES: dict[str, Recipe] = {
         actor={"intent": True, "slack": True, "prior": 2.0},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay": Recipe(
+        "ours, with the tasks that heard agents observe relayed over one hop into each "
+        "agent's star graph (ScenarioConfig.relay_hops = 1; the prior stays least-slack on "
+        "the agent's own slots)",
+        scenario={"reward": "team", "w_exp": 3.0, "relay_hops": 1},
+        ppo={**_IMITATE, "bc_iterations": 2, "lr": 3e-3},
+        actor={"intent": True, "slack": True, "prior": 2.0, "relay": True},
+        critic=_SEES_CHOICE,
+    ),
 }
 
 

@@ -20,6 +20,7 @@ from stagrl.policies.learned import (
     MAPPOPolicy,
     STAGRLOursPolicy,
     STAGRLPaperPolicy,
+    STAGRLRelayPolicy,
 )
 from stagrl.policies.rolling import RollingVRPTWPolicy
 
@@ -36,6 +37,7 @@ _CLASSES = (
     ClairvoyantPolicy,
     LearnedPolicy,
     STAGRLOursPolicy,
+    STAGRLRelayPolicy,
     STAGRLPaperPolicy,
     MAPPOPolicy,
     MADDPGPolicy,

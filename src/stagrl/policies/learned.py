@@ -206,12 +206,24 @@ class LearnedPolicy(ActorPolicy):
 
 class STAGRLOursPolicy(LearnedPolicy):
     """STA-GRL trained with our recipe (``stagrl train stagrl --recipe ours``: neighbour
-    intent, the ``tcr`` reward, a critic that sees each choice, imitation warm start)."""
+    intent and slack inputs, a residual policy over least-slack, the ``team`` reward, a
+    critic that sees each choice, imitation warm start)."""
 
     name = "stagrl-ours"
     paper_label = None
     default_checkpoint = "checkpoints/stagrl-ours-n30-l0.6.pt"
     description = "STA-GRL, our recipe (docs/training-notes.md, Recipes)"
+
+
+class STAGRLRelayPolicy(LearnedPolicy):
+    """STA-GRL trained with our recipe on relayed information (``--recipe ours-relay``:
+    ``relay_hops = 1``, the actor reads the relayed flag; the env it runs in gets the
+    relay option from the checkpoint)."""
+
+    name = "stagrl-relay"
+    paper_label = None
+    default_checkpoint = "checkpoints/stagrl-relay-n30-l0.6.pt"
+    description = "STA-GRL, our recipe with tasks relayed over one hop (ours)"
 
 
 class STAGRLPaperPolicy(LearnedPolicy):
