@@ -46,6 +46,18 @@ def _make_folder(folder: Path, flag: str, path: Path) -> None:
         raise ValueError(f"{flag} {path}: cannot create folder {folder}: {_reason(exc)}") from None
 
 
+def _nearest_folder(start: Path, flag: str, path: Path) -> Path | None:
+    """The nearest existing one of ``start`` and its parents (None if none exists);
+    ``ValueError`` naming ``flag`` when it is a file: mkdir would say "File exists" or "Not
+    a directory"."""
+    for ancestor in (start, *start.parents):
+        if ancestor.exists():
+            if not ancestor.is_dir():
+                raise ValueError(f"{flag} {path}: {ancestor} is a file, not a folder")
+            return ancestor
+    return None
+
+
 def prepare_file(path: str | os.PathLike[str], flag: str) -> Path:
     """Make ``path`` ready to be written: parents created, folder writable, not a folder
     itself (``ValueError`` naming ``flag`` otherwise). Stale temps of it are removed."""
@@ -53,12 +65,7 @@ def prepare_file(path: str | os.PathLike[str], flag: str) -> Path:
     if path.is_dir():
         raise ValueError(f"{flag} {path} is a folder; expected a file path")
     folder = path.parent if str(path.parent) else Path(".")
-    # a file among the ancestors: mkdir would say "File exists" or "Not a directory"
-    for ancestor in (folder, *folder.parents):
-        if ancestor.exists():
-            if not ancestor.is_dir():
-                raise ValueError(f"{flag} {path}: {ancestor} is a file, not a folder")
-            break
+    _nearest_folder(folder, flag, path)
     _make_folder(folder, flag, path)
     _writable(folder, flag, path)
     remove_stale_temps(folder, path.name)
@@ -69,11 +76,7 @@ def prepare_dir(path: str | os.PathLike[str], flag: str) -> Path:
     """Make the folder ``path`` ready: created with its parents, writable (``ValueError``
     naming ``flag`` otherwise). Stale temps in it are removed."""
     path = Path(path)
-    for ancestor in (path, *path.parents):
-        if ancestor.exists():
-            if not ancestor.is_dir():
-                raise ValueError(f"{flag} {path}: {ancestor} is a file, not a folder")
-            break
+    _nearest_folder(path, flag, path)
     _make_folder(path, flag, path)
     _writable(path, flag, path)
     remove_stale_temps(path)
@@ -84,12 +87,9 @@ def check_dir(path: str | os.PathLike[str], flag: str) -> Path:
     """Like :func:`prepare_dir` without creating anything: ``ValueError`` unless ``path``
     could be created and written (the nearest existing ancestor is a writable folder)."""
     path = Path(path)
-    for ancestor in (path, *path.parents):
-        if ancestor.exists():
-            if not ancestor.is_dir():
-                raise ValueError(f"{flag} {path}: {ancestor} is a file, not a folder")
-            _writable(ancestor, flag, path)
-            return path
+    folder = _nearest_folder(path, flag, path)
+    if folder is not None:
+        _writable(folder, flag, path)
     return path
 
 
