@@ -428,12 +428,14 @@ class STGGAActor(nn.Module):
             parts = [m_emb] + ([e_emb] if cfg.edge_features else [])
             parts += [c_emb] if cfg.intent else []
             parts.append(e_hat.transpose(1, 2))
+            parts = [x.index_select(0, rows) for x in parts]  # the rows with a choice
             if cfg.slack or cfg.prior:
-                slack = slack_seconds(s_tasks, s_edges, self.kinematics)  # [BN, S]
-            if cfg.slack:  # ours: [slack / time scale, reachable]
+                r_edges = s_edges.index_select(0, rows)  # [R, S, 3 (+1)]
+                slack = slack_seconds(s_tasks.index_select(0, rows), r_edges, self.kinematics)
+            if cfg.slack:  # ours: [slack / time scale, reachable], [R, S, 2]
                 rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
                 parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
-            feats = torch.cat([x.index_select(0, rows) for x in parts], -1)
+            feats = torch.cat(parts, -1)
             key = self.key(feats)  # [R, S, d']
             h_rows = h.index_select(0, rows)  # [R, H]
             query = self.query(h_rows)  # [R, d']
@@ -443,8 +445,8 @@ class STGGAActor(nn.Module):
             if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
                 allowed = legal[:, 1:] & ~intent_lost(s_claims.index_select(0, rows))
                 if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
-                    allowed &= ~(s_edges.index_select(0, rows)[..., EDGE_FEATURES] > 0)
-                teacher = least_slack_slot(allowed, slack.index_select(0, rows))  # [R]
+                    allowed &= ~(r_edges[..., EDGE_FEATURES] > 0)
+                teacher = least_slack_slot(allowed, slack)  # [R]
                 head = head.scatter_add(
                     1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
                 )
