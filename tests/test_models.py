@@ -137,6 +137,8 @@ def test_configs_defaults_and_roundtrip():
         {"prior": -1.0},
         {"prior": True},
         {"prior": 1.0, "intent": False},
+        {"prior_yield": True},
+        {"prior": 1.0, "prior_yield": 1},
         {"unknown": 3},
     ],
 )
@@ -575,12 +577,13 @@ def test_prior_makes_least_slack_the_most_likely_action() -> None:
     from stagrl.policies import make_policy
 
     torch.manual_seed(0)
-    for cfg, changes in [
-        (ScenarioConfig(num_agents=30), {"prior": 100.0}),
-        (ScenarioConfig(num_agents=30, v_max=12.0), {"prior": 100.0, "slack": True}),
+    for cfg, changes, name in [
+        (ScenarioConfig(num_agents=30), {"prior": 100.0}, "least-slack"),
+        (ScenarioConfig(num_agents=30, v_max=12.0), {"prior": 100.0, "slack": True}, "least-slack"),
+        (ScenarioConfig(num_agents=30), {"prior": 100.0, "prior_yield": True}, "least-slack-yield"),
     ]:
         net = make_actor(ActorConfig(**changes), cfg)
-        env, rule = SwarmEnv(cfg, num_envs=4, seed=5), make_policy("least-slack", cfg)
+        env, rule = SwarmEnv(cfg, num_envs=4, seed=5), make_policy(name, cfg)
         obs = env.reset()
         state = net.initial_state(4, cfg.num_agents)
         decisions = 0

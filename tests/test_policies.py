@@ -280,6 +280,11 @@ def test_flight_time_and_least_slack_rule_on_hand_made_slots():
     assert least_slack_slot(~lost, slack).tolist() == [2 - 1]  # action 1 = slot 0
     claims[0, 0, 2] = 1.0  # a nearer free neighbour: slot 0 lost too -> slot 3
     assert least_slack_slot(~intent_lost(claims), slack).tolist() == [4]
+    # a farther claimant (lead < 0): greedy-intent takes the task, the -yield rules leave it
+    claims[0, 3] = torch.tensor([1.0, -0.5, 0.0])
+    assert not bool(intent_lost(claims)[0, 3])
+    assert intent_lost(claims, yield_claimed=True).tolist() == [[True, True, False, True]]
+    assert least_slack_slot(~intent_lost(claims, True), slack).tolist() == [0]
     assert least_slack_slot(torch.tensor([[False, False, True, False]]), slack).tolist() == [0]
     assert least_slack_slot(torch.zeros(2, 0, dtype=torch.bool), torch.zeros(2, 0)).tolist() == [
         0,
@@ -304,3 +309,27 @@ def test_least_slack_policy_takes_the_urgent_reachable_task():
     obs["tasks"][0, 1, 0, 3] = 1.0 / scale
     obs["edges"][0, 1, 0, 2] = 300.0 / cfg.obs_radius
     assert rule.act(obs).tolist() == [[2, 0]]
+
+
+def test_least_slack_yield_never_takes_a_claimed_task():
+    # least-slack-yield acts as least-slack except where least-slack would take a task a
+    # heard agent is flying to; at N = 30 it then leaves no two agents flying to one task
+    # (every agent that observes a task hears every other that does: comm_radius = 2 R_obs)
+    cfg = ScenarioConfig(num_agents=30)
+    env = SwarmEnv(cfg, num_envs=4, seed=11)
+    plain, yielding = make_policy("least-slack", cfg), make_policy("least-slack-yield", cfg)
+    obs = env.reset()
+    differ = 0
+    for _ in range(150):
+        act = yielding.act(obs)
+        base = plain.act(obs)
+        choice = obs["free"] & (act > 0)
+        picked = obs["claims"][..., 0].gather(-1, (act - 1).clamp(min=0).unsqueeze(-1))
+        assert not bool((picked.squeeze(-1) > 0)[choice].any())
+        differ += int((act != base)[obs["free"]].sum())
+        obs, _, _, info = env.step(act)
+        travelling = (env.target >= 0) & ~env.in_service
+        for e in range(4):
+            ids = env.target[e][travelling[e]]
+            assert ids.unique().numel() == ids.numel()
+    assert differ > 0

@@ -43,11 +43,17 @@ def slack_seconds(tasks: Tensor, edges: Tensor, kin: Kinematics) -> Tensor:
     return remaining - eta
 
 
-def intent_lost(claims: Tensor) -> Tensor:
+def intent_lost(claims: Tensor, yield_claimed: bool = False) -> Tensor:
     """``[..., K]`` slots ``greedy-intent`` leaves to a neighbour: a heard claimant is nearer,
     or a heard free neighbour is nearer (``claims`` ``[..., K, 3]`` =
-    [claimed, lead, nearer_free], docs/scenario.md, *Neighbour intent*)."""
-    return ((claims[..., 0] > 0) & (claims[..., 1] > 0)) | (claims[..., 2] > 0)
+    [claimed, lead, nearer_free], docs/scenario.md, *Neighbour intent*).
+
+    ``yield_claimed`` (the ``-yield`` rules, ours): every slot a heard agent is flying to is
+    lost, nearer or not. A committed agent keeps its task (eq. 3), so taking a claimed task
+    from a farther claimant is always a conflict until one of them starts service."""
+    claimed = claims[..., 0] > 0
+    ahead = claimed if yield_claimed else claimed & (claims[..., 1] > 0)
+    return ahead | (claims[..., 2] > 0)
 
 
 def least_slack_slot(allowed: Tensor, slack: Tensor) -> Tensor:

@@ -134,6 +134,14 @@ RECIPES: dict[str, Recipe] = {
         actor={"intent": True, "slack": True, "prior": 2.0, "relay": True},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-yield": Recipe(
+        "ours-relay, with the prior and the imitation teacher following least-slack-yield "
+        "(no task a heard agent is flying to is taken, nearer or not)",
+        scenario={"reward": "team", "w_exp": 3.0, "relay_hops": 1},
+        ppo={**_IMITATE, "bc_teacher": "least-slack-yield", "bc_iterations": 2, "lr": 3e-3},
+        actor={"intent": True, "slack": True, "prior": 2.0, "prior_yield": True, "relay": True},
+        critic=_SEES_CHOICE,
+    ),
 }
 
 

@@ -98,6 +98,11 @@ class ActorConfig(ConfigBase):
         "needs intent); 0 = off, the network's logits alone",
         default=0.0,
     )
+    prior_yield: bool = doc_field(
+        "the prior follows least-slack-yield: no bonus for a task a heard agent is flying "
+        "to, even when this agent is nearer (ours; env/rules.py intent_lost)",
+        default=False,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -109,13 +114,16 @@ class ActorConfig(ConfigBase):
 
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "heads", "head_dim", "gru_hidden", "pad_width")
-        self.need_bools("gate", "edge_features", "intent", "relay", "slack", "masking")
+        self.need_bools(
+            "gate", "edge_features", "intent", "relay", "slack", "prior_yield", "masking"
+        )
         prior = self.prior
         self.need(
             isinstance(prior, int | float) and not isinstance(prior, bool) and 0 <= prior < 1e3,
             f"prior must be a number in [0, 1000), got {prior!r}",
         )
         self.need(self.intent or not prior, "prior needs intent: least-slack reads obs['claims']")
+        self.need(prior or not self.prior_yield, "prior_yield needs a prior (prior > 0)")
         self.need(
             self.edge_features or not self.relay,
             "relay needs edge_features: the relayed flag is read as an edge feature",
@@ -443,7 +451,8 @@ class STGGAActor(nn.Module):
             head = torch.cat([self.idle(h_rows), pointer], -1)  # [R, S+1]
             legal = s_amask.index_select(0, rows)  # [R, S+1]
             if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
-                allowed = legal[:, 1:] & ~intent_lost(s_claims.index_select(0, rows))
+                lost = intent_lost(s_claims.index_select(0, rows), cfg.prior_yield)
+                allowed = legal[:, 1:] & ~lost
                 if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
                     allowed &= ~(r_edges[..., EDGE_FEATURES] > 0)
                 teacher = least_slack_slot(allowed, slack)  # [R]

@@ -12,6 +12,7 @@ from stagrl.policies.greedy import (
     GreedyIntentPolicy,
     GreedyPolicy,
     LeastSlackPolicy,
+    LeastSlackYieldPolicy,
 )
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
 from stagrl.policies.learned import (
@@ -29,6 +30,7 @@ _CLASSES = (
     GreedyIntentPolicy,
     GreedyETAPolicy,
     LeastSlackPolicy,
+    LeastSlackYieldPolicy,
     HungarianPolicy,
     DeadlineHungarianPolicy,
     HungarianETAPolicy,

@@ -47,13 +47,14 @@ class GreedyIntentPolicy(GreedyPolicy):
     paper_label = None
     mode = "local"
     description = "GD + neighbour intent: nearest task no nearer neighbour takes"
+    yield_claimed = False  # True: leave every task a heard agent flies to (env/rules.py)
 
     def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """Observed slots no nearer neighbour takes."""
         mask = obs["task_mask"]  # [E, N, K]
         if mask.shape[-1] == 0:
             return mask
-        return mask & ~intent_lost(obs["claims"])  # claims [E, N, K, 3]
+        return mask & ~intent_lost(obs["claims"], self.yield_claimed)  # claims [E, N, K, 3]
 
 
 class GreedyETAPolicy(GreedyIntentPolicy):
@@ -100,3 +101,15 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         slack = slack_seconds(obs["tasks"], obs["edges"], Kinematics.of(self.cfg))  # [E, N, K]
         return least_slack_slot(self.allowed(obs), slack)  # [E, N]; 0 = idle
+
+
+class LeastSlackYieldPolicy(LeastSlackPolicy):
+    """``least-slack`` that never takes a task a heard neighbour is flying to, even when it
+    is nearer (ours). A committed agent keeps its task until it is served (eq. 3), so such
+    a take always leaves two agents flying to one task: first come, first served instead of
+    nearest wins."""
+
+    name = "least-slack-yield"
+    mode = "local"
+    description = "least-slack that leaves every task a heard neighbour is flying to"
+    yield_claimed = True
