@@ -437,3 +437,18 @@ def test_generalist_draws_each_iterations_cell_from_the_ranges(tmp_path) -> None
     with pytest.raises(ValueError, match="trained with ranges"):
         train(scenario=base, ppo_config=ppo, out_dir=tmp_path, iterations=4, eval_every=0,
               progress=False, resume=True, agents_range=(5, 9))  # fmt: skip
+
+
+@pytest.mark.parametrize("name", sorted(train_mod.RECIPES))
+def test_every_recipe_builds_valid_configs(name: str) -> None:
+    # a recipe is field changes to each config: all must be accepted together, and an
+    # imitation teacher must be a registered local rule
+    chosen = train_mod.recipe(name)
+    ScenarioConfig().replace(**chosen.scenario)
+    ppo = PPOConfig(**chosen.ppo)
+    ActorConfig(**chosen.actor)
+    CriticConfig(**chosen.critic)
+    if ppo.bc_teacher:
+        assert POLICIES[ppo.bc_teacher].mode == "local"
+    with pytest.raises(ValueError, match="unknown recipe"):
+        train_mod.recipe(name + "-nope")

@@ -1,0 +1,94 @@
+"""Where a local allocator's conflicts come from: per-decision diagnostics.
+
+    python docs/conflict_sources.py --episodes 32 --policy least-slack --policy stagrl-relay
+
+Runs each allocator on the same held-out episodes (seeds 1,000,000 ...) in one batch and
+prints, per allocator:
+
+- ``tcr``, ``acr`` (%), ``completed/arrived`` (%), as `stagrl evaluate`;
+- of the free agents' commitments (action k >= 1): the % to a relayed slot, the % to a
+  task a heard agent is already flying to (``claimed``; with ``lead < 0``, i.e. the
+  claimant is farther: a *take*), and the % where a heard free agent is nearer
+  (``nearer_free``);
+- of the travelling agent-steps in conflict (the ACR numerator), the % whose co-claimants
+  are all within ``comm_radius`` (heard) and the % with at least one unheard.
+
+A committed agent keeps its task (eq. 3), so a take of a claimed task leaves two agents
+flying to it until one starts service: that is the conflict ``least-slack-yield`` avoids.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from stagrl import ScenarioConfig, SwarmEnv
+from stagrl.policies import make_policy
+
+
+def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
+    policy = make_policy(name, cfg)
+    env_cfg = policy.env_config(cfg)
+    env = SwarmEnv(env_cfg, num_envs=episodes)
+    seeds = [1_000_000 + i for i in range(episodes)]
+    obs = env.reset(seeds=seeds)
+    policy.reset(episodes, seeds)
+    n = cfg.num_agents
+    eye = torch.eye(n, dtype=torch.bool)
+    count = dict.fromkeys(("commits", "relayed", "claimed", "take", "nearer_free"), 0)
+    count.update(travel=0, conflict=0, heard=0)
+    with torch.inference_mode():
+        for _ in range(cfg.horizon):
+            action = policy.act(obs)
+            commit = obs["free"] & (action >= 1)
+            slot = (action - 1).clamp(min=0).unsqueeze(-1)  # [E, N, 1]
+            claims = obs["claims"].gather(2, slot.unsqueeze(-1).expand(-1, -1, 1, 3))[:, :, 0]
+            relayed = obs["relayed"].gather(2, slot).squeeze(-1)
+            claimed = claims[..., 0] > 0
+            count["commits"] += int(commit.sum())
+            count["relayed"] += int((commit & relayed).sum())
+            count["claimed"] += int((commit & claimed).sum())
+            count["take"] += int((commit & claimed & (claims[..., 1] <= 0)).sum())
+            count["nearer_free"] += int((commit & (claims[..., 2] > 0)).sum())
+            obs, _, done, info = env.step(action)
+            travel = (env.target >= 0) & ~env.in_service  # [E, N]
+            target = torch.where(travel, env.target, -1 - torch.arange(n))  # unique if not
+            shared = (target.unsqueeze(-1) == target.unsqueeze(-2)) & ~eye  # [E, N, N]
+            conflict = shared.any(-1) & travel
+            far = torch.cdist(env.pos, env.pos) > env_cfg.comm_radius
+            count["travel"] += int(travel.sum())
+            count["conflict"] += int(conflict.sum())
+            count["heard"] += int((conflict & ~(shared & far).any(-1)).sum())
+            if bool(done.all()):
+                break
+    ep = info["episode"]
+    out = {key: float(ep[key].double().nanmean()) for key in ("tcr", "acr", "completion_rate")}
+    commits = max(count["commits"], 1)
+    for key in ("relayed", "claimed", "take", "nearer_free"):
+        out[key] = 100.0 * count[key] / commits
+    out["conflict_heard"] = 100.0 * count["heard"] / max(count["conflict"], 1)
+    out["conflict_unheard"] = 100.0 - out["conflict_heard"] if count["conflict"] else 0.0
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--policy", action="append", required=True)
+    parser.add_argument("--episodes", type=int, default=32)
+    parser.add_argument("--agents", type=int, default=30)
+    parser.add_argument("--rate", type=float, default=0.6)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+    cols = ("tcr", "acr", "completion_rate", "relayed", "claimed", "take", "nearer_free")
+    cols += ("conflict_heard", "conflict_unheard")
+    print("| policy | " + " | ".join(cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for name in args.policy:
+        row = diagnose(name, cfg, args.episodes)
+        print(f"| {name} | " + " | ".join(f"{row[c]:.1f}" for c in cols) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
