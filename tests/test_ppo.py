@@ -138,6 +138,8 @@ def test_ppo_config_validation() -> None:
         ({"gamma": 1.5}, r"gamma must be in \[0, 1\]"),
         ({"grad_penalty_coef": -1.0}, "grad_penalty_coef must be a number >= 0"),
         ({"value_norm": 1}, "value_norm must be a bool"),
+        ({"lr_anneal_steps": -1}, "lr_anneal_steps must be an integer >= 0"),
+        ({"lr_anneal_steps": 1.5}, "lr_anneal_steps must be an integer >= 0"),
     ):
         with pytest.raises(ValueError, match=match):
             PPOConfig(**bad)

@@ -97,6 +97,32 @@ def test_resume_continues_exactly(tmp_path: Path, engine: str) -> None:
         assert [r[key] for r in ra] == [r[key] for r in rb], key
 
 
+def test_lr_anneal_falls_linearly_and_resumes_exactly(tmp_path: Path) -> None:
+    # PPOConfig.lr_anneal_steps: the update after s env-steps runs at lr * (1 - s / steps);
+    # the schedule's clock is the env-step count, so a resumed run follows it exactly
+    per_iteration = TINY_PPO.num_envs * TINY.horizon
+    cfg = TINY_PPO.replace(lr_anneal_steps=4 * per_iteration, lr=1e-3, critic_lr=2e-3)
+
+    def run(out: Path, iterations: int, resume: bool = False) -> dict:
+        train(scenario=TINY, ppo_config=cfg, out_dir=out, iterations=iterations,
+              resume=resume, progress=False, eval_every=0)  # fmt: skip
+        return load(out / "checkpoint.pt")
+
+    run(tmp_path / "a", 2)
+    a, b = run(tmp_path / "a", 3, resume=True), run(tmp_path / "b", 3)
+    for name, tensor in a["actor"].items():
+        assert torch.equal(tensor, b["actor"][name]), name
+    # the third update ran after 2 of the 4 annealing iterations: half the base rates
+    assert a["actor_optim"]["param_groups"][0]["lr"] == pytest.approx(0.5e-3)
+    assert a["critic_optim"]["param_groups"][0]["lr"] == pytest.approx(1e-3)
+    plugin = train_mod.PPOTrainer()
+    plugin.cfg = cfg
+    assert plugin.learning_rates(0) == (1e-3, 2e-3)
+    assert plugin.learning_rates(8 * per_iteration) == (0.0, 0.0)
+    plugin.cfg = TINY_PPO
+    assert plugin.learning_rates(10**9) == (TINY_PPO.lr, TINY_PPO.critic_lr)
+
+
 def test_resume_drops_csv_rows_past_the_checkpoint(tmp_path: Path) -> None:
     fit(tmp_path, 1)
     with (tmp_path / "progress.csv").open("a", newline="") as fh:

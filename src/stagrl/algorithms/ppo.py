@@ -34,6 +34,12 @@ class PPOConfig(ConfigBase):
     )
     lr: float = doc_field("actor Adam learning rate", default=5e-4)
     critic_lr: float = doc_field("critic Adam learning rate", default=5e-4)
+    lr_anneal_steps: int = doc_field(
+        "env-steps over which both learning rates fall linearly to 0 (as CleanRL's anneal, "
+        "but fixed in env-steps, so --minutes runs and resumes follow one schedule); "
+        "0 = constant rates",
+        default=0,
+    )
     adam_eps: float = doc_field("Adam epsilon", default=1e-5)
     clip: float = doc_field("surrogate clip epsilon (eq. 25)", default=0.2)
     entropy_coef: float = doc_field("entropy bonus c1 (eq. 29)", default=0.01)
@@ -100,6 +106,12 @@ class PPOConfig(ConfigBase):
             and not isinstance(self.grad_penalty_graphs, bool)
             and self.grad_penalty_graphs >= 0,
             f"grad_penalty_graphs must be an integer >= 0, got {self.grad_penalty_graphs!r}",
+        )
+        need(
+            isinstance(self.lr_anneal_steps, int)
+            and not isinstance(self.lr_anneal_steps, bool)
+            and self.lr_anneal_steps >= 0,
+            f"lr_anneal_steps must be an integer >= 0, got {self.lr_anneal_steps!r}",
         )
         need(
             isinstance(self.critic_epochs, int)

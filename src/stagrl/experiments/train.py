@@ -242,6 +242,7 @@ class PPOTrainer:
         )
         self.cfg = cfg
         self.imitating = False
+        self.env_steps = 0
         if cfg.bc_teacher:
             self.teacher(scenario)  # a bad teacher name fails before any work
         if saved is not None:
@@ -268,6 +269,7 @@ class PPOTrainer:
 
     def collect(self, env, learner, seeds, env_steps):
         pop_counters(learner.actor)  # actor-side counters (zero-padding drops): this rollout's
+        self.env_steps = env_steps  # before this iteration: the learning-rate schedule's clock
         it = env_steps // (env.cfg.horizon * env.num_envs)
         self.imitating = it < self.cfg.bc_iterations
         if self.imitating:
@@ -289,6 +291,10 @@ class PPOTrainer:
         # GAE (eq. 26-27; per decision or per step), value and advantage normalisation,
         # then PPO epochs (eq. 25-30)
         cfg = self.cfg
+        rates = self.learning_rates(self.env_steps)
+        for optim, rate in zip((learner.actor_optim, learner.critic_optim), rates, strict=True):
+            for group in optim.param_groups:
+                group["lr"] = rate
         if self.imitating:  # behaviour cloning, the critic fits the behaviour's returns
             diag = prepare_decisions(rollout, learner.value_norm, cfg)
             return {**bc_update(rollout, *learner.parts(), cfg), **diag}
@@ -297,6 +303,13 @@ class PPOTrainer:
             return {**decision_update(rollout, *learner.parts(), cfg), **diag}
         diag = prepare(rollout, learner.value_norm, cfg)
         return {**ppo_update(rollout, *learner.parts(), cfg), **diag}
+
+    def learning_rates(self, env_steps: int) -> tuple[float, float]:
+        """(actor, critic) learning rates of the update after ``env_steps`` env-steps:
+        constant, or falling linearly to 0 at ``lr_anneal_steps``."""
+        cfg = self.cfg
+        frac = max(0.0, 1.0 - env_steps / cfg.lr_anneal_steps) if cfg.lr_anneal_steps else 1.0
+        return cfg.lr * frac, cfg.critic_lr * frac
 
     def after_eval(self, learner) -> None:
         pop_counters(learner.actor)  # evaluation's counters are not the rollout's
