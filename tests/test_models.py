@@ -139,6 +139,7 @@ def test_configs_defaults_and_roundtrip():
         {"prior": 1.0, "intent": False},
         {"prior_yield": True},
         {"prior": 1.0, "prior_yield": 1},
+        {"yield_claimed": True, "intent": False},
         {"unknown": 3},
     ],
 )
@@ -664,3 +665,28 @@ def test_bucketed_forward_equals_one_padded_batch(changes) -> None:
             assert_close(x1[key], x2[key])
         obs, _, _, _ = env.step(greedy.act(obs))
         reset = torch.zeros(e, dtype=torch.bool)
+
+
+def test_yield_claimed_masks_every_claimed_slot() -> None:
+    # ActorConfig.yield_claimed: a slot a heard agent is flying to is never an action (two
+    # free agents may still pick one new task in the same step: that is not masked)
+    torch.manual_seed(1)
+    cfg = ScenarioConfig(num_agents=30)
+    net = make_actor(ActorConfig(yield_claimed=True), cfg)
+    env = SwarmEnv(cfg, num_envs=4, seed=9)
+    obs = env.reset()
+    state = net.initial_state(4, 30)
+    masked = 0
+    for _ in range(120):
+        with torch.no_grad():
+            logits, state, _ = net(obs, state)
+        claimed = (obs["claims"][..., 0] > 0) & obs["task_mask"]
+        assert (logits[..., 1:][claimed] == MASKED_LOGIT).all()
+        masked += int((claimed & obs["free"].unsqueeze(-1)).sum())
+        action = Categorical(logits=logits).sample()
+        if claimed.shape[-1]:
+            slot = (action - 1).clamp(min=0).unsqueeze(-1)
+            picked = claimed.gather(-1, slot).squeeze(-1)
+            assert not bool((picked & (action > 0) & obs["free"]).any())
+        obs, *_ = env.step(action)
+    assert masked > 0

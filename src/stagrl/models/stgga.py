@@ -103,6 +103,12 @@ class ActorConfig(ConfigBase):
         "to, even when this agent is nearer (ours; env/rules.py intent_lost)",
         default=False,
     )
+    yield_claimed: bool = doc_field(
+        "no slot a heard agent is flying to can be chosen: first come, first served "
+        "(ours; needs intent). A committed agent keeps its task (eq. 3), so such a choice "
+        "always makes a conflict",
+        default=False,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -115,7 +121,14 @@ class ActorConfig(ConfigBase):
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "heads", "head_dim", "gru_hidden", "pad_width")
         self.need_bools(
-            "gate", "edge_features", "intent", "relay", "slack", "prior_yield", "masking"
+            "gate",
+            "edge_features",
+            "intent",
+            "relay",
+            "slack",
+            "prior_yield",
+            "yield_claimed",
+            "masking",
         )
         prior = self.prior
         self.need(
@@ -124,6 +137,9 @@ class ActorConfig(ConfigBase):
         )
         self.need(self.intent or not prior, "prior needs intent: least-slack reads obs['claims']")
         self.need(prior or not self.prior_yield, "prior_yield needs a prior (prior > 0)")
+        self.need(
+            self.intent or not self.yield_claimed, "yield_claimed needs intent (obs['claims'])"
+        )
         self.need(
             self.edge_features or not self.relay,
             "relay needs edge_features: the relayed flag is read as an edge feature",
@@ -450,6 +466,9 @@ class STGGAActor(nn.Module):
             pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
             head = torch.cat([self.idle(h_rows), pointer], -1)  # [R, S+1]
             legal = s_amask.index_select(0, rows)  # [R, S+1]
+            if cfg.yield_claimed:  # ours: claimed slots are not actions
+                claimed = s_claims.index_select(0, rows)[..., 0] > 0  # [R, S]
+                legal = torch.cat([legal[:, :1], legal[:, 1:] & ~claimed], -1)
             if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
                 lost = intent_lost(s_claims.index_select(0, rows), cfg.prior_yield)
                 allowed = legal[:, 1:] & ~lost
