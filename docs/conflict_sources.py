@@ -1,6 +1,7 @@
 """Where a local allocator's conflicts come from: per-decision diagnostics.
 
-    python docs/conflict_sources.py --episodes 32 --policy least-slack --policy stagrl-relay
+    python docs/conflict_sources.py --episodes 32 --policy least-slack --policy stagrl-relay \\
+        --policy stagrl-relay=runs/my-run/checkpoint.pt
 
 Runs each allocator on the same held-out episodes (seeds 1,000,000 ...) in one batch and
 prints, per allocator:
@@ -28,7 +29,9 @@ from stagrl.policies import make_policy
 
 
 def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
-    policy = make_policy(name, cfg)
+    """``name``: a registered policy, or ``NAME=CHECKPOINT`` for a learned one."""
+    name, _, checkpoint = name.partition("=")
+    policy = make_policy(name, cfg, **({"checkpoint": checkpoint} if checkpoint else {}))
     env_cfg = policy.env_config(cfg)
     env = SwarmEnv(env_cfg, num_envs=episodes)
     seeds = [1_000_000 + i for i in range(episodes)]

@@ -236,3 +236,27 @@ def test_prior_with_relay_is_least_slack_on_the_own_slots():
         differs += int((rule.act(obs) != want)[choice].sum())
         obs, *_ = env.step(want)
     assert differs > 0  # the rule on every slot would take relayed tasks sometimes
+
+
+def test_own_slots_teacher_is_the_rule_without_the_relayed_slots():
+    # PPOConfig.bc_relayed = False: the imitation teacher sees only the agent's own slots,
+    # so it takes exactly the action the least-slack prior favours (and never a relayed slot)
+    from stagrl.env.rules import Kinematics, intent_lost, least_slack_slot, slack_seconds
+    from stagrl.policies.base import OwnSlotsPolicy
+
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1)
+    env = SwarmEnv(cfg, num_envs=3, seed=6)
+    rule = make_policy("least-slack", cfg)
+    teacher = OwnSlotsPolicy(rule)
+    obs = env.reset()
+    differs = 0
+    for _ in range(60):
+        own = obs["task_mask"] & ~obs["relayed"] & ~intent_lost(obs["claims"])
+        slack = slack_seconds(obs["tasks"], obs["edges"], Kinematics.of(cfg))
+        action = teacher.act(obs)
+        assert torch.equal(action, least_slack_slot(own, slack))
+        differs += int((rule.act(obs) != action)[obs["free"]].sum())
+        obs, *_ = env.step(action)
+    assert differs > 0
+    with pytest.raises(ValueError, match="not a local rule"):
+        OwnSlotsPolicy(make_policy("hungarian-dl", cfg))

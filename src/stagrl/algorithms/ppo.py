@@ -79,6 +79,11 @@ class PPOConfig(ConfigBase):
     bc_iterations: int = doc_field(
         "iterations of the imitation phase before PPO (with bc_teacher)", default=0
     )
+    bc_relayed: bool = doc_field(
+        "the teacher may take relayed slots (ScenarioConfig.relay_hops); False: they are "
+        "hidden from it, as from the least-slack prior (ours)",
+        default=True,
+    )
 
     def __post_init__(self) -> None:
         need = self.need
@@ -134,7 +139,7 @@ class PPOConfig(ConfigBase):
             is_num(self.gae_lambda) and 0 <= self.gae_lambda <= 1,
             f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}",
         )
-        self.need_bools("value_norm", "advantage_norm")
+        self.need_bools("value_norm", "advantage_norm", "bc_relayed")
 
 
 ENGINES = ("decision", "step")

@@ -48,7 +48,7 @@ from stagrl.experiments.run_loop import (
     train_seeds,
 )
 from stagrl.limits import rollout_bytes
-from stagrl.policies.base import Policy
+from stagrl.policies.base import OwnSlotsPolicy, Policy
 
 __all__ = [
     "ABLATIONS",
@@ -265,7 +265,7 @@ class PPOTrainer:
                 f"bc_teacher {self.cfg.bc_teacher!r} reads an observation option the training "
                 "scenario lacks; turn it on with --set (see its description)"
             )
-        return teacher
+        return teacher if self.cfg.bc_relayed else OwnSlotsPolicy(teacher)
 
     def collect(self, env, learner, seeds, env_steps):
         pop_counters(learner.actor)  # actor-side counters (zero-padding drops): this rollout's

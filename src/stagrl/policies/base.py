@@ -59,6 +59,29 @@ class Policy:
         raise NotImplementedError
 
 
+class OwnSlotsPolicy(Policy):
+    """A local rule that sees only each agent's own slots: relayed ones
+    (``obs["relayed"]``, ScenarioConfig.relay_hops) are hidden from its ``task_mask``, so
+    it acts as it would without relay (the actions index the same slots)."""
+
+    mode = "local"
+
+    def __init__(self, rule: Policy) -> None:
+        if rule.mode != "local":
+            raise ValueError(f"{rule.name!r} is not a local rule; only local rules read slots")
+        super().__init__(rule.cfg)
+        self.rule = rule
+        self.name = f"{rule.name} (own slots)"
+
+    def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
+        self.rule.reset(num_envs, seeds)
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        if "relayed" in obs:
+            obs = {**obs, "task_mask": obs["task_mask"] & ~obs["relayed"]}
+        return self.rule.act(obs)
+
+
 def apply(env, policy: Policy, obs: dict[str, torch.Tensor]):
     """Ask ``policy`` for actions and step ``env`` through the matching entry point."""
     actions = policy.act(obs)
