@@ -142,6 +142,21 @@ RECIPES: dict[str, Recipe] = {
         actor={"intent": True, "slack": True, "prior": 2.0, "prior_yield": True, "relay": True},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-fcfs": Recipe(
+        "ours-relay, first come first served: a slot a heard agent is flying to is not an "
+        "action (ActorConfig.yield_claimed), and the imitation teacher is least-slack-yield "
+        "on the agent's own slots, the rule the prior favours",
+        scenario={"reward": "team", "w_exp": 3.0, "relay_hops": 1},
+        ppo={
+            **_IMITATE,
+            "bc_teacher": "least-slack-yield",
+            "bc_relayed": False,
+            "bc_iterations": 2,
+            "lr": 3e-3,
+        },
+        actor={"intent": True, "slack": True, "prior": 2.0, "yield_claimed": True, "relay": True},
+        critic=_SEES_CHOICE,
+    ),
 }
 
 
