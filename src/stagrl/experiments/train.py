@@ -95,6 +95,14 @@ class Recipe:
 # sees each agent's choice and the time to go
 _IMITATE = {"engine": "decision", "num_envs": 16, "bc_teacher": "least-slack"}
 _SEES_CHOICE = {"choice": True, "time_to_go": True}
+# ours: the team reward, 2 imitation iterations then PPO at 3e-3, the residual prior; and
+# the same on relayed information
+_TEAM = {"reward": "team", "w_exp": 3.0}
+_OURS_PPO = {**_IMITATE, "bc_iterations": 2, "lr": 3e-3}
+_OURS_ACTOR = {"intent": True, "slack": True, "prior": 2.0}
+_RELAY_SCENARIO = {**_TEAM, "relay_hops": 1}
+_RELAY_ACTOR = {**_OURS_ACTOR, "relay": True}
+_YIELD_TEACHER = {**_OURS_PPO, "bc_teacher": "least-slack-yield"}
 
 # the STA-GRL rows of the tables (docs/training-notes.md, *Recipes*)
 RECIPES: dict[str, Recipe] = {
@@ -120,41 +128,35 @@ RECIPES: dict[str, Recipe] = {
         "the team reward with an expiry priced at 3 starts, a critic that sees each "
         "agent's choice and the time to go, per-decision GAE, 2 iterations imitating "
         "least-slack, then PPO at lr 3e-3",
-        scenario={"reward": "team", "w_exp": 3.0},
-        ppo={**_IMITATE, "bc_iterations": 2, "lr": 3e-3},
-        actor={"intent": True, "slack": True, "prior": 2.0},
+        scenario=_TEAM,
+        ppo=_OURS_PPO,
+        actor=_OURS_ACTOR,
         critic=_SEES_CHOICE,
     ),
     "ours-relay": Recipe(
         "ours, with the tasks that heard agents observe relayed over one hop into each "
         "agent's star graph (ScenarioConfig.relay_hops = 1; the prior stays least-slack on "
         "the agent's own slots)",
-        scenario={"reward": "team", "w_exp": 3.0, "relay_hops": 1},
-        ppo={**_IMITATE, "bc_iterations": 2, "lr": 3e-3},
-        actor={"intent": True, "slack": True, "prior": 2.0, "relay": True},
+        scenario=_RELAY_SCENARIO,
+        ppo=_OURS_PPO,
+        actor=_RELAY_ACTOR,
         critic=_SEES_CHOICE,
     ),
     "ours-relay-yield": Recipe(
         "ours-relay, with the prior and the imitation teacher following least-slack-yield "
         "(no task a heard agent is flying to is taken, nearer or not)",
-        scenario={"reward": "team", "w_exp": 3.0, "relay_hops": 1},
-        ppo={**_IMITATE, "bc_teacher": "least-slack-yield", "bc_iterations": 2, "lr": 3e-3},
-        actor={"intent": True, "slack": True, "prior": 2.0, "prior_yield": True, "relay": True},
+        scenario=_RELAY_SCENARIO,
+        ppo=_YIELD_TEACHER,
+        actor={**_RELAY_ACTOR, "prior_yield": True},
         critic=_SEES_CHOICE,
     ),
     "ours-relay-fcfs": Recipe(
         "ours-relay, first come first served: a slot a heard agent is flying to is not an "
         "action (ActorConfig.yield_claimed), and the imitation teacher is least-slack-yield "
         "on the agent's own slots, the rule the prior favours",
-        scenario={"reward": "team", "w_exp": 3.0, "relay_hops": 1},
-        ppo={
-            **_IMITATE,
-            "bc_teacher": "least-slack-yield",
-            "bc_relayed": False,
-            "bc_iterations": 2,
-            "lr": 3e-3,
-        },
-        actor={"intent": True, "slack": True, "prior": 2.0, "yield_claimed": True, "relay": True},
+        scenario=_RELAY_SCENARIO,
+        ppo={**_YIELD_TEACHER, "bc_relayed": False},
+        actor={**_RELAY_ACTOR, "yield_claimed": True},
         critic=_SEES_CHOICE,
     ),
 }
