@@ -152,10 +152,9 @@ RECIPES: dict[str, Recipe] = {
     ),
     "ours-relay-fcfs": Recipe(
         "ours-relay, first come first served: a slot a heard agent is flying to is not an "
-        "action (ActorConfig.yield_claimed), and the imitation teacher is least-slack-yield "
-        "on the agent's own slots, the rule the prior favours",
+        "action (ActorConfig.yield_claimed); the imitation teacher is least-slack-yield",
         scenario=_RELAY_SCENARIO,
-        ppo={**_YIELD_TEACHER, "bc_relayed": False},
+        ppo=_YIELD_TEACHER,
         actor={**_RELAY_ACTOR, "yield_claimed": True},
         critic=_SEES_CHOICE,
     ),
