@@ -260,3 +260,38 @@ def test_own_slots_teacher_is_the_rule_without_the_relayed_slots():
     assert differs > 0
     with pytest.raises(ValueError, match="not a local rule"):
         OwnSlotsPolicy(make_policy("hungarian-dl", cfg))
+
+
+def test_relay_claims_count_the_claimants_the_relayers_hear():
+    # ScenarioConfig.relay_claims: a relayed slot is claimed exactly when some agent j != i
+    # within relay_hops + 1 hops flies to its task; own slots and every other key are as
+    # without the option, and the dynamics are the same (same actions, same episode)
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1)
+    plain = SwarmEnv(cfg, num_envs=2, seed=3)
+    relay = SwarmEnv(cfg.replace(relay_claims=True), num_envs=2, seed=3)
+    rule = make_policy("greedy-intent", cfg)
+    a, b = plain.reset(), relay.reset()
+    changed = checked = 0
+    for _ in range(80):
+        assert set(a) == set(b)
+        for key in a:
+            if key != "claims":
+                assert torch.equal(a[key], b[key]), key
+        own = ~a["relayed"]
+        assert torch.equal(a["claims"][own], b["claims"][own])
+        d = torch.cdist(relay.pos, relay.pos)
+        link = (d <= cfg.comm_radius).float()
+        reach = (((link + link @ link) > 0) & ~torch.eye(30, dtype=torch.bool)).tolist()
+        target = b["target"].tolist()
+        for e, i, s in b["relayed"].nonzero().tolist():
+            task = int(b["task_id"][e, i, s])
+            claimed = any(reach[e][i][j] and target[e][j] == task for j in range(30))
+            assert bool(b["claims"][e, i, s, 0] > 0) == claimed
+            checked += 1
+        changed += int((a["claims"] != b["claims"]).any(-1).sum())
+        action = rule.act(a)
+        a, *_ = plain.step(action)
+        b, *_ = relay.step(action)
+    assert checked > 100 and changed > 0
+    with pytest.raises(ValueError, match="relay_claims needs relay_hops"):
+        ScenarioConfig(relay_claims=True)

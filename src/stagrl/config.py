@@ -52,6 +52,12 @@ class ScenarioConfig(ConfigBase):
         "obs['relayed']; 0 = the paper's pure-local observation",
         default=0,
     )
+    relay_claims: bool = doc_field(
+        "with relay_hops: a relayed slot's obs['claims'] count the agents within "
+        "relay_hops + 1 hops (the relaying agents pass on whom they hear flying to the "
+        "task), not only the heard ones (ours, docs/scenario.md); changes nothing else",
+        default=False,
+    )
     deadline_min: float = doc_field("deadline after arrival, lower bound (s)", default=40.0)
     deadline_max: float = doc_field("deadline after arrival, upper bound (s)", default=120.0)
     service_min: float = doc_field("service duration tau_req, lower bound (s)", default=40.0)
@@ -148,6 +154,14 @@ class ScenarioConfig(ConfigBase):
         need(
             is_int(self.relay_hops) and self.relay_hops >= 0,
             f"relay_hops must be a non-negative integer, got {self.relay_hops!r}",
+        )
+        need(
+            isinstance(self.relay_claims, bool),
+            f"relay_claims must be a bool, got {self.relay_claims!r}",
+        )
+        need(
+            not self.relay_claims or (is_int(self.relay_hops) and self.relay_hops > 0),
+            "relay_claims needs relay_hops > 0 (it changes the claims of relayed slots)",
         )
         need(
             isinstance(self.ground_when_empty, bool),

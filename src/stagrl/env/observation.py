@@ -467,9 +467,42 @@ def claims(
             out.numpy(),
         )
         return out
-    dx = pos[:, :, None, 0] - pos[:, None, :, 0]  # [E, N, N]
-    dy = pos[:, :, None, 1] - pos[:, None, :, 1]
-    heard = (dx * dx + dy * dy <= comm_radius * comm_radius) & ~torch.eye(n, dtype=torch.bool)
+    return _claims_torch(
+        pos, target, target_dist, task_id, task_pos, slot_dist,
+        _reach(pos, comm_radius, 1), obs_radius,
+    )  # fmt: skip
+
+
+def relayed_claims(
+    claim: torch.Tensor,
+    relayed: torch.Tensor,
+    pos: torch.Tensor,
+    target: torch.Tensor,
+    target_dist: torch.Tensor,
+    task_id: torch.Tensor,
+    task_pos: torch.Tensor,
+    slot_dist: torch.Tensor,
+    comm_radius: float,
+    obs_radius: float,
+    relay_hops: int,
+) -> torch.Tensor:
+    """``claim`` (:func:`claims`) with every relayed slot's entries computed over the agents
+    within ``relay_hops + 1`` hops instead of the heard ones (ours,
+    ``ScenarioConfig.relay_claims``): the agents that relay a task also pass on who they
+    hear flying to it and who of them is free, so a relayed task's claimants and free
+    competitors are known as far as the relay reaches. Own slots are unchanged."""
+    if not bool(relayed.any()):
+        return claim
+    far = _claims_torch(
+        pos, target, target_dist, task_id, task_pos, slot_dist,
+        _reach(pos, comm_radius, relay_hops + 1), obs_radius,
+    )  # fmt: skip
+    return torch.where(relayed.unsqueeze(-1), far, claim)
+
+
+def _claims_torch(pos, target, target_dist, task_id, task_pos, slot_dist, heard, obs_radius):
+    """The torch form of :func:`claims` over a given ``heard [E, N, N]`` relation."""
+    e, n, k = task_id.shape
     valid = (task_id >= 0).unsqueeze(-1)  # [E, N, K, 1]
     has = (target >= 0)[:, None, None, :]  # [E, 1, 1, N]
     match = (task_id.unsqueeze(-1) == target[:, None, None, :]) & heard.unsqueeze(2) & valid

@@ -445,6 +445,20 @@ class SwarmEnv:
             self.num_task_slots,
             self.backend,
         )
+        if cfg.relay_claims:  # ours: the relayers pass on who they hear flying to a task
+            claim = ob.relayed_claims(
+                claim,
+                relayed,
+                self.pos,
+                self.target,
+                tdist,
+                lid,
+                tk.pos,
+                edges[..., 2] * cfg.obs_radius,
+                cfg.comm_radius,
+                cfg.obs_radius,
+                cfg.relay_hops,
+            )
 
         free = self.target < 0
         if cfg.ground_when_empty:

@@ -127,15 +127,15 @@ class ActorPolicy(Policy):
         self.deterministic = deterministic
         self.checkpoint: Path | None = None
         # the observation options the actor was trained with (ours: relayed information)
-        self._relay_hops = config.relay_hops
+        self._relay = {"relay_hops": config.relay_hops, "relay_claims": config.relay_claims}
         self._state: dict[str, torch.Tensor] | None = None
         self._shape: tuple[int, int] | None = None
 
     def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
-        """``config`` with the relay option the actor was trained with, if it had one and
-        ``config`` has none (ours: ``ScenarioConfig.relay_hops``)."""
-        if self._relay_hops and not config.relay_hops:
-            return config.replace(relay_hops=self._relay_hops)
+        """``config`` with the relay options the actor was trained with, if it had them and
+        ``config`` has none (ours: ``ScenarioConfig.relay_hops``, ``relay_claims``)."""
+        if self._relay["relay_hops"] and not config.relay_hops:
+            return config.replace(**self._relay)
         return config
 
     def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
@@ -189,7 +189,11 @@ class LearnedPolicy(ActorPolicy):
         data = read_checkpoint(path, algo=self.algo)
         super().__init__(config, build_actor(data, f"checkpoint {path}"), deterministic)
         self.checkpoint = path
-        self._relay_hops = int(data.get("scenario", {}).get("relay_hops", 0))
+        scenario = data.get("scenario", {})
+        self._relay = {
+            "relay_hops": int(scenario.get("relay_hops", 0)),
+            "relay_claims": bool(scenario.get("relay_claims", False)),
+        }
 
     @classmethod
     def available(cls) -> bool:

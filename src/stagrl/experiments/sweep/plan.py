@@ -48,7 +48,7 @@ GRIDS: dict[str, tuple[tuple[int, float], ...]] = {
 }
 # scenario options that only add an observation key: left out of a cell's spec while off,
 # so cells cached before the option existed stay valid (they change no metric)
-_OBSERVATION_ONLY = ("service_intent", "relay_hops")
+_OBSERVATION_ONLY = ("service_intent", "relay_hops", "relay_claims")
 
 
 def paper_label(name: str) -> str | None:
