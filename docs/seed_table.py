@@ -6,7 +6,8 @@
 
 For every cell (N = 30, each λ of ``--rates``): the fixed rules of ``--rules`` and every
 seed's final checkpoint (``RUN/checkpoint.pt``, argmax actions) on the same held-out
-episodes (seeds 1,000,000…; ``--episodes`` at λ = 0.6, ``--other-episodes`` elsewhere),
+episodes (seeds 1,000,000…, or from ``--seed``; ``--episodes`` at λ = 0.6,
+``--other-episodes`` elsewhere),
 one thread. Prints per cell: each rule's TCR, completed/arrived, on-time rate and ACR
 (mean ± 95 % CI over episodes), and for each group the mean over its seeds ± the 95 %
 Student-t CI over the seeds' means, with the per-seed TCRs.
@@ -23,7 +24,7 @@ import torch
 
 from stagrl import ScenarioConfig
 from stagrl.env.metrics import mean_ci
-from stagrl.experiments.evaluate import evaluate
+from stagrl.experiments.evaluate import EVAL_SEED, evaluate
 
 METRICS = ("tcr", "completion_rate", "on_time_rate", "acr")
 
@@ -42,6 +43,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--other-episodes", type=int, default=100)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--seed", type=int, default=EVAL_SEED, help="first episode seed")
     args = ap.parse_args()
     torch.set_num_threads(1)
     groups = {}
@@ -52,21 +54,24 @@ def main() -> None:
     for rate in args.rates:
         cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=rate)
         episodes = args.episodes if rate == 0.6 else args.other_episodes
-        cell = out.setdefault(f"N={args.agents},rate={rate:g}", {"episodes": episodes})
-        rules = evaluate(args.rules, cfg, episodes, progress=False)
+        cell = out.setdefault(
+            f"N={args.agents},rate={rate:g}", {"episodes": episodes, "seed": args.seed}
+        )
+        rules = evaluate(args.rules, cfg, episodes, args.seed, progress=False)
         cell["rules"] = {n: {m: r["summary"][m] for m in METRICS} for n, r in rules.items()}
         for label, runs in groups.items():
             seeds = []
             for run in runs:
                 kw = {"stagrl": {"checkpoint": run / "checkpoint.pt"}}
-                r = evaluate(["stagrl"], cfg, episodes, progress=False, policy_kwargs=kw)
+                r = evaluate(["stagrl"], cfg, episodes, args.seed, progress=False, policy_kwargs=kw)
                 seeds.append({m: r["stagrl"]["summary"][m] for m in METRICS} | {"run": str(run)})
             across = {}
             for m in METRICS:
                 mean, half, n = mean_ci(np.array([s[m]["mean"] for s in seeds]))
                 across[m] = {"mean": mean, "ci95": half, "n": n}
             cell[label] = {"seeds": seeds, "across_seeds": across}
-        print(f"\n### N = {args.agents}, λ = {rate:g} ({episodes} episodes)\n")
+        first = "" if args.seed == EVAL_SEED else f", seeds from {args.seed:,}"
+        print(f"\n### N = {args.agents}, λ = {rate:g} ({episodes} episodes{first})\n")
         print(
             "| allocator | TCR (%) | completed/arrived (%) | on time (%) | ACR (%) | per seed TCR |"
         )
