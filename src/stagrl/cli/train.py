@@ -93,7 +93,8 @@ def add_parser(sub: Any) -> None:
         metavar="NAME",
         help="ALGO stagrl: 'paper' (the paper's observation, reward and training), 'ours', "
         "'ours-relay' (ours on relayed information), 'ours-relay-yield' (ours-relay whose "
-        "prior never takes a claimed task), 'ours-relay-fcfs' (claimed tasks are not actions) "
+        "prior never takes a claimed task), 'ours-relay-fcfs' (claimed tasks are not actions, "
+        "relayed intent) "
         "or 'imitation' (our first recipe); "
         "docs/training-notes.md; --set/--ppo/--actor/--critic still override it",
     )

@@ -152,8 +152,10 @@ RECIPES: dict[str, Recipe] = {
     ),
     "ours-relay-fcfs": Recipe(
         "ours-relay, first come first served: a slot a heard agent is flying to is not an "
-        "action (ActorConfig.yield_claimed); the imitation teacher is least-slack-yield",
-        scenario=_RELAY_SCENARIO,
+        "action (ActorConfig.yield_claimed), relayed slots' claims count the agents the "
+        "relayers hear (ScenarioConfig.relay_claims); the imitation teacher is "
+        "least-slack-yield",
+        scenario={**_RELAY_SCENARIO, "relay_claims": True},
         ppo=_YIELD_TEACHER,
         actor={**_RELAY_ACTOR, "yield_claimed": True},
         critic=_SEES_CHOICE,
