@@ -220,14 +220,15 @@ class STAGRLOursPolicy(LearnedPolicy):
 
 
 class STAGRLRelayPolicy(LearnedPolicy):
-    """STA-GRL trained with our recipe on relayed information (``--recipe ours-relay``:
-    ``relay_hops = 1``, the actor reads the relayed flag; the env it runs in gets the
-    relay option from the checkpoint)."""
+    """STA-GRL trained with our recipe on relayed information, first come first served
+    (``--recipe ours-relay-fcfs``: ``relay_hops = 1`` with relayed intent, the actor reads
+    the relayed flag and never takes a claimed task; the env it runs in gets the relay
+    options from the checkpoint)."""
 
     name = "stagrl-relay"
     paper_label = None
     default_checkpoint = "checkpoints/stagrl-relay-n30-l0.6.pt"
-    description = "STA-GRL, our recipe with tasks relayed over one hop (ours)"
+    description = "STA-GRL, our recipe with tasks and intent relayed over one hop (ours)"
 
 
 class STAGRLPaperPolicy(LearnedPolicy):
