@@ -433,32 +433,11 @@ class SwarmEnv:
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
         tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
-        claim = ob.claims(
-            self.pos,
-            self.target,
-            tdist,
-            lid,
-            tk.pos,
-            edges[..., 2] * cfg.obs_radius,
-            cfg.comm_radius,
-            cfg.obs_radius,
-            self.num_task_slots,
-            self.backend,
-        )
+        who = (self.pos, self.target, tdist, lid, tk.pos, edges[..., 2] * cfg.obs_radius)
+        radii = (cfg.comm_radius, cfg.obs_radius)
+        claim = ob.claims(*who, *radii, self.num_task_slots, self.backend)
         if cfg.relay_claims:  # ours: the relayers pass on who they hear flying to a task
-            claim = ob.relayed_claims(
-                claim,
-                relayed,
-                self.pos,
-                self.target,
-                tdist,
-                lid,
-                tk.pos,
-                edges[..., 2] * cfg.obs_radius,
-                cfg.comm_radius,
-                cfg.obs_radius,
-                cfg.relay_hops,
-            )
+            claim = ob.relayed_claims(claim, relayed, *who, *radii, cfg.relay_hops)
 
         free = self.target < 0
         if cfg.ground_when_empty:
