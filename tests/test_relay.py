@@ -295,3 +295,18 @@ def test_relay_claims_count_the_claimants_the_relayers_hear():
     assert checked > 100 and changed > 0
     with pytest.raises(ValueError, match="relay_claims needs relay_hops"):
         ScenarioConfig(relay_claims=True)
+
+
+def test_learned_policy_env_gets_each_relay_option_it_was_trained_with():
+    # a checkpoint trained with relay_hops and relay_claims: its env_config adds both to a
+    # scenario without relay, and relay_claims to one that already relays
+    from stagrl.policies.learned import ActorPolicy
+
+    trained = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
+    policy = ActorPolicy(trained, make_actor(ActorConfig(relay=True), trained))
+    assert policy.env_config(ScenarioConfig(num_agents=30)) == trained
+    assert policy.env_config(ScenarioConfig(num_agents=30, relay_hops=1)) == trained
+    two = ScenarioConfig(num_agents=30, relay_hops=2)
+    assert policy.env_config(two) == two.replace(relay_claims=True)
+    plain = ActorPolicy(ScenarioConfig(num_agents=30), make_actor(ActorConfig(), trained))
+    assert plain.env_config(trained) == trained

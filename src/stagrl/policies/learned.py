@@ -132,11 +132,11 @@ class ActorPolicy(Policy):
         self._shape: tuple[int, int] | None = None
 
     def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
-        """``config`` with the relay options the actor was trained with, if it had them and
-        ``config`` has none (ours: ``ScenarioConfig.relay_hops``, ``relay_claims``)."""
-        if self._relay["relay_hops"] and not config.relay_hops:
-            return config.replace(**self._relay)
-        return config
+        """``config`` with each relay option the actor was trained with that ``config``
+        lacks (ours: ``ScenarioConfig.relay_hops``, ``relay_claims``): a ``config`` that
+        already relays still gets the relayed intent the actor reads."""
+        missing = {k: v for k, v in self._relay.items() if v and not getattr(config, k)}
+        return config.replace(**missing) if missing else config
 
     def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
         self._state = None
