@@ -35,11 +35,15 @@ def test_integrate_backends_agree():
         pos, vel = b[0], b[1]
 
 
-@pytest.mark.parametrize("cfg", [SMALL, SMALL.replace(max_obs_tasks=2, obs_radius=900.0)])
+RELAYED = SMALL.replace(relay_hops=2, relay_claims=True, world_size=1200.0)
+
+
+@pytest.mark.parametrize("cfg", [SMALL, SMALL.replace(max_obs_tasks=2, obs_radius=900.0), RELAYED])
 def test_whole_episodes_agree(cfg: ScenarioConfig):
     envs = {b: SwarmEnv(cfg, num_envs=3, seed=4, backend=b) for b in ("numba", "torch")}
     obs = {b: env.reset() for b, env in envs.items()}
     gen = torch.Generator().manual_seed(2)
+    relayed = 0
     for _ in range(cfg.horizon):
         act = random_actions(obs["torch"], gen)
         out = {b: env.step(act) for b, env in envs.items()}
@@ -52,6 +56,9 @@ def test_whole_episodes_agree(cfg: ScenarioConfig):
         assert torch.equal(
             out["numba"][3]["dropped_obs_tasks"], out["torch"][3]["dropped_obs_tasks"]
         )
+        if cfg.relay_claims:
+            relayed += int(obs["torch"]["relayed"].sum())
+    assert relayed > 0 or not cfg.relay_claims  # the relayed-intent kernel was exercised
 
 
 def test_unknown_backend():

@@ -281,6 +281,89 @@ def claims(
 
 
 @njit(cache=True)
+def relayed_claims(
+    pos,
+    target,
+    target_dist,
+    task_id,
+    task_pos,
+    slot_dist,
+    relayed,
+    reach,
+    obs_radius,
+    head,
+    nxt,
+    far,
+    out,
+):  # pragma: no cover - compiled
+    """Relayed intent (``observation.relayed_claims``): rewrites ``out[e, i, s]`` (the
+    :func:`claims` output) for every relayed slot, over the agents j with ``reach[e, i,
+    j]`` (within relay_hops + 1 hops) instead of the heard ones. Own slots are left
+    alone, and an agent without a relayed slot costs one pass over its row."""
+    e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
+    for e in range(e_n):
+        chained = False
+        for i in range(n_n):
+            first = -1
+            for s in range(k_n):
+                if task_id[e, i, s] < 0:
+                    break
+                if relayed[e, i, s]:
+                    first = s
+                    break
+            if first < 0:
+                continue
+            if not chained:  # claimants of each task, once per env with a relayed slot
+                for j in range(n_n):
+                    t = target[e, j]
+                    if t >= 0:
+                        nxt[j] = head[t]
+                        head[t] = j
+                chained = True
+            nf = 0  # the free agents within reach of i, in index order
+            for j in range(n_n):
+                if target[e, j] < 0 and reach[e, i, j]:
+                    far[nf] = j
+                    nf += 1
+            for s in range(first, k_n):
+                t = task_id[e, i, s]
+                if t < 0:
+                    break
+                if not relayed[e, i, s]:
+                    continue
+                out[e, i, s, 0] = 0.0
+                out[e, i, s, 1] = 0.0
+                out[e, i, s, 2] = 0.0
+                best = np.inf
+                j = head[t]
+                while j >= 0:
+                    if reach[e, i, j] and target_dist[e, j] < best:
+                        best = target_dist[e, j]
+                    j = nxt[j]
+                if best < np.inf:
+                    out[e, i, s, 0] = 1.0
+                    lead = (slot_dist[e, i, s] - best) / obs_radius
+                    out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+                px, py = task_pos[e, t, 0], task_pos[e, t, 1]
+                kx = pos[e, i, 0] - px
+                ky = pos[e, i, 1] - py
+                mine = kx * kx + ky * ky
+                for h in range(nf):
+                    j = far[h]
+                    jx = pos[e, j, 0] - px
+                    jy = pos[e, j, 1] - py
+                    theirs = jx * jx + jy * jy
+                    if theirs < mine or (theirs == mine and j < i):
+                        out[e, i, s, 2] = 1.0
+                        break
+        if chained:
+            for j in range(n_n):
+                t = target[e, j]
+                if t >= 0:
+                    head[t] = -1
+
+
+@njit(cache=True)
 def service_intent(
     pos,
     in_service,

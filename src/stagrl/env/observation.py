@@ -485,18 +485,39 @@ def relayed_claims(
     comm_radius: float,
     obs_radius: float,
     relay_hops: int,
+    num_task_ids: int,
+    backend: str = "auto",
 ) -> torch.Tensor:
     """``claim`` (:func:`claims`) with every relayed slot's entries computed over the agents
     within ``relay_hops + 1`` hops instead of the heard ones (ours,
     ``ScenarioConfig.relay_claims``): the agents that relay a task also pass on who they
     hear flying to it and who of them is free, so a relayed task's claimants and free
-    competitors are known as far as the relay reaches. Own slots are unchanged."""
+    competitors are known as far as the relay reaches. Own slots are unchanged. The numba
+    backend rewrites ``claim`` in place and visits only the relayed slots."""
     if not bool(relayed.any()):
         return claim
-    far = _claims_torch(
-        pos, target, target_dist, task_id, task_pos, slot_dist,
-        _reach(pos, comm_radius, relay_hops + 1), obs_radius,
-    )  # fmt: skip
+    reach = _reach(pos, comm_radius, relay_hops + 1)  # [E, N, N]
+    if _use_kernels(backend):
+        n = pos.shape[1]
+        head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
+        head.fill(-1)
+        _kernels.relayed_claims(
+            pos.contiguous().numpy(),
+            target.contiguous().numpy(),
+            target_dist.contiguous().numpy(),
+            task_id.contiguous().numpy(),
+            task_pos.contiguous().numpy(),
+            slot_dist.contiguous().numpy(),
+            relayed.contiguous().numpy(),
+            reach.contiguous().numpy(),
+            float(obs_radius),
+            head,
+            _scratch("claim_next", (n,), torch.int64).numpy(),
+            _scratch("claim_free", (n,), torch.int64).numpy(),
+            claim.numpy(),
+        )
+        return claim
+    far = _claims_torch(pos, target, target_dist, task_id, task_pos, slot_dist, reach, obs_radius)
     return torch.where(relayed.unsqueeze(-1), far, claim)
 
 

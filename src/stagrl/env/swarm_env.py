@@ -437,7 +437,9 @@ class SwarmEnv:
         radii = (cfg.comm_radius, cfg.obs_radius)
         claim = ob.claims(*who, *radii, self.num_task_slots, self.backend)
         if cfg.relay_claims:  # ours: the relayers pass on who they hear flying to a task
-            claim = ob.relayed_claims(claim, relayed, *who, *radii, cfg.relay_hops)
+            claim = ob.relayed_claims(
+                claim, relayed, *who, *radii, cfg.relay_hops, self.num_task_slots, self.backend
+            )
 
         free = self.target < 0
         if cfg.ground_when_empty:
