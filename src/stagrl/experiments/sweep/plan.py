@@ -30,6 +30,8 @@ TABLE_ROWS = (
     "maddpg",
     "mappo",
     "stagrl",
+    "stagrl-paper",
+    "stagrl-relay",
     "greedy-intent",
     "greedy-eta",
     "hungarian-dl",

@@ -15,8 +15,9 @@ from stagrl.experiments.sweep.files import display
 from stagrl.experiments.sweep.plan import TABLE2_RATES, TABLE3_AGENTS, TABLE3_RATE, Row
 from stagrl.utils import atomic_write
 
-# the tables' columns (headers: experiments.evaluate.TABLE_METRICS); the paper's three first
-METRICS = ("tcr", "art", "acr", "latency", "conflict_steps")
+# the tables' columns: those of experiments.evaluate.TABLE_METRICS (the paper's three first,
+# then the measures deferring work cannot game: completed/arrived, on time)
+METRICS = tuple(key for key, _ in TABLE_METRICS)
 HEADERS = dict(TABLE_METRICS)
 
 
