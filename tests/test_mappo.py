@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import random_actions
 from test_train import PROBE, TINY, TINY_PPO, p_urgent, probe_episode
 
 from stagrl import SwarmEnv
@@ -55,6 +56,37 @@ def test_local_input_pads_truncates_and_counts() -> None:
         assert not x[..., 6 + kept * SLOT_FEATURES :].any()
         assert torch.equal(amask[..., 1 : kept + 1], obs["action_mask"][..., 1 : kept + 1])
         assert not amask[..., kept + 1 :].any() and amask[..., 0].all()
+
+
+def test_local_input_relay_flag_and_first_come_first_served() -> None:
+    # MLPActorConfig.relay appends each slot's relayed flag; yield_claimed takes the slots
+    # a heard agent flies to out of the action mask (both ours, as the STGGA actor's)
+    cfg = TINY.replace(num_agents=6, horizon=60, relay_hops=1, comm_radius=900.0)
+    env = SwarmEnv(cfg, num_envs=3)
+    obs = env.reset(seed=5)
+    gen = torch.Generator().manual_seed(0)
+    seen_relay = seen_claim = 0
+    for _ in range(cfg.horizon):
+        k = obs["task_mask"].shape[-1]
+        plain, amask, _ = local_input(obs, k)
+        x, fcfs, _ = local_input(obs, k, relay=True, yield_claimed=True)
+        width = SLOT_FEATURES + 1
+        slots = x[..., 6:].reshape(3, 6, k, width)
+        assert torch.equal(slots[..., :-1].reshape(3, 6, -1), plain[..., 6:])
+        assert torch.equal(slots[..., -1], obs["relayed"].float() * obs["task_mask"])
+        assert torch.equal(slot_tasks(x, k), slot_tasks(plain, k))
+        claimed = obs["claims"][..., 0] > 0
+        assert torch.equal(fcfs[..., 1:], amask[..., 1:] & ~claimed)
+        assert torch.equal(fcfs[..., 0], amask[..., 0])
+        seen_relay += int(obs["relayed"].sum())
+        seen_claim += int((amask[..., 1:] & claimed).sum())
+        obs, *_ = env.step(random_actions(obs, gen))
+    assert seen_relay > 0 and seen_claim > 0
+    actor = make_mlp_actor(MLPActorConfig(k_pad=4, relay=True, yield_claimed=True))
+    assert actor.norm.normalized_shape == (6 + 4 * (SLOT_FEATURES + 1),)
+    logits, _, _ = actor(obs, {})
+    legal = local_input(obs, 4, relay=True, yield_claimed=True)[1]
+    assert torch.equal(logits[..., :5] > MASKED_LOGIT, legal)
 
 
 def test_actor_maps_padded_slots_back_and_counts_drops() -> None:

@@ -46,7 +46,7 @@ from stagrl.env import SwarmEnv
 from stagrl.experiments.run_loop import rng_state, save_checkpoint, set_rng
 from stagrl.experiments.train import train
 from stagrl.limits import replay_bytes
-from stagrl.models.mlp import global_input, local_dim, local_input, state_dim
+from stagrl.models.mlp import global_input, local_dim, state_dim
 
 REPLAY = "replay.pt"
 
@@ -123,7 +123,7 @@ class MADDPGTrainer:
 
     def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]:
         n, k_pad = scenario.num_agents, actor_config.k_pad
-        full = replay_bytes(cfg.buffer_size, n, local_dim(k_pad), k_pad,
+        full = replay_bytes(cfg.buffer_size, n, local_dim(k_pad, actor_config.relay), k_pad,
                             state_dim(n, critic_config.task_cap))  # fmt: skip
         # the buffer, its copy while replay.pt is written, one iteration's undo journal
         journal = full * min(1.0, cfg.num_envs * scenario.horizon / cfg.buffer_size)
@@ -145,7 +145,11 @@ class MADDPGTrainer:
         self.k_pad, self.cap = actor_config.k_pad, critic_config.task_cap
         n = scenario.num_agents
         self.buffer = ReplayBuffer(
-            cfg.buffer_size, n, local_dim(self.k_pad), self.k_pad, state_dim(n, self.cap)
+            cfg.buffer_size,
+            n,
+            local_dim(self.k_pad, actor_config.relay),
+            self.k_pad,
+            state_dim(n, self.cap),
         )
         if saved is not None:
             learner.load_state_dict(saved)
@@ -194,7 +198,7 @@ def collect(
     actor = learner.actor
     obs = env.reset(seeds=seeds)
     e = env.num_envs
-    x, amask, dropped = local_input(obs, k_pad)
+    x, amask, dropped = actor.encode(obs)
     state, g_dropped = global_input(obs, task_cap)
     free = obs["free"]
     sums = {"decisions": 0.0, "agent_steps": 0.0, "dropped": 0.0, "observed": 0.0, "g_drop": 0.0}
@@ -212,7 +216,7 @@ def collect(
             sums["observed"] += float(obs["task_mask"].sum())
             sums["g_drop"] += float(g_dropped.sum())
             next_obs, reward, done, info = env.step(actions)
-            nx, namask, dropped = local_input(next_obs, k_pad)
+            nx, namask, dropped = actor.encode(next_obs)
             nstate, g_dropped = global_input(next_obs, task_cap)
             nfree = next_obs["free"]
             buffer.add(

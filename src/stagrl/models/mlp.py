@@ -11,7 +11,8 @@ part                width                   content
 ==================  ======================  =============================================
 agent               6                       ``obs["agent"]`` (s_i^a)
 slot j < K_pad      12 each                 ``tasks`` (5) || ``edges`` (3) || ``claims``
-                                            (3) || present (1); zeros when empty
+                                            (3) || present (1) [|| ``relayed`` (1), with
+                                            ``MLPActorConfig.relay``]; zeros when empty
 ==================  ======================  =============================================
 
 Slots follow the env's order (nearest first), so when an agent observes more than K_pad
@@ -65,9 +66,9 @@ GLOBAL_SLOT = GLOBAL_TASK_FEATURES + 1  # + present flag
 ACTION_EMBED = 2 + TASK_FEATURES  # MADDPG critic: [free, p_idle, sum_k p_k tasks_k]
 
 
-def local_dim(k_pad: int) -> int:
-    """Width of the padded local input for ``k_pad`` slots."""
-    return AGENT_FEATURES + k_pad * SLOT_FEATURES
+def local_dim(k_pad: int, relay: bool = False) -> int:
+    """Width of the padded local input for ``k_pad`` slots (``relay``: + the relayed flag)."""
+    return AGENT_FEATURES + k_pad * (SLOT_FEATURES + int(relay))
 
 
 def state_dim(num_agents: int, task_cap: int) -> int:
@@ -85,9 +86,13 @@ def _fit(x: Tensor, width: int, dim: int, fill: float | bool) -> Tensor:
     return torch.cat([x, x.new_full(shape, fill)], dim)
 
 
-def local_input(obs: dict[str, Tensor], k_pad: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Zero-padded local input ``[B, N, 6 + 12 K_pad]``, the action mask over {idle} U the
-    K_pad slots ``[B, N, K_pad+1]`` and the number of observed tasks dropped per agent
+def local_input(
+    obs: dict[str, Tensor], k_pad: int, relay: bool = False, yield_claimed: bool = False
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Zero-padded local input ``[B, N, 6 + 12 K_pad]`` (``relay``: 13 per slot, the last
+    the relayed flag), the action mask over {idle} U the K_pad slots ``[B, N, K_pad+1]``
+    (``yield_claimed``: a slot a heard agent flies to is not an action, as
+    ``ActorConfig.yield_claimed``) and the number of observed tasks dropped per agent
     (those past the first K_pad slots) ``[B, N]``."""
     b, n = check_agent_obs(obs, AGENT_FEATURES)
     mask = obs["task_mask"].bool()
@@ -97,20 +102,27 @@ def local_input(obs: dict[str, Tensor], k_pad: int) -> tuple[Tensor, Tensor, Ten
     check_shape("obs['edges']", obs["edges"], (b, n, k, EDGE_FEATURES))
     check_shape("obs['claims']", obs["claims"], (b, n, k, CLAIM_FEATURES))
     check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
-    slots = torch.cat(
-        [obs["tasks"], obs["edges"], obs["claims"], mask.unsqueeze(-1).to(obs["tasks"].dtype)], -1
-    ).masked_fill(~mask.unsqueeze(-1), 0.0)  # [B, N, K, 12]
-    slots = _fit(slots, k_pad, 2, 0.0)  # [B, N, K_pad, 12]
-    x = torch.cat([obs["agent"], slots.reshape(b, n, k_pad * SLOT_FEATURES)], -1)
+    dt = obs["tasks"].dtype
+    parts = [obs["tasks"], obs["edges"], obs["claims"], mask.unsqueeze(-1).to(dt)]
+    if relay:  # ours: relayed information (ScenarioConfig.relay_hops)
+        check_shape("obs['relayed']", obs["relayed"], (b, n, k))
+        parts.append(obs["relayed"].unsqueeze(-1).to(dt))
+    slots = torch.cat(parts, -1).masked_fill(~mask.unsqueeze(-1), 0.0)  # [B, N, K, 12(+1)]
+    slots = _fit(slots, k_pad, 2, 0.0)  # [B, N, K_pad, 12(+1)]
+    x = torch.cat([obs["agent"], slots.reshape(b, n, -1)], -1)
     legal = obs["action_mask"][..., 1:].bool() & mask  # [B, N, K]
+    if yield_claimed:  # ours: first come, first served
+        legal &= ~(obs["claims"][..., 0] > 0)
     amask = torch.cat([obs["action_mask"][..., :1].bool(), _fit(legal, k_pad, 2, False)], -1)
     dropped = mask[..., k_pad:].sum(-1)  # [B, N]
     return x, amask, dropped
 
 
 def slot_tasks(x: Tensor, k_pad: int) -> Tensor:
-    """The task features of each padded slot, ``[..., K_pad, 5]``, from a local input."""
-    slots = x[..., AGENT_FEATURES:].reshape(*x.shape[:-1], k_pad, SLOT_FEATURES)
+    """The task features of each padded slot, ``[..., K_pad, 5]``, from a local input (of
+    either slot width)."""
+    width = (x.shape[-1] - AGENT_FEATURES) // k_pad  # 12, or 13 with the relayed flag
+    slots = x[..., AGENT_FEATURES:].reshape(*x.shape[:-1], k_pad, width)
     return slots[..., :TASK_FEATURES]
 
 
@@ -175,10 +187,19 @@ class MLPActorConfig(ConfigBase):
         "a calibration rollout (recorded in the checkpoint)",
         default=None,
     )
+    relay: bool = doc_field(
+        "read the relayed flag of each slot (ours; with ScenarioConfig.relay_hops)",
+        default=False,
+    )
+    yield_claimed: bool = doc_field(
+        "no slot a heard agent is flying to can be chosen: first come, first served (ours; "
+        "as ActorConfig.yield_claimed)",
+        default=False,
+    )
 
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "layers")
-        self.need_bools("layer_norm")
+        self.need_bools("layer_norm", "relay", "yield_claimed")
         self.need(
             self.k_pad is None or (is_int(self.k_pad) and self.k_pad > 0),
             f"k_pad must be None or a positive integer, got {self.k_pad!r}",
@@ -230,7 +251,7 @@ class MLPActor(nn.Module):
             raise ValueError("MLPActorConfig.k_pad is not set (calibrate it before training)")
         self.cfg = config
         self.k_pad = config.k_pad
-        d_in, h = local_dim(config.k_pad), config.hidden
+        d_in, h = local_dim(config.k_pad, config.relay), config.hidden
         self.norm = nn.LayerNorm(d_in) if config.layer_norm else nn.Identity()
         self.body = nn.Sequential(
             _init(nn.Linear(d_in, h), math.sqrt(2)), nn.ReLU(), *_trunk(h, config.layers)
@@ -243,6 +264,10 @@ class MLPActor(nn.Module):
         """No recurrent state (MAPPO's MLP variant)."""
         return {}
 
+    def encode(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
+        """:func:`local_input` with this actor's ``k_pad``, ``relay`` and ``yield_claimed``."""
+        return local_input(obs, self.k_pad, self.cfg.relay, self.cfg.yield_claimed)
+
     def padded_logits(self, x: Tensor, amask: Tensor) -> Tensor:
         """Logits over {idle} U the K_pad slots ``[..., K_pad+1]`` of a local input
         ``[..., D]``; illegal actions get ``MASKED_LOGIT``."""
@@ -252,7 +277,7 @@ class MLPActor(nn.Module):
     def forward(
         self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None
     ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
-        x, amask, dropped = local_input(obs, self.k_pad)
+        x, amask, dropped = self.encode(obs)
         logits = self.padded_logits(x, amask)  # [B, N, K_pad+1]
         k = obs["task_mask"].shape[-1]
         # back to the env's K slots: slot j is the same task in both (nearest first)
