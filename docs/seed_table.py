@@ -5,7 +5,8 @@
         --episodes 500 --other-episodes 100 --json results/seeds.json
 
 For every cell (N = 30, each λ of ``--rates``): the fixed rules of ``--rules`` and every
-seed's final checkpoint (``RUN/checkpoint.pt``, argmax actions) on the same held-out
+seed's final checkpoint (``RUN/checkpoint.pt``, or a ``.pt`` file given in its place, e.g.
+``RUN/best.pt``; argmax actions) on the same held-out
 episodes (seeds 1,000,000…, or from ``--seed``; ``--episodes`` at λ = 0.6,
 ``--other-episodes`` elsewhere),
 one thread. Prints per cell: each rule's TCR, completed/arrived, on-time rate and ACR
@@ -62,7 +63,8 @@ def main() -> None:
         for label, runs in groups.items():
             seeds = []
             for run in runs:
-                kw = {"stagrl": {"checkpoint": run / "checkpoint.pt"}}
+                ckpt = run if run.suffix == ".pt" else run / "checkpoint.pt"
+                kw = {"stagrl": {"checkpoint": ckpt}}
                 r = evaluate(["stagrl"], cfg, episodes, args.seed, progress=False, policy_kwargs=kw)
                 seeds.append({m: r["stagrl"]["summary"][m] for m in METRICS} | {"run": str(run)})
             across = {}

@@ -16,6 +16,8 @@ from stagrl.cli import main
 from stagrl.env import swarm_env
 from stagrl.env.tasks import Episode
 from stagrl.experiments import train as train_mod
+from stagrl.experiments.evaluate import VALID_SEED
+from stagrl.experiments.run_loop import RunConfig, evaluate_actor
 from stagrl.experiments.train import (
     ABLATIONS,
     COLUMNS,
@@ -121,6 +123,39 @@ def test_lr_anneal_falls_linearly_and_resumes_exactly(tmp_path: Path) -> None:
     assert plugin.learning_rates(8 * per_iteration) == (0.0, 0.0)
     plugin.cfg = TINY_PPO
     assert plugin.learning_rates(10**9) == (TINY_PPO.lr, TINY_PPO.critic_lr)
+
+
+def test_keep_best_writes_the_best_validation_checkpoint_and_resumes_exactly(tmp_path) -> None:
+    # RunConfig.keep_best: best.pt is the snapshot of the evaluation with the highest TCR on
+    # the validation episodes (eval_seed); a resumed run selects the same one
+    valid = {"eval_seed": VALID_SEED, "keep_best": True}
+    fit(tmp_path / "a", 2, **valid)  # the same evaluations as a straight run (every 2)
+    fit(tmp_path / "a", 6, resume=True, **valid)
+    fit(tmp_path / "b", 6, **valid)
+    table = rows(tmp_path / "b" / "progress.csv")
+    evals = [(float(r["eval/tcr"]), int(r["iteration"])) for r in table if r["eval/tcr"]]
+    tcr, first = max(evals, key=lambda x: (x[0], -x[1]))  # the first of the best
+    a, b = load(tmp_path / "a" / "best.pt"), load(tmp_path / "b" / "best.pt")
+    assert b["iteration"] == b["best"]["iteration"] == first
+    assert b["best"]["eval_tcr"] == pytest.approx(tcr, rel=1e-4)
+    assert b["best"]["eval_seed"] == VALID_SEED
+    assert a["best"] == b["best"] and load(tmp_path / "b" / "checkpoint.pt")["best"] == b["best"]
+    for name, tensor in a["actor"].items():
+        assert torch.equal(tensor, b["actor"][name]), name
+    # it loads as a learned policy, and its evaluation is the one it was selected on
+    policy = LearnedPolicy(TINY, checkpoint=tmp_path / "b" / "best.pt")
+    again = evaluate_actor(policy.actor, TINY, 2, VALID_SEED)
+    assert again["tcr"] == b["best"]["eval_tcr"]
+    # the tables' test episodes and the training seeds are refused for selection
+    with pytest.raises(ValueError, match="validation eval_seed"):
+        RunConfig(keep_best=True)
+    with pytest.raises(ValueError, match="eval_seed must be"):
+        RunConfig(eval_seed=5)
+    with pytest.raises(ValueError, match="needs evaluations"):
+        RunConfig(keep_best=True, eval_seed=VALID_SEED, eval_every=0)
+    assert main(["train", "stagrl", "--out", str(tmp_path / "c"), "--keep-best",
+                 "--iterations", "1"]) == 2  # fmt: skip
+    assert not (tmp_path / "c").exists()
 
 
 def test_resume_drops_csv_rows_past_the_checkpoint(tmp_path: Path) -> None:

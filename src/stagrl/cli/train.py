@@ -20,6 +20,7 @@ from stagrl.cli.common import (
     parse_set,
     progress_mode,
 )
+from stagrl.experiments.evaluate import EVAL_SEED, VALID_SEED
 
 
 def _trainer_options() -> list[tuple[str, type, str]]:
@@ -126,6 +127,20 @@ def add_parser(sub: Any) -> None:
         "--eval-episodes", type=int, default=16, metavar="K", help="episodes per evaluation"
     )
     tr.add_argument(
+        "--eval-seed",
+        type=int,
+        default=EVAL_SEED,
+        metavar="S",
+        help=f"first episode seed of the evaluations (default {EVAL_SEED}: the first test "
+        f"episodes; {VALID_SEED}: validation episodes no table uses)",
+    )
+    tr.add_argument(
+        "--keep-best",
+        action="store_true",
+        help="also write DIR/best.pt, the checkpoint of the evaluation with the highest TCR "
+        "(model selection: needs a validation --eval-seed, e.g. 2000000)",
+    )
+    tr.add_argument(
         "--checkpoint-minutes",
         type=float,
         default=5.0,
@@ -221,6 +236,8 @@ def run(args: argparse.Namespace) -> int:
         progress=progress_mode(args),
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
+        eval_seed=args.eval_seed,
+        keep_best=args.keep_best,
         checkpoint_every_s=60.0 * args.checkpoint_minutes,
         **({"agents_range": tuple(args.agents_range)} if args.agents_range else {}),
         **({"rate_range": tuple(args.rate_range)} if args.rate_range else {}),

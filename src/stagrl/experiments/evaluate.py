@@ -38,6 +38,10 @@ from stagrl.utils import atomic_write
 # Evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...; training uses seeds below
 # EVAL_SEED, so no policy is ever evaluated on an episode it was trained on.
 EVAL_SEED = 1_000_000
+# the test episodes: the tables' 500 and the fresh 500 after them (docs/results.md); model
+# selection during training (RunConfig.keep_best) uses validation seeds from VALID_SEED
+TEST_EPISODES = 1_000
+VALID_SEED = 2_000_000
 OFFLINE_EPISODES = 100  # default episodes of an offline planner in a default comparison
 
 # Metrics shown in the comparison table: (key, header). The paper reports the first three.

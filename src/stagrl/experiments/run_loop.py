@@ -34,7 +34,7 @@ from stagrl.algorithms import get_algorithm
 from stagrl.algorithms.ppo import NonFiniteError, PPOConfig, check_parameters
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
-from stagrl.experiments.evaluate import EVAL_SEED, run_episodes
+from stagrl.experiments.evaluate import EVAL_SEED, TEST_EPISODES, VALID_SEED, run_episodes
 from stagrl.experiments.lifecycle import sigterm_as_interrupt
 from stagrl.limits import check_memory, env_bytes
 from stagrl.outputs import prepare_dir
@@ -80,6 +80,7 @@ COLUMNS = (
     "bc/teacher_fraction",
 )
 CHECKPOINT = "checkpoint.pt"
+BEST = "best.pt"  # RunConfig.keep_best
 PROGRESS = "progress.csv"
 
 
@@ -97,6 +98,16 @@ class RunConfig(ConfigBase):
     )
     eval_every: int = doc_field("held-out evaluation every K iterations (0: never)", default=10)
     eval_episodes: int = doc_field("held-out episodes per evaluation", default=16)
+    eval_seed: int = doc_field(
+        "first episode seed of the evaluations (default: the first test episodes, as the "
+        f"tables'; {VALID_SEED:,}: a validation range no table uses)",
+        default=EVAL_SEED,
+    )
+    keep_best: bool = doc_field(
+        f"also write {BEST}: the checkpoint of the evaluation with the highest TCR (model "
+        "selection; needs a validation eval_seed, not the test episodes)",
+        default=False,
+    )
     checkpoint_every_s: float = doc_field("seconds between checkpoints on disk", default=300.0)
     agents_range: tuple[int, int] | None = doc_field(
         "generalist training (ours): each iteration draws N uniformly from [lo, hi]", default=None
@@ -109,7 +120,20 @@ class RunConfig(ConfigBase):
     def __post_init__(self) -> None:
         _check_budget(self.minutes, self.iterations, self.seed, self.eval_every,
                       self.eval_episodes, self.checkpoint_every_s)  # fmt: skip
-        self.need_bools("resume")
+        self.need_bools("resume", "keep_best")
+        self.need(
+            is_int(self.eval_seed) and self.eval_seed >= EVAL_SEED,
+            f"eval_seed must be an integer >= {EVAL_SEED:,} (training uses the seeds below), "
+            f"got {self.eval_seed!r}",
+        )
+        if self.keep_best:
+            self.need(self.eval_every > 0, "keep_best needs evaluations (eval_every > 0)")
+            self.need(
+                not EVAL_SEED <= self.eval_seed < EVAL_SEED + TEST_EPISODES,
+                f"keep_best selects on the evaluation episodes: give a validation eval_seed "
+                f"outside the test episodes [{EVAL_SEED:,}, {EVAL_SEED + TEST_EPISODES:,}) "
+                f"(e.g. {VALID_SEED:,})",
+            )
         for name, kind in (("agents_range", int), ("rate_range", float)):
             value = getattr(self, name)
             if value is None:
@@ -245,6 +269,7 @@ def run(
         )
 
     snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())
+    best = saved.get("best") if saved is not None else None  # keep_best: the best so far
     on_disk, last_save = it, time.perf_counter()
     complete = True  # the learner's data (MADDPG's replay) matches the snapshot
     row: dict[str, Any] = {}
@@ -278,7 +303,7 @@ def run(
             done = over()
             evaluation: dict[str, float] = {}
             if rc.eval_every and (it % rc.eval_every == 0 or done):
-                evaluation = evaluate_actor(learner.actor, scenario, rc.eval_episodes)
+                evaluation = evaluate_actor(learner.actor, scenario, rc.eval_episodes, rc.eval_seed)
                 plugin.after_eval(learner)
             t3 = time.perf_counter()
 
@@ -306,6 +331,14 @@ def run(
 
             # -- checkpoint: in memory every iteration, on disk every few minutes and at the end
             snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())
+            if rc.keep_best:  # model selection on the validation episodes
+                if evaluation and (best is None or evaluation["tcr"] > best["eval_tcr"]):
+                    best = {
+                        "iteration": it, "env_steps": env_steps, "eval_tcr": evaluation["tcr"],
+                        "eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes,
+                    }  # fmt: skip
+                    save_checkpoint({**snapshot, "best": best}, out / BEST)
+                snapshot["best"] = best
             complete = True
             if done or time.perf_counter() - last_save >= rc.checkpoint_every_s:
                 save(snapshot, True)
@@ -386,13 +419,13 @@ def train_seeds(seed: int, iteration: int, num_envs: int) -> list[int]:
 
 
 def evaluate_actor(
-    actor: torch.nn.Module, scenario: ScenarioConfig, episodes: int
+    actor: torch.nn.Module, scenario: ScenarioConfig, episodes: int, seed: int = EVAL_SEED
 ) -> dict[str, float]:
-    """Greedy (argmax) episodes on seeds ``EVAL_SEED, ...``: mean tcr, art, acr, return
-    and completion_rate."""
+    """Greedy (argmax) episodes on seeds ``seed, seed + 1, ...``: mean tcr, art, acr,
+    return and completion_rate."""
     policy = LearnedPolicy.from_actor(scenario, actor, deterministic=True)
     actor.eval()
-    res = run_episodes(policy, scenario, episodes, EVAL_SEED, num_envs=episodes, progress=False)
+    res = run_episodes(policy, scenario, episodes, seed, num_envs=episodes, progress=False)
     keys = ("tcr", "art", "acr", "return", "completion_rate")
     return {k: _nanmean(torch.from_numpy(res[k])) for k in keys}
 

@@ -33,6 +33,7 @@ from stagrl.algorithms.ppo import (
 )
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
+from stagrl.experiments.evaluate import EVAL_SEED
 from stagrl.experiments.run_loop import (
     CHECKPOINT,
     COLUMNS,
@@ -212,6 +213,8 @@ def train(
     *,
     eval_every: int = 10,
     eval_episodes: int = 16,
+    eval_seed: int = EVAL_SEED,
+    keep_best: bool = False,
     checkpoint_every_s: float = 300.0,
     agents_range: tuple[int, int] | None = None,
     rate_range: tuple[float, float] | None = None,
@@ -230,7 +233,8 @@ def train(
 
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
-        eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every_s=checkpoint_every_s,
+        eval_every=eval_every, eval_episodes=eval_episodes, eval_seed=eval_seed,
+        keep_best=keep_best, checkpoint_every_s=checkpoint_every_s,
         agents_range=agents_range, rate_range=rate_range,
     )  # fmt: skip
     cls = trainer_for(algo)
