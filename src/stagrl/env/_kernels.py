@@ -196,6 +196,32 @@ def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel,
 
 
 @njit(cache=True)
+def _claim_entries(
+    out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, free, nf
+):  # pragma: no cover - compiled
+    """Writes ``out[e, i, s]`` = [claimed, lead, nearer_free] for slot s (task t) of agent
+    i, given the nearest claimant's distance to its target ``best`` (inf: unclaimed) and
+    the free agents ``free[:nf]`` that count (heard, or within reach), in index order."""
+    if best < np.inf:
+        out[e, i, s, 0] = 1.0
+        lead = (slot_dist[e, i, s] - best) / obs_radius
+        out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+    # a free agent nearer to the task (ties: the lower index is nearer)
+    px, py = task_pos[e, t, 0], task_pos[e, t, 1]
+    kx = pos[e, i, 0] - px
+    ky = pos[e, i, 1] - py
+    mine = kx * kx + ky * ky
+    for h in range(nf):
+        j = free[h]
+        jx = pos[e, j, 0] - px
+        jy = pos[e, j, 1] - py
+        theirs = jx * jx + jy * jy
+        if theirs < mine or (theirs == mine and j < i):
+            out[e, i, s, 2] = 1.0
+            return
+
+
+@njit(cache=True)
 def claims(
     pos,
     target,
@@ -255,25 +281,9 @@ def claims(
                         if dx * dx + dy * dy <= rc2 and target_dist[e, j] < best:
                             best = target_dist[e, j]
                     j = nxt[j]
-                if best < np.inf:
-                    out[e, i, s, 0] = 1.0
-                    lead = (slot_dist[e, i, s] - best) / obs_radius
-                    out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
-                if nh == 0:
-                    continue
-                # a heard free agent nearer to the task (ties: the lower index is nearer)
-                px, py = task_pos[e, t, 0], task_pos[e, t, 1]
-                kx = pos[e, i, 0] - px
-                ky = pos[e, i, 1] - py
-                mine = kx * kx + ky * ky
-                for h in range(nh):
-                    j = heard[h]
-                    jx = pos[e, j, 0] - px
-                    jy = pos[e, j, 1] - py
-                    theirs = jx * jx + jy * jy
-                    if theirs < mine or (theirs == mine and j < i):
-                        out[e, i, s, 2] = 1.0
-                        break
+                _claim_entries(
+                    out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, heard, nh
+                )
         for j in range(n_n):
             t = target[e, j]
             if t >= 0:
@@ -340,22 +350,7 @@ def relayed_claims(
                     if reach[e, i, j] and target_dist[e, j] < best:
                         best = target_dist[e, j]
                     j = nxt[j]
-                if best < np.inf:
-                    out[e, i, s, 0] = 1.0
-                    lead = (slot_dist[e, i, s] - best) / obs_radius
-                    out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
-                px, py = task_pos[e, t, 0], task_pos[e, t, 1]
-                kx = pos[e, i, 0] - px
-                ky = pos[e, i, 1] - py
-                mine = kx * kx + ky * ky
-                for h in range(nf):
-                    j = far[h]
-                    jx = pos[e, j, 0] - px
-                    jy = pos[e, j, 1] - py
-                    theirs = jx * jx + jy * jy
-                    if theirs < mine or (theirs == mine and j < i):
-                        out[e, i, s, 2] = 1.0
-                        break
+                _claim_entries(out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, far, nf)
         if chained:
             for j in range(n_n):
                 t = target[e, j]

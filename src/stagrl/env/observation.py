@@ -276,6 +276,11 @@ def _local_graphs_torch(
 _SCRATCH: dict[str, torch.Tensor] = {}
 
 
+def _arrays(*tensors: torch.Tensor) -> list:
+    """The kernels' numpy views of ``tensors`` (made contiguous where they are not)."""
+    return [t.contiguous().numpy() for t in tensors]
+
+
 def _scratch(name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     """A reusable work buffer (no fresh allocation, and no page faults, every step)."""
     size = math.prod(shape)
@@ -452,12 +457,7 @@ def claims(
         heard = _scratch("claim_heard", (n,), torch.int64).numpy()
         head.fill(-1)  # numpy: the buffer may have been made under torch.inference_mode
         _kernels.claims(
-            pos.contiguous().numpy(),
-            target.contiguous().numpy(),
-            target_dist.contiguous().numpy(),
-            task_id.contiguous().numpy(),
-            task_pos.contiguous().numpy(),
-            slot_dist.contiguous().numpy(),
+            *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist),
             float(comm_radius),
             float(obs_radius),
             head,
@@ -502,14 +502,7 @@ def relayed_claims(
         head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
         head.fill(-1)
         _kernels.relayed_claims(
-            pos.contiguous().numpy(),
-            target.contiguous().numpy(),
-            target_dist.contiguous().numpy(),
-            task_id.contiguous().numpy(),
-            task_pos.contiguous().numpy(),
-            slot_dist.contiguous().numpy(),
-            relayed.contiguous().numpy(),
-            reach.contiguous().numpy(),
+            *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist, relayed, reach),
             float(obs_radius),
             head,
             _scratch("claim_next", (n,), torch.int64).numpy(),
@@ -590,12 +583,7 @@ def service_intent(
         neta = _scratch("intent_eta", (n,), torch.float64).numpy()
         head.fill(-1)
         _kernels.service_intent(
-            pos.contiguous().numpy(),
-            in_service.contiguous().numpy(),
-            left.contiguous().numpy(),
-            task_id.contiguous().numpy(),
-            slot_dist.contiguous().numpy(),
-            slot_rem.contiguous().numpy(),
+            *_arrays(pos, in_service, left, task_id, slot_dist, slot_rem),
             float(comm_radius),
             float(v_max),
             float(ramp),
