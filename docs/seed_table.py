@@ -64,9 +64,10 @@ def main() -> None:
             seeds = []
             for run in runs:
                 ckpt = run if run.suffix == ".pt" else run / "checkpoint.pt"
-                kw = {"stagrl": {"checkpoint": ckpt}}
-                r = evaluate(["stagrl"], cfg, episodes, args.seed, progress=False, policy_kwargs=kw)
-                seeds.append({m: r["stagrl"]["summary"][m] for m in METRICS} | {"run": str(run)})
+                algo = torch.load(ckpt, map_location="cpu", weights_only=True)["algo"]
+                kw = {algo: {"checkpoint": ckpt}}  # the policy of its algorithm (stagrl, mappo)
+                r = evaluate([algo], cfg, episodes, args.seed, progress=False, policy_kwargs=kw)
+                seeds.append({m: r[algo]["summary"][m] for m in METRICS} | {"run": str(run)})
             across = {}
             for m in METRICS:
                 mean, half, n = mean_ci(np.array([s[m]["mean"] for s in seeds]))
