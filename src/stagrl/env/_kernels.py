@@ -222,6 +222,26 @@ def _claim_entries(
 
 
 @njit(cache=True)
+def _chain_claimants(target, e, head, nxt):  # pragma: no cover - compiled
+    """Chains the agents of env e by target task: ``head[t]`` is the last agent heading to
+    t, ``nxt[j]`` the one before j (-1 ends a chain). ``head`` must be all -1 on entry."""
+    for j in range(target.shape[1]):
+        t = target[e, j]
+        if t >= 0:
+            nxt[j] = head[t]
+            head[t] = j
+
+
+@njit(cache=True)
+def _clear_claimants(target, e, head):  # pragma: no cover - compiled
+    """Resets ``head`` to all -1 after :func:`_chain_claimants` for env e."""
+    for j in range(target.shape[1]):
+        t = target[e, j]
+        if t >= 0:
+            head[t] = -1
+
+
+@njit(cache=True)
 def claims(
     pos,
     target,
@@ -246,13 +266,10 @@ def claims(
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     rc2 = comm_radius * comm_radius
     for e in range(e_n):
+        _chain_claimants(target, e, head, nxt)
         nf = 0
         for j in range(n_n):
-            t = target[e, j]
-            if t >= 0:
-                nxt[j] = head[t]
-                head[t] = j
-            else:
+            if target[e, j] < 0:
                 free[nf] = j
                 nf += 1
         for i in range(n_n):
@@ -284,10 +301,7 @@ def claims(
                 _claim_entries(
                     out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, heard, nh
                 )
-        for j in range(n_n):
-            t = target[e, j]
-            if t >= 0:
-                head[t] = -1
+        _clear_claimants(target, e, head)
 
 
 @njit(cache=True)
@@ -324,11 +338,7 @@ def relayed_claims(
             if first < 0:
                 continue
             if not chained:  # claimants of each task, once per env with a relayed slot
-                for j in range(n_n):
-                    t = target[e, j]
-                    if t >= 0:
-                        nxt[j] = head[t]
-                        head[t] = j
+                _chain_claimants(target, e, head, nxt)
                 chained = True
             nf = 0  # the free agents within reach of i, in index order
             for j in range(n_n):
@@ -352,10 +362,7 @@ def relayed_claims(
                     j = nxt[j]
                 _claim_entries(out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, far, nf)
         if chained:
-            for j in range(n_n):
-                t = target[e, j]
-                if t >= 0:
-                    head[t] = -1
+            _clear_claimants(target, e, head)
 
 
 @njit(cache=True)
