@@ -12,7 +12,12 @@ prints, per allocator:
   claimant is farther: a *take*), and the % where a heard free agent is nearer
   (``nearer_free``);
 - of the travelling agent-steps in conflict (the ACR numerator), the % whose co-claimants
-  are all within ``comm_radius`` (heard) and the % with at least one unheard.
+  are all within ``comm_radius`` (heard) and the % with at least one unheard;
+- how conflicts begin: the % of commitments that make one (``onsets``: the agent's new
+  target is one another travelling agent has after the step), and of those the % where
+  every co-claimant committed in the same step (``simultaneous``), the % to a relayed slot
+  (``onset_relayed``) and the % where a co-claimant was beyond ``comm_radius`` when the
+  agent committed (``onset_unheard``).
 
 A committed agent keeps its task (eq. 3), so a take of a claimed task leaves two agents
 flying to it until one starts service: that is the conflict ``least-slack-yield`` avoids.
@@ -41,6 +46,7 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
     eye = torch.eye(n, dtype=torch.bool)
     count = dict.fromkeys(("commits", "relayed", "claimed", "take", "nearer_free"), 0)
     count.update(travel=0, conflict=0, heard=0)
+    count.update(onsets=0, simultaneous=0, onset_relayed=0, onset_unheard=0)
     with torch.inference_mode():
         for _ in range(cfg.horizon):
             action = policy.act(obs)
@@ -54,12 +60,20 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
             count["claimed"] += int((commit & claimed).sum())
             count["take"] += int((commit & claimed & (claims[..., 1] <= 0)).sum())
             count["nearer_free"] += int((commit & (claims[..., 2] > 0)).sum())
+            far_before = torch.cdist(env.pos, env.pos) > env_cfg.comm_radius
             obs, _, done, info = env.step(action)
             travel = (env.target >= 0) & ~env.in_service  # [E, N]
             target = torch.where(travel, env.target, -1 - torch.arange(n))  # unique if not
             shared = (target.unsqueeze(-1) == target.unsqueeze(-2)) & ~eye  # [E, N, N]
             conflict = shared.any(-1) & travel
             far = torch.cdist(env.pos, env.pos) > env_cfg.comm_radius
+            new = commit & travel  # [E, N] committed this step, now flying to the task
+            onset = new & shared.any(-1)
+            count["onsets"] += int(onset.sum())
+            older = shared & ~new.unsqueeze(-2)  # co-claimants that committed before
+            count["simultaneous"] += int((onset & ~older.any(-1)).sum())
+            count["onset_relayed"] += int((onset & relayed).sum())
+            count["onset_unheard"] += int((onset & (shared & far_before).any(-1)).sum())
             count["travel"] += int(travel.sum())
             count["conflict"] += int(conflict.sum())
             count["heard"] += int((conflict & ~(shared & far).any(-1)).sum())
@@ -72,6 +86,9 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
         out[key] = 100.0 * count[key] / commits
     out["conflict_heard"] = 100.0 * count["heard"] / max(count["conflict"], 1)
     out["conflict_unheard"] = 100.0 - out["conflict_heard"] if count["conflict"] else 0.0
+    out["onsets"] = 100.0 * count["onsets"] / commits
+    for key in ("simultaneous", "onset_relayed", "onset_unheard"):
+        out[key] = 100.0 * count[key] / max(count["onsets"], 1)
     return out
 
 
@@ -85,7 +102,8 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
     cols = ("tcr", "acr", "completion_rate", "relayed", "claimed", "take", "nearer_free")
-    cols += ("conflict_heard", "conflict_unheard")
+    cols += ("conflict_heard", "conflict_unheard", "onsets", "simultaneous", "onset_relayed")
+    cols += ("onset_unheard",)
     print("| policy | " + " | ".join(cols) + " |")
     print("|---" * (len(cols) + 1) + "|")
     for name in args.policy:
