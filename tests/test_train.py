@@ -513,3 +513,28 @@ def test_every_recipe_builds_valid_configs(name: str) -> None:
         assert POLICIES[ppo.bc_teacher].mode == "local"
     with pytest.raises(ValueError, match="unknown recipe"):
         train_mod.recipe(name + "-nope")
+
+
+def test_eval_cells_average_the_cells_and_select_on_the_mean(tmp_path) -> None:
+    # RunConfig.eval_cells: every evaluation runs on each cell; eval/* is the mean over the
+    # cells, keep_best selects on it and records the cells
+    cells = ((3, 1.0), (4, 0.5))
+    fit(tmp_path, 2, eval_seed=VALID_SEED, keep_best=True, eval_cells=cells)
+    row = rows(tmp_path / "progress.csv")[-1]
+    policy = LearnedPolicy(TINY, checkpoint=tmp_path / "checkpoint.pt")
+    each = [
+        evaluate_actor(policy.actor, TINY.replace(num_agents=n, arrival_rate=r), 2, VALID_SEED)
+        for n, r in cells
+    ]
+    for key in ("tcr", "completion_rate"):
+        mean = np.mean([e[key] for e in each])
+        assert float(row[f"eval/{key}"]) == pytest.approx(mean, rel=1e-4)
+    best = load(tmp_path / "best.pt")["best"]
+    assert best["eval_cells"] == [[3, 1.0], [4, 0.5]]
+    assert best["eval_tcr"] == pytest.approx(float(row["eval/tcr"]), rel=1e-4)
+    for bad in ((), ((0, 0.5),), ((3.5, 0.5),), ((3, -1.0),), ((3,),)):
+        with pytest.raises(ValueError, match="eval_cells must be"):
+            RunConfig(eval_cells=bad)
+    assert main(["train", "stagrl", "--out", str(tmp_path / "c"), "--eval-cell", "0", "0.5",
+                 "--iterations", "1"]) == 2  # fmt: skip
+    assert not (tmp_path / "c").exists()

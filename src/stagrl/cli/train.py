@@ -81,6 +81,17 @@ def add_parser(sub: Any) -> None:
         "stays on --agents",
     )
     tr.add_argument(
+        "--eval-cell",
+        type=float,
+        nargs=2,
+        action="append",
+        default=None,
+        metavar=("N", "L"),
+        help="evaluate on this (N, lambda) cell too (repeatable): each evaluation runs "
+        "--eval-episodes on every cell and logs (and --keep-best selects on) their mean; "
+        "default: --agents, --rate",
+    )
+    tr.add_argument(
         "--rate-range",
         type=float,
         nargs=2,
@@ -238,6 +249,7 @@ def run(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         eval_seed=args.eval_seed,
         keep_best=args.keep_best,
+        eval_cells=tuple(map(tuple, args.eval_cell)) if args.eval_cell else None,
         checkpoint_every_s=60.0 * args.checkpoint_minutes,
         **({"agents_range": tuple(args.agents_range)} if args.agents_range else {}),
         **({"rate_range": tuple(args.rate_range)} if args.rate_range else {}),

@@ -21,6 +21,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -108,6 +109,11 @@ class RunConfig(ConfigBase):
         "selection; needs a validation eval_seed, not the test episodes)",
         default=False,
     )
+    eval_cells: tuple[tuple[int, float], ...] | None = doc_field(
+        "evaluate on each (N, lambda) cell, eval_episodes each, and log (and select on) the "
+        "mean over the cells (ours: validation of a generalist); default: the run's scenario",
+        default=None,
+    )
     checkpoint_every_s: float = doc_field("seconds between checkpoints on disk", default=300.0)
     agents_range: tuple[int, int] | None = doc_field(
         "generalist training (ours): each iteration draws N uniformly from [lo, hi]", default=None
@@ -142,6 +148,14 @@ class RunConfig(ConfigBase):
             if kind is int:
                 ok = ok and all(float(v).is_integer() for v in value)
             self.need(ok, f"{name} must be two numbers 0 < lo <= hi, got {value!r}")
+        if self.eval_cells is not None:
+            cells = self.eval_cells
+            ok = isinstance(cells, tuple | list) and len(cells) > 0
+            for cell in cells if ok else ():
+                ok = ok and isinstance(cell, tuple | list) and len(cell) == 2
+                ok = ok and all(is_num(v) for v in cell) and cell[0] >= 1 and cell[1] > 0
+                ok = ok and float(cell[0]).is_integer()
+            self.need(ok, f"eval_cells must be (N >= 1, lambda > 0) pairs, got {cells!r}")
         self.need(
             self.progress in (True, False, "lines"),
             f"progress must be True, False or 'lines', got {self.progress!r}",
@@ -218,11 +232,16 @@ def run(
         **({"num_agents": int(max(ranges["agents"]))} if "agents" in ranges else {}),
         **({"arrival_rate": float(max(ranges["rate"]))} if "rate" in ranges else {}),
     )
+    eval_scenarios = [  # the evaluation cells (default: the run's scenario)
+        scenario.replace(num_agents=int(n), arrival_rate=float(rate))
+        for n, rate in rc.eval_cells or ()
+    ] or [scenario]
+    eval_largest = max(eval_scenarios, key=lambda c: (c.num_agents, c.arrival_rate))
     check_memory(
         {
             "--num-envs, --agents, --rate or horizon": env_bytes(cfg.num_envs, largest),
             **plugin.memory(largest, cfg, actor_config, critic_config),
-            "--eval-episodes": env_bytes(rc.eval_episodes, largest) if rc.eval_every else 0,
+            "--eval-episodes": env_bytes(rc.eval_episodes, eval_largest) if rc.eval_every else 0,
         },
         "this training run",
     )
@@ -302,8 +321,11 @@ def run(
             # -- evaluate: greedy actions on held-out seeds
             done = over()
             evaluation: dict[str, float] = {}
+            per_cell: dict[str, float] = {}
             if rc.eval_every and (it % rc.eval_every == 0 or done):
-                evaluation = evaluate_actor(learner.actor, scenario, rc.eval_episodes, rc.eval_seed)
+                evaluation, per_cell = evaluate_cells(
+                    learner.actor, eval_scenarios, rc.eval_episodes, rc.eval_seed
+                )
                 plugin.after_eval(learner)
             t3 = time.perf_counter()
 
@@ -321,6 +343,7 @@ def run(
                 "time/update_s": t2 - t1,
                 "time/eval_s": t3 - t2,
                 **{f"eval/{k}": v for k, v in evaluation.items()},
+                **per_cell,  # not in COLUMNS: TensorBoard only
                 **extras,  # not in COLUMNS: TensorBoard only
             }
             log.write(row)
@@ -337,6 +360,8 @@ def run(
                         "iteration": it, "env_steps": env_steps, "eval_tcr": evaluation["tcr"],
                         "eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes,
                     }  # fmt: skip
+                    if rc.eval_cells:
+                        best["eval_cells"] = [[int(n), float(r)] for n, r in rc.eval_cells]
                     save_checkpoint({**snapshot, "best": best}, out / BEST)
                 snapshot["best"] = best
             complete = True
@@ -428,6 +453,23 @@ def evaluate_actor(
     res = run_episodes(policy, scenario, episodes, seed, num_envs=episodes, progress=False)
     keys = ("tcr", "art", "acr", "return", "completion_rate")
     return {k: _nanmean(torch.from_numpy(res[k])) for k in keys}
+
+
+def evaluate_cells(
+    actor: torch.nn.Module, scenarios: Sequence[ScenarioConfig], episodes: int, seed: int
+) -> tuple[dict[str, float], dict[str, float]]:
+    """:func:`evaluate_actor` on each scenario (the same episode seeds): the mean over the
+    scenarios of each metric, and with more than one, each one's TCR as
+    ``eval_cell/tcr/nN-lL`` (TensorBoard)."""
+    results = [evaluate_actor(actor, cell, episodes, seed) for cell in scenarios]
+    if len(results) == 1:
+        return results[0], {}
+    mean = {k: float(np.nanmean([r[k] for r in results])) for k in results[0]}
+    per_cell = {
+        f"eval_cell/tcr/n{c.num_agents}-l{c.arrival_rate:g}": r["tcr"]
+        for c, r in zip(scenarios, results, strict=True)
+    }
+    return mean, per_cell
 
 
 def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike[str]) -> Path:

@@ -215,6 +215,7 @@ def train(
     eval_episodes: int = 16,
     eval_seed: int = EVAL_SEED,
     keep_best: bool = False,
+    eval_cells: tuple[tuple[int, float], ...] | None = None,
     checkpoint_every_s: float = 300.0,
     agents_range: tuple[int, int] | None = None,
     rate_range: tuple[float, float] | None = None,
@@ -226,7 +227,7 @@ def train(
     :class:`~stagrl.experiments.run_loop.RunConfig`. Returns ``{"iteration", "env_steps",
     "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off.
     ``agents_range`` / ``rate_range`` train a generalist: each iteration's N / lambda are
-    drawn from them (evaluation stays on ``scenario``).
+    drawn from them (evaluation stays on ``scenario``, or on the ``eval_cells``).
     ``allow_empty_replay`` (MADDPG): resume even when ``replay.pt`` is missing or belongs to
     another iteration, with an empty replay buffer."""
     from stagrl.experiments.trainers import trainer_for  # the registry imports this module
@@ -234,7 +235,7 @@ def train(
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
         eval_every=eval_every, eval_episodes=eval_episodes, eval_seed=eval_seed,
-        keep_best=keep_best, checkpoint_every_s=checkpoint_every_s,
+        keep_best=keep_best, eval_cells=eval_cells, checkpoint_every_s=checkpoint_every_s,
         agents_range=agents_range, rate_range=rate_range,
     )  # fmt: skip
     cls = trainer_for(algo)
