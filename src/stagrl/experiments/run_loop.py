@@ -236,7 +236,10 @@ def run(
         scenario.replace(num_agents=int(n), arrival_rate=float(rate))
         for n, rate in rc.eval_cells or ()
     ] or [scenario]
-    eval_largest = max(eval_scenarios, key=lambda c: (c.num_agents, c.arrival_rate))
+    eval_largest = scenario.replace(  # the largest N and the largest lambda of the cells
+        num_agents=max(c.num_agents for c in eval_scenarios),
+        arrival_rate=max(c.arrival_rate for c in eval_scenarios),
+    )
     check_memory(
         {
             "--num-envs, --agents, --rate or horizon": env_bytes(cfg.num_envs, largest),
