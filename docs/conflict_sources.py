@@ -52,8 +52,12 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
             action = policy.act(obs)
             commit = obs["free"] & (action >= 1)
             slot = (action - 1).clamp(min=0).unsqueeze(-1)  # [E, N, 1]
-            claims = obs["claims"].gather(2, slot.unsqueeze(-1).expand(-1, -1, 1, 3))[:, :, 0]
-            relayed = obs["relayed"].gather(2, slot).squeeze(-1)
+            if obs["claims"].shape[2]:
+                claims = obs["claims"].gather(2, slot.unsqueeze(-1).expand(-1, -1, 1, 3))[:, :, 0]
+                relayed = obs["relayed"].gather(2, slot).squeeze(-1)
+            else:  # no task slot anywhere this step: nobody can commit
+                claims = obs["claims"].new_zeros(*commit.shape, 3)
+                relayed = torch.zeros_like(commit)
             claimed = claims[..., 0] > 0
             count["commits"] += int(commit.sum())
             count["relayed"] += int((commit & relayed).sum())

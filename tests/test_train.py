@@ -132,6 +132,13 @@ def test_keep_best_writes_the_best_validation_checkpoint_and_resumes_exactly(tmp
     fit(tmp_path / "a", 2, **valid)  # the same evaluations as a straight run (every 2)
     fit(tmp_path / "a", 6, resume=True, **valid)
     fit(tmp_path / "b", 6, **valid)
+    # a resume that would select on other validation episodes is refused, nothing written
+    saved = [(tmp_path / "a" / f).read_bytes() for f in ("checkpoint.pt", "best.pt")]
+    with pytest.raises(ValueError, match="selected with eval_seed"):
+        fit(tmp_path / "a", 8, resume=True, keep_best=True, eval_seed=VALID_SEED + 1)
+    with pytest.raises(ValueError, match="selected with eval_cells"):
+        fit(tmp_path / "a", 8, resume=True, eval_cells=[(4, 0.2)], **valid)
+    assert [(tmp_path / "a" / f).read_bytes() for f in ("checkpoint.pt", "best.pt")] == saved
     table = rows(tmp_path / "b" / "progress.csv")
     evals = [(float(r["eval/tcr"]), int(r["iteration"])) for r in table if r["eval/tcr"]]
     tcr, first = max(evals, key=lambda x: (x[0], -x[1]))  # the first of the best

@@ -197,6 +197,20 @@ def rng_state(generator: torch.Generator) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- the loop
+def check_selection(best: dict[str, Any], rc: RunConfig) -> None:
+    """Raises ValueError unless ``rc`` evaluates as the run's saved ``best`` was selected
+    (the same eval_seed, eval_episodes and cells): a best TCR on other episodes or cells
+    does not compare."""
+    cells = [[int(n), float(r)] for n, r in rc.eval_cells] if rc.eval_cells else None
+    now = {"eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes, "eval_cells": cells}
+    for key, value in now.items():
+        if best.get(key) != value:
+            raise ValueError(
+                f"--resume --keep-best: the run's best checkpoint was selected with {key} "
+                f"{best.get(key)!r}, not {value!r}; resume with the run's evaluation settings"
+            )
+
+
 def run(
     plugin: Trainer,
     algo: str,
@@ -227,6 +241,8 @@ def run(
         if ranges and ranges != before:
             raise ValueError(f"--resume: the run was trained with ranges {before}, not {ranges}")
         ranges = before
+        if rc.keep_best and saved.get("best") is not None:  # select on the same validation
+            check_selection(saved["best"], rc)
     # -- bounds: refuse what cannot fit before any file or tensor is made
     largest = scenario.replace(  # a generalist's largest cell
         **({"num_agents": int(max(ranges["agents"]))} if "agents" in ranges else {}),
