@@ -245,6 +245,20 @@ def test_policy_metadata_matches_the_paper_data():
             assert cls.default_checkpoint.startswith("checkpoints/"), name
 
 
+def test_every_learned_policy_ships_its_checkpoint():
+    # Tables 2 and 3 and the demo load these; the generalist's was trained on the ranges
+    from stagrl.policies.learned import read_checkpoint, repo_root
+
+    for name, cls in POLICIES.items():
+        if cls.learned:
+            assert (repo_root() / cls.default_checkpoint).is_file(), name
+    def shipped(name: str) -> dict:
+        return read_checkpoint(repo_root() / POLICIES[name].default_checkpoint)
+
+    assert shipped("stagrl-generalist")["ranges"] == {"agents": [20, 60], "rate": [0.4, 1.0]}
+    assert "ranges" not in shipped("stagrl-relay")
+
+
 def test_live_actor_policy_is_built_by_its_constructor():
     from stagrl.policies.learned import ActorPolicy, MAPPOPolicy
 

@@ -231,6 +231,17 @@ class STAGRLRelayPolicy(LearnedPolicy):
     description = "STA-GRL, our recipe with tasks and intent relayed over one hop (ours)"
 
 
+class STAGRLGeneralistPolicy(LearnedPolicy):
+    """STA-GRL trained on many fleet sizes and rates (``stagrl train stagrl
+    --agents-range 20 60 --rate-range 0.4 1.0``): one checkpoint for every cell of Tables 2
+    and 3 (checkpoints/README.md says which recipe and selection)."""
+
+    name = "stagrl-generalist"
+    paper_label = None
+    default_checkpoint = "checkpoints/stagrl-generalist.pt"
+    description = "STA-GRL, one policy trained on N in [20, 60], lambda in [0.4, 1.0] (ours)"
+
+
 class STAGRLPaperPolicy(LearnedPolicy):
     """STA-GRL trained with the paper's recipe (``--recipe paper``: the paper's
     observation, eq. 7-10 reward, critic and per-step GAE)."""

@@ -32,6 +32,7 @@ TABLE_ROWS = (
     "stagrl",
     "stagrl-paper",
     "stagrl-relay",
+    "stagrl-generalist",
     "greedy-intent",
     "greedy-eta",
     "hungarian-dl",
