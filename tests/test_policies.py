@@ -252,6 +252,7 @@ def test_every_learned_policy_ships_its_checkpoint():
     for name, cls in POLICIES.items():
         if cls.learned:
             assert (repo_root() / cls.default_checkpoint).is_file(), name
+
     def shipped(name: str) -> dict:
         return read_checkpoint(repo_root() / POLICIES[name].default_checkpoint)
 
