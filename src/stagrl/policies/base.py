@@ -30,6 +30,8 @@ class Policy:
     # its first --offline-episodes episodes only
     slow: ClassVar[bool] = False
     paper_label: ClassVar[str | None] = None  # its name in the paper's tables (None: not there)
+    # its row label in our tables when it is not the paper's (None: the registry name only)
+    table_label: ClassVar[str | None] = None
     # relative cost per episode-agent (1 = a greedy step): sweeps start the slow shards first
     cost: ClassVar[float] = 1.0
 

@@ -227,6 +227,7 @@ class STAGRLRelayPolicy(LearnedPolicy):
 
     name = "stagrl-relay"
     paper_label = None
+    table_label = "STA-GRL, ours"
     default_checkpoint = "checkpoints/stagrl-relay-n30-l0.6.pt"
     description = "STA-GRL, our recipe with tasks and intent relayed over one hop (ours)"
 
@@ -238,6 +239,7 @@ class STAGRLGeneralistPolicy(LearnedPolicy):
 
     name = "stagrl-generalist"
     paper_label = None
+    table_label = "STA-GRL, ours, generalist"
     default_checkpoint = "checkpoints/stagrl-generalist.pt"
     description = "STA-GRL, one policy trained on N in [20, 60], lambda in [0.4, 1.0] (ours)"
 
@@ -248,6 +250,7 @@ class STAGRLPaperPolicy(LearnedPolicy):
 
     name = "stagrl-paper"
     paper_label = None
+    table_label = "STA-GRL, paper's recipe"
     default_checkpoint = "checkpoints/stagrl-paper-n30-l0.6.pt"
     description = "STA-GRL, the paper's recipe (observation, reward, training)"
 

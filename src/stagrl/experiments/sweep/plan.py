@@ -183,7 +183,9 @@ def sweep_options(name: str, checkpoint: Path) -> dict[str, Any]:
 
 
 def _label(name: str, label: str | None) -> str:
-    return f"{label} ({name})" if label else name
+    """``label (name)``: the paper's label, else ours (``Policy.table_label``), else name."""
+    text = label or (POLICIES[name].table_label if name in POLICIES else None)
+    return f"{text} ({name})" if text else name
 
 
 def _allocators(policies: Sequence[str] | None) -> list[tuple[str, str | None]]:

@@ -13,6 +13,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import PAPER_METRICS, TABLE_METRICS, paper_numbers, paper_results
 from stagrl.experiments.sweep.files import display
 from stagrl.experiments.sweep.plan import TABLE2_RATES, TABLE3_AGENTS, TABLE3_RATE, Row
+from stagrl.policies import POLICIES
 from stagrl.utils import atomic_write
 
 # the tables' columns: those of experiments.evaluate.TABLE_METRICS (the paper's three first,
@@ -96,7 +97,9 @@ def num(x: float | None) -> str:
 
 
 def _paper_label(row: Row) -> str:
-    return row.label.split(" (")[0] if " (" in row.label else ""
+    """The paper's label of a Table 2/3 row (not ours: ``Policy.table_label``)."""
+    label = POLICIES[row.name].paper_label if row.name in POLICIES else None
+    return label if label and row.label == f"{label} ({row.name})" else ""
 
 
 def _paper(table: str, row: Row) -> dict[str, float]:
@@ -198,7 +201,11 @@ def table2_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> st
         seed,
         command,
     )
-    out += _learned_note(rows, "trained at N = 30, λ = 0.6 and evaluated zero-shot at every λ")
+    out += _learned_note(
+        rows,
+        "trained at N = 30, λ = 0.6 and evaluated zero-shot at every λ, except the generalist, "
+        "trained on N ∈ [20, 60], λ ∈ [0.4, 1.0]",
+    )
     t2 = paper_results()["table2"]
     for rate in TABLE2_RATES:
         sub = [r for r in rows if math.isclose(r.config.arrival_rate, rate)]
@@ -221,7 +228,9 @@ def table3_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> st
         "Table 3: TCR (%) under different fleet sizes (λ = 0.8)", rows, episodes, seed, command
     )
     out += _learned_note(
-        rows, "the N = 30, λ = 0.6 checkpoints evaluated zero-shot at every N, not retrained per N"
+        rows,
+        "the N = 30, λ = 0.6 checkpoints evaluated zero-shot at every N, not retrained per N; "
+        "the generalist trained on N ∈ [20, 60], λ ∈ [0.4, 1.0]",
     )
     out.append("")
     header = ["allocator"]
