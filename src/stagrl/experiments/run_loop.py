@@ -197,13 +197,25 @@ def rng_state(generator: torch.Generator) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- the loop
+# what a keep_best entry was chosen on (RunConfig fields; see selection)
+SELECTION_KEYS = ("eval_seed", "eval_episodes", "eval_cells")
+
+
+def selection(rc: RunConfig) -> dict[str, Any]:
+    """The validation a ``keep_best`` entry is selected on (``eval_cells`` only when given)."""
+    chosen: dict[str, Any] = {"eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes}
+    if rc.eval_cells:
+        chosen["eval_cells"] = [[int(n), float(r)] for n, r in rc.eval_cells]
+    return chosen
+
+
 def check_selection(best: dict[str, Any], rc: RunConfig) -> None:
     """Raises ValueError unless ``rc`` evaluates as the run's saved ``best`` was selected
     (the same eval_seed, eval_episodes and cells): a best TCR on other episodes or cells
     does not compare."""
-    cells = [[int(n), float(r)] for n, r in rc.eval_cells] if rc.eval_cells else None
-    now = {"eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes, "eval_cells": cells}
-    for key, value in now.items():
+    now = selection(rc)
+    for key in SELECTION_KEYS:
+        value = now.get(key)
         if best.get(key) != value:
             raise ValueError(
                 f"--resume --keep-best: the run's best checkpoint was selected with {key} "
@@ -377,10 +389,8 @@ def run(
                 if evaluation and (best is None or evaluation["tcr"] > best["eval_tcr"]):
                     best = {
                         "iteration": it, "env_steps": env_steps, "eval_tcr": evaluation["tcr"],
-                        "eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes,
+                        **selection(rc),
                     }  # fmt: skip
-                    if rc.eval_cells:
-                        best["eval_cells"] = [[int(n), float(r)] for n, r in rc.eval_cells]
                     save_checkpoint({**snapshot, "best": best}, out / BEST)
                 snapshot["best"] = best
             complete = True

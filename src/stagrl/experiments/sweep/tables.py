@@ -12,8 +12,13 @@ from typing import Any
 from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import PAPER_METRICS, TABLE_METRICS, paper_numbers, paper_results
 from stagrl.experiments.sweep.files import display
-from stagrl.experiments.sweep.plan import TABLE2_RATES, TABLE3_AGENTS, TABLE3_RATE, Row
-from stagrl.policies import POLICIES
+from stagrl.experiments.sweep.plan import (
+    TABLE2_RATES,
+    TABLE3_AGENTS,
+    TABLE3_RATE,
+    Row,
+    paper_label,
+)
 from stagrl.utils import atomic_write
 
 # the tables' columns: those of experiments.evaluate.TABLE_METRICS (the paper's three first,
@@ -97,9 +102,9 @@ def num(x: float | None) -> str:
 
 
 def _paper_label(row: Row) -> str:
-    """The paper's label of a Table 2/3 row (not ours: ``Policy.table_label``)."""
-    label = POLICIES[row.name].paper_label if row.name in POLICIES else None
-    return label if label and row.label == f"{label} ({row.name})" else ""
+    """The paper's label of a Table 2/3 row (not ours: ``Policy.table_label``; Table 4 rows
+    are named by variant, not by policy)."""
+    return paper_label(row.name) or ""
 
 
 def _paper(table: str, row: Row) -> dict[str, float]:
