@@ -260,6 +260,49 @@ def test_table4_uses_the_ablation_checkpoints_present(tmp_path: Path) -> None:
     assert any("zero-padding: not available" in n for n in notices)
 
 
+RELAY = repo_root() / "checkpoints" / "stagrl-relay-n30-l0.6.pt"
+
+
+@pytest.mark.skipif(not RELAY.is_file(), reason="no shipped stagrl-relay checkpoint")
+def test_table4_ours_rows_are_summarised_across_seeds(tmp_path: Path) -> None:
+    from stagrl.algorithms import get_algorithm
+    from stagrl.env.metrics import mean_ci
+    from stagrl.experiments.sweep.plan import ours_checkpoint
+
+    ckpts = tmp_path / "ckpts"
+    ckpts.mkdir()
+    (ckpts / RELAY.name).write_bytes(RELAY.read_bytes())  # the full model, seed 0
+    data = torch.load(RELAY, map_location="cpu", weights_only=True)
+    spec = get_algorithm(data["algo"])
+    for seed in (0, 1):  # no-gate seeds 0 and 1 (fresh weights, seed 1 without the prior)
+        data["actor_config"] = {**data["actor_config"], "gate": False, "prior": 2.0 * (1 - seed)}
+        torch.manual_seed(seed)
+        actor = spec.make_actor(
+            spec.actor_config.from_dict(data["actor_config"]),
+            rp.ScenarioConfig(**data["scenario"]),
+        )
+        torch.nn.init.normal_(actor.query.weight, std=float(seed))
+        data["actor"], data["seed"] = actor.state_dict(), seed
+        torch.save(data, ours_checkpoint(ckpts, "no-gate", seed))
+
+    out = tmp_path / "out"
+    notices: list[str] = []
+    rp.reproduce(["table4"], out, episodes=2, checkpoint_dir=ckpts, log=notices.append)
+    rows = {r["row"]: r for r in _rows(out / "table4.csv")}
+    assert {"ours-full-s0", "ours-no-gate-s0", "ours-no-gate-s1"} <= set(rows)
+    assert not {"ours-full-s1", "ours-no-gate-s2", "ours-zero-padding-s0"} & set(rows)
+    assert {rows[k]["policy"] for k in rows if k.startswith("ours-")} == {"stagrl-relay"}
+    assert any("ours no-gate: not available: seed 2: no checkpoint" in n for n in notices)
+
+    tcr = [float(rows[f"ours-no-gate-s{s}"]["tcr"]) for s in (0, 1)]
+    mean, half, n = mean_ci(np.array(tcr))
+    assert n == 2 and half > 0
+    md = (out / "table4.md").read_text().splitlines()
+    line = next(x for x in md if x.startswith("| no-gate ") and "| 0, 1 " in x)  # ours block
+    assert f"{mean:.1f} ± {half:.2f}" in line
+    assert f"{tcr[0]:.1f} / {tcr[1]:.1f} / —" in line
+
+
 # ---------------------------------------------------------------------- bad input
 @pytest.mark.parametrize(
     ("argv", "needle"),

@@ -11,7 +11,7 @@ checkpoint hashed once, and a cell two tables share is one cell (the sweep runs 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -240,18 +240,45 @@ def _check_ablation(path: Path, ablation: str) -> str | None:
     return None
 
 
-def plan_table4(p: Planner, ckpt: Path, ckpt_dir: Path) -> list[Row]:
-    """Table 4's rows: the full model, then each ablation whose checkpoint is present."""
-    from stagrl.experiments.train import ABLATIONS
+# Table 4 on our recipe: the shipped STA-GRL (``stagrl-relay``: ``ours-relay-fcfs`` with the
+# learning rate annealed) and the ablations that apply to it, each over OURS_SEEDS training
+# seeds (no-edges does not apply: the relayed flag is an edge feature; nor no-intent: the
+# recipe's prior and its claimed-slot mask read the claims)
+OURS_POLICY = "stagrl-relay"
+OURS_ABLATIONS = ("no-gate", "standard-gcn", "zero-padding")
+OURS_SEEDS = (0, 1, 2)
 
-    cfg = ScenarioConfig(num_agents=TABLE4_AGENTS, arrival_rate=TABLE4_RATE)
+
+def ours_checkpoint(ckpt_dir: Path, variant: str, seed: int) -> Path:
+    """``stagrl-relay[-<ablation>]-n30-l0.6[-s<seed>].pt`` (seed 0 has no suffix)."""
+    stem = OURS_POLICY if variant == "full" else f"{OURS_POLICY}-{variant}"
+    suffix = "" if seed == 0 else f"-s{seed}"
+    return ckpt_dir / f"{stem}-n{TABLE4_AGENTS}-l{TABLE4_RATE:g}{suffix}.pt"
+
+
+def _table4_paper_rows() -> Callable[[str], tuple[dict[str, Any] | None, str]]:
+    """variant -> (the paper's Table 4 row or None, its description)."""
     paper = paper_results()["table4"]
     by_ablation = {v: k for k, v in paper.get("ablation_names", {}).items()}
     paper_rows = {r["variant"]: r for r in paper["rows"]}
+
+    def lookup(variant: str) -> tuple[dict[str, Any] | None, str]:
+        row = paper_rows.get("full" if variant == "full" else by_ablation.get(variant, ""))
+        return row, row["description"] if row else f"{variant} (ours, not in the paper)"
+
+    return lookup
+
+
+def plan_table4(p: Planner, ckpt: Path, ckpt_dir: Path) -> list[Row]:
+    """Table 4's rows: the full model, then each ablation whose checkpoint is present (the
+    first recipe, one seed each); then :func:`plan_table4_ours`."""
+    from stagrl.experiments.train import ABLATIONS
+
+    cfg = ScenarioConfig(num_agents=TABLE4_AGENTS, arrival_rate=TABLE4_RATE)
+    paper_row = _table4_paper_rows()
     rows = []
     for variant in ("full", *ABLATIONS):
-        paper_row = paper_rows.get("full" if variant == "full" else by_ablation.get(variant, ""))
-        desc = paper_row["description"] if paper_row else f"{variant} (ours, not in the paper)"
+        paper, desc = paper_row(variant)
         if variant == "full":
             # the full model trained with the ablations' budget, when shipped apart
             same_budget = ckpt_dir / f"stagrl-full-n{TABLE4_AGENTS}-l{TABLE4_RATE:g}.pt"
@@ -268,8 +295,45 @@ def plan_table4(p: Planner, ckpt: Path, ckpt_dir: Path) -> list[Row]:
                 row = Row(name="stagrl", label=variant, config=cfg, reason=reason)
                 p.notices.append(f"table4 {variant}: not available: {reason}")
         row.name = variant
-        row.extra = {"description": desc, "paper": paper_row}
+        row.extra = {"description": desc, "paper": paper}
         rows.append(row)
+    return rows + plan_table4_ours(p, ckpt_dir)
+
+
+def plan_table4_ours(p: Planner, ckpt_dir: Path) -> list[Row]:
+    """Table 4 on our recipe: one row per (variant, training seed), named
+    ``ours-<variant>-s<seed>``, run as ``stagrl-relay`` with that checkpoint (so the full
+    model's seed 0 is Table 2's ``stagrl-relay`` cell)."""
+    cfg = ScenarioConfig(num_agents=TABLE4_AGENTS, arrival_rate=TABLE4_RATE)
+    paper_row = _table4_paper_rows()
+    rows = []
+    for variant in ("full", *OURS_ABLATIONS):
+        paper, desc = paper_row(variant)
+        missing: list[str] = []
+        for seed in OURS_SEEDS:
+            path = ours_checkpoint(ckpt_dir, variant, seed)
+            label = f"ours {variant}, seed {seed}"
+            if not path.is_file():
+                reason = f"no checkpoint {display(path)} (checkpoints/README.md gives the command)"
+            else:
+                reason = None if variant == "full" else _check_ablation(path, variant)
+            if reason is None:
+                kwargs = {"checkpoint": str(path), "deterministic": True}
+                row = p.row(path.stem, OURS_POLICY, label, cfg, kwargs)
+            else:
+                row = Row(name=OURS_POLICY, label=label, config=cfg, reason=reason)
+                missing.append(f"seed {seed}: {reason}")
+            row.name = f"ours-{variant}-s{seed}"
+            row.extra = {
+                "description": desc,
+                "paper": paper,
+                "recipe": "ours",
+                "variant": variant,
+                "seed": seed,
+            }
+            rows.append(row)
+        if missing:
+            p.notices.append(f"table4 ours {variant}: not available: {'; '.join(missing)}")
     return rows
 
 

@@ -9,10 +9,15 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stagrl.config import ScenarioConfig
+from stagrl.env.metrics import mean_ci
 from stagrl.experiments.evaluate import PAPER_METRICS, TABLE_METRICS, paper_numbers, paper_results
 from stagrl.experiments.sweep.files import display
 from stagrl.experiments.sweep.plan import (
+    OURS_POLICY,
+    OURS_SEEDS,
     TABLE2_RATES,
     TABLE3_AGENTS,
     TABLE3_RATE,
@@ -25,6 +30,8 @@ from stagrl.utils import atomic_write
 # then the measures deferring work cannot game: completed/arrived, on time)
 METRICS = tuple(key for key, _ in TABLE_METRICS)
 HEADERS = dict(TABLE_METRICS)
+# Table 4 on our recipe: the metrics also shown seed by seed
+PER_SEED_METRICS = ("tcr", "completion_rate")
 
 
 def _fmt(summary: Mapping[str, float] | None) -> str:
@@ -261,17 +268,75 @@ def table3_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> st
     return "\n".join(out + _footer()) + "\n"
 
 
+def across_seeds(rows: Sequence[Row], metric: str) -> dict[str, float] | None:
+    """Mean ± 95 % Student-t CI over training seeds of the rows' per-cell means (each row
+    one seed's cell); None when no row has a result."""
+    means = [s["mean"] for r in rows if (s := _summary(r, metric)) is not None]
+    if not means:
+        return None
+    mean, half, n = mean_ci(np.asarray(means, dtype=np.float64))
+    return {"mean": mean, "ci95": half, "n": n}
+
+
+def _per_seed(rows: Sequence[Row], metric: str) -> str:
+    return " / ".join(
+        "—" if (s := _summary(r, metric)) is None else f"{s['mean']:.1f}" for r in rows
+    )
+
+
+def _table4_ours(rows: Sequence[Row], episodes: int) -> list[str]:
+    """The ours block of Table 4: one line per variant, its metrics across seeds, and the
+    per-seed TCR and completed/arrived."""
+    variants = list(dict.fromkeys(r.extra["variant"] for r in rows))
+    header = ["variant", "paper's row", "seeds"]
+    for m in METRICS:
+        header += [HEADERS[m]] + (["per seed"] if m in PER_SEED_METRICS else [])
+    body = []
+    for v in variants:
+        sub = [r for r in rows if r.extra["variant"] == v]
+        done = [r for r in sub if r.result is not None]
+        line = [
+            v,
+            sub[0].extra.get("description", ""),
+            ", ".join(str(r.extra["seed"]) for r in done),
+        ]
+        for m in METRICS:
+            line.append(_fmt(across_seeds(done, m)))
+            if m in PER_SEED_METRICS:
+                line.append(_per_seed(sub, m))
+        body.append(line)
+    return [
+        "",
+        f"## On our recipe (`{OURS_POLICY}`, `ours-relay-fcfs` with the learning rate "
+        f"annealed), {len(OURS_SEEDS)} training seeds",
+        "",
+        "Each variant's numbers: mean ± 95% Student-t CI over its training seeds of the "
+        f"seeds' {episodes}-episode means (the CI is across seeds, so it carries the "
+        f"training noise); per seed: seed {' / '.join(map(str, OURS_SEEDS))}. no-edges and "
+        "no-intent do not apply to this recipe (the relayed flag is an edge feature; the "
+        "prior and the claimed-slot mask read the claims).",
+        "",
+        *_md_table(header, body),
+    ]
+
+
 def table4_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> str:
     out = _head(
         "Table 4: ablation of the STA-GRL modules (N = 30, λ = 0.6)", rows, episodes, seed, command
     )
+    first = [r for r in rows if r.extra.get("recipe") != "ours"]
+    ours = [r for r in rows if r.extra.get("recipe") == "ours"]
+    if ours:
+        out += ["## The first recipe (`stagrl`), one training seed", ""]
     body = []
-    for r in rows:
+    for r in first:
         name = r.name if r.reason is None else f"{r.name} — not available"
         body.append(
             [name, r.extra.get("description", ""), *_metric_cells(r, r.extra.get("paper") or {})]
         )
     out += _md_table(_metric_header(["variant", "paper's row"]), body)
+    if ours:
+        out += _table4_ours(ours, episodes)
     out += ["", "Checkpoints:"]
     for r in rows:
         if r.cell is not None:
