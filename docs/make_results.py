@@ -24,12 +24,18 @@ def main(results: Path) -> None:
     for name in ("table2", "table3", "table4"):
         text = (results / f"{name}.md").read_text().strip().splitlines()
         parts += ["#" + line if line.startswith("#") else line for line in text] + [""]
-    for name in ("fig1", "fig2"):
+    for name in ("fig1", "fig1-seeds", "fig2"):
         shutil.copy(results / f"{name}.png", docs / "figures" / f"{name}.png")
     parts += [
         "## Figure 1: training curves",
         "",
         "![Figure 1](figures/fig1.png)",
+        "",
+        "Held-out TCR during training (32 episodes from the first test seed every 5 "
+        "iterations), mean over the training seeds and the band from the lowest to the "
+        "highest:",
+        "",
+        "![Figure 1, seeds](figures/fig1-seeds.png)",
         "",
         "## Figure 2: attention over time",
         "",

@@ -127,7 +127,7 @@ def test_quick_cells_equal_the_reference_bit_for_bit(quick: Path) -> None:
 
 
 def test_quick_figures_and_manifest(quick: Path) -> None:
-    for fig in ("fig1.png", "fig2.png"):
+    for fig in ("fig1.png", "fig1-seeds.png", "fig2.png"):
         data = (quick / fig).read_bytes()
         assert data[:8] == PNG and len(data) > 10_000
     trace = _rows(quick / "fig2.csv")
@@ -142,6 +142,8 @@ def test_quick_figures_and_manifest(quick: Path) -> None:
     assert set(manifest["artefacts"]) == set(rp.TARGETS)
     assert rp.sha256_file(CKPT) in manifest["checkpoints"].values()
     assert "STA-GRL" in manifest["artefacts"]["fig1"]["logs"]
+    seeds = manifest["artefacts"]["fig1"]["seeds"]["logs"]  # one log per training seed
+    assert len(seeds["STA-GRL, ours (stagrl-relay)"]) == 3
     assert manifest["artefacts"]["fig2"]["labels"] == ["Task A", "Task B", "Task C"]
 
 

@@ -17,7 +17,8 @@ Outputs under ``out`` (default ``results/``):
   episodes, policy options, checkpoint sha256), so an interrupted sweep resumes.
 - ``<table>.csv`` (one row per cell) and ``<table>.md`` (ours beside the paper's numbers,
   ``stagrl/data/paper_results.json``), for table2, table3 and table4.
-- ``fig1.png`` (training return curves), ``fig2.png`` + ``fig2.csv`` (attention trace).
+- ``fig1.png`` (training return curves), ``fig1-seeds.png`` (held-out TCR during
+  training, bands over training seeds), ``fig2.png`` + ``fig2.csv`` (attention trace).
 - ``manifest.json``: seeds, episodes, checkpoints' sha256, versions, wall times, notices.
 
 Allocators that cannot be built (no checkpoint yet, not registered) are rows marked
@@ -226,7 +227,7 @@ def reproduce(
         t0 = time.perf_counter()
         artefacts["fig1"] = figure1(out, ckpt, ckpt_dir, notices)
         artefacts["fig1"]["wall_s"] = round(time.perf_counter() - t0, 2)
-        log(f"wrote {out / 'fig1.png'}")
+        log(f"wrote {out / 'fig1.png'} and {out / 'fig1-seeds.png'}")
     if "fig2" in targets:
         t0 = time.perf_counter()
         artefacts["fig2"] = figure2(out, ckpt, seed)

@@ -25,6 +25,15 @@ FIG1_ALGOS: tuple[tuple[str, str | None], ...] = tuple(
     (algo, paper_label(algo)) for algo in ("maddpg", "mappo", "stagrl")
 )
 FIG2_AGENTS, FIG2_RATE, FIG2_WINDOW = 30, 0.6, 60  # Figure 2
+# Figure 1 with seed bands (fig1-seeds.png): label -> the checkpoint stem of seed 0 (seed s:
+# stem-s<s>), from our recipe's STA-GRL and the MLP baselines on its inputs
+FIG1_SEED_GROUPS: tuple[tuple[str, str], ...] = (
+    ("STA-GRL, ours (stagrl-relay)", "stagrl-relay-n30-l0.6"),
+    ("MAPPO on the same inputs", "mappo-fcfs-n30-l0.6"),
+    ("MADDPG on the same inputs", "maddpg-fcfs-n30-l0.6"),
+    ("STA-GRL, paper's recipe (stagrl-paper)", "stagrl-paper-n30-l0.6"),
+)
+FIG1_SEEDS = (0, 1, 2)
 
 
 # ---------------------------------------------------------------------- Figure 1
@@ -88,7 +97,33 @@ def figure1(out: Path, ckpt: Path, ckpt_dir: Path, notices: list[str]) -> dict[s
         "png": display(png),
         "logs": {k: {"path": display(v), "sha256": sha256_file(v)} for k, v in logs.items()},
         "missing": missing,
+        "seeds": figure1_seeds(out, ckpt_dir, notices),
     }
+
+
+def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, Any]:
+    """``fig1-seeds.png``: the held-out TCR logged during training (``eval/tcr``, 32
+    episodes from the first test seed) of each group of :data:`FIG1_SEED_GROUPS`, mean and
+    band over the training seeds whose logs are in ``ckpt_dir``."""
+    from stagrl.experiments.plots import seed_bands
+
+    groups: dict[str, list[Path]] = {}
+    missing: dict[str, str] = {}
+    for label, stem in FIG1_SEED_GROUPS:
+        stems = [stem if s == 0 else f"{stem}-s{s}" for s in FIG1_SEEDS]
+        found = [p for x in stems if (p := ckpt_dir / f"{x}.progress.csv").is_file()]
+        if found:
+            groups[label] = found
+        else:
+            missing[label] = f"no training log ({display(ckpt_dir / f'{stem}.progress.csv')})"
+            notices.append(f"fig1-seeds {label}: {missing[label]}")
+    png = seed_bands(groups, out / "fig1-seeds.png")
+    return {
+        "png": display(png),
+        "logs": {k: [{"path": display(p), "sha256": sha256_file(p)} for p in v]
+                 for k, v in groups.items()},
+        "missing": missing,
+    }  # fmt: skip
 
 
 # ---------------------------------------------------------------------- Figure 2
