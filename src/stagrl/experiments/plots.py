@@ -299,7 +299,8 @@ def seed_bands(
     ax.set_ylabel(f"held-out {metric.split('/')[-1].upper()} (%, argmax actions)")
     ax.grid(alpha=0.3)
     handles, names = ax.get_legend_handles_labels()
-    fig.legend(handles, names, fontsize=7, loc="lower center", ncol=2, frameon=False)
-    rows = math.ceil(len(names) / 2)
-    fig.tight_layout(rect=(0, 0.04 + 0.04 * rows, 1, 1))
+    ncol = 2 if max(map(len, names), default=0) <= 48 else 1  # long labels: one column
+    fig.legend(handles, names, fontsize=7, loc="lower center", ncol=ncol, frameon=False)
+    rows = math.ceil(len(names) / ncol)
+    fig.tight_layout(rect=(0, 0.04 + 0.035 * rows, 1, 1))
     return _save_png(fig, out)

@@ -4,6 +4,7 @@ three tasks over an execution window of a real episode, ``fig2.png`` + ``fig2.cs
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,9 @@ FIG1_SEED_GROUPS: tuple[tuple[str, str], ...] = (
     ("STA-GRL, paper's recipe (stagrl-paper)", "stagrl-paper-n30-l0.6"),
 )
 FIG1_SEEDS = (0, 1, 2)
+# its reference line: this allocator's Table 2 cell at N = 30, lambda = 0.6, on the episodes
+# the training logs evaluate (--eval-episodes 32 from the first test seed)
+FIG1_REFERENCE, FIG1_EVAL_EPISODES = "hungarian-dl", 32
 
 
 # ---------------------------------------------------------------------- Figure 1
@@ -117,12 +121,21 @@ def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, An
         else:
             missing[label] = f"no training log ({display(ckpt_dir / f'{stem}.progress.csv')})"
             notices.append(f"fig1-seeds {label}: {missing[label]}")
-    png = seed_bands(groups, out / "fig1-seeds.png")
+    references = {}
+    cell = out / "table2" / "cells" / f"{FIG1_REFERENCE}-n{TABLE4_AGENTS}-l{TABLE4_RATE:g}.json"
+    if cell.is_file():  # a cell of this sweep (tables run before figures)
+        data = json.loads(cell.read_text())
+        tcr = np.asarray(data["per_episode"]["tcr"], dtype=np.float64)[:FIG1_EVAL_EPISODES]
+        if data["spec"]["seed"] == EVAL_SEED and len(tcr) == FIG1_EVAL_EPISODES:
+            label = f"{FIG1_REFERENCE}, the same {FIG1_EVAL_EPISODES} episodes"
+            references[label] = float(np.nanmean(tcr))
+    png = seed_bands(groups, out / "fig1-seeds.png", references=references)
     return {
         "png": display(png),
         "logs": {k: [{"path": display(p), "sha256": sha256_file(p)} for p in v]
                  for k, v in groups.items()},
         "missing": missing,
+        "references": references,
     }  # fmt: skip
 
 
