@@ -267,12 +267,18 @@ def test_cli_train_resume_and_errors(tmp_path: Path, capsys) -> None:
     assert main(["train", "maddpg", "--out", str(out), "--iterations", "2", "--resume",
                  "--no-progress"]) == 0  # fmt: skip
     assert read_checkpoint(out / "checkpoint.pt", algo="maddpg")["iteration"] == 2
+    # the same command again with --resume: its actor options leave k_pad unset (None),
+    # which the new run calibrated; the checkpoint's width holds, a set one must match
+    assert main([*base, "--actor", "relay=false", "--iterations", "3", "--resume"]) == 0
+    assert read_checkpoint(out / "checkpoint.pt", algo="maddpg")["iteration"] == 3
     capsys.readouterr()
+    assert main([*base, "--actor", "k_pad=99", "--iterations", "4", "--resume"]) == 2
+    assert "k_pad=99" in capsys.readouterr().err
     for argv, match in (
         ([*base, "--iterations", "3", "--ppo", "lr=1e-3"], "--ppo does not apply to maddpg"),
         ([*base, "--iterations", "3", "--maddpg", "tau=2"], "tau must be in [0, 1]"),
         ([*base, "--iterations", "3", "--maddpg", "nope=1"], "unknown field(s) ['nope']"),
-        ([*base, "--iterations", "3"], "already holds a run"),
+        ([*base, "--iterations", "4"], "already holds a run"),
     ):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err

@@ -604,6 +604,10 @@ def _match_saved(
         if key == "ppo" and "engine" not in stored_dict:
             stored_dict["engine"] = "step"  # runs from before the decision engine
         stored = kind.from_dict(stored_dict)
+        if given is not None and spec.calibrate is not None and key != algo_config[1]:
+            # a width left unset (None) is calibrated by a new run: the checkpoint's holds
+            unset = {k: v for k, v in stored.to_dict().items() if given.to_dict()[k] is None}
+            given = kind.from_dict({**given.to_dict(), **unset})
         if given is not None and given.to_dict() != stored.to_dict():
             diff = [
                 f"{k}={v!r} (checkpoint {stored.to_dict()[k]!r})"
