@@ -17,7 +17,13 @@ from stagrl.env import SwarmEnv
 from stagrl.env.tasks import EXPIRED
 from stagrl.experiments.evaluate import EVAL_SEED, _jsonable
 from stagrl.experiments.sweep.files import display, sha256_file
-from stagrl.experiments.sweep.plan import TABLE4_AGENTS, TABLE4_RATE, paper_label
+from stagrl.experiments.sweep.plan import (
+    TABLE4_AGENTS,
+    TABLE4_RATE,
+    cell_key,
+    paper_label,
+    seed_stem,
+)
 from stagrl.experiments.sweep.tables import num, write_csv
 from stagrl.policies import POLICIES, make_policy
 
@@ -114,7 +120,7 @@ def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, An
     groups: dict[str, list[Path]] = {}
     missing: dict[str, str] = {}
     for label, stem in FIG1_SEED_GROUPS:
-        stems = [stem if s == 0 else f"{stem}-s{s}" for s in FIG1_SEEDS]
+        stems = [seed_stem(stem, s) for s in FIG1_SEEDS]
         found = [p for x in stems if (p := ckpt_dir / f"{x}.progress.csv").is_file()]
         if found:
             groups[label] = found
@@ -122,7 +128,7 @@ def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, An
             missing[label] = f"no training log ({display(ckpt_dir / f'{stem}.progress.csv')})"
             notices.append(f"fig1-seeds {label}: {missing[label]}")
     references = {}
-    cell = out / "table2" / "cells" / f"{FIG1_REFERENCE}-n{TABLE4_AGENTS}-l{TABLE4_RATE:g}.json"
+    cell = out / "table2" / "cells" / f"{cell_key(FIG1_REFERENCE, TABLE4_AGENTS, TABLE4_RATE)}.json"
     if cell.is_file():  # a cell of this sweep (tables run before figures)
         data = json.loads(cell.read_text())
         tcr = np.asarray(data["per_episode"]["tcr"], dtype=np.float64)[:FIG1_EVAL_EPISODES]

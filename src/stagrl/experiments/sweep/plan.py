@@ -249,11 +249,16 @@ OURS_ABLATIONS = ("no-gate", "standard-gcn", "zero-padding")
 OURS_SEEDS = (0, 1, 2)
 
 
+def seed_stem(stem: str, seed: int) -> str:
+    """The file stem of training seed ``seed`` of a shipped run: ``stem`` for seed 0,
+    ``stem-s<seed>`` for the others (checkpoints/README.md)."""
+    return stem if seed == 0 else f"{stem}-s{seed}"
+
+
 def ours_checkpoint(ckpt_dir: Path, variant: str, seed: int) -> Path:
     """``stagrl-relay[-<ablation>]-n30-l0.6[-s<seed>].pt`` (seed 0 has no suffix)."""
-    stem = OURS_POLICY if variant == "full" else f"{OURS_POLICY}-{variant}"
-    suffix = "" if seed == 0 else f"-s{seed}"
-    return ckpt_dir / f"{stem}-n{TABLE4_AGENTS}-l{TABLE4_RATE:g}{suffix}.pt"
+    name = OURS_POLICY if variant == "full" else f"{OURS_POLICY}-{variant}"
+    return ckpt_dir / f"{seed_stem(cell_key(name, TABLE4_AGENTS, TABLE4_RATE), seed)}.pt"
 
 
 def _table4_paper_rows() -> Callable[[str], tuple[dict[str, Any] | None, str]]:
