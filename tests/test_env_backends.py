@@ -1,5 +1,7 @@
 """The compiled kernels and the torch reference give the same simulation."""
 
+import dataclasses
+
 import pytest
 import torch
 from conftest import SMALL, random_actions
@@ -7,6 +9,7 @@ from torch.testing import assert_close
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.env import observation as ob
+from stagrl.env import tasks as lifecycle
 from stagrl.env.dynamics import integrate
 
 pytest.importorskip("numba")
@@ -59,6 +62,43 @@ def test_whole_episodes_agree(cfg: ScenarioConfig):
         if cfg.relay_claims:
             relayed += int(obs["torch"]["relayed"].sum())
     assert relayed > 0 or not cfg.relay_claims  # the relayed-intent kernel was exercised
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        SMALL.replace(arrival_rate=1.0, world_size=800.0),  # crowded: conflicts and expiries
+        SMALL.replace(ground_when_empty=True, energy_capacity=3000.0),  # grounded agents
+    ],
+)
+def test_task_lifecycle_backends_agree_to_the_bit(cfg: ScenarioConfig, monkeypatch):
+    """Every step of an episode, the lifecycle kernel and the torch stages get the same
+    inputs and must give the same task table, targets, masks and times, bit for bit."""
+    seen = {"starts": 0, "done": 0, "expired": 0, "shared": 0}
+    real = lifecycle.advance_tasks
+
+    def both(target, in_service, arrived, status, start, end, server, table, t, t_new, backend):
+        state = (status, start, end, server)
+        ref = [x.clone() for x in state]
+        got = real(target, in_service, arrived, *state, table, t, t_new, "numba")
+        want = real(target, in_service, arrived, *ref, table, t, t_new, "torch")
+        for a, b in zip(state, ref, strict=True):
+            assert torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0))
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+        for f in dataclasses.fields(lifecycle.StepTasks):
+            a, b = getattr(got[2], f.name), getattr(want[2], f.name)
+            assert torch.equal(a.nan_to_num(-7.0), b.nan_to_num(-7.0)), f.name
+        for key, field in (("starts", "starts"), ("done", "done"), ("expired", "expired")):
+            seen[key] += int(getattr(want[2], field).sum())
+        seen["shared"] += int(want[2].num_shared.sum())
+        return got
+
+    monkeypatch.setattr(lifecycle, "advance_tasks", both)
+    env = SwarmEnv(cfg, num_envs=4, seed=3, backend="numba")
+    obs, gen = env.reset(), torch.Generator().manual_seed(5)
+    for _ in range(cfg.horizon):
+        obs = env.step(random_actions(obs, gen))[0]
+    assert all(v > 0 for v in seen.values()), seen  # every branch was exercised
 
 
 def test_unknown_backend():

@@ -502,3 +502,140 @@ def global_list(
                 gtarget[e, j] = where[k]
         for c in range(a):
             where[gidx[e, c]] = -1
+
+
+@njit(cache=True)
+def advance_tasks(
+    target,
+    in_service,
+    arrived,
+    status,
+    start_time,
+    end_time,
+    server,
+    arrival,
+    deadline,
+    service,
+    t,
+    t_new,
+    first,
+    tally,
+    travelling,
+    shared,
+    starts,
+    done,
+    t_start,
+    t_arrival,
+    t_deadline,
+    t_service,
+    expired,
+    counts,
+):  # pragma: no cover - compiled
+    """Stages 2 and 4-7 of a step for every env (``tasks.advance_tasks``): conflicts,
+    service starts (lowest index wins), completions, expiry and freed targets, updating
+    ``status``, ``start_time``, ``end_time``, ``server``, ``in_service`` and ``target`` in
+    place. The writes follow the torch reference's scatter order (agents in index order,
+    losers into the sink column), so the task table is the same to the bit. ``t`` and
+    ``t_new`` are float32, as torch compares; ``first`` (all ``N``) and ``tally`` (all 0)
+    are ``[M]`` int64 scratch, left as they came; ``counts[e]`` = [targeting, shared,
+    completed, expired]."""
+    e_n, n_n = target.shape[0], target.shape[1]
+    sink = status.shape[1] - 1
+    tol = np.float32(1e-4)
+    for e in range(e_n):
+        # -- 2. travelling agents and shared targets (ACR)
+        n_trav = 0
+        for j in range(n_n):
+            trav = target[e, j] >= 0 and not in_service[e, j]
+            travelling[e, j] = trav
+            if trav:
+                tally[target[e, j]] += 1
+                n_trav += 1
+        n_shared = 0
+        for j in range(n_n):
+            shared[e, j] = travelling[e, j] and tally[target[e, j]] >= 2
+            n_shared += shared[e, j]
+        for j in range(n_n):
+            if travelling[e, j]:
+                tally[target[e, j]] = 0
+        # -- 4. service start: the lowest-index candidate per task
+        for j in range(n_n):
+            tj = target[e, j] if target[e, j] >= 0 else sink
+            t_deadline[e, j] = deadline[e, tj]
+            t_arrival[e, j] = arrival[e, tj]
+            t_service[e, j] = service[e, tj]
+            cand = (
+                travelling[e, j]
+                and arrived[e, j]
+                and status[e, tj] == 0
+                and deadline[e, tj] >= t_new
+            )
+            starts[e, j] = cand
+            if cand and j < first[tj]:
+                first[tj] = j
+        for j in range(n_n):
+            tj = target[e, j] if target[e, j] >= 0 else sink
+            if starts[e, j]:
+                starts[e, j] = first[tj] == j
+        for j in range(n_n):
+            if target[e, j] >= 0:
+                first[target[e, j]] = n_n
+        for j in range(n_n):
+            slot = target[e, j] if starts[e, j] else sink
+            status[e, slot] = 1
+            start_time[e, slot] = t_new
+            server[e, slot] = j
+            in_service[e, j] = in_service[e, j] or starts[e, j]
+        # -- 5. completion (eq. 8): on site for tau_req
+        n_done = 0
+        for j in range(n_n):
+            tj = target[e, j] if target[e, j] >= 0 else sink
+            t_start[e, j] = start_time[e, tj]
+            fin = (
+                in_service[e, j]
+                and not starts[e, j]
+                and t_new - t_start[e, j] >= t_service[e, j] - tol
+            )
+            done[e, j] = fin
+            n_done += fin
+        for j in range(n_n):
+            slot = target[e, j] if done[e, j] else sink
+            status[e, slot] = 2
+            end_time[e, slot] = t_new
+            in_service[e, j] = in_service[e, j] and not done[e, j]
+        # -- 6. expiry (eq. 6): arrived, unstarted tasks past their deadline
+        n_exp = 0
+        for c in range(sink + 1):
+            gone = status[e, c] == 0 and deadline[e, c] < t_new and arrival[e, c] <= t
+            expired[e, c] = gone
+            if gone:
+                status[e, c] = 3
+                end_time[e, c] = t_new
+                n_exp += 1
+        # -- 7. targets that disappeared free their agents
+        for j in range(n_n):
+            tj = target[e, j]
+            if not in_service[e, j] and (tj < 0 or status[e, tj] != 0):
+                target[e, j] = -1
+        counts[e, 0] = n_trav
+        counts[e, 1] = n_shared
+        counts[e, 2] = n_done
+        counts[e, 3] = n_exp
+
+
+@njit(cache=True)
+def expiry_penalty(pos, task_pos, expired, r2, out):  # pragma: no cover - compiled
+    """eq. 10 (``reward.r_exp_tasks``): ``out[e, j]`` = minus the number of tasks with
+    ``expired[e, c]`` within ``sqrt(r2)`` of agent j (float32 squared distances)."""
+    for e in range(pos.shape[0]):
+        for j in range(pos.shape[1]):
+            out[e, j] = 0
+        for c in range(expired.shape[1]):
+            if not expired[e, c]:
+                continue
+            px, py = task_pos[e, c, 0], task_pos[e, c, 1]
+            for j in range(pos.shape[1]):
+                dx = pos[e, j, 0] - px
+                dy = pos[e, j, 1] - py
+                if dx * dx + dy * dy <= r2:
+                    out[e, j] -= 1

@@ -20,6 +20,7 @@ Presets (``ScenarioConfig.reward``; docs/scenario.md *Reward*):
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -51,6 +52,30 @@ def r_exp(agent_pos: torch.Tensor, expired_pos: torch.Tensor, valid: torch.Tenso
     d2 = ((agent_pos.unsqueeze(2) - expired_pos.unsqueeze(1)) ** 2).sum(-1)  # [E, N, X]
     seen = (d2 <= radius**2) & valid.unsqueeze(1)
     return -seen.sum(-1)  # [E, N]
+
+
+def r_exp_tasks(
+    agent_pos: torch.Tensor,
+    task_pos: torch.Tensor,
+    expired: torch.Tensor,
+    radius: float,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """eq. 10 over the task table: :func:`r_exp` for the tasks with ``expired [E, M]``
+    (positions ``task_pos [E, M, 2]``), by one numba pass or by compacting them first."""
+    from stagrl.env import observation as ob
+
+    if ob._use_kernels(backend):
+        out = torch.empty(agent_pos.shape[:2], dtype=torch.long)
+        r2 = np.float32(radius**2)  # torch compares in float32
+        ob._kernels.expiry_penalty(
+            agent_pos.contiguous().numpy(), task_pos.contiguous().numpy(), expired.numpy(), r2,
+            out.numpy(),
+        )  # fmt: skip
+        return out
+    eidx, evalid = ob.compact(expired, backend)  # [E, X]
+    epos = task_pos.gather(1, eidx.unsqueeze(-1).expand(-1, -1, 2))  # [E, X, 2]
+    return r_exp(agent_pos, epos, evalid, radius)
 
 
 def r_exp_team(n_expired: torch.Tensor, num_agents: int) -> torch.Tensor:

@@ -64,7 +64,7 @@ from stagrl.env import reward as rw
 from stagrl.env import tasks as lifecycle
 from stagrl.env.dynamics import integrate
 from stagrl.env.metrics import MetricAccumulator
-from stagrl.env.tasks import ACTIVE, COMPLETED, EXPIRED, IN_SERVICE, TaskTable, sample_episode
+from stagrl.env.tasks import ACTIVE, COMPLETED, IN_SERVICE, TaskTable, sample_episode
 
 KEEP = -2  # step_global: leave the agent as it is
 RELEASE = -1  # step_global: drop any travelling target and idle
@@ -131,7 +131,6 @@ class SwarmEnv:
         self.end_time = torch.full((e, m), math.nan)  # [E, M] completion or expiry
         self.server = torch.full((e, m), -1, dtype=torch.long)  # [E, M]
         self._rows = torch.arange(e).unsqueeze(1)  # [E, 1]
-        self._agent_idx = torch.arange(n).expand(e, n)  # [E, N]
         self._ones = torch.ones(e)
         self.t = 0.0
         self.steps = 0
@@ -233,30 +232,20 @@ class SwarmEnv:
         the arrivals, happened when the observation the actions refer to was built)."""
         cfg, tk = self.cfg, self.tasks
         e, n = self.num_envs, self.num_agents
-        sink = self.num_task_slots - 1  # padding column that absorbs masked scatters
         t_new = self.t + cfg.dt
-        agent_idx = self._agent_idx  # [E, N]
         if cfg.ground_when_empty:
             grounded = self.energy <= 0
             target = torch.where(grounded & ~self.in_service, -1, target)
         self.target = target
         has = target >= 0
-        tgt = torch.where(has, target, sink)  # [E, N] task slot (sink when none)
-
-        # -- 2. decisions: conflicts on the targets that drive this step's motion (ACR)
-        travelling = has & ~self.in_service  # [E, N]
-        shared = lifecycle.shared_targets(travelling, tgt, sink + 1)  # [E, N]
-        self.metrics.add("targeting", travelling.sum(1))
-        self.metrics.add("shared", shared.sum(1))
-        self.metrics.add("conflict_steps", shared.any(1))
-        self.metrics.add("steps", self._ones)
 
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         home = self.home  # [E, N, 2] where idle agents fly
         if waypoint is not None:  # step_global's waypoints (task ids, -1 none)
             wpos = tk.pos[self._rows, waypoint.clamp_min(0)]  # [E, N, 2]
             home = torch.where((waypoint >= 0).unsqueeze(-1), wpos, home)
-        goal = torch.where(has.unsqueeze(-1), tk.pos[self._rows, tgt], home)  # [E, N, 2]
+        tpos = tk.pos.gather(1, target.clamp_min(0).unsqueeze(-1).expand(-1, -1, 2))
+        goal = torch.where(has.unsqueeze(-1), tpos, home)  # [E, N, 2]
         if cfg.ground_when_empty:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
         old_pos = self.pos
@@ -278,64 +267,55 @@ class SwarmEnv:
         )
         self.energy = (self.energy - cfg.energy_per_metre * flown).clamp_min(0.0)
 
-        # -- 4. arrival / service start: the lowest-index arriving agent wins a task
-        t_deadline = tk.deadline.gather(1, tgt)  # [E, N] of each agent's target
-        t_arrival = tk.arrival.gather(1, tgt)
-        t_service = tk.service.gather(1, tgt)
-        unstarted = self.status.gather(1, tgt) == ACTIVE
-        cand = travelling & arrived & unstarted & (t_deadline >= t_new)
-        starts = lifecycle.service_starts(cand, tgt, sink + 1, agent_idx)  # [E, N]
-        sslot = torch.where(starts, tgt, sink)
-        self.status.scatter_(1, sslot, IN_SERVICE)
-        self.start_time.scatter_(1, sslot, t_new)
-        self.server.scatter_(1, sslot, agent_idx)
-        self.in_service = self.in_service | starts
-
-        # -- 5. service progress / completion (eq. 8): on site for tau_req
-        t_start = self.start_time.gather(1, tgt)
-        done_srv = lifecycle.service_done(self.in_service, starts, t_new - t_start, t_service)
-        dslot = torch.where(done_srv, tgt, sink)
-        self.status.scatter_(1, dslot, COMPLETED)
-        self.end_time.scatter_(1, dslot, t_new)
-        self.in_service = self.in_service & ~done_srv
+        # -- 2, 4-7: conflicts (on the targets that drove this motion), service starts,
+        # completions (eq. 8), expiry (eq. 6), freed targets; the task table in place
+        self.in_service, self.target, st = lifecycle.advance_tasks(
+            target,
+            self.in_service,
+            arrived,
+            self.status,
+            self.start_time,
+            self.end_time,
+            self.server,
+            tk,
+            self.t,
+            t_new,
+            self.backend,
+        )
+        starts, done_srv, t_start, t_arrival = st.starts, st.done, st.t_start, st.t_arrival
+        self.metrics.add("targeting", st.targeting)
+        self.metrics.add("shared", st.num_shared)
+        self.metrics.add("conflict_steps", st.num_shared > 0)
+        self.metrics.add("steps", self._ones)
         latency = torch.where(done_srv, t_new - t_arrival, 0.0).sum(1)
         response = torch.where(done_srv, t_start - t_arrival, 0.0).sum(1)  # ART
-        n_done = done_srv.sum(1)
-
-        # -- 6. expiry (eq. 6): unstarted tasks past their deadline leave
-        expired = lifecycle.expiring(self.status, tk.deadline, tk.arrival, self.t, t_new)  # [E, M]
-        n_exp = expired.sum(1)  # [E]
+        n_exp = st.num_expired  # [E]
+        expired = st.expired  # [E, M]
         any_exp = bool(n_exp.any())
-        if any_exp:
-            self.status.masked_fill_(expired, EXPIRED)
-            self.end_time.masked_fill_(expired, t_new)
 
         # -- the step's reward (eq. 7-10, or the tcr preset; stagrl.env.reward)
         r_exp = None
         if cfg.reward == "paper":
-            margin = (t_deadline - t_start) / t_service  # tau_rem at service start / tau_req
+            margin = (st.t_deadline - t_start) / st.t_service  # tau_rem at service start / tau_req
             r_comp = rw.r_comp(done_srv, margin)  # eq. 8
             if any_exp:  # eq. 10: agents within R_obs of an expiring task
-                eidx, evalid = ob.compact(expired, self.backend)  # [E, X]
-                epos = tk.pos[self._rows, eidx]  # [E, X, 2]
-                r_exp = rw.r_exp(self.pos, epos, evalid, cfg.obs_radius)
+                r_exp = rw.r_exp_tasks(self.pos, tk.pos, expired, cfg.obs_radius, self.backend)
         else:  # "tcr" / "team": pay the service start, share expiries over the team
             r_comp = rw.r_start(starts) if cfg.reward == "tcr" else rw.r_start_team(starts)
             if any_exp:
                 r_exp = rw.r_exp_team(n_exp, n)
         reward = rw.combine(rw.r_dist(flown), r_comp, r_exp, cfg)  # eq. 7, [E, N]
 
-        # -- 7. metrics: targets that disappeared (served by another, expired, done) free agents
-        keep = self.in_service | (has & (self.status.gather(1, tgt) == ACTIVE))
-        self.target = torch.where(keep, target, -1)
-
-        self.metrics.add("completed", n_done)
+        self.metrics.add("completed", st.completed)
         self.metrics.add("expired", n_exp)
         self.metrics.add("response", response)
         self.metrics.add("latency", latency)
         self.metrics.add("return", reward.sum(1))
         if self.record_events:
-            self._log(sslot, dslot, expired, t_new, target, travelling)
+            sink = self.num_task_slots - 1
+            tgt = torch.where(has, target, sink)
+            sslot, dslot = torch.where(starts, tgt, sink), torch.where(done_srv, tgt, sink)
+            self._log(sslot, dslot, expired, t_new, target, st.travelling)
         self.t = t_new
         self.steps += 1
         self._obs = self._observe()

@@ -141,3 +141,121 @@ def expiring(
 ) -> torch.Tensor:
     """Expiry (eq. 6): arrived, unstarted tasks ``[E, M]`` whose deadline is before t + dt."""
     return (status == ACTIVE) & (deadline < t_new) & (arrival <= t)
+
+
+@dataclass
+class StepTasks:
+    """What :func:`advance_tasks` decided this step, per agent ``[E, N]`` unless noted:
+    ``travelling`` (a target, not in service), ``shared`` (ACR), ``starts`` and ``done``
+    (service started / completed), the target task's ``t_start``, ``t_arrival``,
+    ``t_deadline`` and ``t_service`` (s; the sink column's when none), ``expired [E, M]``
+    and the per-env counts ``targeting``, ``num_shared``, ``completed``, ``num_expired``
+    ``[E]``."""
+
+    travelling: torch.Tensor
+    shared: torch.Tensor
+    starts: torch.Tensor
+    done: torch.Tensor
+    t_start: torch.Tensor
+    t_arrival: torch.Tensor
+    t_deadline: torch.Tensor
+    t_service: torch.Tensor
+    expired: torch.Tensor
+    targeting: torch.Tensor
+    num_shared: torch.Tensor
+    completed: torch.Tensor
+    num_expired: torch.Tensor
+
+
+def advance_tasks(
+    target: torch.Tensor,
+    in_service: torch.Tensor,
+    arrived: torch.Tensor,
+    status: torch.Tensor,
+    start_time: torch.Tensor,
+    end_time: torch.Tensor,
+    server: torch.Tensor,
+    table: TaskTable,
+    t: float,
+    t_new: float,
+    backend: str = "auto",
+) -> tuple[torch.Tensor, torch.Tensor, StepTasks]:
+    """Stages 2 and 4-7 of a step (docs/scenario.md, *Order of operations*) for agents
+    whose targets ``target [E, N]`` (task id, -1 none) drove this step's motion and who
+    ``arrived [E, N]`` on them: conflicts, service starts (the lowest-index arriving agent
+    wins), completions (eq. 8), expiry (eq. 6) and the targets that disappeared. Updates
+    the task table's ``status``, ``start_time``, ``end_time`` and ``server [E, M]`` in
+    place; returns the new ``in_service`` and ``target [E, N]`` and a :class:`StepTasks`.
+    ``backend``: one numba kernel, or the torch reference (the stage functions above);
+    both give the same bits."""
+    from stagrl.env.observation import _kernels, _use_kernels
+
+    if not _use_kernels(backend):
+        return _advance_tasks_torch(
+            target, in_service, arrived, status, start_time, end_time, server, table, t, t_new
+        )
+    e, n = target.shape
+    m = status.shape[1]
+    target, in_service = target.clone(), in_service.clone()
+    b = {k: torch.empty(e, n, dtype=torch.bool) for k in ("trav", "shared", "starts", "done")}
+    f = {k: torch.empty(e, n) for k in ("start", "arrival", "deadline", "service")}
+    expired = torch.empty(e, m, dtype=torch.bool)
+    counts = torch.empty(e, 4, dtype=torch.long)
+    scratch = np.full(m, n, dtype=np.int64), np.zeros(m, dtype=np.int64)
+    _kernels.advance_tasks(
+        *(x.numpy() for x in (target, in_service, arrived.contiguous(), status, start_time)),
+        *(x.numpy() for x in (end_time, server, table.arrival, table.deadline, table.service)),
+        np.float32(t), np.float32(t_new), *scratch,
+        *(x.numpy() for x in b.values()), *(x.numpy() for x in f.values()),
+        expired.numpy(), counts.numpy(),
+    )  # fmt: skip
+    out = StepTasks(
+        b["trav"], b["shared"], b["starts"], b["done"], *f.values(), expired, *counts.unbind(1)
+    )
+    return in_service, target, out
+
+
+def _advance_tasks_torch(
+    target, in_service, arrived, status, start_time, end_time, server, table, t, t_new
+):
+    """The reference of :func:`advance_tasks`: batched torch ops, stage by stage."""
+    e, n = target.shape
+    sink = status.shape[1] - 1  # padding column that absorbs masked scatters
+    agent_idx = torch.arange(n).expand(e, n)
+    has = target >= 0
+    tgt = torch.where(has, target, sink)  # [E, N] task slot (sink when none)
+    # -- 2. decisions: conflicts on the targets that drive this step's motion (ACR)
+    travelling = has & ~in_service  # [E, N]
+    shared = shared_targets(travelling, tgt, sink + 1)  # [E, N]
+    # -- 4. arrival / service start: the lowest-index arriving agent wins a task
+    t_deadline = table.deadline.gather(1, tgt)  # [E, N] of each agent's target
+    t_arrival = table.arrival.gather(1, tgt)
+    t_service = table.service.gather(1, tgt)
+    unstarted = status.gather(1, tgt) == ACTIVE
+    cand = travelling & arrived & unstarted & (t_deadline >= t_new)
+    starts = service_starts(cand, tgt, sink + 1, agent_idx)  # [E, N]
+    sslot = torch.where(starts, tgt, sink)
+    status.scatter_(1, sslot, IN_SERVICE)
+    start_time.scatter_(1, sslot, t_new)
+    server.scatter_(1, sslot, agent_idx)
+    in_service = in_service | starts
+    # -- 5. service progress / completion (eq. 8): on site for tau_req
+    t_start = start_time.gather(1, tgt)
+    done = service_done(in_service, starts, t_new - t_start, t_service)
+    dslot = torch.where(done, tgt, sink)
+    status.scatter_(1, dslot, COMPLETED)
+    end_time.scatter_(1, dslot, t_new)
+    in_service = in_service & ~done
+    # -- 6. expiry (eq. 6): unstarted tasks past their deadline leave
+    expired = expiring(status, table.deadline, table.arrival, t, t_new)  # [E, M]
+    n_exp = expired.sum(1)  # [E]
+    if bool(n_exp.any()):
+        status.masked_fill_(expired, EXPIRED)
+        end_time.masked_fill_(expired, t_new)
+    # -- 7. targets that disappeared (served by another, expired, done) free agents
+    keep = in_service | (has & (status.gather(1, tgt) == ACTIVE))
+    out = StepTasks(
+        travelling, shared, starts, done, t_start, t_arrival, t_deadline, t_service,
+        expired, travelling.sum(1), shared.sum(1), done.sum(1), n_exp,
+    )  # fmt: skip
+    return in_service, torch.where(keep, target, -1), out
