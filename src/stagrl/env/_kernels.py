@@ -195,7 +195,7 @@ def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel,
             new_vel[k, 0], new_vel[k, 1] = nvx * c, nvy * c
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")  # called per slot: no call overhead
 def _claim_entries(
     out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, free, nf
 ):  # pragma: no cover - compiled
