@@ -38,6 +38,21 @@ def test_integrate_backends_agree():
         pos, vel = b[0], b[1]
 
 
+def test_reach_backends_agree():
+    """The comm-graph reach (relay_hops) of the search kernel equals the matrix powers,
+    with pairs exactly at comm_radius included."""
+    gen = torch.Generator().manual_seed(3)
+    for n in (12, 70):  # one and two 64-bit words per row
+        pos = torch.round(torch.rand(6, n, 2, generator=gen) * 1500 * (n / 12) ** 0.5)
+        pos[:, 1] = pos[:, 0] + torch.tensor([300.0, 400.0])  # exactly 500 m apart
+        for hops in (1, 2, 3):
+            a = ob._reach(pos, 500.0, hops, "numba")
+            b = ob._reach(pos, 500.0, hops, "torch")
+            assert torch.equal(a, b) and bool(a[:, 0, 1].all())
+            assert not bool(a.diagonal(dim1=1, dim2=2).any())
+            assert 0 < int(a.sum()) < a.numel() - 6 * n  # neither empty nor complete
+
+
 RELAYED = SMALL.replace(relay_hops=2, relay_claims=True, world_size=1200.0)
 
 

@@ -639,3 +639,36 @@ def expiry_penalty(pos, task_pos, expired, r2, out):  # pragma: no cover - compi
                 dy = pos[e, j, 1] - py
                 if dx * dx + dy * dy <= r2:
                     out[e, j] -= 1
+
+
+@njit(cache=True)
+def reach(pos, r2, hops, link, cur, nxt, out):  # pragma: no cover - compiled
+    """``out[e, i, j]`` = j != i is within ``hops`` hops of i in the comm graph (edges:
+    float32 squared distance <= ``r2``; ``observation._reach`` is the reference). Rows
+    are bit sets (``link [N, W]``, ``cur``, ``nxt [W]`` uint64 words, W = ceil(N / 64)):
+    each hop ORs the link rows of the agents reached so far."""
+    e_n, n_n, w_n = pos.shape[0], pos.shape[1], link.shape[1]
+    one = np.uint64(1)
+    for e in range(e_n):
+        for i in range(n_n):
+            for w in range(w_n):
+                link[i, w] = 0
+            for j in range(n_n):
+                dx = pos[e, i, 0] - pos[e, j, 0]
+                dy = pos[e, i, 1] - pos[e, j, 1]
+                if dx * dx + dy * dy <= r2:
+                    link[i, j >> 6] |= one << np.uint64(j & 63)
+        for i in range(n_n):
+            for w in range(w_n):
+                cur[w] = link[i, w]
+            for _ in range(hops - 1):
+                for w in range(w_n):
+                    nxt[w] = cur[w]
+                for j in range(n_n):
+                    if (cur[j >> 6] >> np.uint64(j & 63)) & one:
+                        for w in range(w_n):
+                            nxt[w] |= link[j, w]
+                for w in range(w_n):
+                    cur[w] = nxt[w]
+            for j in range(n_n):
+                out[e, i, j] = j != i and ((cur[j >> 6] >> np.uint64(j & 63)) & one) != 0

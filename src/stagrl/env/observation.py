@@ -229,9 +229,17 @@ def local_graphs(
     return _local_graphs_torch(*args)
 
 
-def _reach(pos: torch.Tensor, comm_radius: float, hops: int) -> torch.Tensor:
-    """``[E, N, N]`` bool: j != i is within ``hops`` hops of i in the comm graph."""
-    n = pos.shape[1]
+def _reach(pos: torch.Tensor, comm_radius: float, hops: int, backend: str = "torch"):
+    """``[E, N, N]`` bool: j != i is within ``hops`` hops of i in the comm graph (a
+    numba search per agent, or the torch matrix powers below)."""
+    e, n = pos.shape[:2]
+    if _use_kernels(backend):
+        out = torch.empty(e, n, n, dtype=torch.bool)
+        r2 = np.float32(comm_radius * comm_radius)  # torch compares in float32
+        w = (n + 63) // 64
+        work = np.empty((n, w), np.uint64), np.empty(w, np.uint64), np.empty(w, np.uint64)
+        _kernels.reach(pos.contiguous().numpy(), r2, int(hops), *work, out.numpy())
+        return out
     dx = pos[:, :, None, 0] - pos[:, None, :, 0]  # [E, N, N]
     dy = pos[:, :, None, 1] - pos[:, None, :, 1]
     link = (dx * dx + dy * dy <= comm_radius * comm_radius).float()  # [E, N, N]
@@ -496,7 +504,7 @@ def relayed_claims(
     backend rewrites ``claim`` in place and visits only the relayed slots."""
     if not bool(relayed.any()):
         return claim
-    reach = _reach(pos, comm_radius, relay_hops + 1)  # [E, N, N]
+    reach = _reach(pos, comm_radius, relay_hops + 1, backend)  # [E, N, N]
     if _use_kernels(backend):
         n = pos.shape[1]
         head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
