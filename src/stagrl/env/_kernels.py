@@ -34,32 +34,33 @@ def near_lists(pos, upos, ucount, radius, order, dist, work):  # pragma: no cove
                 dy = py - uy[u]
                 d2s[u] = dx * dx + dy * dy
             c = 0
-            for u in range(uc):
+            for u in range(uc):  # the columns within radius, in column order (branch-free)
+                order[e, i, c] = u
+                c += d2s[u] <= r2
+            for m in range(c):  # insertion keeps (distance, column) ascending
+                u = order[e, i, m]
                 d2 = d2s[u]
-                if d2 <= r2:
-                    # insertion keeps (distance, column) ascending
-                    j = c
-                    while j > 0 and dist[e, i, j - 1] > d2:
-                        dist[e, i, j] = dist[e, i, j - 1]
-                        order[e, i, j] = order[e, i, j - 1]
-                        j -= 1
-                    dist[e, i, j] = d2
-                    order[e, i, j] = u
-                    c += 1
+                j = m
+                while j > 0 and dist[e, i, j - 1] > d2:
+                    dist[e, i, j] = dist[e, i, j - 1]
+                    order[e, i, j] = order[e, i, j - 1]
+                    j -= 1
+                dist[e, i, j] = d2
+                order[e, i, j] = u
             counts[e, i] = c
     return counts
 
 
 @njit(cache=True)
 def relay_lists(
-    pos, upos, ucount, counts, comm_radius, hops, order, dist, level, queue, stamp
+    pos, upos, ucount, counts, comm_radius, hops, order, dist, level, queue, stamp, cand_u, cand_d
 ):  # pragma: no cover - compiled
     """Relayed information (ours): append to each agent's own list ``order[e, i, :c]`` the
     tasks that the agents within ``hops`` hops of the comm graph (edges: ``|p_i - p_j| <=
     comm_radius``) observe and i does not, nearest first (ties by column), with their
     squared distances from i in ``dist``; returns the new counts ``[E, N]``. Reads the
     own lists of ``near_lists`` (``counts``), which stay the prefix of each list. Work
-    buffers: ``level``, ``queue [N]``, ``stamp [U]``."""
+    buffers: ``level [N]``, ``queue [N + 1]``, ``stamp [U]``, ``cand_u``, ``cand_d [U + 1]``."""
     e_n, n_n = pos.shape[0], pos.shape[1]
     total = counts.copy()
     rc2 = comm_radius * comm_radius
@@ -67,52 +68,64 @@ def relay_lists(
         for u in range(ucount[e]):
             stamp[u] = -1
         for i in range(n_n):
-            # breadth-first search of the comm graph up to `hops` hops from i
-            for j in range(n_n):
-                level[j] = -1
-            level[i] = 0
             queue[0] = i
-            head, tail = 0, 1
-            while head < tail:
-                a = queue[head]
-                head += 1
-                if level[a] >= hops:
-                    continue
-                for b in range(n_n):
-                    if level[b] < 0:
-                        dx = pos[e, a, 0] - pos[e, b, 0]
-                        dy = pos[e, a, 1] - pos[e, b, 1]
-                        if dx * dx + dy * dy <= rc2:
-                            level[b] = level[a] + 1
-                            queue[tail] = b
-                            tail += 1
+            tail = 1
+            if hops == 1:  # the neighbours in index order, as the search below lists them
+                px, py = pos[e, i, 0], pos[e, i, 1]
+                for b in range(n_n):  # branch-free: unpredictable branches cost most here
+                    dx = px - pos[e, b, 0]
+                    dy = py - pos[e, b, 1]
+                    queue[tail] = b
+                    tail += (dx * dx + dy * dy <= rc2) & (b != i)
+            else:  # breadth-first search of the comm graph up to `hops` hops from i
+                for j in range(n_n):
+                    level[j] = -1
+                level[i] = 0
+                head = 0
+                while head < tail:
+                    a = queue[head]
+                    head += 1
+                    if level[a] >= hops:
+                        continue
+                    for b in range(n_n):
+                        if level[b] < 0:
+                            dx = pos[e, a, 0] - pos[e, b, 0]
+                            dy = pos[e, a, 1] - pos[e, b, 1]
+                            if dx * dx + dy * dy <= rc2:
+                                level[b] = level[a] + 1
+                                queue[tail] = b
+                                tail += 1
             own = counts[e, i]
             for s in range(own):
                 stamp[order[e, i, s]] = i
-            c = own
+            # the tasks the others observe and i does not, each once (branch-free)
+            nc = 0
             px, py = pos[e, i, 0], pos[e, i, 1]
             for q in range(1, tail):
                 j = queue[q]
                 for s in range(counts[e, j]):
                     u = order[e, j, s]
-                    if stamp[u] == i:
-                        continue
-                    stamp[u] = i
                     dx = px - upos[e, u, 0]
                     dy = py - upos[e, u, 1]
-                    d2 = dx * dx + dy * dy
-                    # insertion keeps (distance, column) ascending after the own tasks
-                    m = c
-                    while m > own and (
-                        dist[e, i, m - 1] > d2
-                        or (dist[e, i, m - 1] == d2 and order[e, i, m - 1] > u)
-                    ):
-                        dist[e, i, m] = dist[e, i, m - 1]
-                        order[e, i, m] = order[e, i, m - 1]
-                        m -= 1
-                    dist[e, i, m] = d2
-                    order[e, i, m] = u
-                    c += 1
+                    cand_u[nc] = u
+                    cand_d[nc] = dx * dx + dy * dy
+                    fresh = stamp[u] != i
+                    stamp[u] = i
+                    nc += fresh
+            # insertion sort by (distance, column), written after the own tasks
+            for m in range(1, nc):
+                u, d2 = cand_u[m], cand_d[m]
+                k = m
+                while k > 0 and (cand_d[k - 1] > d2 or (cand_d[k - 1] == d2 and cand_u[k - 1] > u)):
+                    cand_u[k] = cand_u[k - 1]
+                    cand_d[k] = cand_d[k - 1]
+                    k -= 1
+                cand_u[k] = u
+                cand_d[k] = d2
+            for m in range(nc):
+                order[e, i, own + m] = cand_u[m]
+                dist[e, i, own + m] = cand_d[m]
+            c = own + nc
             total[e, i] = c
     return total
 
@@ -276,15 +289,12 @@ def claims(
             if k_n == 0 or task_id[e, i, 0] < 0:
                 continue
             nh = 0  # the free agents i hears, in index order
-            for f in range(nf):
+            for f in range(nf):  # branch-free: unpredictable branches cost most here
                 j = free[f]
-                if j == i:
-                    continue
                 dx = pos[e, i, 0] - pos[e, j, 0]
                 dy = pos[e, i, 1] - pos[e, j, 1]
-                if dx * dx + dy * dy <= rc2:
-                    heard[nh] = j
-                    nh += 1
+                heard[nh] = j
+                nh += (dx * dx + dy * dy <= rc2) & (j != i)
             for s in range(k_n):
                 t = task_id[e, i, s]
                 if t < 0:
@@ -445,35 +455,41 @@ def open_counts(status, arrival, t, busy_code):  # pragma: no cover - compiled
     n_open = np.zeros(e_n, dtype=np.int64)
     n_free = np.zeros(e_n, dtype=np.int64)
     for e in range(e_n):
-        for m in range(m_n):
+        n_o = n_f = 0
+        for m in range(m_n):  # branch-free counts
             st = status[e, m]
-            if st <= busy_code and arrival[e, m] <= t:
-                n_open[e] += 1
-                if st != busy_code:
-                    n_free[e] += 1
+            is_open = (st <= busy_code) & (arrival[e, m] <= t)
+            n_o += is_open
+            n_f += is_open & (st != busy_code)
+        n_open[e] = n_o
+        n_free[e] = n_f
     return n_open, n_free
 
 
 @njit(cache=True)
 def global_list(
     status, arrival, deadline, service, task_pos, target, t, world, scale, busy_code,
-    gidx, gvalid, gfeat, gpos, gid, ucol, upos, gtarget, where,
+    gidx, gvalid, gfeat, gpos, gid, ucol, upos, gtarget, where, cols,
 ):  # pragma: no cover - compiled  # fmt: skip
     """The global list of arrived open tasks in index order (``SwarmEnv._observe``'s torch
     code): column ids ``gidx``/``gid``, eq. 11 features + [in_service] ``gfeat``,
     positions ``gpos``, the unserved columns ``ucol`` with positions ``upos``, and each
     agent's target column ``gtarget``. Outputs are zero-filled (``gid``, ``gtarget`` -1)
     and written only where valid; float32 arithmetic as torch's (``t``, ``world`` and
-    ``scale`` are float32). ``where [M]`` is a work buffer filled with -1."""
+    ``scale`` are float32). ``where [M]`` is a work buffer filled with -1, ``cols [M + 1]``
+    another."""
     e_n, m_n = status.shape
     one = np.float32(1.0)
     for e in range(e_n):
+        n_cols = 0
+        for m in range(m_n):  # the open columns, listed branch-free into `cols`
+            cols[n_cols] = m
+            n_cols += (status[e, m] <= busy_code) & (arrival[e, m] <= t)
         a = 0
         u = 0
-        for m in range(m_n):
+        for c in range(n_cols):
+            m = cols[c]
             st = status[e, m]
-            if st > busy_code or not arrival[e, m] <= t:
-                continue
             px, py = task_pos[e, m, 0], task_pos[e, m, 1]
             gidx[e, a] = m
             gvalid[e, a] = True
@@ -606,7 +622,7 @@ def advance_tasks(
         # -- 6. expiry (eq. 6): arrived, unstarted tasks past their deadline
         n_exp = 0
         for c in range(sink + 1):
-            gone = status[e, c] == 0 and deadline[e, c] < t_new and arrival[e, c] <= t
+            gone = (status[e, c] == 0) & (deadline[e, c] < t_new) & (arrival[e, c] <= t)
             expired[e, c] = gone
             if gone:
                 status[e, c] = 3

@@ -313,11 +313,13 @@ def _local_graphs_numba(
     counts = own
     if relay_hops:
         level = _scratch("relay_level", (n,), torch.int64).numpy()
-        queue = _scratch("relay_queue", (n,), torch.int64).numpy()
+        queue = _scratch("relay_queue", (n + 1,), torch.int64).numpy()
         stamp = _scratch("relay_stamp", (u,), torch.int64).numpy()
         counts = _kernels.relay_lists(
             pos_np, upos_np, ucount, own, float(comm_radius), int(relay_hops), order, dist2,
             level, queue, stamp,
+            _scratch("relay_cand_u", (u + 1,), torch.int32).numpy(),
+            _scratch("relay_cand_d", (u + 1,), torch.float32).numpy(),
         )  # fmt: skip
     k = int(counts.max()) if counts.size else 0
     if cap is not None:
@@ -397,7 +399,7 @@ def global_list(
             target.contiguous().numpy(), np.float32(tf), np.float32(world_size),
             np.float32(time_scale), busy_code, *(out[k].numpy() for k in (
                 "gidx", "gvalid", "gfeat", "gpos", "gid", "ucol", "upos", "gtarget")),
-            where,
+            where, _scratch("global_cols", (status.shape[1] + 1,), torch.int64).numpy(),
         )  # fmt: skip
         out["uvalid"] = torch.arange(u).unsqueeze(0) < torch.from_numpy(n_free).unsqueeze(1)
         return out
