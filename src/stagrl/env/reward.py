@@ -23,6 +23,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from stagrl.env import observation as ob
+
 
 def r_dist(flown: torch.Tensor) -> torch.Tensor:
     """eq. 9: minus the distance flown this step (m), ``[E, N]``."""
@@ -63,8 +65,6 @@ def r_exp_tasks(
 ) -> torch.Tensor:
     """eq. 10 over the task table: :func:`r_exp` for the tasks with ``expired [E, M]``
     (positions ``task_pos [E, M, 2]``), by one numba pass or by compacting them first."""
-    from stagrl.env import observation as ob
-
     if ob._use_kernels(backend):
         out = torch.empty(agent_pos.shape[:2], dtype=torch.long)
         r2 = np.float32(radius**2)  # torch compares in float32

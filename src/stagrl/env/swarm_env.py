@@ -312,10 +312,7 @@ class SwarmEnv:
         self.metrics.add("latency", latency)
         self.metrics.add("return", reward.sum(1))
         if self.record_events:
-            sink = self.num_task_slots - 1
-            tgt = torch.where(has, target, sink)
-            sslot, dslot = torch.where(starts, tgt, sink), torch.where(done_srv, tgt, sink)
-            self._log(sslot, dslot, expired, t_new, target, st.travelling)
+            self._log(starts, done_srv, expired, t_new, target, st.travelling)
         self.t = t_new
         self.steps += 1
         self._obs = self._observe()
@@ -336,13 +333,12 @@ class SwarmEnv:
             open_tasks, arrived_mask.sum(1), due.sum(1), (due & started).sum(1)
         )
 
-    def _log(self, sslot, dslot, expired, t_new, decided, travelling) -> None:
+    def _log(self, starts, done, expired, t_new, decided, travelling) -> None:
         """Event log for tests and figures (slow; only with ``record_events=True``)."""
-        sink = self.num_task_slots - 1
         rows = []
-        for kind, slots in (("start", sslot), ("complete", dslot)):
-            for ei, ai in (slots != sink).nonzero().tolist():
-                rows.append((kind, ei, int(slots[ei, ai]), ai))
+        for kind, mask in (("start", starts), ("complete", done)):  # [E, N] per agent
+            for ei, ai in mask.nonzero().tolist():
+                rows.append((kind, ei, int(decided[ei, ai]), ai))
         rows += [("expire", ei, j, -1) for ei, j in expired.nonzero().tolist()]
         for kind, ei, j, ai in rows:
             self.events.append(

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from stagrl.config import ScenarioConfig
+from stagrl.env.observation import _kernels, _use_kernels
 
 # task status codes
 ACTIVE = 0  # arrived (or future: see ``arrival``), nobody has started service
@@ -188,8 +189,6 @@ def advance_tasks(
     place; returns the new ``in_service`` and ``target [E, N]`` and a :class:`StepTasks`.
     ``backend``: one numba kernel, or the torch reference (the stage functions above);
     both give the same bits."""
-    from stagrl.env.observation import _kernels, _use_kernels
-
     if not _use_kernels(backend):
         return _advance_tasks_torch(
             target, in_service, arrived, status, start_time, end_time, server, table, t, t_new
