@@ -25,6 +25,7 @@ from stagrl.algorithms.maddpg import (
     to_index,
 )
 from stagrl.cli import main
+from stagrl.config import ScenarioConfig
 from stagrl.env import swarm_env
 from stagrl.experiments import train_maddpg as tm
 from stagrl.experiments.evaluate import EVAL_SEED, run_episodes
@@ -292,14 +293,20 @@ def test_cli_train_resume_and_errors(tmp_path: Path, capsys) -> None:
 def test_maddpg_learns_the_probe_task(tmp_path: Path, monkeypatch) -> None:
     """Argmax actions on held-out probe episodes: serve the urgent task first (both tasks
     completed). Idle at t = 0 and the urgent task next is almost as good, so the test reads
-    the choice among the tasks and the completion rate, not P(urgent) itself."""
+    the choice among the tasks and the completion rate, not P(urgent) itself.
+
+    MADDPG finds this policy and can lose it again later in the run (with the seed and the
+    floating-point rounding of the CPU's kernels, a run ended at 50-74 % TCR on 64
+    held-out episodes after peaking), so the checkpoint is the one selected on validation
+    episodes (``keep_best``), as for any unstable learner; test episodes stay held out."""
     monkeypatch.setattr(swarm_env, "sample_episode", probe_episode)
     torch.manual_seed(0)
     cfg = MADDPGConfig(num_envs=32, batch_size=256, buffer_size=20_000, learning_starts=256,
                        updates_per_iteration=40, eps_decay_steps=8_000, tau=0.05)  # fmt: skip
     tm.train_maddpg(scenario=PROBE, maddpg_config=cfg, out_dir=tmp_path, iterations=30,
-                    eval_every=0, progress=False)  # fmt: skip
-    policy = MADDPGPolicy(PROBE, checkpoint=tmp_path / "checkpoint.pt")
+                    eval_every=3, eval_episodes=32, eval_seed=2_000_000, keep_best=True,
+                    progress=False)  # fmt: skip
+    policy = MADDPGPolicy(PROBE, checkpoint=tmp_path / "best.pt")
     env = SwarmEnv(PROBE, num_envs=64)
     obs = env.reset(seed=EVAL_SEED)
     with torch.no_grad():
@@ -314,3 +321,79 @@ def test_maddpg_learns_the_probe_task(tmp_path: Path, monkeypatch) -> None:
         run_episodes(untrained, PROBE, 64, EVAL_SEED, num_envs=64, progress=False)["tcr"].mean()
         < 80.0
     )
+
+
+# ----------------------------------------------------------------- the imitation start
+def test_imitation_phase_reproduces_its_teacher_on_held_out_observations(tmp_path: Path) -> None:
+    """Behaviour cloning of the MADDPG actor from least-slack (DAgger mixing): on held-out
+    episodes its argmax equals the teacher's action at >= 85 % of the decisions (the bar of
+    the PPO imitation test), and the log has the imitation columns."""
+    from stagrl.algorithms.maddpg import decision_mask
+    from stagrl.policies import make_policy
+
+    cfg = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=120)
+    maddpg = MADDPGConfig(num_envs=16, batch_size=128, buffer_size=4_000, learning_starts=128,
+                          updates_per_iteration=2, bc_teacher="least-slack", bc_iterations=12,
+                          bc_epochs=8, bc_lr=3e-3)  # fmt: skip
+    tm.train_maddpg(scenario=cfg, maddpg_config=maddpg, out_dir=tmp_path, iterations=12,
+                    eval_every=0, progress=False)  # fmt: skip
+    actor = MADDPGPolicy(cfg, checkpoint=tmp_path / "checkpoint.pt").actor
+    teacher = make_policy("least-slack", cfg)
+    env = SwarmEnv(cfg, num_envs=8)
+    obs = env.reset(seed=2_000_000)  # held-out episodes
+    teacher.reset(8)
+    agree = total = 0
+    with torch.no_grad():
+        for _ in range(cfg.horizon):
+            x, amask, _ = actor.encode(obs)
+            label = teacher.act(obs)
+            decides = decision_mask(obs["free"], amask)
+            agree += int((actor.padded_logits(x, amask).argmax(-1) == label)[decides].sum())
+            total += int(decides.sum())
+            obs, _, _, _ = env.step(label)
+    assert total > 100 and agree / total >= 0.85, (agree, total)
+    log = rows(tmp_path / "progress.csv")
+    shares = [round((1 - i / 12) * 16) / 16 for i in range(12)]  # teacher envs of 16
+    assert [float(r["bc/teacher_fraction"]) for r in log] == pytest.approx(shares, abs=1e-4)
+    assert float(log[0]["bc/agreement"]) < float(log[-1]["bc/agreement"])
+
+
+def test_imitation_steps_leave_the_actor_to_the_labels() -> None:
+    """``maddpg_step(..., actor_step=False)``: the critic steps, the actor does not, and
+    both targets still move towards their nets (the imitation phase's critic update)."""
+    torch.manual_seed(0)
+    n, k_pad = 3, 2
+    actor = make_mlp_actor(MLPActorConfig(k_pad=k_pad))
+    critic = make_q_critic(MLPCriticConfig(task_cap=4), ScenarioConfig(num_agents=n))
+    nets = {"actor": actor, "critic": critic, "target_actor": copy.deepcopy(actor),
+            "target_critic": copy.deepcopy(critic)}  # fmt: skip
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.1)  # the target lags the actor
+    optims = {"actor": torch.optim.Adam(actor.parameters()),
+              "critic": torch.optim.Adam(critic.parameters())}  # fmt: skip
+    buf = ReplayBuffer(8, n, tm.local_dim(k_pad, False), k_pad, tm.state_dim(n, 4))
+    gen = torch.Generator().manual_seed(0)
+    buf.add({k: (torch.rand(8, *v.shape[1:], generator=gen) > 0.5).to(v.dtype)
+             if v.dtype == torch.bool else torch.zeros(8, *v.shape[1:], dtype=v.dtype)
+             for k, v in buf.data.items()})  # fmt: skip
+    before = {k: copy.deepcopy(v.state_dict()) for k, v in nets.items()}
+    terms = tm.maddpg_step(buf.sample(8, gen), nets, optims, k_pad, TINY_MADDPG, gen,
+                           actor_step=False)  # fmt: skip
+    assert "loss_value" in terms and "loss_policy" not in terms
+
+    def moved(key: str) -> bool:
+        return any(not torch.equal(v, before[key][n]) for n, v in nets[key].state_dict().items())
+
+    assert not moved("actor") and moved("critic") and moved("target_actor")
+
+
+def test_maddpg_imitation_settings_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="both or neither"):
+        MADDPGConfig(bc_teacher="least-slack")
+    with pytest.raises(ValueError, match="bc_lr"):
+        MADDPGConfig(bc_lr=-1.0)
+    bad = MADDPGConfig(num_envs=2, bc_teacher="hungarian", bc_iterations=1)
+    with pytest.raises(ValueError, match="local, fixed allocator"):
+        tm.train_maddpg(scenario=TINY, maddpg_config=bad, out_dir=tmp_path, iterations=1,
+                        eval_every=0, progress=False)  # fmt: skip

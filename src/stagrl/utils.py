@@ -51,6 +51,20 @@ class ConfigBase:
             value = getattr(self, name)
             self.need(isinstance(value, bool), f"{name} must be a bool, got {value!r}")
 
+    def need_imitation(self) -> None:
+        """The imitation fields ``bc_teacher`` (a name, '' = none), ``bc_iterations``
+        (an integer >= 0) and ``bc_relayed``: the first two both set or neither."""
+        teacher, iters = self.bc_teacher, self.bc_iterations  # type: ignore[attr-defined]
+        self.need(isinstance(teacher, str), f"bc_teacher must be a name, got {teacher!r}")
+        self.need(
+            is_int(iters) and iters >= 0, f"bc_iterations must be an integer >= 0, got {iters!r}"
+        )
+        self.need(
+            (iters > 0) == bool(teacher),
+            "bc_teacher and bc_iterations > 0 go together (both or neither)",
+        )
+        self.need_bools("bc_relayed")
+
     @classmethod
     def field_names(cls) -> list[str]:
         return [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]

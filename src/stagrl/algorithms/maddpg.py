@@ -62,11 +62,39 @@ class MADDPGConfig(ConfigBase):
         "actor output regulariser: coef * mean square of the legal logits (openai 1e-3)",
         default=1e-3,
     )
+    bc_teacher: str = doc_field(
+        "a local allocator to imitate first (e.g. 'least-slack-yield'; '' = none): in the "
+        "imitation iterations the teacher acts in a share of the envs falling from 1 to 0 "
+        "(DAgger mixing), the actor is fitted to its labels at every decision and the critic "
+        "takes its TD steps without actor steps; then MADDPG (ours)",
+        default="",
+    )
+    bc_iterations: int = doc_field(
+        "iterations of the imitation phase before MADDPG (with bc_teacher)", default=0
+    )
+    bc_relayed: bool = doc_field(
+        "the teacher may take relayed slots (ScenarioConfig.relay_hops); False: hidden from it",
+        default=True,
+    )
+    bc_lr: float = doc_field(
+        "imitation: the actor's learning rate while it is fitted to the labels (0 = actor_lr)",
+        default=0.0,
+    )
+    bc_epochs: int = doc_field(
+        "imitation: passes over each iteration's labelled decisions (minibatches of batch_size)",
+        default=4,
+    )
 
     def __post_init__(self) -> None:
         need = self.need
+        self.need_imitation()
         self.need_positive_ints(
-            "num_envs", "batch_size", "buffer_size", "updates_per_iteration", "eps_decay_steps"
+            "num_envs",
+            "batch_size",
+            "buffer_size",
+            "updates_per_iteration",
+            "eps_decay_steps",
+            "bc_epochs",
         )
         need(
             isinstance(self.learning_starts, int) and self.learning_starts >= 0,
@@ -75,7 +103,7 @@ class MADDPGConfig(ConfigBase):
         for name in ("actor_lr", "critic_lr", "temperature"):
             value = getattr(self, name)
             need(is_num(value) and value > 0, f"{name} must be a number > 0, got {value!r}")
-        for name in ("max_grad_norm", "logit_reg"):
+        for name in ("max_grad_norm", "logit_reg", "bc_lr"):
             value = getattr(self, name)
             need(is_num(value) and value >= 0, f"{name} must be a number >= 0, got {value!r}")
         for name in ("gamma", "tau", "eps_start", "eps_end"):
@@ -372,11 +400,13 @@ def maddpg_step(
     k_pad: int,
     cfg: MADDPGConfig,
     generator: torch.Generator | None = None,
+    actor_step: bool = True,
 ) -> dict[str, float]:
-    """One gradient step: critic (then) actor, gradient-norm clipping, Polyak update of
-    both targets. ``nets``: ``actor``, ``critic``, ``target_actor``, ``target_critic``;
-    ``optims``: ``actor``, ``critic``. Raises :class:`~.ppo.NonFiniteError` before a step
-    that would use a non-finite loss or gradient norm."""
+    """One gradient step: critic (then, with ``actor_step``) actor, gradient-norm clipping,
+    Polyak update of both targets. ``nets``: ``actor``, ``critic``, ``target_actor``,
+    ``target_critic``; ``optims``: ``actor``, ``critic``. Raises
+    :class:`~.ppo.NonFiniteError` before a step that would use a non-finite loss or
+    gradient norm."""
     actor, critic = nets["actor"], nets["critic"]
     out: dict[str, Tensor] = {}
     c_terms = critic_terms(batch, critic, nets["target_actor"], nets["target_critic"], k_pad,
@@ -391,20 +421,20 @@ def maddpg_step(
         _check_finite(c_terms, "in a critic step")
     optims["critic"].step()
     out.update(c_terms)
-
-    a_terms = actor_terms(batch, actor, critic, k_pad, cfg, generator)
-    _check_finite(a_terms, "in an actor step")
-    if bool(a_terms["decision_fraction"] > 0):
-        optims["actor"].zero_grad(set_to_none=True)
-        (a_terms["loss_policy"] + a_terms["loss_logit_reg"]).backward()
-        if cfg.max_grad_norm > 0:
-            a_terms["grad_norm_actor"] = nn.utils.clip_grad_norm_(
-                actor.parameters(), cfg.max_grad_norm
-            )
-            _check_finite(a_terms, "in an actor step")
-        optims["actor"].step()
-    critic.zero_grad(set_to_none=True)  # the actor loss left gradients in the critic
-    out.update(a_terms)
+    if actor_step:  # the imitation phase fits the actor to its teacher instead
+        a_terms = actor_terms(batch, actor, critic, k_pad, cfg, generator)
+        _check_finite(a_terms, "in an actor step")
+        if bool(a_terms["decision_fraction"] > 0):
+            optims["actor"].zero_grad(set_to_none=True)
+            (a_terms["loss_policy"] + a_terms["loss_logit_reg"]).backward()
+            if cfg.max_grad_norm > 0:
+                a_terms["grad_norm_actor"] = nn.utils.clip_grad_norm_(
+                    actor.parameters(), cfg.max_grad_norm
+                )
+                _check_finite(a_terms, "in an actor step")
+            optims["actor"].step()
+        critic.zero_grad(set_to_none=True)  # the actor loss left gradients in the critic
+        out.update(a_terms)
     soft_update(nets["target_actor"], actor, cfg.tau)
     soft_update(nets["target_critic"], critic, cfg.tau)
     return {k: float(v.detach()) for k, v in out.items()}

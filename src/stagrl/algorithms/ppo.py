@@ -88,19 +88,7 @@ class PPOConfig(ConfigBase):
     def __post_init__(self) -> None:
         need = self.need
         self.need_positive_ints("num_envs", "epochs", "num_minibatches", "chunk_length")
-        need(
-            isinstance(self.bc_teacher, str), f"bc_teacher must be a name, got {self.bc_teacher!r}"
-        )
-        need(
-            isinstance(self.bc_iterations, int)
-            and not isinstance(self.bc_iterations, bool)
-            and self.bc_iterations >= 0,
-            f"bc_iterations must be an integer >= 0, got {self.bc_iterations!r}",
-        )
-        need(
-            (self.bc_iterations > 0) == bool(self.bc_teacher),
-            "bc_teacher and bc_iterations > 0 go together (both or neither)",
-        )
+        self.need_imitation()
         need(
             not self.bc_teacher or self.engine == "decision",
             "the imitation phase (bc_teacher) needs engine='decision'",
@@ -139,7 +127,7 @@ class PPOConfig(ConfigBase):
             is_num(self.gae_lambda) and 0 <= self.gae_lambda <= 1,
             f"gae_lambda must be in [0, 1], got {self.gae_lambda!r}",
         )
-        self.need_bools("value_norm", "advantage_norm", "bc_relayed")
+        self.need_bools("value_norm", "advantage_norm")
 
 
 ENGINES = ("decision", "step")

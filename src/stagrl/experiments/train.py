@@ -273,32 +273,14 @@ class PPOTrainer:
         return learner
 
     def teacher(self, scenario: ScenarioConfig) -> Policy:
-        """The imitation phase's teacher: a local allocator that reads only the observation
-        the env already builds (its labels are actions of eq. 3)."""
-        from stagrl.policies import make_policy
-
-        teacher = make_policy(self.cfg.bc_teacher, scenario)
-        if teacher.mode != "local" or teacher.learned:
-            raise ValueError(
-                f"bc_teacher {self.cfg.bc_teacher!r} must be a local, fixed allocator "
-                "(e.g. least-slack, greedy-intent)"
-            )
-        if teacher.env_config(scenario) != scenario:
-            raise ValueError(
-                f"bc_teacher {self.cfg.bc_teacher!r} reads an observation option the training "
-                "scenario lacks; turn it on with --set (see its description)"
-            )
-        return teacher if self.cfg.bc_relayed else OwnSlotsPolicy(teacher)
+        return imitation_teacher(self.cfg.bc_teacher, self.cfg.bc_relayed, scenario)
 
     def collect(self, env, learner, seeds, env_steps):
         pop_counters(learner.actor)  # actor-side counters (zero-padding drops): this rollout's
         self.env_steps = env_steps  # before this iteration: the learning-rate schedule's clock
-        it = env_steps // (env.cfg.horizon * env.num_envs)
-        self.imitating = it < self.cfg.bc_iterations
+        teacher_envs = dagger_teacher_envs(env, env_steps, self.cfg.bc_iterations)
+        self.imitating = teacher_envs is not None
         if self.imitating:
-            # DAgger mixing: the teacher acts in a share of the envs that falls from 1 to 0
-            share = 1.0 - it / self.cfg.bc_iterations
-            teacher_envs = round(share * env.num_envs)
             rollout, episode = collect_decisions(
                 env, learner, seeds, self.teacher(env.cfg), teacher_envs
             )
@@ -377,6 +359,36 @@ def collect(
     if "episode" not in info:
         raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
     return buffer.finish(last_values), info["episode"]
+
+
+def imitation_teacher(name: str, relayed: bool, scenario: ScenarioConfig) -> Policy:
+    """The imitation phase's teacher ``name``: a local allocator that reads only the
+    observation the env already builds (its labels are actions of eq. 3); with ``relayed``
+    False the relayed slots are hidden from it."""
+    from stagrl.policies import make_policy
+
+    teacher = make_policy(name, scenario)
+    if teacher.mode != "local" or teacher.learned:
+        raise ValueError(
+            f"bc_teacher {name!r} must be a local, fixed allocator (e.g. least-slack, "
+            "greedy-intent)"
+        )
+    if teacher.env_config(scenario) != scenario:
+        raise ValueError(
+            f"bc_teacher {name!r} reads an observation option the training scenario lacks; "
+            "turn it on with --set (see its description)"
+        )
+    return teacher if relayed else OwnSlotsPolicy(teacher)
+
+
+def dagger_teacher_envs(env: SwarmEnv, env_steps: int, bc_iterations: int) -> int | None:
+    """How many of the envs the teacher acts in at the iteration after ``env_steps``
+    (DAgger mixing: a share falling from 1 to 0 over the ``bc_iterations`` imitation
+    iterations); None once imitation is over."""
+    it = env_steps // (env.cfg.horizon * env.num_envs)
+    if it >= bc_iterations:
+        return None
+    return round((1.0 - it / bc_iterations) * env.num_envs)
 
 
 def collect_decisions(

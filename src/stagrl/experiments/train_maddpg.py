@@ -33,6 +33,7 @@ from typing import Any
 
 import torch
 
+from stagrl.algorithms.bc import bc_loss
 from stagrl.algorithms.maddpg import (
     MADDPGConfig,
     ReplayBuffer,
@@ -41,12 +42,14 @@ from stagrl.algorithms.maddpg import (
     explore,
     maddpg_step,
 )
+from stagrl.algorithms.ppo import adam_step
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.experiments.run_loop import rng_state, save_checkpoint, set_rng
-from stagrl.experiments.train import train
+from stagrl.experiments.train import dagger_teacher_envs, imitation_teacher, train
 from stagrl.limits import replay_bytes
 from stagrl.models.mlp import global_input, local_dim, state_dim
+from stagrl.policies.base import Policy
 
 REPLAY = "replay.pt"
 
@@ -151,6 +154,9 @@ class MADDPGTrainer:
             self.k_pad,
             state_dim(n, self.cap),
         )
+        self.imitating = False
+        if cfg.bc_teacher:  # a bad teacher name fails before any work
+            imitation_teacher(cfg.bc_teacher, cfg.bc_relayed, scenario)
         if saved is not None:
             learner.load_state_dict(saved)
             _load_replay(
@@ -160,13 +166,29 @@ class MADDPGTrainer:
 
     def collect(self, env, learner, seeds, env_steps):
         self.buffer.mark()  # an interrupted iteration's transitions can be taken out again
-        episode, diag = collect(
-            env, learner, self.buffer, seeds, env_steps, self.cfg, self.k_pad, self.cap
-        )
-        return None, episode, diag
+        cfg = self.cfg
+        teacher_envs = dagger_teacher_envs(env, env_steps, cfg.bc_iterations)
+        self.imitating = teacher_envs is not None
+        teacher = None
+        if self.imitating:
+            teacher = imitation_teacher(cfg.bc_teacher, cfg.bc_relayed, env.cfg)
+        labels, episode, diag = collect(
+            env, learner, self.buffer, seeds, env_steps, cfg, self.k_pad, self.cap,
+            teacher, teacher_envs or 0,
+        )  # fmt: skip
+        if self.imitating:
+            diag["bc/teacher_fraction"] = teacher_envs / env.num_envs
+        return labels, episode, diag
 
-    def update(self, data, learner):
-        return _update(self.buffer, learner, self.k_pad, self.cfg)
+    def update(self, labels, learner):
+        if not self.imitating:
+            return _update(self.buffer, learner, self.k_pad, self.cfg)
+        # imitation: the actor fitted to the teacher's labels, then the critic's TD steps
+        # (the target actor follows the fitted actor)
+        return {
+            **imitate(labels, learner, self.cfg),
+            **_update(self.buffer, learner, self.k_pad, self.cfg, actor_step=False),
+        }
 
     def after_eval(self, learner) -> None:
         learner.actor.pop_counters()
@@ -190,11 +212,19 @@ def collect(
     cfg: MADDPGConfig,
     k_pad: int,
     task_cap: int,
-) -> tuple[dict[str, torch.Tensor], dict[str, float]]:
+    teacher: Policy | None = None,
+    teacher_envs: int = 0,
+) -> tuple[dict[str, torch.Tensor] | None, dict[str, torch.Tensor], dict[str, float]]:
     """One batch of episodes with exploration actions (:func:`~stagrl.algorithms.maddpg.
     explore`, epsilon from the env steps so far); every step's E joint transitions go into
-    ``buffer``. Returns ``info["episode"]`` and diagnostics (decision fraction, epsilon,
-    zero-padding drops)."""
+    ``buffer``. Returns the imitation labels (None without a ``teacher``),
+    ``info["episode"]`` and diagnostics (decision fraction, epsilon, zero-padding drops).
+
+    With a ``teacher`` it labels every decision (free agents with a choice) and acts in the
+    first ``teacher_envs`` envs (DAgger mixing), seeing only the tasks of the actor's K_pad
+    slots; the labels are the deciding agents' inputs
+    ``local`` [R, D] and ``amask`` [R, K_pad+1] and the teacher's ``action`` [R]. A label
+    the actor's mask forbids is dropped (``bc/illegal_labels`` counts them)."""
     actor = learner.actor
     obs = env.reset(seeds=seeds)
     e = env.num_envs
@@ -204,13 +234,31 @@ def collect(
     sums = {"decisions": 0.0, "agent_steps": 0.0, "dropped": 0.0, "observed": 0.0, "g_drop": 0.0}
     info: dict[str, Any] = {}
     eps = epsilon(env_steps, cfg)
+    rows: dict[str, list[torch.Tensor]] = {"local": [], "amask": [], "action": []}
+    illegal = 0
+    if teacher is not None:
+        teacher.reset(e, seeds)
+        by_teacher = (torch.arange(e) < teacher_envs).unsqueeze(1)  # [E, 1]
     actor.eval()
     with torch.no_grad():
         for t in range(env.cfg.horizon):
             eps = epsilon(env_steps + t * e, cfg)
             logits = actor.padded_logits(x, amask)  # [E, N, K_pad+1]
             actions = explore(logits, amask, eps, learner.generator)  # [E, N]
-            sums["decisions"] += float(decision_mask(free, amask).sum())
+            decides = decision_mask(free, amask)  # [E, N]
+            if teacher is not None:  # label every decision; the teacher acts in some envs
+                # the teacher sees the actor's K_pad slots only (nearest first; the others
+                # are dropped by the actor's padding), so its actions are the actor's too
+                seen = obs["task_mask"] & (torch.arange(obs["task_mask"].shape[-1]) < k_pad)
+                label = teacher.act({**obs, "task_mask": seen})  # [E, N]
+                legal = amask.gather(-1, label.unsqueeze(-1)).squeeze(-1)  # [E, N]
+                illegal += int((decides & ~legal).sum())
+                keep = decides & legal
+                rows["local"].append(x[keep])
+                rows["amask"].append(amask[keep])
+                rows["action"].append(label[keep])
+                actions = torch.where(by_teacher, label, actions)
+            sums["decisions"] += float(decides.sum())
             sums["agent_steps"] += free.numel()
             sums["dropped"] += float(dropped.sum())
             sums["observed"] += float(obs["task_mask"].sum())
@@ -239,14 +287,52 @@ def collect(
         "pad/observed_tasks": sums["observed"],
         "pad/dropped_global_tasks": sums["g_drop"],
     }
-    return info["episode"], diag
+    if teacher is None:
+        return None, info["episode"], diag
+    diag["bc/illegal_labels"] = float(illegal)
+    return {k: torch.cat(v) for k, v in rows.items()}, info["episode"], diag
+
+
+def imitate(
+    labels: dict[str, torch.Tensor], learner: MADDPGLearner, cfg: MADDPGConfig
+) -> dict[str, float]:
+    """Behaviour cloning of the actor on one iteration's labelled decisions
+    (:func:`collect`'s ``labels``): ``cfg.bc_epochs`` shuffled passes of cross-entropy in
+    minibatches of ``cfg.batch_size`` rows. Returns the mean ``loss_bc`` and
+    ``bc/agreement``, scored in the first pass, each row before the actor was fitted to it."""
+    actor, optim = learner.actor, learner.actor_optim
+    total = labels["action"].shape[0]
+    if total == 0:
+        return {}
+    actor.train()
+    for group in optim.param_groups:
+        group["lr"] = cfg.bc_lr or cfg.actor_lr
+    loss_sum, steps, agree = 0.0, 0, 0.0
+    for epoch in range(cfg.bc_epochs):
+        order = torch.randperm(total, generator=learner.generator)
+        for idx in order.split(cfg.batch_size):
+            logits = actor.padded_logits(labels["local"][idx], labels["amask"][idx])
+            terms = bc_loss(logits.unsqueeze(1), labels["action"][idx])  # [B, 1, K+1]
+            if epoch == 0:
+                agree += float(terms["agreement"]) * idx.numel()
+            adam_step(actor, optim, terms["loss_bc"], cfg.max_grad_norm, "in the imitation update")
+            loss_sum += float(terms["loss_bc"].detach())
+            steps += 1
+    for group in optim.param_groups:
+        group["lr"] = cfg.actor_lr
+    return {"loss_bc": loss_sum / steps, "bc/agreement": agree / total}
 
 
 def _update(
-    buffer: ReplayBuffer, learner: MADDPGLearner, k_pad: int, cfg: MADDPGConfig
+    buffer: ReplayBuffer,
+    learner: MADDPGLearner,
+    k_pad: int,
+    cfg: MADDPGConfig,
+    actor_step: bool = True,
 ) -> dict[str, float]:
-    """``updates_per_iteration`` gradient steps once the buffer holds ``learning_starts``
-    (and at least a batch of) joint transitions; the means of their terms."""
+    """``updates_per_iteration`` gradient steps (critic only without ``actor_step``) once
+    the buffer holds ``learning_starts`` (and at least a batch of) joint transitions; the
+    means of their terms."""
     if len(buffer) < max(cfg.learning_starts, cfg.batch_size):
         return {}
     for net in (learner.actor, learner.critic):
@@ -255,7 +341,9 @@ def _update(
     counts: dict[str, int] = {}
     for _ in range(cfg.updates_per_iteration):
         batch = buffer.sample(cfg.batch_size, learner.generator)
-        terms = maddpg_step(batch, learner.nets, learner.optims, k_pad, cfg, learner.generator)
+        terms = maddpg_step(
+            batch, learner.nets, learner.optims, k_pad, cfg, learner.generator, actor_step
+        )
         for key, value in terms.items():
             sums[key] = sums.get(key, 0.0) + value
             counts[key] = counts.get(key, 0) + 1

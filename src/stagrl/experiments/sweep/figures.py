@@ -38,7 +38,8 @@ FIG1_SEED_GROUPS: tuple[tuple[str, str], ...] = (
     ("STA-GRL, ours (stagrl-relay)", "stagrl-relay-n30-l0.6"),
     ("MAPPO on the same inputs", "mappo-fcfs-n30-l0.6"),
     ("MADDPG on the same inputs", "maddpg-fcfs-n30-l0.6"),
-    ("STA-GRL, paper's recipe (stagrl-paper)", "stagrl-paper-n30-l0.6"),
+    ("MADDPG on the same inputs, imitation start", "maddpg-fcfs-bc-n30-l0.6"),
+    ("STA-GRL, paper's recipe (retrained)", "stagrl-paper-retrain-n30-l0.6"),
 )
 FIG1_SEEDS = (0, 1, 2)
 # its reference line: this allocator's Table 2 cell at N = 30, lambda = 0.6, on the episodes
