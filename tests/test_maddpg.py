@@ -397,3 +397,26 @@ def test_maddpg_imitation_settings_are_checked(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="local, fixed allocator"):
         tm.train_maddpg(scenario=TINY, maddpg_config=bad, out_dir=tmp_path, iterations=1,
                         eval_every=0, progress=False)  # fmt: skip
+
+
+def test_team_q_targets_the_teams_mean_reward() -> None:
+    """``team_q``: each agent's TD target uses the mean of the step's rewards over the
+    team, so agents with different own rewards get the same target (the default keeps
+    each agent's own)."""
+    from stagrl.algorithms.maddpg import critic_terms
+
+    torch.manual_seed(0)
+    n, k_pad = 3, 2
+    actor = make_mlp_actor(MLPActorConfig(k_pad=k_pad))
+    critic = make_q_critic(MLPCriticConfig(task_cap=4), ScenarioConfig(num_agents=n))
+    buf = ReplayBuffer(4, n, tm.local_dim(k_pad, False), k_pad, tm.state_dim(n, 4))
+    batch = {k: torch.zeros(4, *v.shape[1:], dtype=v.dtype) for k, v in buf.data.items()}
+    batch["reward"] = torch.tensor([[3.0, 0.0, 0.0]]).expand(4, n).clone()
+    batch["done"] = torch.ones(4, dtype=torch.bool)  # targets = rewards alone
+    q = critic(batch["state"], torch.zeros(4, n, 7))
+    own = critic_terms(batch, critic, actor, critic, k_pad, 0.99)
+    team = critic_terms(batch, critic, actor, critic, k_pad, 0.99, team_q=True)
+    assert float(own["loss_value"]) == pytest.approx(float(((q - batch["reward"]) ** 2).mean()))
+    assert float(team["loss_value"]) == pytest.approx(float(((q - 1.0) ** 2).mean()))
+    with pytest.raises(ValueError, match="team_q"):
+        MADDPGConfig(team_q=1)

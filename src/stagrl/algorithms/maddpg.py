@@ -62,6 +62,13 @@ class MADDPGConfig(ConfigBase):
         "actor output regulariser: coef * mean square of the legal logits (openai 1e-3)",
         default=1e-3,
     )
+    team_q: bool = doc_field(
+        "each agent's Q learns the team's mean reward instead of the agent's own (the "
+        "cooperative MADDPG setting; ours): under the team reward the flight is the "
+        "agent's own cost but a start pays it only 1/N (docs/results.md, MADDPG on the "
+        "same inputs)",
+        default=False,
+    )
     bc_teacher: str = doc_field(
         "a local allocator to imitate first (e.g. 'least-slack-yield'; '' = none): in the "
         "imitation iterations the teacher acts in a share of the envs falling from 1 to 0 "
@@ -88,6 +95,7 @@ class MADDPGConfig(ConfigBase):
     def __post_init__(self) -> None:
         need = self.need
         self.need_imitation()
+        self.need_bools("team_q")
         self.need_positive_ints(
             "num_envs",
             "batch_size",
@@ -342,9 +350,11 @@ def critic_terms(
     target_critic: nn.Module,
     k_pad: int,
     gamma: float,
+    team_q: bool = False,
 ) -> dict[str, Tensor]:
     """Critic loss on a replay ``batch`` (:meth:`ReplayBuffer.sample`): TD targets from the
-    target actor's argmax (one-hot) actions at s' and the target critic."""
+    target actor's argmax (one-hot) actions at s' and the target critic; with ``team_q``
+    every agent's target reward is the team's mean reward of the step."""
     with torch.no_grad():
         next_logits = target_actor.padded_logits(batch["next_local"], batch["next_amask"])
         next_onehot = F.one_hot(to_index(next_logits), k_pad + 1).float()
@@ -355,7 +365,10 @@ def critic_terms(
     taken = F.one_hot(batch["action"], k_pad + 1).float()  # [B, N, K+1]
     tasks = slot_task_features(batch["local"], k_pad)
     q = critic(batch["state"], action_embedding(taken, tasks, batch["free"]))  # [B, N]
-    return critic_loss(q, batch["reward"], batch["done"], q_next, gamma)
+    reward = batch["reward"]  # [B, N]
+    if team_q:
+        reward = reward.mean(-1, keepdim=True).expand_as(reward)
+    return critic_loss(q, reward, batch["done"], q_next, gamma)
 
 
 def actor_terms(
@@ -410,7 +423,7 @@ def maddpg_step(
     actor, critic = nets["actor"], nets["critic"]
     out: dict[str, Tensor] = {}
     c_terms = critic_terms(batch, critic, nets["target_actor"], nets["target_critic"], k_pad,
-                           cfg.gamma)  # fmt: skip
+                           cfg.gamma, cfg.team_q)  # fmt: skip
     _check_finite(c_terms, "in a critic step")
     optims["critic"].zero_grad(set_to_none=True)
     c_terms["loss_value"].backward()
