@@ -413,10 +413,12 @@ def test_team_q_targets_the_teams_mean_reward() -> None:
     batch = {k: torch.zeros(4, *v.shape[1:], dtype=v.dtype) for k, v in buf.data.items()}
     batch["reward"] = torch.tensor([[3.0, 0.0, 0.0]]).expand(4, n).clone()
     batch["done"] = torch.ones(4, dtype=torch.bool)  # targets = rewards alone
-    q = critic(batch["state"], torch.zeros(4, n, 7))
+    q = critic(batch["state"], torch.zeros(4, n, 7)).detach()
     own = critic_terms(batch, critic, actor, critic, k_pad, 0.99)
     team = critic_terms(batch, critic, actor, critic, k_pad, 0.99, team_q=True)
-    assert float(own["loss_value"]) == pytest.approx(float(((q - batch["reward"]) ** 2).mean()))
-    assert float(team["loss_value"]) == pytest.approx(float(((q - 1.0) ** 2).mean()))
+    assert float(own["loss_value"].detach()) == pytest.approx(
+        float(((q - batch["reward"]) ** 2).mean())
+    )
+    assert float(team["loss_value"].detach()) == pytest.approx(float(((q - 1.0) ** 2).mean()))
     with pytest.raises(ValueError, match="team_q"):
         MADDPGConfig(team_q=1)
