@@ -383,7 +383,8 @@ def test_imitation_steps_leave_the_actor_to_the_labels() -> None:
     assert "loss_value" in terms and "loss_policy" not in terms
 
     def moved(key: str) -> bool:
-        return any(not torch.equal(v, before[key][n]) for n, v in nets[key].state_dict().items())
+        state = nets[key].state_dict()
+        return any(not torch.equal(v, before[key][name]) for name, v in state.items())
 
     assert not moved("actor") and moved("critic") and moved("target_actor")
 

@@ -42,7 +42,7 @@ from stagrl.algorithms.maddpg import (
     explore,
     maddpg_step,
 )
-from stagrl.algorithms.ppo import adam_step
+from stagrl.algorithms.ppo import Means, adam_step
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.experiments.run_loop import rng_state, save_checkpoint, set_rng
@@ -154,7 +154,6 @@ class MADDPGTrainer:
             self.k_pad,
             state_dim(n, self.cap),
         )
-        self.imitating = False
         if cfg.bc_teacher:  # a bad teacher name fails before any work
             imitation_teacher(cfg.bc_teacher, cfg.bc_relayed, scenario)
         if saved is not None:
@@ -168,20 +167,19 @@ class MADDPGTrainer:
         self.buffer.mark()  # an interrupted iteration's transitions can be taken out again
         cfg = self.cfg
         teacher_envs = dagger_teacher_envs(env, env_steps, cfg.bc_iterations)
-        self.imitating = teacher_envs is not None
         teacher = None
-        if self.imitating:
+        if teacher_envs is not None:
             teacher = imitation_teacher(cfg.bc_teacher, cfg.bc_relayed, env.cfg)
         labels, episode, diag = collect(
             env, learner, self.buffer, seeds, env_steps, cfg, self.k_pad, self.cap,
             teacher, teacher_envs or 0,
         )  # fmt: skip
-        if self.imitating:
+        if teacher_envs is not None:
             diag["bc/teacher_fraction"] = teacher_envs / env.num_envs
         return labels, episode, diag
 
     def update(self, labels, learner):
-        if not self.imitating:
+        if labels is None:  # no imitation this iteration (collect returned no labels)
             return _update(self.buffer, learner, self.k_pad, self.cfg)
         # imitation: the actor fitted to the teacher's labels, then the critic's TD steps
         # (the target actor follows the fitted actor)
@@ -307,7 +305,7 @@ def imitate(
     actor.train()
     for group in optim.param_groups:
         group["lr"] = cfg.bc_lr or cfg.actor_lr
-    loss_sum, steps, agree = 0.0, 0, 0.0
+    means, agree = Means(), 0.0
     for epoch in range(cfg.bc_epochs):
         order = torch.randperm(total, generator=learner.generator)
         for idx in order.split(cfg.batch_size):
@@ -316,11 +314,10 @@ def imitate(
             if epoch == 0:
                 agree += float(terms["agreement"]) * idx.numel()
             adam_step(actor, optim, terms["loss_bc"], cfg.max_grad_norm, "in the imitation update")
-            loss_sum += float(terms["loss_bc"].detach())
-            steps += 1
+            means.add({"loss_bc": terms["loss_bc"]})
     for group in optim.param_groups:
         group["lr"] = cfg.actor_lr
-    return {"loss_bc": loss_sum / steps, "bc/agreement": agree / total}
+    return {**means.result(), "bc/agreement": agree / total}
 
 
 def _update(
