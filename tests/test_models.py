@@ -582,6 +582,12 @@ def test_prior_makes_least_slack_the_most_likely_action() -> None:
         (ScenarioConfig(num_agents=30), {"prior": 100.0}, "least-slack"),
         (ScenarioConfig(num_agents=30, v_max=12.0), {"prior": 100.0, "slack": True}, "least-slack"),
         (ScenarioConfig(num_agents=30), {"prior": 100.0, "prior_yield": True}, "least-slack-yield"),
+        # with the clock, over a whole short episode: the prior is least-slack-finish's
+        (
+            ScenarioConfig(num_agents=30, horizon=80),
+            {"prior": 100.0, "prior_yield": True, "finish": True},
+            "least-slack-finish",
+        ),
     ]:
         net = make_actor(ActorConfig(**changes), cfg)
         env, rule = SwarmEnv(cfg, num_envs=4, seed=5), make_policy(name, cfg)

@@ -307,6 +307,57 @@ def test_flight_time_and_least_slack_rule_on_hand_made_slots():
     ]
 
 
+def test_finish_rule_prefers_tasks_it_can_finish_before_the_horizon():
+    from stagrl.env.rules import Kinematics, finishes_in_time, least_slack_slot
+
+    cfg = ScenarioConfig(num_agents=1)
+    kin = Kinematics.of(cfg)
+    scale = kin.time_scale
+    # three slots 0 m away (no flight): service 40, 60, 80 s; 70 s left -> only the first two
+    tasks = torch.zeros(1, 3, 5)
+    tasks[0, :, 2] = torch.tensor([40.0, 60.0, 80.0]) / scale
+    edges = torch.zeros(1, 3, 3)
+    fin = finishes_in_time(tasks, edges, torch.tensor([70.0 / scale]), kin)
+    assert fin.tolist() == [[True, True, False]]
+    # the second slot 100 m away: its flight time added, it no longer finishes just before
+    from stagrl.env.rules import flight_time
+
+    edges[0, 1, 2] = 100.0 / cfg.obs_radius
+    eta = float(flight_time(torch.tensor(100.0), cfg.v_max, cfg.a_max))
+    left = torch.tensor([(60.0 + eta - 0.01) / scale])
+    assert finishes_in_time(tasks, edges, left, kin).tolist() == [[True, False, False]]
+    # the preferred slots win when one is allowed and reachable; else plain least slack
+    slack = torch.tensor([[9.0, 3.0, 1.0]])
+    allowed = torch.ones(1, 3, dtype=torch.bool)
+    assert least_slack_slot(allowed, slack).tolist() == [3]
+    assert least_slack_slot(allowed, slack, fin).tolist() == [2]
+    none = torch.zeros(1, 3, dtype=torch.bool)
+    assert least_slack_slot(allowed, slack, none).tolist() == [3]
+    late = torch.tensor([[False, True, True]])
+    assert least_slack_slot(allowed, torch.tensor([[9.0, -1.0, 1.0]]), late).tolist() == [3]
+
+
+def test_finish_rule_is_least_slack_yield_until_the_horizon_is_near():
+    # least-slack-finish acts as least-slack-yield while every slot it may take can still
+    # be finished; the two differ only where some cannot, near the horizon
+    cfg = ScenarioConfig(num_agents=30, horizon=200)
+    env = SwarmEnv(cfg, num_envs=3, seed=4)
+    base, rule = make_policy("least-slack-yield", cfg), make_policy("least-slack-finish", cfg)
+    obs = env.reset()
+    differ_early = differ_late = 0
+    for _ in range(cfg.horizon):
+        act, ref = rule.act(obs), base.act(obs)
+        diff = int((act != ref)[obs["free"]].sum())
+        # 80 s of service + the longest flight within R_obs (21 s): every slot finishes
+        early = float(obs["time_left"][0, 0]) * max(cfg.deadline_max, cfg.service_max) > 130.0
+        differ_early += diff if early else 0
+        differ_late += 0 if early else diff
+        obs, _, done, _ = env.step(act)
+        if bool(done.all()):
+            break
+    assert differ_early == 0 and differ_late > 0
+
+
 def test_least_slack_policy_takes_the_urgent_reachable_task():
     cfg = ScenarioConfig(num_agents=2, arrival_rate=0.3)
     rule = make_policy("least-slack", cfg)

@@ -82,6 +82,8 @@ OBS_SPEC: tuple[ObsKey, ...] = (
     ObsKey("target", "agent", torch.long, None, -1, True, "current target task id (-1 none)"),
     ObsKey("in_service", "agent", torch.bool, None, False, True,
            "agent is serving its target"),
+    ObsKey("time_left", "agent", torch.float32, None, 0.0, True,
+           "time to the horizon / time scale (ours: the clock every agent keeps)"),
     ObsKey("global_tasks", "task", torch.float32, GLOBAL_TASK_FEATURES, 0.0, False,
            "all arrived open tasks: eq. 11 + [in_service]"),
     ObsKey("global_task_mask", "task", torch.bool, None, False, False, "real task column"),

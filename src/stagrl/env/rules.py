@@ -43,6 +43,15 @@ def slack_seconds(tasks: Tensor, edges: Tensor, kin: Kinematics) -> Tensor:
     return remaining - eta
 
 
+def finishes_in_time(tasks: Tensor, edges: Tensor, time_left: Tensor, kin: Kinematics) -> Tensor:
+    """``[..., K]`` slots whose service would end before the horizon if the agent flew
+    there now (ours): shortest flight time plus ``tau_req`` within the time left.
+    ``time_left`` ``[...]`` is ``obs["time_left"]`` (normalised like ``tau_rem``). A task
+    still in service at the horizon is not completed (docs/scenario.md, *Metrics*)."""
+    eta = flight_time(edges[..., 2] * kin.obs_radius, kin.v_max, kin.a_max)
+    return eta + tasks[..., 2] * kin.time_scale <= time_left.unsqueeze(-1) * kin.time_scale
+
+
 def intent_lost(claims: Tensor, yield_claimed: bool = False) -> Tensor:
     """``[..., K]`` slots ``greedy-intent`` leaves to a neighbour: a heard claimant is nearer,
     or a heard free neighbour is nearer (``claims`` ``[..., K, 3]`` =
@@ -56,11 +65,17 @@ def intent_lost(claims: Tensor, yield_claimed: bool = False) -> Tensor:
     return ahead | (claims[..., 2] > 0)
 
 
-def least_slack_slot(allowed: Tensor, slack: Tensor) -> Tensor:
+def least_slack_slot(allowed: Tensor, slack: Tensor, prefer: Tensor | None = None) -> Tensor:
     """``[...]`` least-slack's action: 1 + the allowed slot with the least non-negative
-    slack, 0 (idle) when there is none. ``allowed`` and ``slack`` ``[..., K]``."""
+    slack, 0 (idle) when there is none. ``allowed`` and ``slack`` ``[..., K]``.
+
+    ``prefer`` ``[..., K]`` (ours, ``least-slack-finish``): where some such slot is also
+    preferred, the least-slack one of those instead."""
     if allowed.shape[-1] == 0:
         return torch.zeros(allowed.shape[:-1], dtype=torch.long, device=allowed.device)
     ok = allowed & (slack >= 0)
+    if prefer is not None:
+        both = ok & prefer
+        ok = torch.where(both.any(-1, keepdim=True), both, ok)
     best = slack.masked_fill(~ok, float("inf")).argmin(-1)
     return torch.where(ok.any(-1), best + 1, 0)

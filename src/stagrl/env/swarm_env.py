@@ -19,6 +19,8 @@ key                           shape            meaning
 ``free``                      [E, N] bool      agent may choose this step (no committed task)
 ``target``                    [E, N] long      current target task id (-1 none)
 ``in_service``                [E, N] bool      agent is serving its target
+``time_left``                 [E, N] f32       time to the horizon / time scale (ours: the
+                                               clock every agent keeps)
 ``global_tasks``              [E, A, 6] f32    all arrived open tasks: eq. 11 + [in_service]
 ``global_task_mask``          [E, A] bool
 ``global_task_id``            [E, A] long      (-1 in padding)
@@ -459,6 +461,7 @@ class SwarmEnv:
             "free": free,
             "target": self.target.clone(),
             "in_service": self.in_service.clone(),
+            "time_left": torch.full((e, n), (cfg.horizon * cfg.dt - self.t) / self.time_scale),
             "global_tasks": gfeat[:, :width],
             "global_task_mask": gvalid,
             "global_task_id": gid_p[:, :width],

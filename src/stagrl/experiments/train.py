@@ -161,6 +161,15 @@ RECIPES: dict[str, Recipe] = {
         actor={**_RELAY_ACTOR, "yield_claimed": True},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-finish": Recipe(
+        "ours-relay-fcfs with the clock: the actor sees which slots it can finish before "
+        "the horizon (ActorConfig.finish), and the prior and the imitation teacher follow "
+        "least-slack-finish",
+        scenario={**_RELAY_SCENARIO, "relay_claims": True},
+        ppo={**_YIELD_TEACHER, "bc_teacher": "least-slack-finish"},
+        actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True},
+        critic=_SEES_CHOICE,
+    ),
 }
 
 

@@ -18,6 +18,7 @@ key                shape               use
 ``task_mask``      [B, N, K] bool      slot holds an observed task
 ``task_id``        [B, N, K] long      episode-unique id (-1 padding): follows the gate
 ``action_mask``    [B, N, K+1] bool    legal actions; index 0 = idle
+``time_left``      [B, N] f32          time to the horizon (ours; read when ``finish``)
 =================  ==================  ================================================
 
 Recurrent state (``initial_state``): ``gru`` [B, N, H] GRU hidden (eq. 18-21), ``gate``
@@ -51,7 +52,13 @@ from stagrl.env.observation import (
     SLOT_KEYS,
     TASK_FEATURES,
 )
-from stagrl.env.rules import Kinematics, intent_lost, least_slack_slot, slack_seconds
+from stagrl.env.rules import (
+    Kinematics,
+    finishes_in_time,
+    intent_lost,
+    least_slack_slot,
+    slack_seconds,
+)
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
@@ -109,6 +116,12 @@ class ActorConfig(ConfigBase):
         "always makes a conflict",
         default=False,
     )
+    finish: bool = doc_field(
+        "give the pointer key whether each slot's service would end before the horizon "
+        "(obs['time_left'], ours), and let the prior prefer such slots as "
+        "least-slack-finish does; False = no clock (checkpoints without it load unchanged)",
+        default=False,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -128,6 +141,7 @@ class ActorConfig(ConfigBase):
             "slack",
             "prior_yield",
             "yield_claimed",
+            "finish",
             "masking",
         )
         prior = self.prior
@@ -192,6 +206,7 @@ class STGGAActor(nn.Module):
         # policy head: pointer over slots + idle score
         key_in = d + (d if cfg.edge_features else 0) + (d if cfg.intent else 0) + heads
         key_in += 2 if cfg.slack else 0  # ours: [slack, reachable]
+        key_in += 1 if cfg.finish else 0  # ours: [finishes before the horizon]
         self.key = nn.Sequential(nn.Linear(key_in, d), nn.ReLU(), nn.Linear(d, d))
         self.query = nn.Linear(cfg.gru_hidden, d)
         self.idle = nn.Sequential(
@@ -349,6 +364,8 @@ class STGGAActor(nn.Module):
         if cfg.relay:
             check_shape("obs['relayed']", obs["relayed"], (b, n, k))
         check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
+        if cfg.finish:
+            check_shape("obs['time_left']", obs["time_left"], (b, n))
         gru, gate, gate_ids = self._reset(state, reset, b, n)
 
         bn, kp = b * n, gate_ids.shape[-1]
@@ -453,12 +470,18 @@ class STGGAActor(nn.Module):
             parts += [c_emb] if cfg.intent else []
             parts.append(e_hat.transpose(1, 2))
             parts = [x.index_select(0, rows) for x in parts]  # the rows with a choice
-            if cfg.slack or cfg.prior:
+            fin = None
+            if cfg.slack or cfg.prior or cfg.finish:
                 r_edges = s_edges.index_select(0, rows)  # [R, S, 3 (+1)]
-                slack = slack_seconds(s_tasks.index_select(0, rows), r_edges, self.kinematics)
+                r_tasks = s_tasks.index_select(0, rows)
+                slack = slack_seconds(r_tasks, r_edges, self.kinematics)
             if cfg.slack:  # ours: [slack / time scale, reachable], [R, S, 2]
                 rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
                 parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
+            if cfg.finish:  # ours: [finishes before the horizon], [R, S, 1]
+                left = obs["time_left"].reshape(bn).index_select(0, rows)  # [R]
+                fin = finishes_in_time(r_tasks, r_edges, left, self.kinematics)  # [R, S]
+                parts.append(fin.to(h.dtype).unsqueeze(-1))
             feats = torch.cat(parts, -1)
             key = self.key(feats)  # [R, S, d']
             h_rows = h.index_select(0, rows)  # [R, H]
@@ -474,7 +497,7 @@ class STGGAActor(nn.Module):
                 allowed = legal[:, 1:] & ~lost
                 if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
                     allowed &= ~(r_edges[..., EDGE_FEATURES] > 0)
-                teacher = least_slack_slot(allowed, slack)  # [R]
+                teacher = least_slack_slot(allowed, slack, fin)  # [R]
                 head = head.scatter_add(
                     1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
                 )

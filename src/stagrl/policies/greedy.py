@@ -5,7 +5,13 @@ from __future__ import annotations
 import torch
 
 from stagrl.config import ScenarioConfig
-from stagrl.env.rules import Kinematics, intent_lost, least_slack_slot, slack_seconds
+from stagrl.env.rules import (
+    Kinematics,
+    finishes_in_time,
+    intent_lost,
+    least_slack_slot,
+    slack_seconds,
+)
 from stagrl.policies.base import Policy
 
 
@@ -97,10 +103,15 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     name = "least-slack"
     mode = "local"
     description = "greedy-intent's tasks, least slack first among the reachable"
+    finish = False  # True: prefer the tasks it can finish before the horizon (env/rules.py)
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        slack = slack_seconds(obs["tasks"], obs["edges"], Kinematics.of(self.cfg))  # [E, N, K]
-        return least_slack_slot(self.allowed(obs), slack)  # [E, N]; 0 = idle
+        kin = Kinematics.of(self.cfg)
+        slack = slack_seconds(obs["tasks"], obs["edges"], kin)  # [E, N, K]
+        prefer = None
+        if self.finish:
+            prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin)
+        return least_slack_slot(self.allowed(obs), slack, prefer)  # [E, N]; 0 = idle
 
 
 class LeastSlackYieldPolicy(LeastSlackPolicy):
@@ -113,3 +124,16 @@ class LeastSlackYieldPolicy(LeastSlackPolicy):
     mode = "local"
     description = "least-slack that leaves every task a heard neighbour is flying to"
     yield_claimed = True
+
+
+class LeastSlackFinishPolicy(LeastSlackYieldPolicy):
+    """``least-slack-yield`` that, of the tasks it may take, prefers those whose service it
+    can finish before the horizon (``obs["time_left"]``, ours); the least-slack one of
+    those, else of all. Only the last minutes differ: a task still in service at the
+    horizon is neither completed nor expired, so starting it there serves no metric but
+    blocks the agent."""
+
+    name = "least-slack-finish"
+    mode = "local"
+    description = "least-slack-yield that prefers tasks it can finish before the horizon"
+    finish = True

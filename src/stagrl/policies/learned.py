@@ -232,6 +232,18 @@ class STAGRLRelayPolicy(LearnedPolicy):
     description = "STA-GRL, our recipe with tasks and intent relayed over one hop (ours)"
 
 
+class STAGRLFinishPolicy(LearnedPolicy):
+    """``stagrl-relay`` with the clock (``--recipe ours-relay-finish``): the actor also sees
+    which slots it can finish before the horizon (``obs["time_left"]``), and its prior
+    follows ``least-slack-finish``."""
+
+    name = "stagrl-finish"
+    paper_label = None
+    table_label = "STA-GRL, ours, with the clock"
+    default_checkpoint = "checkpoints/stagrl-finish-n30-l0.6.pt"
+    description = "STA-GRL, stagrl-relay's recipe with the time to the horizon (ours)"
+
+
 class STAGRLGeneralistPolicy(LearnedPolicy):
     """STA-GRL trained on many fleet sizes and rates (``stagrl train stagrl
     --agents-range 20 60 --rate-range 0.4 1.0``): one checkpoint for every cell of Tables 2
