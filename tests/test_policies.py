@@ -308,7 +308,7 @@ def test_flight_time_and_least_slack_rule_on_hand_made_slots():
 
 
 def test_finish_rule_prefers_tasks_it_can_finish_before_the_horizon():
-    from stagrl.env.rules import Kinematics, finishes_in_time, least_slack_slot
+    from stagrl.env.rules import Kinematics, finishes_in_time, flight_time, least_slack_slot
 
     cfg = ScenarioConfig(num_agents=1)
     kin = Kinematics.of(cfg)
@@ -320,8 +320,6 @@ def test_finish_rule_prefers_tasks_it_can_finish_before_the_horizon():
     fin = finishes_in_time(tasks, edges, torch.tensor([70.0 / scale]), kin)
     assert fin.tolist() == [[True, True, False]]
     # the second slot 100 m away: its flight time added, it no longer finishes just before
-    from stagrl.env.rules import flight_time
-
     edges[0, 1, 2] = 100.0 / cfg.obs_radius
     eta = float(flight_time(torch.tensor(100.0), cfg.v_max, cfg.a_max))
     left = torch.tensor([(60.0 + eta - 0.01) / scale])
@@ -349,7 +347,7 @@ def test_finish_rule_is_least_slack_yield_until_the_horizon_is_near():
         act, ref = rule.act(obs), base.act(obs)
         diff = int((act != ref)[obs["free"]].sum())
         # 80 s of service + the longest flight within R_obs (21 s): every slot finishes
-        early = float(obs["time_left"][0, 0]) * max(cfg.deadline_max, cfg.service_max) > 130.0
+        early = float(obs["time_left"][0, 0]) * max(cfg.deadline_max, cfg.service_max) > 101.0
         differ_early += diff if early else 0
         differ_late += 0 if early else diff
         obs, _, done, _ = env.step(act)
