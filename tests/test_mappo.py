@@ -13,6 +13,7 @@ from stagrl import SwarmEnv
 from stagrl.algorithms import ALGORITHMS, PPOConfig, calibrate_padding
 from stagrl.cli import main
 from stagrl.env import swarm_env
+from stagrl.env.rules import Kinematics, finishes_in_time
 from stagrl.experiments.train import train
 from stagrl.models import MASKED_LOGIT, MLPActorConfig, MLPCriticConfig
 from stagrl.models.mlp import (
@@ -20,6 +21,7 @@ from stagrl.models.mlp import (
     GLOBAL_SLOT,
     SLOT_FEATURES,
     global_input,
+    local_dim,
     local_input,
     make_mlp_actor,
     make_mlp_critic,
@@ -87,6 +89,33 @@ def test_local_input_relay_flag_and_first_come_first_served() -> None:
     logits, _, _ = actor(obs, {})
     legal = local_input(obs, 4, relay=True, yield_claimed=True)[1]
     assert torch.equal(logits[..., :5] > MASKED_LOGIT, legal)
+
+
+def test_local_input_finish_flag_reads_the_clock() -> None:
+    # MLPActorConfig.finish appends, per slot, whether the task can be finished before the
+    # horizon (ours, as ActorConfig.finish): 1 on the slots the finish rule prefers, 0 on
+    # padding; it turns off as the horizon nears
+    cfg = TINY.replace(horizon=120, arrival_rate=1.0)
+    env = SwarmEnv(cfg, num_envs=2)
+    obs = env.reset(seed=4)
+    kin = Kinematics.of(cfg)
+    on = off = 0
+    for _ in range(cfg.horizon - 1):
+        k = obs["task_mask"].shape[-1]
+        plain, amask, _ = local_input(obs, k)
+        x, fin_mask, _ = local_input(obs, k, finish=kin)
+        slots = x[..., 6:].reshape(2, 3, k, SLOT_FEATURES + 1)
+        assert torch.equal(slots[..., :-1].reshape(2, 3, -1), plain[..., 6:])
+        expect = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin)
+        assert torch.equal(slots[..., -1], (expect & obs["task_mask"]).float())
+        assert torch.equal(fin_mask, amask)  # the flag is an input, not a mask
+        on += int((expect & obs["task_mask"]).sum())
+        off += int((~expect & obs["task_mask"]).sum())
+        obs, *_ = env.step(torch.zeros(2, 3, dtype=torch.long))
+    assert on > 0 and off > 0
+    actor = make_mlp_actor(MLPActorConfig(k_pad=4, finish=True), cfg)
+    assert actor.norm.normalized_shape == (local_dim(4, finish=True),) == (6 + 4 * 13,)
+    assert actor.kinematics == kin
 
 
 def test_actor_maps_padded_slots_back_and_counts_drops() -> None:

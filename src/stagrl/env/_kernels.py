@@ -268,49 +268,71 @@ def claims(
     nxt,
     free,
     heard,
+    heard_pos,
     out,
 ):  # pragma: no cover - compiled
     """Neighbour intent per slot (``observation.claims``): ``out[e, i, s] = [claimed,
     lead, nearer_free]``, written into a zero-filled ``out``. Claimants of each task are
     chained in ``head``/``nxt`` (one pass over the agents), so the claim part costs one
     lookup per slot; the free agents are listed once per env (``free``) and those agent i
-    hears once per agent (``heard``), not once per slot. Slots are left-aligned, so a row
-    ends at its first padding slot."""
+    hears once per agent (``heard``, their positions in ``heard_pos [2, N]``), not once
+    per slot. Slots are left-aligned, so a row ends at its first padding slot. The same
+    entries as :func:`_claim_entries` computes, without its branches: an unclaimed task
+    and an agent that hears no free agent skip their part, and the nearer-free test is
+    an OR over the heard agents."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     rc2 = comm_radius * comm_radius
+    hx, hy = heard_pos[0], heard_pos[1]
     for e in range(e_n):
         _chain_claimants(target, e, head, nxt)
         nf = 0
-        for j in range(n_n):
-            if target[e, j] < 0:
-                free[nf] = j
-                nf += 1
+        for j in range(n_n):  # branch-free: unpredictable branches cost most here
+            free[nf] = j
+            nf += target[e, j] < 0
         for i in range(n_n):
             if k_n == 0 or task_id[e, i, 0] < 0:
                 continue
+            pix, piy = pos[e, i, 0], pos[e, i, 1]
             nh = 0  # the free agents i hears, in index order
-            for f in range(nf):  # branch-free: unpredictable branches cost most here
+            for f in range(nf):
                 j = free[f]
-                dx = pos[e, i, 0] - pos[e, j, 0]
-                dy = pos[e, i, 1] - pos[e, j, 1]
+                dx = pix - pos[e, j, 0]
+                dy = piy - pos[e, j, 1]
                 heard[nh] = j
+                hx[nh] = pos[e, j, 0]
+                hy[nh] = pos[e, j, 1]
                 nh += (dx * dx + dy * dy <= rc2) & (j != i)
             for s in range(k_n):
                 t = task_id[e, i, s]
                 if t < 0:
                     break
-                best = np.inf
                 j = head[t]
-                while j >= 0:
-                    if j != i:
-                        dx = pos[e, i, 0] - pos[e, j, 0]
-                        dy = pos[e, i, 1] - pos[e, j, 1]
-                        if dx * dx + dy * dy <= rc2 and target_dist[e, j] < best:
-                            best = target_dist[e, j]
-                    j = nxt[j]
-                _claim_entries(
-                    out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, heard, nh
-                )
+                if j >= 0:  # claimed: the nearest heard claimant's distance to its target
+                    best = np.inf
+                    while j >= 0:
+                        if j != i:
+                            dx = pix - pos[e, j, 0]
+                            dy = piy - pos[e, j, 1]
+                            if dx * dx + dy * dy <= rc2 and target_dist[e, j] < best:
+                                best = target_dist[e, j]
+                        j = nxt[j]
+                    if best < np.inf:
+                        out[e, i, s, 0] = 1.0
+                        lead = (slot_dist[e, i, s] - best) / obs_radius
+                        out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
+                if nh:  # a heard free agent nearer to the task (ties: the lower index)
+                    px, py = task_pos[e, t, 0], task_pos[e, t, 1]
+                    kx = pix - px
+                    ky = piy - py
+                    mine = kx * kx + ky * ky
+                    near = False
+                    for h in range(nh):
+                        jx = hx[h] - px
+                        jy = hy[h] - py
+                        theirs = jx * jx + jy * jy
+                        near |= (theirs < mine) | ((theirs == mine) & (heard[h] < i))
+                    if near:
+                        out[e, i, s, 2] = 1.0
         _clear_claimants(target, e, head)
 
 

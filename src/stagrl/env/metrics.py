@@ -63,7 +63,7 @@ class MetricAccumulator:
             self.sums[key] = torch.zeros(self.num_envs, dtype=torch.float64)
 
     def add(self, key: str, value: torch.Tensor) -> None:
-        self.sums[key] += value.to(torch.float64)
+        self.sums[key].add_(value)  # in float64, the sums' dtype
 
     def episode(
         self,

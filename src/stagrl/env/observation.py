@@ -151,15 +151,12 @@ def agent_features(
     energy_capacity: float,
 ) -> torch.Tensor:
     """``[E, N, 6]`` normalised agent state."""
-    return torch.cat(
-        [
-            pos / world_size,
-            vel / v_max,
-            (heading / math.pi).unsqueeze(-1),
-            (energy / energy_capacity).unsqueeze(-1),
-        ],
-        dim=-1,
-    )
+    out = pos.new_empty(*heading.shape, AGENT_FEATURES)
+    torch.div(pos, world_size, out=out[..., 0:2])
+    torch.div(vel, v_max, out=out[..., 2:4])
+    torch.div(heading, math.pi, out=out[..., 4])
+    torch.div(energy, energy_capacity, out=out[..., 5])
+    return out
 
 
 def task_features(
@@ -283,7 +280,7 @@ def _local_graphs_torch(
     return lfeat, edges, mask, lid, relayed, counts
 
 
-_SCRATCH: dict[str, torch.Tensor] = {}
+_WORK: dict[str, np.ndarray] = {}
 
 
 def _arrays(*tensors: torch.Tensor) -> list:
@@ -291,13 +288,14 @@ def _arrays(*tensors: torch.Tensor) -> list:
     return [t.contiguous().numpy() for t in tensors]
 
 
-def _scratch(name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """A reusable work buffer (no fresh allocation, and no page faults, every step)."""
+def work_buffer(name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """A reusable work buffer of the kernels (no fresh allocation, and no page faults, every
+    step), as the numpy array they take."""
     size = math.prod(shape)
-    buf = _SCRATCH.get(name)
-    if buf is None or buf.numel() < size or buf.dtype != dtype:
-        buf = _SCRATCH[name] = torch.empty(max(size, 1), dtype=dtype)
-    return buf[:size].view(shape)
+    buf = _WORK.get(name)
+    if buf is None or buf.size < size or buf.dtype != dtype:
+        buf = _WORK[name] = np.empty(max(size, 1), dtype=dtype)
+    return buf[:size].reshape(shape)
 
 
 def _local_graphs_numba(
@@ -306,22 +304,22 @@ def _local_graphs_numba(
     e, n = pos.shape[:2]
     u = max(upos.shape[1], 1)
     ucount = uvalid.sum(1).numpy()  # valid columns are left-aligned
-    order = _scratch("order", (e, n, u), torch.int32).numpy()
-    dist2 = _scratch("dist2", (e, n, u), torch.float32).numpy()
+    order = work_buffer("order", (e, n, u), np.int32)
+    dist2 = work_buffer("dist2", (e, n, u), np.float32)
     pos_np = pos.contiguous().numpy()
     upos_np = upos.contiguous().numpy()
-    work = _scratch("near_work", (3, u), torch.float32).numpy()
+    work = work_buffer("near_work", (3, u), np.float32)
     own = _kernels.near_lists(pos_np, upos_np, ucount, float(obs_radius), order, dist2, work)
     counts = own
     if relay_hops:
-        level = _scratch("relay_level", (n,), torch.int64).numpy()
-        queue = _scratch("relay_queue", (n + 1,), torch.int64).numpy()
-        stamp = _scratch("relay_stamp", (u,), torch.int64).numpy()
+        level = work_buffer("relay_level", (n,), np.int64)
+        queue = work_buffer("relay_queue", (n + 1,), np.int64)
+        stamp = work_buffer("relay_stamp", (u,), np.int64)
         counts = _kernels.relay_lists(
             pos_np, upos_np, ucount, own, float(comm_radius), int(relay_hops), order, dist2,
             level, queue, stamp,
-            _scratch("relay_cand_u", (u + 1,), torch.int32).numpy(),
-            _scratch("relay_cand_d", (u + 1,), torch.float32).numpy(),
+            work_buffer("relay_cand_u", (u + 1,), np.int32),
+            work_buffer("relay_cand_d", (u + 1,), np.float32),
         )  # fmt: skip
     k = int(counts.max()) if counts.size else 0
     if cap is not None:
@@ -379,9 +377,9 @@ def global_list(
     columns) or the torch reference below it."""
     e = status.shape[0]
     if _use_kernels(backend):
-        tf = float(torch.tensor(t, dtype=torch.float32))  # torch compares in float32
+        tf = np.float32(t)  # torch compares in float32
         st_np, arr_np = status.numpy(), arrival.numpy()
-        n_open, n_free = _kernels.open_counts(st_np, arr_np, np.float32(tf), busy_code)
+        n_open, n_free = _kernels.open_counts(st_np, arr_np, tf, busy_code)
         width = int(n_open.max()) if e else 0
         u = int(n_free.max()) if e else 0
         out = {
@@ -394,14 +392,14 @@ def global_list(
             "upos": torch.zeros(e, u, 2),
             "gtarget": torch.full(target.shape, -1, dtype=torch.long),
         }
-        where = _scratch("global_where", (status.shape[1],), torch.int64).numpy()
+        where = work_buffer("global_where", (status.shape[1],), np.int64)
         where.fill(-1)
         _kernels.global_list(
             st_np, arr_np, deadline.numpy(), service.numpy(), task_pos.contiguous().numpy(),
-            target.contiguous().numpy(), np.float32(tf), np.float32(world_size),
+            target.contiguous().numpy(), tf, np.float32(world_size),
             np.float32(time_scale), busy_code, *(out[k].numpy() for k in (
                 "gidx", "gvalid", "gfeat", "gpos", "gid", "ucol", "upos", "gtarget")),
-            where, _scratch("global_cols", (status.shape[1] + 1,), torch.int64).numpy(),
+            where, work_buffer("global_cols", (status.shape[1] + 1,), np.int64),
         )  # fmt: skip
         out["uvalid"] = torch.arange(u).unsqueeze(0) < torch.from_numpy(n_free).unsqueeze(1)
         return out
@@ -463,11 +461,12 @@ def claims(
     e, n, k = task_id.shape
     if _use_kernels(backend):
         out = torch.zeros(e, n, k, CLAIM_FEATURES)
-        head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
-        nxt = _scratch("claim_next", (n,), torch.int64).numpy()
-        free = _scratch("claim_free", (n,), torch.int64).numpy()
-        heard = _scratch("claim_heard", (n,), torch.int64).numpy()
-        head.fill(-1)  # numpy: the buffer may have been made under torch.inference_mode
+        head = work_buffer("claim_head", (num_task_ids,), np.int64)
+        nxt = work_buffer("claim_next", (n,), np.int64)
+        free = work_buffer("claim_free", (n,), np.int64)
+        heard = work_buffer("claim_heard", (n,), np.int64)
+        heard_pos = work_buffer("claim_heard_pos", (2, n), np.float32)
+        head.fill(-1)
         _kernels.claims(
             *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist),
             float(comm_radius),
@@ -476,6 +475,7 @@ def claims(
             nxt,
             free,
             heard,
+            heard_pos,
             out.numpy(),
         )
         return out
@@ -511,14 +511,14 @@ def relayed_claims(
     reach = _reach(pos, comm_radius, relay_hops + 1, backend)  # [E, N, N]
     if _use_kernels(backend):
         n = pos.shape[1]
-        head = _scratch("claim_head", (num_task_ids,), torch.int64).numpy()
+        head = work_buffer("claim_head", (num_task_ids,), np.int64)
         head.fill(-1)
         _kernels.relayed_claims(
             *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist, relayed, reach),
             float(obs_radius),
             head,
-            _scratch("claim_next", (n,), torch.int64).numpy(),
-            _scratch("claim_free", (n,), torch.int64).numpy(),
+            work_buffer("claim_next", (n,), np.int64),
+            work_buffer("claim_free", (n,), np.int64),
             claim.numpy(),
         )
         return claim
@@ -589,10 +589,10 @@ def service_intent(
         return torch.zeros(e, n, 0, SERVICE_INTENT_FEATURES)
     if _use_kernels(backend):
         out = torch.empty(e, n, k, SERVICE_INTENT_FEATURES)
-        head = _scratch("intent_head", (num_task_ids,), torch.int64).numpy()
-        nxt = _scratch("intent_next", (n,), torch.int64).numpy()
-        nid = _scratch("intent_id", (n,), torch.int64).numpy()
-        neta = _scratch("intent_eta", (n,), torch.float64).numpy()
+        head = work_buffer("intent_head", (num_task_ids,), np.int64)
+        nxt = work_buffer("intent_next", (n,), np.int64)
+        nid = work_buffer("intent_id", (n,), np.int64)
+        neta = work_buffer("intent_eta", (n,), np.float64)
         head.fill(-1)
         _kernels.service_intent(
             *_arrays(pos, in_service, left, task_id, slot_dist, slot_rem),

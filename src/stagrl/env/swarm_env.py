@@ -148,7 +148,7 @@ class SwarmEnv:
         obs = self._require_obs()
         actions = self._check_actions(actions)
         free = obs["free"]
-        count = obs["task_mask"].sum(-1)  # [E, N]
+        count = self._slots  # [E, N], = obs["task_mask"].sum(-1)
         bad = free & ((actions < 0) | (actions > count))
         if bool(bad.any()):
             ei, ai = (int(v) for v in bad.nonzero()[0])
@@ -368,7 +368,6 @@ class SwarmEnv:
     def _observe(self) -> dict[str, torch.Tensor]:
         cfg, tk = self.cfg, self.tasks
         e, n = self.num_envs, self.num_agents
-        rows = self._rows
         # global list: every arrived task that is open (unstarted or in service)
         gl = ob.global_list(
             self.status,
@@ -403,13 +402,14 @@ class SwarmEnv:
             cfg.relay_hops,
         )
         k = mask.shape[-1]
+        self._slots = counts.clamp_max(k)  # [E, N] observed slots, the valid actions 1..
         self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
         self.metrics.add("dropped", self._dropped)
 
         gtarget = gl["gtarget"]  # where each agent's target sits in the global list
 
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
-        tpos = tk.pos[rows, self.target.clamp_min(0)]  # [E, N, 2]
+        tpos = tk.pos.gather(1, self.target.clamp_min(0).unsqueeze(-1).expand(-1, -1, 2))
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
         who = (self.pos, self.target, tdist, lid, tk.pos, edges[..., 2] * cfg.obs_radius)
         radii = (cfg.comm_radius, cfg.obs_radius)

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from stagrl.config import ScenarioConfig
-from stagrl.env.observation import _kernels, _use_kernels
+from stagrl.env.observation import _kernels, _use_kernels, work_buffer
 
 # task status codes
 ACTIVE = 0  # arrived (or future: see ``arrival``), nobody has started service
@@ -200,11 +200,14 @@ def advance_tasks(
     f = {k: torch.empty(e, n) for k in ("start", "arrival", "deadline", "service")}
     expired = torch.empty(e, m, dtype=torch.bool)
     counts = torch.empty(e, 4, dtype=torch.long)
-    scratch = np.full(m, n, dtype=np.int64), np.zeros(m, dtype=np.int64)
+    first = work_buffer("advance_first", (m,), np.int64)
+    tally = work_buffer("advance_tally", (m,), np.int64)
+    first.fill(n)
+    tally.fill(0)
     _kernels.advance_tasks(
         *(x.numpy() for x in (target, in_service, arrived.contiguous(), status, start_time)),
         *(x.numpy() for x in (end_time, server, table.arrival, table.deadline, table.service)),
-        np.float32(t), np.float32(t_new), *scratch,
+        np.float32(t), np.float32(t_new), first, tally,
         *(x.numpy() for x in b.values()), *(x.numpy() for x in f.values()),
         expired.numpy(), counts.numpy(),
     )  # fmt: skip

@@ -126,8 +126,8 @@ class MADDPGTrainer:
 
     def memory(self, scenario, cfg, actor_config, critic_config) -> dict[str, int]:
         n, k_pad = scenario.num_agents, actor_config.k_pad
-        full = replay_bytes(cfg.buffer_size, n, local_dim(k_pad, actor_config.relay), k_pad,
-                            state_dim(n, critic_config.task_cap))  # fmt: skip
+        width = local_dim(k_pad, actor_config.relay, actor_config.finish)
+        full = replay_bytes(cfg.buffer_size, n, width, k_pad, state_dim(n, critic_config.task_cap))
         # the buffer, its copy while replay.pt is written, one iteration's undo journal
         journal = full * min(1.0, cfg.num_envs * scenario.horizon / cfg.buffer_size)
         return {"--maddpg buffer_size": int(2 * full + journal)}
@@ -150,7 +150,7 @@ class MADDPGTrainer:
         self.buffer = ReplayBuffer(
             cfg.buffer_size,
             n,
-            local_dim(self.k_pad, actor_config.relay),
+            local_dim(self.k_pad, actor_config.relay, actor_config.finish),
             self.k_pad,
             state_dim(n, self.cap),
         )

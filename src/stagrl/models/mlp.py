@@ -12,7 +12,9 @@ part                width                   content
 agent               6                       ``obs["agent"]`` (s_i^a)
 slot j < K_pad      12 each                 ``tasks`` (5) || ``edges`` (3) || ``claims``
                                             (3) || present (1) [|| ``relayed`` (1), with
-                                            ``MLPActorConfig.relay``]; zeros when empty
+                                            ``MLPActorConfig.relay``] [|| finishes before
+                                            the horizon (1), with ``MLPActorConfig.finish``];
+                                            zeros when empty
 ==================  ======================  =============================================
 
 Slots follow the env's order (nearest first), so when an agent observes more than K_pad
@@ -50,6 +52,7 @@ from stagrl.env.observation import (
     GLOBAL_TASK_FEATURES,
     TASK_FEATURES,
 )
+from stagrl.env.rules import Kinematics, finishes_in_time
 from stagrl.models.stgga import MASKED_LOGIT
 from stagrl.utils import (
     ConfigBase,
@@ -66,9 +69,10 @@ GLOBAL_SLOT = GLOBAL_TASK_FEATURES + 1  # + present flag
 ACTION_EMBED = 2 + TASK_FEATURES  # MADDPG critic: [free, p_idle, sum_k p_k tasks_k]
 
 
-def local_dim(k_pad: int, relay: bool = False) -> int:
-    """Width of the padded local input for ``k_pad`` slots (``relay``: + the relayed flag)."""
-    return AGENT_FEATURES + k_pad * (SLOT_FEATURES + int(relay))
+def local_dim(k_pad: int, relay: bool = False, finish: bool = False) -> int:
+    """Width of the padded local input for ``k_pad`` slots (``relay``: + the relayed flag;
+    ``finish``: + the finishes-before-the-horizon flag)."""
+    return AGENT_FEATURES + k_pad * (SLOT_FEATURES + int(relay) + int(finish))
 
 
 def state_dim(num_agents: int, task_cap: int) -> int:
@@ -87,13 +91,19 @@ def _fit(x: Tensor, width: int, dim: int, fill: float | bool) -> Tensor:
 
 
 def local_input(
-    obs: dict[str, Tensor], k_pad: int, relay: bool = False, yield_claimed: bool = False
+    obs: dict[str, Tensor],
+    k_pad: int,
+    relay: bool = False,
+    yield_claimed: bool = False,
+    finish: Kinematics | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """Zero-padded local input ``[B, N, 6 + 12 K_pad]`` (``relay``: 13 per slot, the last
-    the relayed flag), the action mask over {idle} U the K_pad slots ``[B, N, K_pad+1]``
-    (``yield_claimed``: a slot a heard agent flies to is not an action, as
-    ``ActorConfig.yield_claimed``) and the number of observed tasks dropped per agent
-    (those past the first K_pad slots) ``[B, N]``."""
+    """Zero-padded local input ``[B, N, 6 + 12 K_pad]`` (``relay``: one more per slot, the
+    relayed flag; ``finish``, the scenario's :class:`~stagrl.env.rules.Kinematics`: one
+    more, whether the slot can be finished before the horizon, from ``obs["time_left"]``),
+    the action mask over {idle} U the K_pad slots ``[B, N, K_pad+1]`` (``yield_claimed``:
+    a slot a heard agent flies to is not an action, as ``ActorConfig.yield_claimed``) and
+    the number of observed tasks dropped per agent (those past the first K_pad slots)
+    ``[B, N]``."""
     b, n = check_agent_obs(obs, AGENT_FEATURES)
     mask = obs["task_mask"].bool()
     k = mask.shape[-1] if mask.dim() == 3 else -1
@@ -107,8 +117,12 @@ def local_input(
     if relay:  # ours: relayed information (ScenarioConfig.relay_hops)
         check_shape("obs['relayed']", obs["relayed"], (b, n, k))
         parts.append(obs["relayed"].unsqueeze(-1).to(dt))
-    slots = torch.cat(parts, -1).masked_fill(~mask.unsqueeze(-1), 0.0)  # [B, N, K, 12(+1)]
-    slots = _fit(slots, k_pad, 2, 0.0)  # [B, N, K_pad, 12(+1)]
+    if finish is not None:  # ours: the clock, as ActorConfig.finish
+        check_shape("obs['time_left']", obs["time_left"], (b, n))
+        fin = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], finish)
+        parts.append(fin.unsqueeze(-1).to(dt))
+    slots = torch.cat(parts, -1).masked_fill(~mask.unsqueeze(-1), 0.0)  # [B, N, K, 12(+2)]
+    slots = _fit(slots, k_pad, 2, 0.0)  # [B, N, K_pad, 12(+2)]
     x = torch.cat([obs["agent"], slots.reshape(b, n, -1)], -1)
     legal = obs["action_mask"][..., 1:].bool() & mask  # [B, N, K]
     if yield_claimed:  # ours: first come, first served
@@ -120,8 +134,8 @@ def local_input(
 
 def slot_tasks(x: Tensor, k_pad: int) -> Tensor:
     """The task features of each padded slot, ``[..., K_pad, 5]``, from a local input (of
-    either slot width)."""
-    width = (x.shape[-1] - AGENT_FEATURES) // k_pad  # 12, or 13 with the relayed flag
+    slot width: 12, and one more for each of the relayed and the finish flags)."""
+    width = (x.shape[-1] - AGENT_FEATURES) // k_pad
     slots = x[..., AGENT_FEATURES:].reshape(*x.shape[:-1], k_pad, width)
     return slots[..., :TASK_FEATURES]
 
@@ -196,10 +210,15 @@ class MLPActorConfig(ConfigBase):
         "as ActorConfig.yield_claimed)",
         default=False,
     )
+    finish: bool = doc_field(
+        "read the clock (ours; as ActorConfig.finish): each slot also says whether its task "
+        "can be finished before the horizon, from obs['time_left']",
+        default=False,
+    )
 
     def __post_init__(self) -> None:
         self.need_positive_ints("hidden", "layers")
-        self.need_bools("layer_norm", "relay", "yield_claimed")
+        self.need_bools("layer_norm", "relay", "yield_claimed", "finish")
         self.need(
             self.k_pad is None or (is_int(self.k_pad) and self.k_pad > 0),
             f"k_pad must be None or a positive integer, got {self.k_pad!r}",
@@ -243,7 +262,7 @@ class MLPActor(nn.Module):
     reads them as its continuous output (Gumbel-softmax in training, argmax at evaluation).
     """
 
-    def __init__(self, config: MLPActorConfig) -> None:
+    def __init__(self, config: MLPActorConfig, kinematics: Kinematics | None = None) -> None:
         super().__init__()
         if not isinstance(config, MLPActorConfig):
             raise ValueError(f"config must be an MLPActorConfig, got {type(config).__name__}")
@@ -251,7 +270,9 @@ class MLPActor(nn.Module):
             raise ValueError("MLPActorConfig.k_pad is not set (calibrate it before training)")
         self.cfg = config
         self.k_pad = config.k_pad
-        d_in, h = local_dim(config.k_pad, config.relay), config.hidden
+        # the flight constants of the finish flag (ActorConfig.finish); None = the default's
+        self.kinematics = kinematics if kinematics is not None else Kinematics.of(ScenarioConfig())
+        d_in, h = local_dim(config.k_pad, config.relay, config.finish), config.hidden
         self.norm = nn.LayerNorm(d_in) if config.layer_norm else nn.Identity()
         self.body = nn.Sequential(
             _init(nn.Linear(d_in, h), math.sqrt(2)), nn.ReLU(), *_trunk(h, config.layers)
@@ -265,8 +286,10 @@ class MLPActor(nn.Module):
         return {}
 
     def encode(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """:func:`local_input` with this actor's ``k_pad``, ``relay`` and ``yield_claimed``."""
-        return local_input(obs, self.k_pad, self.cfg.relay, self.cfg.yield_claimed)
+        """:func:`local_input` with this actor's ``k_pad``, ``relay``, ``yield_claimed`` and
+        ``finish``."""
+        finish = self.kinematics if self.cfg.finish else None
+        return local_input(obs, self.k_pad, self.cfg.relay, self.cfg.yield_claimed, finish)
 
     def padded_logits(self, x: Tensor, amask: Tensor) -> Tensor:
         """Logits over {idle} U the K_pad slots ``[..., K_pad+1]`` of a local input
@@ -387,9 +410,10 @@ def _check_scenario(scenario: ScenarioConfig | None) -> ScenarioConfig:
 def make_mlp_actor(
     config: MLPActorConfig | None = None, scenario: ScenarioConfig | None = None
 ) -> MLPActor:
-    """Factory for trainers (``scenario`` unused: the actor is independent of N)."""
-    _check_scenario(scenario)
-    return MLPActor(config if config is not None else MLPActorConfig())
+    """Factory for trainers. The actor is independent of N; it reads from ``scenario`` only
+    the flight constants of the finish flag (``MLPActorConfig.finish``)."""
+    scenario = _check_scenario(scenario)
+    return MLPActor(config if config is not None else MLPActorConfig(), Kinematics.of(scenario))
 
 
 def make_mlp_critic(
