@@ -135,9 +135,10 @@ def fill_slots(
     pos, order, dist, counts, own, k, ucol, gfeat, gpos, gid, radius, tasks, edges, mask,
     task_id, relayed,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Write the first ``k`` slots of each agent's list into zero-filled outputs (``task_id``
-    filled with -1): eq. 11 task features from ``gfeat``, eq. 12 edge features, the mask,
-    the task ids and the relayed flag (slots past the ``own`` observed ones)."""
+    """Write the first ``k`` slots of each agent's list into the outputs, every entry (so
+    they may come uninitialised): eq. 11 task features from ``gfeat``, eq. 12 edge
+    features, the mask, the task ids and the relayed flag (slots past the ``own`` observed
+    ones); padding slots get zeros, False and task id -1."""
     e_n, n_n = pos.shape[0], pos.shape[1]
     for e in range(e_n):
         for i in range(n_n):
@@ -155,6 +156,14 @@ def fill_slots(
                 mask[e, i, s] = True
                 task_id[e, i, s] = gid[e, col]
                 relayed[e, i, s] = s >= own[e, i]
+            for s in range(c, k):  # padding
+                for f in range(5):
+                    tasks[e, i, s, f] = 0.0
+                for f in range(3):
+                    edges[e, i, s, f] = 0.0
+                mask[e, i, s] = False
+                task_id[e, i, s] = -1
+                relayed[e, i, s] = False
 
 
 @njit(cache=True)
@@ -272,7 +281,8 @@ def claims(
     out,
 ):  # pragma: no cover - compiled
     """Neighbour intent per slot (``observation.claims``): ``out[e, i, s] = [claimed,
-    lead, nearer_free]``, written into a zero-filled ``out``. Claimants of each task are
+    lead, nearer_free]``, every entry written (padding slots get zeros), so ``out`` may
+    come uninitialised. Claimants of each task are
     chained in ``head``/``nxt`` (one pass over the agents), so the claim part costs one
     lookup per slot; the free agents are listed once per env (``free``) and those agent i
     hears once per agent (``heard``, their positions in ``heard_pos [2, N]``), not once
@@ -290,7 +300,14 @@ def claims(
             free[nf] = j
             nf += target[e, j] < 0
         for i in range(n_n):
-            if k_n == 0 or task_id[e, i, 0] < 0:
+            c = 0  # the agent's slots (left-aligned), then zeros in the padding
+            while c < k_n and task_id[e, i, c] >= 0:
+                c += 1
+            for s in range(c, k_n):
+                out[e, i, s, 0] = 0.0
+                out[e, i, s, 1] = 0.0
+                out[e, i, s, 2] = 0.0
+            if c == 0:
                 continue
             pix, piy = pos[e, i, 0], pos[e, i, 1]
             nh = 0  # the free agents i hears, in index order
@@ -302,10 +319,11 @@ def claims(
                 hx[nh] = pos[e, j, 0]
                 hy[nh] = pos[e, j, 1]
                 nh += (dx * dx + dy * dy <= rc2) & (j != i)
-            for s in range(k_n):
+            for s in range(c):
                 t = task_id[e, i, s]
-                if t < 0:
-                    break
+                out[e, i, s, 0] = 0.0
+                out[e, i, s, 1] = 0.0
+                out[e, i, s, 2] = 0.0
                 j = head[t]
                 if j >= 0:  # claimed: the nearest heard claimant's distance to its target
                     best = np.inf

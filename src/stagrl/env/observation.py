@@ -324,11 +324,12 @@ def _local_graphs_numba(
     k = int(counts.max()) if counts.size else 0
     if cap is not None:
         k = min(k, cap)
-    tasks = torch.zeros(e, n, k, TASK_FEATURES)  # padding: zeros (the kernel skips it)
-    edges = torch.zeros(e, n, k, EDGE_FEATURES)
-    mask = torch.zeros(e, n, k, dtype=torch.bool)
-    lid = torch.full((e, n, k), -1, dtype=torch.long)
-    relayed = torch.zeros(e, n, k, dtype=torch.bool)
+    # the kernel writes every entry, padding too
+    tasks = torch.empty(e, n, k, TASK_FEATURES)
+    edges = torch.empty(e, n, k, EDGE_FEATURES)
+    mask = torch.empty(e, n, k, dtype=torch.bool)
+    lid = torch.empty((e, n, k), dtype=torch.long)
+    relayed = torch.empty(e, n, k, dtype=torch.bool)
     _kernels.fill_slots(
         pos_np,
         order,
@@ -460,7 +461,7 @@ def claims(
     ``task_pos [E, M, 2]`` (m) indexed by task id; task ids are below ``num_task_ids``."""
     e, n, k = task_id.shape
     if _use_kernels(backend):
-        out = torch.zeros(e, n, k, CLAIM_FEATURES)
+        out = torch.empty(e, n, k, CLAIM_FEATURES)  # the kernel writes every entry
         head = work_buffer("claim_head", (num_task_ids,), np.int64)
         nxt = work_buffer("claim_next", (n,), np.int64)
         free = work_buffer("claim_free", (n,), np.int64)

@@ -35,8 +35,9 @@ class GreedyPolicy(Policy):
         ok = self.allowed(obs)  # [E, N, K]
         if ok.shape[-1] == 0:
             return torch.zeros(ok.shape[:2], dtype=torch.long)
-        first = ok.long().argmax(-1)  # nearest first: the first allowed slot
-        return torch.where(ok.any(-1), first + 1, 0)  # [E, N]; 0 = idle
+        # nearest first: the first allowed slot (max returns the first of equal maxima)
+        first = ok.bool().view(torch.uint8).max(-1)
+        return torch.where(first.values.bool(), first.indices + 1, 0)  # [E, N]; 0 = idle
 
 
 class GreedyIntentPolicy(GreedyPolicy):
