@@ -300,10 +300,9 @@ def claims(
             free[nf] = j
             nf += target[e, j] < 0
         for i in range(n_n):
-            c = 0  # the agent's slots (left-aligned), then zeros in the padding
-            while c < k_n and task_id[e, i, c] >= 0:
-                c += 1
-            for s in range(c, k_n):
+            c = 0  # the agent's slots (left-aligned); the whole row starts at zero
+            for s in range(k_n):
+                c += task_id[e, i, s] >= 0
                 out[e, i, s, 0] = 0.0
                 out[e, i, s, 1] = 0.0
                 out[e, i, s, 2] = 0.0
@@ -321,9 +320,6 @@ def claims(
                 nh += (dx * dx + dy * dy <= rc2) & (j != i)
             for s in range(c):
                 t = task_id[e, i, s]
-                out[e, i, s, 0] = 0.0
-                out[e, i, s, 1] = 0.0
-                out[e, i, s, 2] = 0.0
                 j = head[t]
                 if j >= 0:  # claimed: the nearest heard claimant's distance to its target
                     best = np.inf

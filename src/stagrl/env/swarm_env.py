@@ -132,7 +132,6 @@ class SwarmEnv:
         self.start_time = torch.full((e, m), math.nan)  # [E, M]
         self.end_time = torch.full((e, m), math.nan)  # [E, M] completion or expiry
         self.server = torch.full((e, m), -1, dtype=torch.long)  # [E, M]
-        self._rows = torch.arange(e).unsqueeze(1)  # [E, 1]
         self._ones = torch.ones(e)
         self.t = 0.0
         self.steps = 0
@@ -244,9 +243,9 @@ class SwarmEnv:
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         home = self.home  # [E, N, 2] where idle agents fly
         if waypoint is not None:  # step_global's waypoints (task ids, -1 none)
-            wpos = tk.pos[self._rows, waypoint.clamp_min(0)]  # [E, N, 2]
+            wpos = self.task_positions(waypoint)  # [E, N, 2]
             home = torch.where((waypoint >= 0).unsqueeze(-1), wpos, home)
-        tpos = tk.pos.gather(1, target.clamp_min(0).unsqueeze(-1).expand(-1, -1, 2))
+        tpos = self.task_positions(target)  # [E, N, 2]
         goal = torch.where(has.unsqueeze(-1), tpos, home)  # [E, N, 2]
         if cfg.ground_when_empty:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
@@ -409,7 +408,7 @@ class SwarmEnv:
         gtarget = gl["gtarget"]  # where each agent's target sits in the global list
 
         # neighbour intent (ours): who of the agents i hears flies to each of its tasks
-        tpos = tk.pos.gather(1, self.target.clamp_min(0).unsqueeze(-1).expand(-1, -1, 2))
+        tpos = self.task_positions(self.target)  # [E, N, 2]
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
         who = (self.pos, self.target, tdist, lid, tk.pos, edges[..., 2] * cfg.obs_radius)
         radii = (cfg.comm_radius, cfg.obs_radius)
@@ -479,5 +478,5 @@ class SwarmEnv:
         """World positions (m) of task ids ``[E, ...]`` (padding ids give (0, 0))."""
         e = task_id.shape[0]
         flat = task_id.reshape(e, -1).clamp_min(0)
-        out = self.tasks.pos[torch.arange(e).unsqueeze(1), flat]
+        out = self.tasks.pos.gather(1, flat.unsqueeze(-1).expand(-1, -1, 2))
         return out.reshape(*task_id.shape, 2)
