@@ -218,29 +218,27 @@ def integrate(pos, vel, goal, v_max, a_max, dt, radius, world, new_pos, new_vel,
 
 
 @njit(cache=True, inline="always")  # called per slot: no call overhead
-def _claim_entries(
-    out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, free, nf
-):  # pragma: no cover - compiled
-    """Writes ``out[e, i, s]`` = [claimed, lead, nearer_free] for slot s (task t) of agent
-    i, given the nearest claimant's distance to its target ``best`` (inf: unclaimed) and
-    the free agents ``free[:nf]`` that count (heard, or within reach), in index order."""
+def _write_claim(out, e, i, s, best, slot_dist, obs_radius):  # pragma: no cover - compiled
+    """``out[e, i, s, :2]`` = [claimed, lead] from the nearest claimant's distance to its
+    target ``best`` (inf: unclaimed, the entries stay as they are)."""
     if best < np.inf:
         out[e, i, s, 0] = 1.0
         lead = (slot_dist[e, i, s] - best) / obs_radius
         out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
-    # a free agent nearer to the task (ties: the lower index is nearer)
-    px, py = task_pos[e, t, 0], task_pos[e, t, 1]
-    kx = pos[e, i, 0] - px
-    ky = pos[e, i, 1] - py
-    mine = kx * kx + ky * ky
-    for h in range(nf):
-        j = free[h]
-        jx = pos[e, j, 0] - px
-        jy = pos[e, j, 1] - py
+
+
+@njit(cache=True, inline="always")
+def _nearer_free(px, py, mine, i, ids, hx, hy, n):  # pragma: no cover - compiled
+    """Whether one of the free agents ``ids[:n]`` (positions ``hx``, ``hy``) is nearer to
+    the task at (px, py) than agent i, whose squared distance is ``mine`` (ties: the
+    lower index is nearer). An OR over the agents, without branches."""
+    near = False
+    for h in range(n):
+        jx = hx[h] - px
+        jy = hy[h] - py
         theirs = jx * jx + jy * jy
-        if theirs < mine or (theirs == mine and j < i):
-            out[e, i, s, 2] = 1.0
-            return
+        near |= (theirs < mine) | ((theirs == mine) & (ids[h] < i))
+    return near
 
 
 @njit(cache=True)
@@ -286,10 +284,9 @@ def claims(
     chained in ``head``/``nxt`` (one pass over the agents), so the claim part costs one
     lookup per slot; the free agents are listed once per env (``free``) and those agent i
     hears once per agent (``heard``, their positions in ``heard_pos [2, N]``), not once
-    per slot. Slots are left-aligned, so a row ends at its first padding slot. The same
-    entries as :func:`_claim_entries` computes, without its branches: an unclaimed task
-    and an agent that hears no free agent skip their part, and the nearer-free test is
-    an OR over the heard agents."""
+    per slot. Slots are left-aligned, so a row ends at its first padding slot. An
+    unclaimed task and an agent that hears no free agent skip their part, and the
+    nearer-free test is an OR over the heard agents (:func:`_nearer_free`)."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     rc2 = comm_radius * comm_radius
     hx, hy = heard_pos[0], heard_pos[1]
@@ -330,22 +327,12 @@ def claims(
                             if dx * dx + dy * dy <= rc2 and target_dist[e, j] < best:
                                 best = target_dist[e, j]
                         j = nxt[j]
-                    if best < np.inf:
-                        out[e, i, s, 0] = 1.0
-                        lead = (slot_dist[e, i, s] - best) / obs_radius
-                        out[e, i, s, 1] = min(max(lead, -1.0), 1.0)
-                if nh:  # a heard free agent nearer to the task (ties: the lower index)
+                    _write_claim(out, e, i, s, best, slot_dist, obs_radius)
+                if nh:  # a heard free agent nearer to the task
                     px, py = task_pos[e, t, 0], task_pos[e, t, 1]
                     kx = pix - px
                     ky = piy - py
-                    mine = kx * kx + ky * ky
-                    near = False
-                    for h in range(nh):
-                        jx = hx[h] - px
-                        jy = hy[h] - py
-                        theirs = jx * jx + jy * jy
-                        near |= (theirs < mine) | ((theirs == mine) & (heard[h] < i))
-                    if near:
+                    if _nearer_free(px, py, kx * kx + ky * ky, i, heard, hx, hy, nh):
                         out[e, i, s, 2] = 1.0
         _clear_claimants(target, e, head)
 
@@ -364,13 +351,16 @@ def relayed_claims(
     head,
     nxt,
     far,
+    far_pos,
     out,
 ):  # pragma: no cover - compiled
     """Relayed intent (``observation.relayed_claims``): rewrites ``out[e, i, s]`` (the
     :func:`claims` output) for every relayed slot, over the agents j with ``reach[e, i,
-    j]`` (within relay_hops + 1 hops) instead of the heard ones. Own slots are left
-    alone, and an agent without a relayed slot costs one pass over its row."""
+    j]`` (within relay_hops + 1 hops) instead of the heard ones (``far``, their positions
+    in ``far_pos [2, N]``). Own slots are left alone, and an agent without a relayed slot
+    costs one pass over its row."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
+    fx, fy = far_pos[0], far_pos[1]
     for e in range(e_n):
         chained = False
         for i in range(n_n):
@@ -386,11 +376,13 @@ def relayed_claims(
             if not chained:  # claimants of each task, once per env with a relayed slot
                 _chain_claimants(target, e, head, nxt)
                 chained = True
-            nf = 0  # the free agents within reach of i, in index order
+            nf = 0  # the free agents within reach of i, in index order (branch-free)
             for j in range(n_n):
-                if target[e, j] < 0 and reach[e, i, j]:
-                    far[nf] = j
-                    nf += 1
+                far[nf] = j
+                fx[nf] = pos[e, j, 0]
+                fy[nf] = pos[e, j, 1]
+                nf += (target[e, j] < 0) & reach[e, i, j]
+            pix, piy = pos[e, i, 0], pos[e, i, 1]
             for s in range(first, k_n):
                 t = task_id[e, i, s]
                 if t < 0:
@@ -406,7 +398,12 @@ def relayed_claims(
                     if reach[e, i, j] and target_dist[e, j] < best:
                         best = target_dist[e, j]
                     j = nxt[j]
-                _claim_entries(out, e, i, s, t, best, slot_dist, obs_radius, pos, task_pos, far, nf)
+                _write_claim(out, e, i, s, best, slot_dist, obs_radius)
+                px, py = task_pos[e, t, 0], task_pos[e, t, 1]
+                kx = pix - px
+                ky = piy - py
+                if _nearer_free(px, py, kx * kx + ky * ky, i, far, fx, fy, nf):
+                    out[e, i, s, 2] = 1.0
         if chained:
             _clear_claimants(target, e, head)
 

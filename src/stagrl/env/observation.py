@@ -520,6 +520,7 @@ def relayed_claims(
             head,
             work_buffer("claim_next", (n,), np.int64),
             work_buffer("claim_free", (n,), np.int64),
+            work_buffer("claim_heard_pos", (2, n), np.float32),
             claim.numpy(),
         )
         return claim

@@ -34,21 +34,32 @@ class Kinematics:
         return cls(max(cfg.deadline_max, cfg.service_max), cfg.obs_radius, cfg.v_max, cfg.a_max)
 
 
-def slack_seconds(tasks: Tensor, edges: Tensor, kin: Kinematics) -> Tensor:
+def slot_flight_seconds(edges: Tensor, kin: Kinematics) -> Tensor:
+    """``[..., K]`` shortest flight time (s) to each slot's task from the edge distance
+    (eq. 12 denormalised), shared by :func:`slack_seconds` and :func:`finishes_in_time`."""
+    return flight_time(edges[..., 2] * kin.obs_radius, kin.v_max, kin.a_max)
+
+
+def slack_seconds(
+    tasks: Tensor, edges: Tensor, kin: Kinematics, eta: Tensor | None = None
+) -> Tensor:
     """``[..., K]`` slack of each slot (s): the task's remaining time ``tau_rem`` minus the
     shortest flight time to it. ``tasks`` ``[..., K, 5]`` (eq. 11), ``edges`` ``[..., K, 3]``
-    (eq. 12); negative = unreachable before the deadline."""
-    remaining = tasks[..., 3] * kin.time_scale
-    eta = flight_time(edges[..., 2] * kin.obs_radius, kin.v_max, kin.a_max)
-    return remaining - eta
+    (eq. 12); negative = unreachable before the deadline. ``eta``: the flight times when
+    already computed (:func:`slot_flight_seconds`)."""
+    eta = slot_flight_seconds(edges, kin) if eta is None else eta
+    return tasks[..., 3] * kin.time_scale - eta
 
 
-def finishes_in_time(tasks: Tensor, edges: Tensor, time_left: Tensor, kin: Kinematics) -> Tensor:
+def finishes_in_time(
+    tasks: Tensor, edges: Tensor, time_left: Tensor, kin: Kinematics, eta: Tensor | None = None
+) -> Tensor:
     """``[..., K]`` slots whose service would end before the horizon if the agent flew
     there now (ours): shortest flight time plus ``tau_req`` within the time left.
     ``time_left`` ``[...]`` is ``obs["time_left"]`` (normalised like ``tau_rem``). A task
-    still in service at the horizon is not completed (docs/scenario.md, *Metrics*)."""
-    eta = flight_time(edges[..., 2] * kin.obs_radius, kin.v_max, kin.a_max)
+    still in service at the horizon is not completed (docs/scenario.md, *Metrics*).
+    ``eta`` as in :func:`slack_seconds`."""
+    eta = slot_flight_seconds(edges, kin) if eta is None else eta
     return eta + tasks[..., 2] * kin.time_scale <= time_left.unsqueeze(-1) * kin.time_scale
 
 

@@ -58,6 +58,7 @@ from stagrl.env.rules import (
     intent_lost,
     least_slack_slot,
     slack_seconds,
+    slot_flight_seconds,
 )
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
 
@@ -474,13 +475,14 @@ class STGGAActor(nn.Module):
             if cfg.slack or cfg.prior or cfg.finish:
                 r_edges = s_edges.index_select(0, rows)  # [R, S, 3 (+1)]
                 r_tasks = s_tasks.index_select(0, rows)
-                slack = slack_seconds(r_tasks, r_edges, self.kinematics)
+                eta = slot_flight_seconds(r_edges, self.kinematics)  # [R, S]
+                slack = slack_seconds(r_tasks, r_edges, self.kinematics, eta)
             if cfg.slack:  # ours: [slack / time scale, reachable], [R, S, 2]
                 rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
                 parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
             if cfg.finish:  # ours: [finishes before the horizon], [R, S, 1]
                 left = obs["time_left"].reshape(bn).index_select(0, rows)  # [R]
-                fin = finishes_in_time(r_tasks, r_edges, left, self.kinematics)  # [R, S]
+                fin = finishes_in_time(r_tasks, r_edges, left, self.kinematics, eta)  # [R, S]
                 parts.append(fin.to(h.dtype).unsqueeze(-1))
             feats = torch.cat(parts, -1)
             key = self.key(feats)  # [R, S, d']

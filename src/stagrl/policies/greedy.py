@@ -11,6 +11,7 @@ from stagrl.env.rules import (
     intent_lost,
     least_slack_slot,
     slack_seconds,
+    slot_flight_seconds,
 )
 from stagrl.policies.base import Policy
 
@@ -108,10 +109,11 @@ class LeastSlackPolicy(GreedyIntentPolicy):
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         kin = Kinematics.of(self.cfg)
-        slack = slack_seconds(obs["tasks"], obs["edges"], kin)  # [E, N, K]
+        eta = slot_flight_seconds(obs["edges"], kin)  # [E, N, K]
+        slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)
         prefer = None
         if self.finish:
-            prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin)
+            prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin, eta)
         return least_slack_slot(self.allowed(obs), slack, prefer)  # [E, N]; 0 = idle
 
 
