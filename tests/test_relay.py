@@ -238,6 +238,70 @@ def test_prior_with_relay_is_least_slack_on_the_own_slots():
     assert differs > 0  # the rule on every slot would take relayed tasks sometimes
 
 
+def test_least_slack_reach_takes_relayed_tasks_within_reach_only():
+    # least-slack-reach: least-slack-finish on the own slots and the relayed ones within
+    # `reach` metres; reach 0 is the rule on the own slots, an unbounded reach the rule on
+    # every slot, and the env gets one hop of relay where the scenario has none
+    from stagrl.policies.base import OwnSlotsPolicy
+
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
+    assert make_policy("least-slack-reach", ScenarioConfig()).env_config(ScenarioConfig()) == (
+        ScenarioConfig(relay_hops=1, relay_claims=True)
+    )
+    assert make_policy("least-slack-reach", cfg).env_config(cfg) == cfg
+    rule = make_policy("least-slack-reach", cfg)
+    own = OwnSlotsPolicy(make_policy("least-slack-finish", cfg))
+    every = make_policy("least-slack-finish", cfg)
+    env = SwarmEnv(cfg, num_envs=3, seed=5)
+    obs = env.reset()
+    near_relayed = 0
+    for _ in range(80):
+        action = rule.act(obs)
+        zero = make_policy("least-slack-reach", cfg, reach=0.0).act(obs)
+        wide = make_policy("least-slack-reach", cfg, reach=1e9).act(obs)
+        assert torch.equal(zero, own.act(obs)) and torch.equal(wide, every.act(obs))
+        taken = (action > 0) & obs["free"]
+        slot = (action - 1).clamp(min=0).unsqueeze(-1)
+        relayed = obs["relayed"].gather(-1, slot).squeeze(-1) & taken
+        dist = obs["edges"][..., 2].gather(-1, slot).squeeze(-1) * cfg.obs_radius
+        assert not (relayed & (dist > 600.0)).any()
+        near_relayed += int(relayed.sum())
+        obs, *_ = env.step(action)
+    assert near_relayed > 0
+    with pytest.raises(ValueError, match="reach must be"):
+        make_policy("least-slack-reach", cfg, reach=-1.0)
+
+
+def test_prior_reach_is_least_slack_reach():
+    # ActorConfig.prior_reach: the prior's bonus goes to least-slack-reach's action, so a
+    # large prior makes the actor act as the rule on every row with a choice
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
+    actor = ActorConfig(
+        relay=True, prior=100.0, prior_yield=True, yield_claimed=True, finish=True,
+        prior_reach=600.0,
+    )  # fmt: skip
+    net = make_actor(actor, cfg)
+    rule = make_policy("least-slack-reach", cfg)
+    env = SwarmEnv(cfg, num_envs=3, seed=4)
+    obs = env.reset()
+    state = net.initial_state(3, 30)
+    relayed_taken = 0
+    for _ in range(80):
+        with torch.no_grad():
+            logits, state, _ = net(obs, state)
+        want = rule.act(obs)
+        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+        assert torch.equal(logits.argmax(-1)[choice], want[choice])
+        slot = (want - 1).clamp(min=0).unsqueeze(-1)
+        relayed_taken += int(
+            (obs["relayed"].gather(-1, slot).squeeze(-1) & (want > 0))[choice].sum()
+        )
+        obs, *_ = env.step(want)
+    assert relayed_taken > 0
+    with pytest.raises(ValueError, match="prior_reach needs relay"):
+        ActorConfig(prior=2.0, prior_reach=600.0)
+
+
 def test_own_slots_teacher_is_the_rule_without_the_relayed_slots():
     # PPOConfig.bc_relayed = False: the imitation teacher sees only the agent's own slots,
     # so it takes exactly the action the least-slack prior favours (and never a relayed slot)

@@ -170,6 +170,14 @@ RECIPES: dict[str, Recipe] = {
         actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-reach": Recipe(
+        "ours-relay-finish with the prior and the imitation teacher also taking the "
+        "relayed tasks within 600 m (least-slack-reach; ActorConfig.prior_reach)",
+        scenario={**_RELAY_SCENARIO, "relay_claims": True},
+        ppo={**_YIELD_TEACHER, "bc_teacher": "least-slack-reach"},
+        actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True, "prior_reach": 600.0},
+        critic=_SEES_CHOICE,
+    ),
 }
 
 

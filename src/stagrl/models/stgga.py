@@ -123,6 +123,12 @@ class ActorConfig(ConfigBase):
         "least-slack-finish does; False = no clock (checkpoints without it load unchanged)",
         default=False,
     )
+    prior_reach: float = doc_field(
+        "relayed slots within this many metres of the agent get the prior's bonus too, as "
+        "least-slack-reach takes them (ours; needs relay and a prior); 0 = the prior on the "
+        "agent's own slots only (checkpoints without it load unchanged)",
+        default=0.0,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -152,6 +158,15 @@ class ActorConfig(ConfigBase):
         )
         self.need(self.intent or not prior, "prior needs intent: least-slack reads obs['claims']")
         self.need(prior or not self.prior_yield, "prior_yield needs a prior (prior > 0)")
+        reach = self.prior_reach
+        self.need(
+            isinstance(reach, int | float) and not isinstance(reach, bool) and 0 <= reach < 1e5,
+            f"prior_reach must be a number of metres in [0, 100000), got {reach!r}",
+        )
+        self.need(
+            not reach or (self.relay and prior),
+            "prior_reach needs relay and a prior (relay=true, prior > 0)",
+        )
         self.need(
             self.intent or not self.yield_claimed, "yield_claimed needs intent (obs['claims'])"
         )
@@ -498,7 +513,11 @@ class STGGAActor(nn.Module):
                 lost = intent_lost(s_claims.index_select(0, rows), cfg.prior_yield)
                 allowed = legal[:, 1:] & ~lost
                 if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
-                    allowed &= ~(r_edges[..., EDGE_FEATURES] > 0)
+                    far = r_edges[..., EDGE_FEATURES] > 0  # [R, S] relayed
+                    if cfg.prior_reach:  # ... unless within prior_reach (least-slack-reach)
+                        dist = r_edges[..., 2] * self.kinematics.obs_radius  # eq. 12, m
+                        far &= dist > cfg.prior_reach
+                    allowed &= ~far
                 teacher = least_slack_slot(allowed, slack, fin)  # [R]
                 head = head.scatter_add(
                     1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)

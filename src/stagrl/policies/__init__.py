@@ -13,6 +13,7 @@ from stagrl.policies.greedy import (
     GreedyPolicy,
     LeastSlackFinishPolicy,
     LeastSlackPolicy,
+    LeastSlackReachPolicy,
     LeastSlackYieldPolicy,
 )
 from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
@@ -35,6 +36,7 @@ _CLASSES = (
     LeastSlackPolicy,
     LeastSlackYieldPolicy,
     LeastSlackFinishPolicy,
+    LeastSlackReachPolicy,
     HungarianPolicy,
     DeadlineHungarianPolicy,
     HungarianETAPolicy,

@@ -140,3 +140,39 @@ class LeastSlackFinishPolicy(LeastSlackYieldPolicy):
     mode = "local"
     description = "least-slack-yield that prefers tasks it can finish before the horizon"
     finish = True
+
+
+class LeastSlackReachPolicy(LeastSlackFinishPolicy):
+    """``least-slack-finish`` that also takes relayed tasks (``obs["relayed"]``,
+    ScenarioConfig.relay_hops) within ``reach`` metres of the agent (ours). The agent's own
+    slots lie within R_obs; relayed ones reach as far as a heard neighbour's R_obs, and
+    least slack first on all of them sends agents on long flights to urgent tasks. Without
+    relay it would be ``least-slack-finish`` exactly, so :meth:`env_config` turns on one
+    hop of relay (with the relayers' claims) where the scenario has none: that adds slots
+    to the observation and changes nothing else.
+
+    Option ``reach`` (m, default 600 = 1.5 R_obs of the paper's scenario; 0 = own slots
+    only)."""
+
+    name = "least-slack-reach"
+    mode = "local"
+    description = "least-slack-finish that also takes relayed tasks within reach (600 m)"
+
+    def __init__(self, config: ScenarioConfig, reach: float = 600.0) -> None:
+        super().__init__(config)
+        if not isinstance(reach, int | float) or isinstance(reach, bool) or not reach >= 0:
+            raise ValueError(f"least-slack-reach: reach must be metres >= 0, got {reach!r}")
+        self.reach = float(reach)
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
+        if config.relay_hops:
+            return config
+        return config.replace(relay_hops=1, relay_claims=True)
+
+    def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """least-slack-finish's slots less the relayed ones beyond ``reach``."""
+        ok = super().allowed(obs)  # [E, N, K]
+        if "relayed" not in obs or ok.shape[-1] == 0:
+            return ok
+        dist = obs["edges"][..., 2] * self.cfg.obs_radius  # eq. 12, m
+        return ok & ~(obs["relayed"] & (dist > self.reach))
