@@ -7,7 +7,7 @@ import itertools
 
 import pytest
 import torch
-from conftest import SMALL, random_actions
+from conftest import SMALL, chosen_slot, random_actions, roll_actor
 from torch.distributions import Categorical
 from torch.testing import assert_close
 
@@ -679,20 +679,18 @@ def test_yield_claimed_masks_every_claimed_slot() -> None:
     torch.manual_seed(1)
     cfg = ScenarioConfig(num_agents=30)
     net = make_actor(ActorConfig(yield_claimed=True), cfg)
-    env = SwarmEnv(cfg, num_envs=4, seed=9)
-    obs = env.reset()
-    state = net.initial_state(4, 30)
     masked = 0
-    for _ in range(120):
-        with torch.no_grad():
-            logits, state, _ = net(obs, state)
+
+    def act(obs, logits):
+        nonlocal masked
         claimed = (obs["claims"][..., 0] > 0) & obs["task_mask"]
         assert (logits[..., 1:][claimed] == MASKED_LOGIT).all()
         masked += int((claimed & obs["free"].unsqueeze(-1)).sum())
         action = Categorical(logits=logits).sample()
         if claimed.shape[-1]:
-            slot = (action - 1).clamp(min=0).unsqueeze(-1)
-            picked = claimed.gather(-1, slot).squeeze(-1)
-            assert not bool((picked & (action > 0) & obs["free"]).any())
-        obs, *_ = env.step(action)
+            picked = chosen_slot({"claimed": claimed}, "claimed", action)
+            assert not bool((picked & obs["free"]).any())
+        return action
+
+    roll_actor(net, SwarmEnv(cfg, num_envs=4, seed=9), 120, act)
     assert masked > 0

@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from conftest import SMALL, random_actions
+from conftest import SMALL, chosen_slot, random_actions, roll_actor
 from torch.testing import assert_close
 
 from stagrl import ScenarioConfig, SwarmEnv
@@ -221,20 +221,20 @@ def test_prior_with_relay_is_least_slack_on_the_own_slots():
 
     cfg = ScenarioConfig(num_agents=30, relay_hops=1)
     net = make_actor(ActorConfig(relay=True, prior=100.0), cfg)
-    env, rule = SwarmEnv(cfg, num_envs=3, seed=4), make_policy("least-slack", cfg)
-    obs = env.reset()
-    state = net.initial_state(3, 30)
+    rule = make_policy("least-slack", cfg)
     differs = 0
-    for _ in range(60):
-        with torch.no_grad():
-            logits, state, _ = net(obs, state)
+
+    def act(obs, logits):
+        nonlocal differs
         own = obs["task_mask"] & ~obs["relayed"] & ~intent_lost(obs["claims"])
         slack = slack_seconds(obs["tasks"], obs["edges"], Kinematics.of(cfg))
         want = least_slack_slot(own, slack)
         choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
         assert torch.equal(logits.argmax(-1)[choice], want[choice])
         differs += int((rule.act(obs) != want)[choice].sum())
-        obs, *_ = env.step(want)
+        return want
+
+    roll_actor(net, SwarmEnv(cfg, num_envs=3, seed=4), 60, act)
     assert differs > 0  # the rule on every slot would take relayed tasks sometimes
 
 
@@ -260,9 +260,8 @@ def test_least_slack_reach_takes_relayed_tasks_within_reach_only():
         zero = make_policy("least-slack-reach", cfg, reach=0.0).act(obs)
         wide = make_policy("least-slack-reach", cfg, reach=1e9).act(obs)
         assert torch.equal(zero, own.act(obs)) and torch.equal(wide, every.act(obs))
-        taken = (action > 0) & obs["free"]
+        relayed = chosen_slot(obs, "relayed", action) & obs["free"]
         slot = (action - 1).clamp(min=0).unsqueeze(-1)
-        relayed = obs["relayed"].gather(-1, slot).squeeze(-1) & taken
         dist = obs["edges"][..., 2].gather(-1, slot).squeeze(-1) * cfg.obs_radius
         assert not (relayed & (dist > 600.0)).any()
         near_relayed += int(relayed.sum())
@@ -282,21 +281,17 @@ def test_prior_reach_is_least_slack_reach():
     )  # fmt: skip
     net = make_actor(actor, cfg)
     rule = make_policy("least-slack-reach", cfg)
-    env = SwarmEnv(cfg, num_envs=3, seed=4)
-    obs = env.reset()
-    state = net.initial_state(3, 30)
     relayed_taken = 0
-    for _ in range(80):
-        with torch.no_grad():
-            logits, state, _ = net(obs, state)
+
+    def act(obs, logits):
+        nonlocal relayed_taken
         want = rule.act(obs)
         choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
         assert torch.equal(logits.argmax(-1)[choice], want[choice])
-        slot = (want - 1).clamp(min=0).unsqueeze(-1)
-        relayed_taken += int(
-            (obs["relayed"].gather(-1, slot).squeeze(-1) & (want > 0))[choice].sum()
-        )
-        obs, *_ = env.step(want)
+        relayed_taken += int(chosen_slot(obs, "relayed", want)[choice].sum())
+        return want
+
+    roll_actor(net, SwarmEnv(cfg, num_envs=3, seed=4), 80, act)
     assert relayed_taken > 0
     with pytest.raises(ValueError, match="prior_reach needs relay"):
         ActorConfig(prior=2.0, prior_reach=600.0)
