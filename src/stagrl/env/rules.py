@@ -63,6 +63,13 @@ def finishes_in_time(
     return eta + tasks[..., 2] * kin.time_scale <= time_left.unsqueeze(-1) * kin.time_scale
 
 
+def relayed_beyond(relayed: Tensor, edges: Tensor, reach: float, kin: Kinematics) -> Tensor:
+    """``[..., K]`` relayed slots (``relayed`` ``[..., K]``) whose task is more than
+    ``reach`` metres from the agent (eq. 12 distance): what ``least-slack-reach`` and the
+    actor's ``prior_reach`` leave out."""
+    return relayed & (edges[..., 2] * kin.obs_radius > reach)
+
+
 def intent_lost(claims: Tensor, yield_claimed: bool = False) -> Tensor:
     """``[..., K]`` slots ``greedy-intent`` leaves to a neighbour: a heard claimant is nearer,
     or a heard free neighbour is nearer (``claims`` ``[..., K, 3]`` =

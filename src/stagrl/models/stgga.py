@@ -57,6 +57,7 @@ from stagrl.env.rules import (
     finishes_in_time,
     intent_lost,
     least_slack_slot,
+    relayed_beyond,
     slack_seconds,
     slot_flight_seconds,
 )
@@ -515,8 +516,7 @@ class STGGAActor(nn.Module):
                 if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
                     far = r_edges[..., EDGE_FEATURES] > 0  # [R, S] relayed
                     if cfg.prior_reach:  # ... unless within prior_reach (least-slack-reach)
-                        dist = r_edges[..., 2] * self.kinematics.obs_radius  # eq. 12, m
-                        far &= dist > cfg.prior_reach
+                        far = relayed_beyond(far, r_edges, cfg.prior_reach, self.kinematics)
                     allowed &= ~far
                 teacher = least_slack_slot(allowed, slack, fin)  # [R]
                 head = head.scatter_add(

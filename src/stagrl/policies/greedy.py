@@ -10,6 +10,7 @@ from stagrl.env.rules import (
     finishes_in_time,
     intent_lost,
     least_slack_slot,
+    relayed_beyond,
     slack_seconds,
     slot_flight_seconds,
 )
@@ -174,5 +175,5 @@ class LeastSlackReachPolicy(LeastSlackFinishPolicy):
         ok = super().allowed(obs)  # [E, N, K]
         if "relayed" not in obs or ok.shape[-1] == 0:
             return ok
-        dist = obs["edges"][..., 2] * self.cfg.obs_radius  # eq. 12, m
-        return ok & ~(obs["relayed"] & (dist > self.reach))
+        kin = Kinematics.of(self.cfg)
+        return ok & ~relayed_beyond(obs["relayed"], obs["edges"], self.reach, kin)
