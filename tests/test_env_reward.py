@@ -62,9 +62,7 @@ def test_reward_terms_on_hand_made_cases() -> None:
     assert got.tolist() == [[-1, 0, -1]]
     assert rw.r_exp_team(torch.tensor([3]), 3).tolist() == [[-1.0, -1.0, -1.0]]
     assert rw.r_start(done).tolist() == [[0.0, 1.0, 0.0]]
-    assert torch.equal(
-        rw.r_start_team(torch.tensor([[True, True, False]])), torch.full((1, 3), 2 / 3)
-    )
+    assert torch.equal(rw.r_team(torch.tensor([[True, True, False]])), torch.full((1, 3), 2 / 3))
     total = rw.combine(rw.r_dist(flown), rw.r_comp(done, margin), got, cfg)  # eq. 7
     assert total.tolist() == [[-5.0 - 3.0, 2.5, -2.0 - 3.0]]
 
@@ -73,11 +71,12 @@ def _events_at(env: SwarmEnv, t: float, kind: str) -> list[dict]:
     return [v for v in env.events if v.get("t") == t and v["kind"] == kind]
 
 
-@pytest.mark.parametrize("preset", ["tcr", "team"])
+@pytest.mark.parametrize("preset", ["tcr", "team", "team-done"])
 def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> None:
     """Under ``reward="tcr"`` only service starts (w_comp, to the starter) and expiries
     (w_exp / N each, to everyone) pay; completions pay nothing. ``team`` shares the start
-    too (w_comp / N to everyone)."""
+    too (w_comp / N to everyone); ``team-done`` shares the completion instead and pays
+    nothing for a start."""
     cfg = SMALL.replace(w_dist=0.0, reward=preset, w_comp=1.5, w_exp=0.6)
     env = SwarmEnv(cfg, num_envs=1, seed=2, record_events=True)
     obs = env.reset()
@@ -85,7 +84,8 @@ def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> N
     for _ in range(cfg.horizon):
         obs, reward, _, _ = env.step(greedy_actions(obs))
         want = torch.zeros(cfg.num_agents)
-        for v in _events_at(env, env.t, "start"):
+        paid = "complete" if preset == "team-done" else "start"
+        for v in _events_at(env, env.t, paid):
             if preset == "tcr":
                 want[v["agent"]] += cfg.w_comp
             else:
@@ -101,14 +101,14 @@ def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> N
 def test_presets_change_rewards_only() -> None:
     """The preset changes no dynamics: the same actions give the same episode."""
     out = {}
-    for preset in ("paper", "tcr", "team"):
+    for preset in ("paper", "tcr", "team", "team-done"):
         env = SwarmEnv(SMALL.replace(reward=preset), num_envs=2, seed=5)
         obs = env.reset()
         for _ in range(SMALL.horizon):
             obs, _, _, info = env.step(greedy_actions(obs))
         out[preset] = {k: v for k, v in info["episode"].items() if k != "return"}
     for key, value in out["paper"].items():
-        for preset in ("tcr", "team"):
+        for preset in ("tcr", "team", "team-done"):
             assert torch.equal(value.nan_to_num(-7), out[preset][key].nan_to_num(-7)), key
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
-REWARDS = ("paper", "tcr", "team")  # stagrl.env.reward
+REWARDS = ("paper", "tcr", "team", "team-done")  # stagrl.env.reward
 
 
 @dataclass(frozen=True)
@@ -69,8 +69,9 @@ class ScenarioConfig(ConfigBase):
     )
     reward: str = doc_field(
         "reward preset: 'paper' (eq. 7-10), 'tcr' (ours: w_comp at service start, each "
-        "expiry charged w_exp/N to every agent) or 'team' (ours: tcr with each start shared "
-        "as w_comp/N too; docs/scenario.md)",
+        "expiry charged w_exp/N to every agent), 'team' (ours: tcr with each start shared "
+        "as w_comp/N too) or 'team-done' (ours: team paid at completion, not at the start; "
+        "docs/scenario.md)",
         default="paper",
     )
     w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)

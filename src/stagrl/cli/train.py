@@ -21,6 +21,7 @@ from stagrl.cli.common import (
     progress_mode,
 )
 from stagrl.experiments.evaluate import EVAL_SEED, VALID_SEED
+from stagrl.experiments.train import RECIPES
 
 
 def _trainer_options() -> list[tuple[str, type, str]]:
@@ -103,12 +104,8 @@ def add_parser(sub: Any) -> None:
         "--recipe",
         default=None,
         metavar="NAME",
-        help="ALGO stagrl: 'paper' (the paper's observation, reward and training), 'ours', "
-        "'ours-relay' (ours on relayed information), 'ours-relay-yield' (ours-relay whose "
-        "prior never takes a claimed task), 'ours-relay-fcfs' (claimed tasks are not actions, "
-        "relayed intent) "
-        "or 'imitation' (our first recipe); "
-        "docs/training-notes.md; --set/--ppo/--actor/--critic still override it",
+        help=f"ALGO stagrl: one of {', '.join(RECIPES)} (what each changes: docs/training-"
+        "notes.md, *Recipes*); --set/--ppo/--actor/--critic still override it",
     )
     tr.add_argument(
         "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (64)"

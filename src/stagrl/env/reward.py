@@ -16,6 +16,11 @@ Presets (``ScenarioConfig.reward``; docs/scenario.md *Reward*):
   to every agent, so every agent's reward is the team's (fully cooperative); the team's
   return is that of ``tcr``, the credit is not (under ``tcr`` an agent keeps its own start
   bonus whole but bears 1/N of an expiry).
+- ``"team-done"`` (ours): ``team`` paid at service *completion* instead of the start:
+  each completion pays ``w_comp / N`` to every agent. The team's return is ``w_comp *
+  completed - w_exp * expired - w_dist * flown``, TCR's own counts (a task started but
+  still in service at the horizon pays nothing, as it counts in neither TCR nor
+  completed/arrived).
 """
 
 from __future__ import annotations
@@ -42,10 +47,11 @@ def r_start(starts: torch.Tensor) -> torch.Tensor:
     return starts.to(torch.float32)
 
 
-def r_start_team(starts: torch.Tensor) -> torch.Tensor:
-    """``team`` preset: each start of the env shared as 1/N by every agent, ``[E, N]``."""
-    n = starts.shape[1]
-    return (starts.to(torch.float32).sum(1, keepdim=True) / n).expand(-1, n)
+def r_team(events: torch.Tensor) -> torch.Tensor:
+    """``team`` / ``team-done`` presets: each event of the env (an agent's service start,
+    or its completion) shared as 1/N by every agent, ``[E, N]`` from ``events [E, N]``."""
+    n = events.shape[1]
+    return (events.to(torch.float32).sum(1, keepdim=True) / n).expand(-1, n)
 
 
 def r_exp(agent_pos: torch.Tensor, expired_pos: torch.Tensor, valid: torch.Tensor, radius: float):

@@ -294,15 +294,18 @@ class SwarmEnv:
         expired = st.expired  # [E, M]
         any_exp = bool(n_exp.any())
 
-        # -- the step's reward (eq. 7-10, or the tcr preset; stagrl.env.reward)
+        # -- the step's reward (eq. 7-10, or our presets; stagrl.env.reward)
         r_exp = None
         if cfg.reward == "paper":
             margin = (st.t_deadline - t_start) / st.t_service  # tau_rem at service start / tau_req
             r_comp = rw.r_comp(done_srv, margin)  # eq. 8
             if any_exp:  # eq. 10: agents within R_obs of an expiring task
                 r_exp = rw.r_exp_tasks(self.pos, tk.pos, expired, cfg.obs_radius, self.backend)
-        else:  # "tcr" / "team": pay the service start, share expiries over the team
-            r_comp = rw.r_start(starts) if cfg.reward == "tcr" else rw.r_start_team(starts)
+        else:  # tcr / team (pay the start), team-done (the completion); expiries shared
+            if cfg.reward == "tcr":
+                r_comp = rw.r_start(starts)
+            else:
+                r_comp = rw.r_team(done_srv if cfg.reward == "team-done" else starts)
             if any_exp:
                 r_exp = rw.r_exp_team(n_exp, n)
         reward = rw.combine(rw.r_dist(flown), r_comp, r_exp, cfg)  # eq. 7, [E, N]

@@ -170,6 +170,15 @@ RECIPES: dict[str, Recipe] = {
         actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-done": Recipe(
+        "ours-relay-finish with the team reward paid at service completion instead of the "
+        "start (ScenarioConfig.reward = 'team-done'): a service still running at the "
+        "horizon pays nothing, as it counts in neither TCR nor completed/arrived",
+        scenario={**_RELAY_SCENARIO, "relay_claims": True, "reward": "team-done"},
+        ppo={**_YIELD_TEACHER, "bc_teacher": "least-slack-finish"},
+        actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True},
+        critic=_SEES_CHOICE,
+    ),
     "ours-relay-reach": Recipe(
         "ours-relay-finish with the prior and the imitation teacher also taking the "
         "relayed tasks within 600 m (least-slack-reach; ActorConfig.prior_reach)",
