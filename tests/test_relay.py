@@ -369,3 +369,49 @@ def test_learned_policy_env_gets_each_relay_option_it_was_trained_with():
     assert policy.env_config(two) == two.replace(relay_claims=True)
     plain = ActorPolicy(ScenarioConfig(num_agents=30), make_actor(ActorConfig(), trained))
     assert plain.env_config(trained) == trained
+
+
+def test_least_cost_reach_ranks_by_slack_plus_weighted_flight():
+    # least-cost-reach: of the reachable slots, the least slack + w x flight time; w = 0
+    # is least-slack-reach exactly, and a prior with the same weight is the rule
+    from stagrl.env.rules import least_slack_slot, slot_cost
+
+    slack = torch.tensor([[10.0, 30.0, -1.0]])
+    eta = torch.tensor([[40.0, 5.0, 0.0]])
+    allowed = torch.ones(1, 3, dtype=torch.bool)
+    assert least_slack_slot(allowed, slack).tolist() == [1]  # least slack: slot 0
+    cost = slot_cost(slack, eta, 2.0)  # 90, 40, -1 (unreachable: never chosen)
+    assert slot_cost(slack, eta, 0.0) is None
+    assert least_slack_slot(allowed, slack, None, cost).tolist() == [2]
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
+    env = SwarmEnv(cfg, num_envs=3, seed=5)
+    obs = env.reset()
+    differs = 0
+    for _ in range(200):  # the two orders part once the tasks crowd (t > 150 s here)
+        action = make_policy("least-cost-reach", cfg).act(obs)
+        zero = make_policy("least-cost-reach", cfg, flight_weight=0.0).act(obs)
+        assert torch.equal(zero, make_policy("least-slack-reach", cfg).act(obs))
+        differs += int((action != zero)[obs["free"]].sum())
+        obs, *_ = env.step(action)
+    assert differs > 0
+    with pytest.raises(ValueError, match="flight_weight must be"):
+        make_policy("least-cost-reach", cfg, flight_weight=-1.0)
+    actor = ActorConfig(
+        relay=True, prior=100.0, prior_yield=True, yield_claimed=True, finish=True,
+        prior_reach=600.0, prior_flight_weight=2.0,
+    )  # fmt: skip
+    rule, plain = make_policy("least-cost-reach", cfg), make_policy("least-slack-reach", cfg)
+    parted = 0
+
+    def act(obs, logits):
+        nonlocal parted
+        want = rule.act(obs)
+        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+        assert torch.equal(logits.argmax(-1)[choice], want[choice])
+        parted += int((plain.act(obs) != want)[choice].sum())
+        return want
+
+    roll_actor(make_actor(actor, cfg), SwarmEnv(cfg, num_envs=3, seed=5), 200, act)
+    assert parted > 0  # the prior followed least-cost-reach where least-slack-reach differs
+    with pytest.raises(ValueError, match="prior_flight_weight needs a prior"):
+        ActorConfig(prior_flight_weight=2.0)

@@ -83,17 +83,29 @@ def intent_lost(claims: Tensor, yield_claimed: bool = False) -> Tensor:
     return ahead | (claims[..., 2] > 0)
 
 
-def least_slack_slot(allowed: Tensor, slack: Tensor, prefer: Tensor | None = None) -> Tensor:
+def slot_cost(slack: Tensor, eta: Tensor, flight_weight: float) -> Tensor | None:
+    """``[..., K]`` the order ``least-cost-reach`` ranks reachable slots by (ours): the
+    slack plus ``flight_weight`` times the flight time ``eta`` (s); None when the weight is
+    0 (the slack itself: least slack first). A far task must be that much more urgent to be
+    taken first, since every second of flight is a second the agent serves no one."""
+    return slack + flight_weight * eta if flight_weight else None
+
+
+def least_slack_slot(
+    allowed: Tensor, slack: Tensor, prefer: Tensor | None = None, cost: Tensor | None = None
+) -> Tensor:
     """``[...]`` least-slack's action: 1 + the allowed slot with the least non-negative
     slack, 0 (idle) when there is none. ``allowed`` and ``slack`` ``[..., K]``.
 
     ``prefer`` ``[..., K]`` (ours, ``least-slack-finish``): where some such slot is also
-    preferred, the least-slack one of those instead."""
+    preferred, the least-slack one of those instead. ``cost`` ``[..., K]`` (ours,
+    :func:`slot_cost`): the reachable slot (slack >= 0) with the least cost instead of the
+    least slack."""
     if allowed.shape[-1] == 0:
         return torch.zeros(allowed.shape[:-1], dtype=torch.long, device=allowed.device)
     ok = allowed & (slack >= 0)
     if prefer is not None:
         both = ok & prefer
         ok = torch.where(both.any(-1, keepdim=True), both, ok)
-    best = slack.masked_fill(~ok, float("inf")).argmin(-1)
+    best = (slack if cost is None else cost).masked_fill(~ok, float("inf")).argmin(-1)
     return torch.where(ok.any(-1), best + 1, 0)

@@ -187,6 +187,20 @@ RECIPES: dict[str, Recipe] = {
         actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True, "prior_reach": 600.0},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-cost": Recipe(
+        "ours-relay-reach with the prior and the imitation teacher ranking the reachable "
+        "slots by slack + 2 x flight time (least-cost-reach; ActorConfig.prior_flight_weight)",
+        scenario={**_RELAY_SCENARIO, "relay_claims": True},
+        ppo={**_YIELD_TEACHER, "bc_teacher": "least-cost-reach"},
+        actor={
+            **_RELAY_ACTOR,
+            "yield_claimed": True,
+            "finish": True,
+            "prior_reach": 600.0,
+            "prior_flight_weight": 2.0,
+        },  # fmt: skip
+        critic=_SEES_CHOICE,
+    ),
 }
 
 

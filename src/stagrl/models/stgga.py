@@ -59,6 +59,7 @@ from stagrl.env.rules import (
     least_slack_slot,
     relayed_beyond,
     slack_seconds,
+    slot_cost,
     slot_flight_seconds,
 )
 from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
@@ -130,6 +131,12 @@ class ActorConfig(ConfigBase):
         "agent's own slots only (checkpoints without it load unchanged)",
         default=0.0,
     )
+    prior_flight_weight: float = doc_field(
+        "the prior ranks the reachable slots by slack + this times the flight time, as "
+        "least-cost-reach does (ours; needs a prior); 0 = least slack first (checkpoints "
+        "without it load unchanged)",
+        default=0.0,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -168,6 +175,12 @@ class ActorConfig(ConfigBase):
             not reach or (self.relay and prior),
             "prior_reach needs relay and a prior (relay=true, prior > 0)",
         )
+        w = self.prior_flight_weight
+        self.need(
+            isinstance(w, int | float) and not isinstance(w, bool) and 0 <= w < 1e3,
+            f"prior_flight_weight must be a number in [0, 1000), got {w!r}",
+        )
+        self.need(not w or prior, "prior_flight_weight needs a prior (prior > 0)")
         self.need(
             self.intent or not self.yield_claimed, "yield_claimed needs intent (obs['claims'])"
         )
@@ -518,7 +531,8 @@ class STGGAActor(nn.Module):
                     if cfg.prior_reach:  # ... unless within prior_reach (least-slack-reach)
                         far = relayed_beyond(far, r_edges, cfg.prior_reach, self.kinematics)
                     allowed &= ~far
-                teacher = least_slack_slot(allowed, slack, fin)  # [R]
+                cost = slot_cost(slack, eta, cfg.prior_flight_weight)  # least-cost-reach
+                teacher = least_slack_slot(allowed, slack, fin, cost)  # [R]
                 head = head.scatter_add(
                     1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
                 )

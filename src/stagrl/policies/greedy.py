@@ -12,6 +12,7 @@ from stagrl.env.rules import (
     least_slack_slot,
     relayed_beyond,
     slack_seconds,
+    slot_cost,
     slot_flight_seconds,
 )
 from stagrl.policies.base import Policy
@@ -107,6 +108,7 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     mode = "local"
     description = "greedy-intent's tasks, least slack first among the reachable"
     finish = False  # True: prefer the tasks it can finish before the horizon (env/rules.py)
+    flight_weight = 0.0  # > 0: rank by slack + weight x flight time (least-cost-reach)
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         kin = Kinematics.of(self.cfg)
@@ -115,7 +117,8 @@ class LeastSlackPolicy(GreedyIntentPolicy):
         prefer = None
         if self.finish:
             prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin, eta)
-        return least_slack_slot(self.allowed(obs), slack, prefer)  # [E, N]; 0 = idle
+        cost = slot_cost(slack, eta, self.flight_weight)
+        return least_slack_slot(self.allowed(obs), slack, prefer, cost)  # [E, N]; 0 = idle
 
 
 class LeastSlackYieldPolicy(LeastSlackPolicy):
@@ -177,3 +180,29 @@ class LeastSlackReachPolicy(LeastSlackFinishPolicy):
             return ok
         kin = Kinematics.of(self.cfg)
         return ok & ~relayed_beyond(obs["relayed"], obs["edges"], self.reach, kin)
+
+
+class LeastCostReachPolicy(LeastSlackReachPolicy):
+    """``least-slack-reach`` that ranks the reachable tasks by their slack plus
+    ``flight_weight`` times the flight time (ours; :func:`~stagrl.env.rules.slot_cost`)
+    instead of the slack alone: of two tasks, the farther is taken first only when it is
+    more urgent by more than ``flight_weight`` times the extra flight. Least slack first
+    saves urgent tasks and sends agents on long flights for them; nearest first serves
+    more tasks and lets urgent ones expire; this trades the two.
+
+    Options ``reach`` (as ``least-slack-reach``) and ``flight_weight`` (default 2, chosen on
+    500 validation episodes, seeds 2,000,000…, at N = 30, λ = 0.6: docs/results.md; 0 is
+    ``least-slack-reach``)."""
+
+    name = "least-cost-reach"
+    mode = "local"
+    description = "least-slack-reach ranked by slack + 2 x flight time"
+
+    def __init__(
+        self, config: ScenarioConfig, reach: float = 600.0, flight_weight: float = 2.0
+    ) -> None:
+        super().__init__(config, reach)
+        w = flight_weight
+        if not isinstance(w, int | float) or isinstance(w, bool) or not 0 <= w < 1e3:
+            raise ValueError(f"least-cost-reach: flight_weight must be in [0, 1000), got {w!r}")
+        self.flight_weight = float(w)
