@@ -271,28 +271,36 @@ def test_least_slack_reach_takes_relayed_tasks_within_reach_only():
         make_policy("least-slack-reach", cfg, reach=-1.0)
 
 
+# a large prior on the finish family's actor: it acts as the prior's rule
+_FOLLOWS_REACH = dict(relay=True, prior=100.0, prior_yield=True, yield_claimed=True, finish=True)
+
+
+def _actor_follows(actor: ActorConfig, cfg: ScenarioConfig, rule, steps: int, seed: int, count):
+    """Rolls ``actor`` over ``steps`` steps (the env acts ``rule``'s actions) and checks that
+    its argmax is ``rule``'s action on every row with a choice; returns the sum of
+    ``count(obs, action)`` over those rows."""
+    total = 0
+
+    def act(obs, logits):
+        nonlocal total
+        want = rule.act(obs)
+        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+        assert torch.equal(logits.argmax(-1)[choice], want[choice])
+        total += int(count(obs, want)[choice].sum())
+        return want
+
+    roll_actor(make_actor(actor, cfg), SwarmEnv(cfg, num_envs=3, seed=seed), steps, act)
+    return total
+
+
 def test_prior_reach_is_least_slack_reach():
     # ActorConfig.prior_reach: the prior's bonus goes to least-slack-reach's action, so a
     # large prior makes the actor act as the rule on every row with a choice
     cfg = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
-    actor = ActorConfig(
-        relay=True, prior=100.0, prior_yield=True, yield_claimed=True, finish=True,
-        prior_reach=600.0,
-    )  # fmt: skip
-    net = make_actor(actor, cfg)
+    actor = ActorConfig(**_FOLLOWS_REACH, prior_reach=600.0)
     rule = make_policy("least-slack-reach", cfg)
-    relayed_taken = 0
-
-    def act(obs, logits):
-        nonlocal relayed_taken
-        want = rule.act(obs)
-        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
-        assert torch.equal(logits.argmax(-1)[choice], want[choice])
-        relayed_taken += int(chosen_slot(obs, "relayed", want)[choice].sum())
-        return want
-
-    roll_actor(net, SwarmEnv(cfg, num_envs=3, seed=4), 80, act)
-    assert relayed_taken > 0
+    relayed = _actor_follows(actor, cfg, rule, 80, 4, lambda o, a: chosen_slot(o, "relayed", a))
+    assert relayed > 0
     with pytest.raises(ValueError, match="prior_reach needs relay"):
         ActorConfig(prior=2.0, prior_reach=600.0)
 
@@ -396,22 +404,9 @@ def test_least_cost_reach_ranks_by_slack_plus_weighted_flight():
     assert differs > 0
     with pytest.raises(ValueError, match="flight_weight must be"):
         make_policy("least-cost-reach", cfg, flight_weight=-1.0)
-    actor = ActorConfig(
-        relay=True, prior=100.0, prior_yield=True, yield_claimed=True, finish=True,
-        prior_reach=600.0, prior_flight_weight=2.0,
-    )  # fmt: skip
+    actor = ActorConfig(**_FOLLOWS_REACH, prior_reach=600.0, prior_flight_weight=2.0)
     rule, plain = make_policy("least-cost-reach", cfg), make_policy("least-slack-reach", cfg)
-    parted = 0
-
-    def act(obs, logits):
-        nonlocal parted
-        want = rule.act(obs)
-        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
-        assert torch.equal(logits.argmax(-1)[choice], want[choice])
-        parted += int((plain.act(obs) != want)[choice].sum())
-        return want
-
-    roll_actor(make_actor(actor, cfg), SwarmEnv(cfg, num_envs=3, seed=5), 200, act)
+    parted = _actor_follows(actor, cfg, rule, 200, 5, lambda o, a: plain.act(o) != a)
     assert parted > 0  # the prior followed least-cost-reach where least-slack-reach differs
     with pytest.raises(ValueError, match="prior_flight_weight needs a prior"):
         ActorConfig(prior_flight_weight=2.0)

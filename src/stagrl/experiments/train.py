@@ -104,6 +104,15 @@ _OURS_ACTOR = {"intent": True, "slack": True, "prior": 2.0}
 _RELAY_SCENARIO = {**_TEAM, "relay_hops": 1}
 _RELAY_ACTOR = {**_OURS_ACTOR, "relay": True}
 _YIELD_TEACHER = {**_OURS_PPO, "bc_teacher": "least-slack-yield"}
+# the fcfs family: relayed intent, claimed slots are not actions; then the clock
+_FCFS_SCENARIO = {**_RELAY_SCENARIO, "relay_claims": True}
+_FINISH_ACTOR = {**_RELAY_ACTOR, "yield_claimed": True, "finish": True}
+
+
+def _teacher(name: str) -> dict[str, Any]:
+    """The fcfs family's PPO settings with imitation teacher ``name``."""
+    return {**_YIELD_TEACHER, "bc_teacher": name}
+
 
 # the STA-GRL rows of the tables (docs/training-notes.md, *Recipes*)
 RECIPES: dict[str, Recipe] = {
@@ -156,7 +165,7 @@ RECIPES: dict[str, Recipe] = {
         "action (ActorConfig.yield_claimed), relayed slots' claims count the agents the "
         "relayers hear (ScenarioConfig.relay_claims); the imitation teacher is "
         "least-slack-yield",
-        scenario={**_RELAY_SCENARIO, "relay_claims": True},
+        scenario=_FCFS_SCENARIO,
         ppo=_YIELD_TEACHER,
         actor={**_RELAY_ACTOR, "yield_claimed": True},
         critic=_SEES_CHOICE,
@@ -165,40 +174,34 @@ RECIPES: dict[str, Recipe] = {
         "ours-relay-fcfs with the clock: the actor sees which slots it can finish before "
         "the horizon (ActorConfig.finish), and the prior and the imitation teacher follow "
         "least-slack-finish",
-        scenario={**_RELAY_SCENARIO, "relay_claims": True},
-        ppo={**_YIELD_TEACHER, "bc_teacher": "least-slack-finish"},
-        actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True},
+        scenario=_FCFS_SCENARIO,
+        ppo=_teacher("least-slack-finish"),
+        actor=_FINISH_ACTOR,
         critic=_SEES_CHOICE,
     ),
     "ours-relay-done": Recipe(
         "ours-relay-finish with the team reward paid at service completion instead of the "
         "start (ScenarioConfig.reward = 'team-done'): a service still running at the "
         "horizon pays nothing, as it counts in neither TCR nor completed/arrived",
-        scenario={**_RELAY_SCENARIO, "relay_claims": True, "reward": "team-done"},
-        ppo={**_YIELD_TEACHER, "bc_teacher": "least-slack-finish"},
-        actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True},
+        scenario={**_FCFS_SCENARIO, "reward": "team-done"},
+        ppo=_teacher("least-slack-finish"),
+        actor=_FINISH_ACTOR,
         critic=_SEES_CHOICE,
     ),
     "ours-relay-reach": Recipe(
         "ours-relay-finish with the prior and the imitation teacher also taking the "
         "relayed tasks within 600 m (least-slack-reach; ActorConfig.prior_reach)",
-        scenario={**_RELAY_SCENARIO, "relay_claims": True},
-        ppo={**_YIELD_TEACHER, "bc_teacher": "least-slack-reach"},
-        actor={**_RELAY_ACTOR, "yield_claimed": True, "finish": True, "prior_reach": 600.0},
+        scenario=_FCFS_SCENARIO,
+        ppo=_teacher("least-slack-reach"),
+        actor={**_FINISH_ACTOR, "prior_reach": 600.0},
         critic=_SEES_CHOICE,
     ),
     "ours-relay-cost": Recipe(
         "ours-relay-reach with the prior and the imitation teacher ranking the reachable "
         "slots by slack + 2 x flight time (least-cost-reach; ActorConfig.prior_flight_weight)",
-        scenario={**_RELAY_SCENARIO, "relay_claims": True},
-        ppo={**_YIELD_TEACHER, "bc_teacher": "least-cost-reach"},
-        actor={
-            **_RELAY_ACTOR,
-            "yield_claimed": True,
-            "finish": True,
-            "prior_reach": 600.0,
-            "prior_flight_weight": 2.0,
-        },  # fmt: skip
+        scenario=_FCFS_SCENARIO,
+        ppo=_teacher("least-cost-reach"),
+        actor={**_FINISH_ACTOR, "prior_reach": 600.0, "prior_flight_weight": 2.0},
         critic=_SEES_CHOICE,
     ),
 }
