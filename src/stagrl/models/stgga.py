@@ -62,7 +62,7 @@ from stagrl.env.rules import (
     slot_cost,
     slot_flight_seconds,
 )
-from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field
+from stagrl.utils import ConfigBase, check_agent_obs, check_shape, doc_field, is_num
 
 MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
 # forward() runs batches of at least BUCKET_MIN_ROWS agent rows in buckets by observed-task
@@ -161,14 +161,14 @@ class ActorConfig(ConfigBase):
         )
         prior = self.prior
         self.need(
-            isinstance(prior, int | float) and not isinstance(prior, bool) and 0 <= prior < 1e3,
+            is_num(prior) and 0 <= prior < 1e3,
             f"prior must be a number in [0, 1000), got {prior!r}",
         )
         self.need(self.intent or not prior, "prior needs intent: least-slack reads obs['claims']")
         self.need(prior or not self.prior_yield, "prior_yield needs a prior (prior > 0)")
         reach = self.prior_reach
         self.need(
-            isinstance(reach, int | float) and not isinstance(reach, bool) and 0 <= reach < 1e5,
+            is_num(reach) and 0 <= reach < 1e5,
             f"prior_reach must be a number of metres in [0, 100000), got {reach!r}",
         )
         self.need(
@@ -177,7 +177,7 @@ class ActorConfig(ConfigBase):
         )
         w = self.prior_flight_weight
         self.need(
-            isinstance(w, int | float) and not isinstance(w, bool) and 0 <= w < 1e3,
+            is_num(w) and 0 <= w < 1e3,
             f"prior_flight_weight must be a number in [0, 1000), got {w!r}",
         )
         self.need(not w or prior, "prior_flight_weight needs a prior (prior > 0)")

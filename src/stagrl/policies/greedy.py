@@ -16,6 +16,7 @@ from stagrl.env.rules import (
     slot_flight_seconds,
 )
 from stagrl.policies.base import Policy
+from stagrl.utils import is_num
 
 
 class GreedyPolicy(Policy):
@@ -203,6 +204,6 @@ class LeastCostReachPolicy(LeastSlackReachPolicy):
     ) -> None:
         super().__init__(config, reach)
         w = flight_weight
-        if not isinstance(w, int | float) or isinstance(w, bool) or not 0 <= w < 1e3:
+        if not (is_num(w) and 0 <= w < 1e3):
             raise ValueError(f"least-cost-reach: flight_weight must be in [0, 1000), got {w!r}")
         self.flight_weight = float(w)
