@@ -71,12 +71,12 @@ def _events_at(env: SwarmEnv, t: float, kind: str) -> list[dict]:
     return [v for v in env.events if v.get("t") == t and v["kind"] == kind]
 
 
-@pytest.mark.parametrize("preset", ["tcr", "team", "team-done"])
+@pytest.mark.parametrize("preset", ["tcr", "team", "team-done", "coop"])
 def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> None:
     """Under ``reward="tcr"`` only service starts (w_comp, to the starter) and expiries
-    (w_exp / N each, to everyone) pay; completions pay nothing. ``team`` shares the start
-    too (w_comp / N to everyone); ``team-done`` shares the completion instead and pays
-    nothing for a start."""
+    (w_exp / N each, to everyone) pay; completions pay nothing. ``team`` (and ``coop``,
+    which differs only in the distance term) shares the start too (w_comp / N to
+    everyone); ``team-done`` shares the completion instead and pays nothing for a start."""
     cfg = SMALL.replace(w_dist=0.0, reward=preset, w_comp=1.5, w_exp=0.6)
     env = SwarmEnv(cfg, num_envs=1, seed=2, record_events=True)
     obs = env.reset()
@@ -98,17 +98,38 @@ def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> N
     assert min(seen.values()) > 0  # every kind of event happened in this episode
 
 
+def test_coop_shares_the_distance_term() -> None:
+    """``coop`` is ``team`` with each agent's eq. 9 term replaced by the team's mean: every
+    agent gets the same reward, the team's step sum is ``team``'s, and an agent's own flight
+    costs it w_dist / N per metre."""
+    cfg = SMALL.replace(w_dist=0.01, w_exp=0.6)
+    envs = {p: SwarmEnv(cfg.replace(reward=p), num_envs=2, seed=4) for p in ("team", "coop")}
+    obs = {p: env.reset() for p, env in envs.items()}
+    flew = False
+    for _ in range(cfg.horizon):
+        actions = greedy_actions(obs["team"])
+        out = {p: env.step(actions) for p, env in envs.items()}
+        obs = {p: o[0] for p, o in out.items()}
+        team, coop = out["team"][1], out["coop"][1]
+        assert torch.equal(coop, coop[:, :1].expand_as(coop))  # one reward for all
+        torch.testing.assert_close(coop.sum(1), team.sum(1))
+        # the agents' differences under team are their own flights, at w_dist per metre
+        flown = (team - team[:, :1]) / -cfg.w_dist
+        flew |= bool((flown.abs() > 1.0).any())
+    assert flew
+
+
 def test_presets_change_rewards_only() -> None:
     """The preset changes no dynamics: the same actions give the same episode."""
     out = {}
-    for preset in ("paper", "tcr", "team", "team-done"):
+    for preset in ("paper", "tcr", "team", "team-done", "coop"):
         env = SwarmEnv(SMALL.replace(reward=preset), num_envs=2, seed=5)
         obs = env.reset()
         for _ in range(SMALL.horizon):
             obs, _, _, info = env.step(greedy_actions(obs))
         out[preset] = {k: v for k, v in info["episode"].items() if k != "return"}
     for key, value in out["paper"].items():
-        for preset in ("tcr", "team", "team-done"):
+        for preset in ("tcr", "team", "team-done", "coop"):
             assert torch.equal(value.nan_to_num(-7), out[preset][key].nan_to_num(-7)), key
 
 

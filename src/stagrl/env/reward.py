@@ -21,6 +21,12 @@ Presets (``ScenarioConfig.reward``; docs/scenario.md *Reward*):
   completed - w_exp * expired - w_dist * flown``, TCR's own counts (a task started but
   still in service at the horizon pays nothing, as it counts in neither TCR nor
   completed/arrived).
+- ``"coop"`` (ours): ``team`` with the distance term shared as well: each metre flown by
+  any agent costs every agent ``w_dist / N``, so every agent's reward is the team's step
+  reward / N (fully cooperative). The team's return is that of ``tcr`` and ``team``. Under
+  ``team`` an agent's own flight costs it ``w_dist`` per metre while the start it flies to
+  pays it ``w_comp / N``: for N = 30 a task more than ``w_comp / (N w_dist)`` = 167 m away
+  is a loss to the agent that serves it, though a gain to the team.
 """
 
 from __future__ import annotations
@@ -48,10 +54,17 @@ def r_start(starts: torch.Tensor) -> torch.Tensor:
 
 
 def r_team(events: torch.Tensor) -> torch.Tensor:
-    """``team`` / ``team-done`` presets: each event of the env (an agent's service start,
+    """``team`` / ``team-done`` / ``coop`` presets: each event of the env (an agent's service start,
     or its completion) shared as 1/N by every agent, ``[E, N]`` from ``events [E, N]``."""
     n = events.shape[1]
     return (events.to(torch.float32).sum(1, keepdim=True) / n).expand(-1, n)
+
+
+def r_dist_team(flown: torch.Tensor) -> torch.Tensor:
+    """``coop`` preset: eq. 9 shared, minus the team's distance flown this step (m) / N
+    for every agent, ``[E, N]``."""
+    n = flown.shape[1]
+    return (-flown.sum(1, keepdim=True) / n).expand(-1, n)
 
 
 def r_exp(agent_pos: torch.Tensor, expired_pos: torch.Tensor, valid: torch.Tensor, radius: float):

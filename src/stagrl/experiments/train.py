@@ -107,6 +107,7 @@ _YIELD_TEACHER = {**_OURS_PPO, "bc_teacher": "least-slack-yield"}
 # the fcfs family: relayed intent, claimed slots are not actions; then the clock
 _FCFS_SCENARIO = {**_RELAY_SCENARIO, "relay_claims": True}
 _FINISH_ACTOR = {**_RELAY_ACTOR, "yield_claimed": True, "finish": True}
+_COST_ACTOR = {**_FINISH_ACTOR, "prior_reach": 600.0, "prior_flight_weight": 2.0}
 
 
 def _teacher(name: str) -> dict[str, Any]:
@@ -201,7 +202,16 @@ RECIPES: dict[str, Recipe] = {
         "slots by slack + 2 x flight time (least-cost-reach; ActorConfig.prior_flight_weight)",
         scenario=_FCFS_SCENARIO,
         ppo=_teacher("least-cost-reach"),
-        actor={**_FINISH_ACTOR, "prior_reach": 600.0, "prior_flight_weight": 2.0},
+        actor=_COST_ACTOR,
+        critic=_SEES_CHOICE,
+    ),
+    "ours-relay-coop": Recipe(
+        "ours-relay-cost with the distance term shared too (ScenarioConfig.reward = "
+        "'coop'): every agent's reward is the team's / N, so a flight costs its agent what "
+        "it costs the team",
+        scenario={**_FCFS_SCENARIO, "reward": "coop"},
+        ppo=_teacher("least-cost-reach"),
+        actor=_COST_ACTOR,
         critic=_SEES_CHOICE,
     ),
 }
