@@ -410,3 +410,36 @@ def test_least_cost_reach_ranks_by_slack_plus_weighted_flight():
     assert parted > 0  # the prior followed least-cost-reach where least-slack-reach differs
     with pytest.raises(ValueError, match="prior_flight_weight needs a prior"):
         ActorConfig(prior_flight_weight=2.0)
+
+
+def test_commit_removes_idle_exactly_where_the_rule_works():
+    # ActorConfig.commit: with a small prior (the network's own logits matter), idle has
+    # probability 0 on every row where least-cost-reach takes a slot, and stays legal (and
+    # the same logits as without commit) where the rule idles
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
+    base = dict(_FOLLOWS_REACH, prior=0.5, prior_reach=600.0, prior_flight_weight=2.0)
+    torch.manual_seed(0)
+    free_net = make_actor(ActorConfig(**base), cfg)
+    net = make_actor(ActorConfig(**base, commit=True), cfg)
+    net.load_state_dict(free_net.state_dict())
+    rule = make_policy("least-cost-reach", cfg)
+    env = SwarmEnv(cfg, num_envs=3, seed=7)
+    obs = env.reset()
+    states = [m.initial_state(3, cfg.num_agents) for m in (free_net, net)]
+    works = rests = 0
+    for _ in range(120):
+        with torch.no_grad():
+            (lf, states[0], _), (lc, states[1], _) = (
+                m(obs, st) for m, st in zip((free_net, net), states, strict=True)
+            )
+        want = rule.act(obs)
+        choice = obs["free"] & (obs["action_mask"].sum(-1) > 1)
+        work, rest = choice & (want > 0), choice & (want == 0)
+        assert (torch.softmax(lc, -1)[..., 0][work] == 0).all()
+        assert torch.equal(lc[..., 1:][work], lf[..., 1:][work])
+        assert torch.equal(lc[rest], lf[rest])
+        works, rests = works + int(work.sum()), rests + int(rest.sum())
+        obs, *_ = env.step(want)
+    assert works > 0 and rests > 0
+    with pytest.raises(ValueError, match="commit needs a prior"):
+        ActorConfig(commit=True)

@@ -108,6 +108,7 @@ _YIELD_TEACHER = {**_OURS_PPO, "bc_teacher": "least-slack-yield"}
 _FCFS_SCENARIO = {**_RELAY_SCENARIO, "relay_claims": True}
 _FINISH_ACTOR = {**_RELAY_ACTOR, "yield_claimed": True, "finish": True}
 _COST_ACTOR = {**_FINISH_ACTOR, "prior_reach": 600.0, "prior_flight_weight": 2.0}
+_COOP_SCENARIO = {**_FCFS_SCENARIO, "reward": "coop"}
 
 
 def _teacher(name: str) -> dict[str, Any]:
@@ -209,9 +210,17 @@ RECIPES: dict[str, Recipe] = {
         "ours-relay-cost with the distance term shared too (ScenarioConfig.reward = "
         "'coop'): every agent's reward is the team's / N, so a flight costs its agent what "
         "it costs the team",
-        scenario={**_FCFS_SCENARIO, "reward": "coop"},
+        scenario=_COOP_SCENARIO,
         ppo=_teacher("least-cost-reach"),
         actor=_COST_ACTOR,
+        critic=_SEES_CHOICE,
+    ),
+    "ours-relay-commit": Recipe(
+        "ours-relay-coop where the rule takes a slot, idle is not an action "
+        "(ActorConfig.commit): the network chooses which task, not whether to work",
+        scenario=_COOP_SCENARIO,
+        ppo=_teacher("least-cost-reach"),
+        actor={**_COST_ACTOR, "commit": True},
         critic=_SEES_CHOICE,
     ),
 }

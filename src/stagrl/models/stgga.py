@@ -137,6 +137,12 @@ class ActorConfig(ConfigBase):
         "without it load unchanged)",
         default=0.0,
     )
+    commit: bool = doc_field(
+        "idle is not an action where the prior's rule takes a slot: the network chooses "
+        "which task, not whether to work (ours; needs a prior); False = idle always "
+        "legal (checkpoints without it load unchanged)",
+        default=False,
+    )
     masking: bool = doc_field(
         "masked softmax over observed tasks; False = zero-padding ablation to pad_width slots",
         default=True,
@@ -157,6 +163,7 @@ class ActorConfig(ConfigBase):
             "prior_yield",
             "yield_claimed",
             "finish",
+            "commit",
             "masking",
         )
         prior = self.prior
@@ -181,6 +188,7 @@ class ActorConfig(ConfigBase):
             f"prior_flight_weight must be a number in [0, 1000), got {w!r}",
         )
         self.need(not w or prior, "prior_flight_weight needs a prior (prior > 0)")
+        self.need(prior or not self.commit, "commit needs a prior (prior > 0)")
         self.need(
             self.intent or not self.yield_claimed, "yield_claimed needs intent (obs['claims'])"
         )
@@ -536,6 +544,10 @@ class STGGAActor(nn.Module):
                 head = head.scatter_add(
                     1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
                 )
+                if cfg.commit:  # ours: no idling where the rule works
+                    legal = torch.cat(
+                        [legal[:, :1] & (teacher == 0).unsqueeze(-1), legal[:, 1:]], -1
+                    )
             s_logits = s_logits.index_copy(0, rows, head.masked_fill(~legal, MASKED_LOGIT))
 
         if cfg.masking:
