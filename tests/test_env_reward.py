@@ -71,7 +71,7 @@ def _events_at(env: SwarmEnv, t: float, kind: str) -> list[dict]:
     return [v for v in env.events if v.get("t") == t and v["kind"] == kind]
 
 
-@pytest.mark.parametrize("preset", ["tcr", "team", "team-done", "coop"])
+@pytest.mark.parametrize("preset", ["tcr", "team", "team-done", "coop", "coop-done"])
 def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> None:
     """Under ``reward="tcr"`` only service starts (w_comp, to the starter) and expiries
     (w_exp / N each, to everyone) pay; completions pay nothing. ``team`` (and ``coop``,
@@ -84,7 +84,7 @@ def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> N
     for _ in range(cfg.horizon):
         obs, reward, _, _ = env.step(greedy_actions(obs))
         want = torch.zeros(cfg.num_agents)
-        paid = "complete" if preset == "team-done" else "start"
+        paid = "complete" if preset.endswith("-done") else "start"
         for v in _events_at(env, env.t, paid):
             if preset == "tcr":
                 want[v["agent"]] += cfg.w_comp
@@ -98,12 +98,15 @@ def test_tcr_and_team_presets_pay_the_start_and_share_expiries(preset: str) -> N
     assert min(seen.values()) > 0  # every kind of event happened in this episode
 
 
-def test_coop_shares_the_distance_term() -> None:
-    """``coop`` is ``team`` with each agent's eq. 9 term replaced by the team's mean: every
-    agent gets the same reward, the team's step sum is ``team``'s, and an agent's own flight
-    costs it w_dist / N per metre."""
+@pytest.mark.parametrize("team_preset", ["team", "team-done"])
+def test_coop_shares_the_distance_term(team_preset: str) -> None:
+    """``coop`` (``coop-done``) is ``team`` (``team-done``) with each agent's eq. 9 term
+    replaced by the team's mean: every agent gets the same reward, the team's step sum is
+    ``team``'s, and an agent's own flight costs it w_dist / N per metre."""
     cfg = SMALL.replace(w_dist=0.01, w_exp=0.6)
-    envs = {p: SwarmEnv(cfg.replace(reward=p), num_envs=2, seed=4) for p in ("team", "coop")}
+    coop = team_preset.replace("team", "coop")
+    presets = {"team": team_preset, "coop": coop}
+    envs = {k: SwarmEnv(cfg.replace(reward=p), num_envs=2, seed=4) for k, p in presets.items()}
     obs = {p: env.reset() for p, env in envs.items()}
     flew = False
     for _ in range(cfg.horizon):
@@ -122,14 +125,14 @@ def test_coop_shares_the_distance_term() -> None:
 def test_presets_change_rewards_only() -> None:
     """The preset changes no dynamics: the same actions give the same episode."""
     out = {}
-    for preset in ("paper", "tcr", "team", "team-done", "coop"):
+    for preset in ("paper", "tcr", "team", "team-done", "coop", "coop-done"):
         env = SwarmEnv(SMALL.replace(reward=preset), num_envs=2, seed=5)
         obs = env.reset()
         for _ in range(SMALL.horizon):
             obs, _, _, info = env.step(greedy_actions(obs))
         out[preset] = {k: v for k, v in info["episode"].items() if k != "return"}
     for key, value in out["paper"].items():
-        for preset in ("tcr", "team", "team-done", "coop"):
+        for preset in ("tcr", "team", "team-done", "coop", "coop-done"):
             assert torch.equal(value.nan_to_num(-7), out[preset][key].nan_to_num(-7)), key
 
 

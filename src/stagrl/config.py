@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
-REWARDS = ("paper", "tcr", "team", "team-done", "coop")  # stagrl.env.reward
+REWARDS = ("paper", "tcr", "team", "team-done", "coop", "coop-done")  # stagrl.env.reward
 
 
 @dataclass(frozen=True)
@@ -71,8 +71,8 @@ class ScenarioConfig(ConfigBase):
         "reward preset: 'paper' (eq. 7-10), 'tcr' (ours: w_comp at service start, each "
         "expiry charged w_exp/N to every agent), 'team' (ours: tcr with each start shared "
         "as w_comp/N too), 'team-done' (ours: team paid at completion, not at the start) or "
-        "'coop' (ours: team with the distance term shared as well, so every agent's reward "
-        "is the team's / N; docs/scenario.md)",
+        "'coop' / 'coop-done' (ours: team / team-done with the distance term shared as "
+        "well, so every agent's reward is the team's / N; docs/scenario.md)",
         default="paper",
     )
     w_comp: float = doc_field("completion reward weight omega_comp (eq. 7)", default=1.0)

@@ -27,6 +27,7 @@ Presets (``ScenarioConfig.reward``; docs/scenario.md *Reward*):
   ``team`` an agent's own flight costs it ``w_dist`` per metre while the start it flies to
   pays it ``w_comp / N``: for N = 30 a task more than ``w_comp / (N w_dist)`` = 167 m away
   is a loss to the agent that serves it, though a gain to the team.
+- ``"coop-done"`` (ours): ``team-done`` with the distance term shared as in ``coop``.
 """
 
 from __future__ import annotations
@@ -54,15 +55,16 @@ def r_start(starts: torch.Tensor) -> torch.Tensor:
 
 
 def r_team(events: torch.Tensor) -> torch.Tensor:
-    """``team`` / ``team-done`` / ``coop`` presets: each event of the env (an agent's service start,
-    or its completion) shared as 1/N by every agent, ``[E, N]`` from ``events [E, N]``."""
+    """``team``, ``team-done``, ``coop``, ``coop-done`` presets: each event of the env (an
+    agent's service start, or its completion) shared as 1/N by every agent, ``[E, N]``
+    from ``events [E, N]``."""
     n = events.shape[1]
     return (events.to(torch.float32).sum(1, keepdim=True) / n).expand(-1, n)
 
 
 def r_dist_team(flown: torch.Tensor) -> torch.Tensor:
-    """``coop`` preset: eq. 9 shared, minus the team's distance flown this step (m) / N
-    for every agent, ``[E, N]``."""
+    """``coop`` / ``coop-done`` presets: eq. 9 shared, minus the team's distance flown
+    this step (m) / N for every agent, ``[E, N]``."""
     n = flown.shape[1]
     return (-flown.sum(1, keepdim=True) / n).expand(-1, n)
 

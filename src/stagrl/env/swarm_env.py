@@ -301,14 +301,16 @@ class SwarmEnv:
             r_comp = rw.r_comp(done_srv, margin)  # eq. 8
             if any_exp:  # eq. 10: agents within R_obs of an expiring task
                 r_exp = rw.r_exp_tasks(self.pos, tk.pos, expired, cfg.obs_radius, self.backend)
-        else:  # tcr / team / coop (pay the start), team-done (the completion); expiries shared
+        else:  # tcr / team / coop pay the start, team-done / coop-done the completion;
+            # expiries shared; coop / coop-done share the distance term too
             if cfg.reward == "tcr":
                 r_comp = rw.r_start(starts)
             else:
-                r_comp = rw.r_team(done_srv if cfg.reward == "team-done" else starts)
+                r_comp = rw.r_team(done_srv if cfg.reward.endswith("-done") else starts)
             if any_exp:
                 r_exp = rw.r_exp_team(n_exp, n)
-        r_dist = rw.r_dist_team(flown) if cfg.reward == "coop" else rw.r_dist(flown)
+        shared = cfg.reward.startswith("coop")
+        r_dist = rw.r_dist_team(flown) if shared else rw.r_dist(flown)
         reward = rw.combine(r_dist, r_comp, r_exp, cfg)  # eq. 7, [E, N]
 
         self.metrics.add("completed", st.completed)

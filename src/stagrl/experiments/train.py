@@ -223,6 +223,14 @@ RECIPES: dict[str, Recipe] = {
         actor={**_COST_ACTOR, "commit": True},
         critic=_SEES_CHOICE,
     ),
+    "ours-relay-commit-done": Recipe(
+        "ours-relay-commit paid at service completion (ScenarioConfig.reward = "
+        "'coop-done'): a start that cannot finish before the horizon pays nothing",
+        scenario={**_FCFS_SCENARIO, "reward": "coop-done"},
+        ppo=_teacher("least-cost-reach"),
+        actor={**_COST_ACTOR, "commit": True},
+        critic=_SEES_CHOICE,
+    ),
 }
 
 
