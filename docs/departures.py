@@ -8,7 +8,8 @@ every step, asks the rule for its action on the same observation. Over the agent
 where a free agent has at least one slot in view (its choices), it counts where the two
 differ and how: the actor stays idle where the rule takes a task; the rule stays idle
 where the actor takes one; both take a task but not the same one, and then whether the
-actor's task is the nearer and whether the rule's is a relayed one. Prints the counts and
+actor's task is the nearer, whether either is a relayed one, whether the actor's has more
+slack, and whether only the rule's would finish before the horizon. Prints the counts and
 the actor's TCR and completed/arrived on these episodes.
 """
 
@@ -20,6 +21,7 @@ from collections import Counter
 import torch
 
 from stagrl import ScenarioConfig, SwarmEnv
+from stagrl.env.rules import Kinematics, finishes_in_time, slack_seconds
 from stagrl.experiments.evaluate import VALID_SEED
 from stagrl.policies import make_policy
 from stagrl.policies.learned import read_checkpoint
@@ -41,6 +43,7 @@ def departures(checkpoint: str, rule: str, episodes: int, seed: int) -> tuple[Co
     obs = env.reset(seeds=list(range(seed, seed + episodes)))
     actor.reset(episodes)
     teacher.reset(episodes)
+    kin = Kinematics.of(cfg)
     count: Counter = Counter()
     info: dict = {}
     for _ in range(cfg.horizon):
@@ -58,6 +61,13 @@ def departures(checkpoint: str, rule: str, episodes: int, seed: int) -> tuple[Co
         count["... the actor's is nearer"] += int((both & nearer).sum())
         count["... the rule's is relayed"] += int((both & at_action(obs["relayed"], r)).sum())
         count["... the actor's is relayed"] += int((both & at_action(obs["relayed"], a)).sum())
+        slack = slack_seconds(obs["tasks"], obs["edges"], kin)
+        count["... the actor's has more slack"] += int(
+            (both & (at_action(slack, a) > at_action(slack, r))).sum()
+        )
+        fin = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin)
+        late = both & at_action(fin, r) & ~at_action(fin, a)
+        count["... only the rule's finishes in time"] += int(late.sum())
         obs, _, done, info = env.step(a)
         if bool(done.all()):
             break

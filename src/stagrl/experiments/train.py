@@ -116,6 +116,18 @@ def _teacher(name: str) -> dict[str, Any]:
     return {**_YIELD_TEACHER, "bc_teacher": name}
 
 
+def _on_cost(doc: str, scenario: dict[str, Any], **actor: Any) -> Recipe:
+    """A recipe whose prior and imitation teacher are least-cost-reach (``_COST_ACTOR``
+    plus ``actor``), with the fcfs family's PPO settings and the choice-aware critic."""
+    return Recipe(
+        doc,
+        scenario=scenario,
+        ppo=_teacher("least-cost-reach"),
+        actor={**_COST_ACTOR, **actor},
+        critic=_SEES_CHOICE,
+    )
+
+
 # the STA-GRL rows of the tables (docs/training-notes.md, *Recipes*)
 RECIPES: dict[str, Recipe] = {
     "paper": Recipe(
@@ -198,38 +210,28 @@ RECIPES: dict[str, Recipe] = {
         actor={**_FINISH_ACTOR, "prior_reach": 600.0},
         critic=_SEES_CHOICE,
     ),
-    "ours-relay-cost": Recipe(
+    "ours-relay-cost": _on_cost(
         "ours-relay-reach with the prior and the imitation teacher ranking the reachable "
         "slots by slack + 2 x flight time (least-cost-reach; ActorConfig.prior_flight_weight)",
-        scenario=_FCFS_SCENARIO,
-        ppo=_teacher("least-cost-reach"),
-        actor=_COST_ACTOR,
-        critic=_SEES_CHOICE,
+        _FCFS_SCENARIO,
     ),
-    "ours-relay-coop": Recipe(
+    "ours-relay-coop": _on_cost(
         "ours-relay-cost with the distance term shared too (ScenarioConfig.reward = "
         "'coop'): every agent's reward is the team's / N, so a flight costs its agent what "
         "it costs the team",
-        scenario=_COOP_SCENARIO,
-        ppo=_teacher("least-cost-reach"),
-        actor=_COST_ACTOR,
-        critic=_SEES_CHOICE,
+        _COOP_SCENARIO,
     ),
-    "ours-relay-commit": Recipe(
+    "ours-relay-commit": _on_cost(
         "ours-relay-coop where the rule takes a slot, idle is not an action "
         "(ActorConfig.commit): the network chooses which task, not whether to work",
-        scenario=_COOP_SCENARIO,
-        ppo=_teacher("least-cost-reach"),
-        actor={**_COST_ACTOR, "commit": True},
-        critic=_SEES_CHOICE,
+        _COOP_SCENARIO,
+        commit=True,
     ),
-    "ours-relay-commit-done": Recipe(
+    "ours-relay-commit-done": _on_cost(
         "ours-relay-commit paid at service completion (ScenarioConfig.reward = "
         "'coop-done'): a start that cannot finish before the horizon pays nothing",
-        scenario={**_FCFS_SCENARIO, "reward": "coop-done"},
-        ppo=_teacher("least-cost-reach"),
-        actor={**_COST_ACTOR, "commit": True},
-        critic=_SEES_CHOICE,
+        {**_FCFS_SCENARIO, "reward": "coop-done"},
+        commit=True,
     ),
 }
 
