@@ -65,3 +65,22 @@ def test_seed_bands_draws_groups_of_runs(tmp_path) -> None:
     assert out.stat().st_size > 10_000
     with pytest.raises(ValueError, match="no column"):
         seed_bands({"ours": runs}, tmp_path / "x.png", metric="eval/nothing")
+
+
+def test_plot_seeds_metric(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # stagrl plot seeds --metric completion_rate reads eval/completion_rate; a seed band
+    # of a measure the logs lack, or a reference that is not a number, is one line, exit 2
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "progress.csv").write_text(
+        "iteration,env_steps,eval/tcr,eval/completion_rate\n1,100,70,45\n2,200,72,46\n"
+    )
+    out = tmp_path / "seeds.png"
+    argv = ["plot", "seeds", "--group", f"ours={run}", "--out", str(out)]
+    assert main([*argv, "--metric", "completion_rate", "--reference", "rule=46.8"]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    capsys.readouterr()
+    (run / "progress.csv").write_text("iteration,env_steps,eval/tcr\n1,100,70\n")
+    for extra in (["--metric", "completion_rate"], ["--reference", "rule=abc"]):
+        assert main([*argv, *extra]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1

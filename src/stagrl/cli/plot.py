@@ -40,18 +40,31 @@ def add_parser(sub: Any) -> None:
     )
     ps.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
     ps.add_argument(
-        "--reference", action="append", default=[], metavar="NAME=TCR",
+        "--reference", action="append", default=[], metavar="NAME=VALUE",
         help="horizontal reference line (repeatable)",
+    )  # fmt: skip
+    ps.add_argument(
+        "--metric", choices=tuple(SEED_METRICS), default="tcr",
+        help="held-out measure on the y-axis: tcr (default) or completion_rate "
+        "(completed/arrived)",
     )  # fmt: skip
 
 
+# stagrl plot seeds --metric: the progress.csv column of each choice
+SEED_METRICS = {"tcr": "eval/tcr", "completion_rate": "eval/completion_rate"}
+
+
 def _references(items) -> dict[str, float]:
+    """``NAME=VALUE`` reference lines as ``{NAME: VALUE}``."""
     refs = {}
     for item in items:
         name, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
-        refs[name] = float(parse_value(value))
+            raise ValueError(f"--reference expects NAME=VALUE, got {item!r}")
+        number = parse_value(value)
+        if not isinstance(number, int | float) or isinstance(number, bool):
+            raise ValueError(f"--reference {item}: the value must be a number, got {value!r}")
+        refs[name] = float(number)
     return refs
 
 
@@ -65,20 +78,13 @@ def run(args: argparse.Namespace) -> int:
             if not sep or not runs:
                 raise ValueError(f"--group expects LABEL=RUN,RUN,..., got {item!r}")
             groups[label] = runs.split(",")
-        path = seed_bands(groups, args.out, references=_references(args.reference))
+        refs = _references(args.reference)
+        path = seed_bands(groups, args.out, references=refs, metric=SEED_METRICS[args.metric])
         print(f"wrote {path}")
         return 0
     from stagrl.experiments.plots import training_curve
 
-    refs = {}
-    for item in args.reference:
-        name, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--reference expects NAME=TCR, got {item!r}")
-        number = parse_value(value)
-        if not isinstance(number, int | float) or isinstance(number, bool):
-            raise ValueError(f"--reference {item}: TCR must be a number, got {value!r}")
-        refs[name] = float(number)
+    refs = _references(args.reference)
     check_out_path(args.out, "--out")
     path = training_curve(args.runs, args.out, labels=args.label, references=refs, x=args.x)
     print(f"wrote {path}")

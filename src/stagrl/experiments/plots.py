@@ -253,6 +253,9 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
     return _save_png(fig, out)
 
 
+_METRIC_NAMES = {"eval/tcr": "TCR", "eval/completion_rate": "completed/arrived"}
+
+
 def seed_bands(
     groups: Mapping[str, Sequence[str | Path]],
     out: str | Path,
@@ -296,7 +299,8 @@ def seed_bands(
     for (name, value), style in zip((references or {}).items(), styles, strict=False):
         ax.axhline(value, ls=style, color="0.35", lw=1, label=f"{name} ({value:.1f})")
     ax.set_xlabel("env steps (millions)")
-    ax.set_ylabel(f"held-out {metric.split('/')[-1].upper()} (%, argmax actions)")
+    measure = _METRIC_NAMES.get(metric, metric.split("/")[-1])
+    ax.set_ylabel(f"held-out {measure} (%, argmax actions)")
     ax.grid(alpha=0.3)
     handles, names = ax.get_legend_handles_labels()
     ncol = 2 if max(map(len, names), default=0) <= 48 else 1  # long labels: one column
