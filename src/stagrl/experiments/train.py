@@ -233,6 +233,13 @@ RECIPES: dict[str, Recipe] = {
         {**_FCFS_SCENARIO, "reward": "coop-done"},
         commit=True,
     ),
+    "ours-relay-complete": _on_cost(
+        "ours-relay-commit-done with no expiry penalty (w_exp = 0): the team's return is "
+        "completed - w_dist x flown, so it ranks policies by completed/arrived, which "
+        "deferring work cannot raise",
+        {**_FCFS_SCENARIO, "reward": "coop-done", "w_exp": 0.0},
+        commit=True,
+    ),
 }
 
 
