@@ -300,11 +300,14 @@ def seed_bands(
         ax.axhline(value, ls=style, color="0.35", lw=1, label=f"{name} ({value:.1f})")
     ax.set_xlabel("env steps (millions)")
     measure = _METRIC_NAMES.get(metric, metric.split("/")[-1])
-    ax.set_ylabel(f"held-out {measure} (%, argmax actions)")
+    ax.set_ylabel(f"held-out {measure} (%)")
+    ax.set_title("argmax actions", fontsize=8, loc="right")
     ax.grid(alpha=0.3)
     handles, names = ax.get_legend_handles_labels()
     ncol = 2 if max(map(len, names), default=0) <= 48 else 1  # long labels: one column
     fig.legend(handles, names, fontsize=7, loc="lower center", ncol=ncol, frameon=False)
     rows = math.ceil(len(names) / ncol)
-    fig.tight_layout(rect=(0, 0.04 + 0.035 * rows, 1, 1))
+    height = 3.4 + 0.15 * rows  # inches: the axes keep their height, the legend grows
+    fig.set_size_inches(7.5, height)
+    fig.tight_layout(rect=(0, (0.15 + 0.15 * rows) / height, 1, 1))
     return _save_png(fig, out)
