@@ -14,6 +14,8 @@ from stagrl.utils import ConfigBase, doc_field, is_int, is_num
 
 RATE_PROFILES = ("ramp", "constant")
 REWARDS = ("paper", "tcr", "team", "team-done", "coop", "coop-done")  # stagrl.env.reward
+PAID_AT_COMPLETION = ("team-done", "coop-done")  # the presets that pay the completion
+SHARED_FLIGHT = ("coop", "coop-done")  # the presets that share the distance term
 
 
 @dataclass(frozen=True)

@@ -60,7 +60,7 @@ import math
 import numpy as np
 import torch
 
-from stagrl.config import ScenarioConfig
+from stagrl.config import PAID_AT_COMPLETION, SHARED_FLIGHT, ScenarioConfig
 from stagrl.env import observation as ob
 from stagrl.env import reward as rw
 from stagrl.env import tasks as lifecycle
@@ -306,11 +306,10 @@ class SwarmEnv:
             if cfg.reward == "tcr":
                 r_comp = rw.r_start(starts)
             else:
-                r_comp = rw.r_team(done_srv if cfg.reward.endswith("-done") else starts)
+                r_comp = rw.r_team(done_srv if cfg.reward in PAID_AT_COMPLETION else starts)
             if any_exp:
                 r_exp = rw.r_exp_team(n_exp, n)
-        shared = cfg.reward.startswith("coop")
-        r_dist = rw.r_dist_team(flown) if shared else rw.r_dist(flown)
+        r_dist = rw.r_dist_team(flown) if cfg.reward in SHARED_FLIGHT else rw.r_dist(flown)
         reward = rw.combine(r_dist, r_comp, r_exp, cfg)  # eq. 7, [E, N]
 
         self.metrics.add("completed", st.completed)
