@@ -107,7 +107,8 @@ def test_quick_tables_are_well_formed(quick: Path) -> None:
 
 
 # per-episode metrics of every cell of `stagrl reproduce all --quick`, as the code wrote them
-# before reproduce.py was split into experiments/sweep/ (JSON floats round-trip exactly)
+# before reproduce.py was split into experiments/sweep/ (JSON floats round-trip exactly); rows
+# added to the tables since (stagrl-complete, least-cost-reach) as the commit adding them wrote them
 REFERENCE = Path(__file__).parent / "data" / "reproduce_quick_cells.json"
 
 

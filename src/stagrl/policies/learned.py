@@ -227,9 +227,22 @@ class STAGRLRelayPolicy(LearnedPolicy):
 
     name = "stagrl-relay"
     paper_label = None
-    table_label = "STA-GRL, ours"
+    table_label = "STA-GRL, ours, expiry-priced"
     default_checkpoint = "checkpoints/stagrl-relay-n30-l0.6.pt"
     description = "STA-GRL, our recipe with tasks and intent relayed over one hop (ours)"
+
+
+class STAGRLCompletePolicy(LearnedPolicy):
+    """STA-GRL on the recipe that meets both targets (``--recipe ours-relay-complete``):
+    relayed information first come first served, the clock, a residual policy over
+    least-cost-reach that may not idle where the rule works, the team reward shared in full
+    and paid at completion with no expiry penalty (``coop-done``, ``w_exp = 0``)."""
+
+    name = "stagrl-complete"
+    paper_label = None
+    table_label = "STA-GRL, ours"
+    default_checkpoint = "checkpoints/stagrl-complete-n30-l0.6.pt"
+    description = "STA-GRL, our recipe paid per completed task (ours-relay-complete; ours)"
 
 
 class STAGRLFinishPolicy(LearnedPolicy):
