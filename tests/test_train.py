@@ -165,6 +165,30 @@ def test_keep_best_writes_the_best_validation_checkpoint_and_resumes_exactly(tmp
     assert not (tmp_path / "c").exists()
 
 
+def test_keep_best_can_select_on_completed_over_arrived(tmp_path) -> None:
+    # RunConfig.select_on = "completion_rate": best.pt is the evaluation with the highest
+    # completed/arrived; a resume that would select on TCR instead is refused
+    valid = {"eval_seed": VALID_SEED, "keep_best": True}
+    fit(tmp_path / "a", 6, select_on="completion_rate", **valid)
+    table = rows(tmp_path / "a" / "progress.csv")
+    evals = [(float(r["eval/completion_rate"]), int(r["iteration"]))
+             for r in table if r["eval/completion_rate"]]  # fmt: skip
+    rate, first = max(evals, key=lambda x: (x[0], -x[1]))
+    best = load(tmp_path / "a" / "best.pt")["best"]
+    assert best["iteration"] == first and best["select_on"] == "completion_rate"
+    assert best["eval_completion_rate"] == pytest.approx(rate, rel=1e-4)
+    assert "eval_tcr" not in best
+    saved = (tmp_path / "a" / "best.pt").read_bytes()
+    with pytest.raises(ValueError, match="selected with select_on"):
+        fit(tmp_path / "a", 8, resume=True, **valid)
+    assert (tmp_path / "a" / "best.pt").read_bytes() == saved
+    with pytest.raises(ValueError, match="select_on must be one of"):
+        RunConfig(keep_best=True, eval_seed=VALID_SEED, select_on="return")
+    assert main(["train", "stagrl", "--out", str(tmp_path / "c"), "--select-on", "art",
+                 "--iterations", "1"]) == 2  # fmt: skip
+    assert not (tmp_path / "c").exists()
+
+
 def test_resume_drops_csv_rows_past_the_checkpoint(tmp_path: Path) -> None:
     fit(tmp_path, 1)
     with (tmp_path / "progress.csv").open("a", newline="") as fh:

@@ -21,6 +21,7 @@ from stagrl.cli.common import (
     progress_mode,
 )
 from stagrl.experiments.evaluate import EVAL_SEED, VALID_SEED
+from stagrl.experiments.run_loop import SELECT_ON
 from stagrl.experiments.train import RECIPES
 
 
@@ -146,7 +147,13 @@ def add_parser(sub: Any) -> None:
         "--keep-best",
         action="store_true",
         help="also write DIR/best.pt, the checkpoint of the evaluation with the highest TCR "
-        "(model selection: needs a validation --eval-seed, e.g. 2000000)",
+        "(or --select-on; model selection: needs a validation --eval-seed, e.g. 2000000)",
+    )
+    tr.add_argument(
+        "--select-on",
+        choices=SELECT_ON,
+        default="tcr",
+        help="the metric --keep-best maximises (completion_rate: completed/arrived; default tcr)",
     )
     tr.add_argument(
         "--checkpoint-minutes",
@@ -246,6 +253,7 @@ def run(args: argparse.Namespace) -> int:
         eval_episodes=args.eval_episodes,
         eval_seed=args.eval_seed,
         keep_best=args.keep_best,
+        select_on=args.select_on,
         eval_cells=tuple(map(tuple, args.eval_cell)) if args.eval_cell else None,
         checkpoint_every_s=60.0 * args.checkpoint_minutes,
         **({"agents_range": tuple(args.agents_range)} if args.agents_range else {}),

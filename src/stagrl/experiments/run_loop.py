@@ -82,6 +82,7 @@ COLUMNS = (
 )
 CHECKPOINT = "checkpoint.pt"
 BEST = "best.pt"  # RunConfig.keep_best
+SELECT_ON = ("tcr", "completion_rate")  # RunConfig.select_on: evaluation metrics, higher wins
 PROGRESS = "progress.csv"
 
 
@@ -105,9 +106,14 @@ class RunConfig(ConfigBase):
         default=EVAL_SEED,
     )
     keep_best: bool = doc_field(
-        f"also write {BEST}: the checkpoint of the evaluation with the highest TCR (model "
-        "selection; needs a validation eval_seed, not the test episodes)",
+        f"also write {BEST}: the checkpoint of the evaluation with the highest select_on "
+        "(model selection; needs a validation eval_seed, not the test episodes)",
         default=False,
+    )
+    select_on: str = doc_field(
+        f"the evaluation metric keep_best maximises: one of {', '.join(SELECT_ON)} "
+        "(completion_rate: completed/arrived, which deferring work cannot raise)",
+        default="tcr",
     )
     eval_cells: tuple[tuple[int, float], ...] | None = doc_field(
         "evaluate on each (N, lambda) cell, eval_episodes each, and log (and select on) the "
@@ -127,6 +133,10 @@ class RunConfig(ConfigBase):
         _check_budget(self.minutes, self.iterations, self.seed, self.eval_every,
                       self.eval_episodes, self.checkpoint_every_s)  # fmt: skip
         self.need_bools("resume", "keep_best")
+        self.need(
+            self.select_on in SELECT_ON,
+            f"select_on must be one of {', '.join(SELECT_ON)}, got {self.select_on!r}",
+        )
         self.need(
             is_int(self.eval_seed) and self.eval_seed >= EVAL_SEED,
             f"eval_seed must be an integer >= {EVAL_SEED:,} (training uses the seeds below), "
@@ -198,14 +208,17 @@ def rng_state(generator: torch.Generator) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------- the loop
 # what a keep_best entry was chosen on (RunConfig fields; see selection)
-SELECTION_KEYS = ("eval_seed", "eval_episodes", "eval_cells")
+SELECTION_KEYS = ("eval_seed", "eval_episodes", "eval_cells", "select_on")
 
 
 def selection(rc: RunConfig) -> dict[str, Any]:
-    """The validation a ``keep_best`` entry is selected on (``eval_cells`` only when given)."""
+    """The validation a ``keep_best`` entry is selected on (``eval_cells`` only when given,
+    ``select_on`` only when not TCR, so entries written before it existed still match)."""
     chosen: dict[str, Any] = {"eval_seed": rc.eval_seed, "eval_episodes": rc.eval_episodes}
     if rc.eval_cells:
         chosen["eval_cells"] = [[int(n), float(r)] for n, r in rc.eval_cells]
+    if rc.select_on != "tcr":
+        chosen["select_on"] = rc.select_on
     return chosen
 
 
@@ -386,9 +399,10 @@ def run(
             # -- checkpoint: in memory every iteration, on disk every few minutes and at the end
             snapshot = checkpoint_payload(configs, learner, it, env_steps, wall())
             if rc.keep_best:  # model selection on the validation episodes
-                if evaluation and (best is None or evaluation["tcr"] > best["eval_tcr"]):
+                key = f"eval_{rc.select_on}"
+                if evaluation and (best is None or evaluation[rc.select_on] > best[key]):
                     best = {
-                        "iteration": it, "env_steps": env_steps, "eval_tcr": evaluation["tcr"],
+                        "iteration": it, "env_steps": env_steps, key: evaluation[rc.select_on],
                         **selection(rc),
                     }  # fmt: skip
                     save_checkpoint({**snapshot, "best": best}, out / BEST)

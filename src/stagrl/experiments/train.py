@@ -294,6 +294,7 @@ def train(
     eval_episodes: int = 16,
     eval_seed: int = EVAL_SEED,
     keep_best: bool = False,
+    select_on: str = "tcr",
     eval_cells: tuple[tuple[int, float], ...] | None = None,
     checkpoint_every_s: float = 300.0,
     agents_range: tuple[int, int] | None = None,
@@ -314,7 +315,8 @@ def train(
     rc = RunConfig(
         minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
         eval_every=eval_every, eval_episodes=eval_episodes, eval_seed=eval_seed,
-        keep_best=keep_best, eval_cells=eval_cells, checkpoint_every_s=checkpoint_every_s,
+        keep_best=keep_best, select_on=select_on, eval_cells=eval_cells,
+        checkpoint_every_s=checkpoint_every_s,
         agents_range=agents_range, rate_range=rate_range,
     )  # fmt: skip
     cls = trainer_for(algo)
