@@ -48,7 +48,7 @@ def read(paths: list[Path], cell: str) -> tuple[dict, dict, tuple]:
 
 
 def draw(rules: dict, groups: dict, title: str, out: Path) -> None:
-    fig = Figure(figsize=(7.5, 5.0), dpi=110)
+    fig = Figure(figsize=(7.5, 5.8), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     for name, r in rules.items():
@@ -68,7 +68,8 @@ def draw(rules: dict, groups: dict, title: str, out: Path) -> None:
     ax.set_ylabel("TCR (%)")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower left")
+    # below the axes: the points spread over the whole plot
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
