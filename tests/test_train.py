@@ -179,7 +179,7 @@ def test_keep_best_can_select_on_completed_over_arrived(tmp_path) -> None:
     assert best["eval_completion_rate"] == pytest.approx(rate, rel=1e-4)
     assert "eval_tcr" not in best
     saved = (tmp_path / "a" / "best.pt").read_bytes()
-    with pytest.raises(ValueError, match="selected with select_on"):
+    with pytest.raises(ValueError, match="selected with select_on 'completion_rate', not 'tcr'"):
         fit(tmp_path / "a", 8, resume=True, **valid)
     assert (tmp_path / "a" / "best.pt").read_bytes() == saved
     with pytest.raises(ValueError, match="select_on must be one of"):

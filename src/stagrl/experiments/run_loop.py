@@ -226,13 +226,13 @@ def check_selection(best: dict[str, Any], rc: RunConfig) -> None:
     """Raises ValueError unless ``rc`` evaluates as the run's saved ``best`` was selected
     (the same eval_seed, eval_episodes and cells): a best TCR on other episodes or cells
     does not compare."""
-    now = selection(rc)
+    now, unset = selection(rc), {"select_on": "tcr"}  # what a missing entry means
     for key in SELECTION_KEYS:
-        value = now.get(key)
-        if best.get(key) != value:
+        value, saved = now.get(key, unset.get(key)), best.get(key, unset.get(key))
+        if saved != value:
             raise ValueError(
                 f"--resume --keep-best: the run's best checkpoint was selected with {key} "
-                f"{best.get(key)!r}, not {value!r}; resume with the run's evaluation settings"
+                f"{saved!r}, not {value!r}; resume with the run's evaluation settings"
             )
 
 
