@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+
+from stagrl.utils import atomic_write
 
 X, Y = "completion_rate", "tcr"
 
@@ -72,9 +73,7 @@ def draw(rules: dict, groups: dict, title: str, out: Path) -> None:
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, out)
+    atomic_write(out, lambda fh: fig.savefig(fh, format="png"), binary=True)
 
 
 def main() -> None:
