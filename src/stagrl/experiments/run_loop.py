@@ -224,8 +224,8 @@ def selection(rc: RunConfig) -> dict[str, Any]:
 
 def check_selection(best: dict[str, Any], rc: RunConfig) -> None:
     """Raises ValueError unless ``rc`` evaluates as the run's saved ``best`` was selected
-    (the same eval_seed, eval_episodes and cells): a best TCR on other episodes or cells
-    does not compare."""
+    (the same eval_seed, eval_episodes, cells and select_on): a best value on other
+    episodes, cells or metrics does not compare."""
     now, unset = selection(rc), {"select_on": "tcr"}  # what a missing entry means
     for key in SELECTION_KEYS:
         value, saved = now.get(key, unset.get(key)), best.get(key, unset.get(key))
