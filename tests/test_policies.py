@@ -13,6 +13,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env import KEEP, RELEASE, SwarmEnv
 from stagrl.policies import POLICIES, apply, make_policy
 from stagrl.policies.hungarian import (
+    CommittedHungarianPolicy,
     DeadlineHungarianPolicy,
     HungarianPolicy,
     assign,
@@ -92,9 +93,10 @@ def test_assign_rejects_bad_costs(bad):
 
 
 # ----------------------------------------------------------------- hand-made observations
-def make_obs(agents, tasks, in_service=None, time=0.0) -> dict[str, torch.Tensor]:
+def make_obs(agents, tasks, in_service=None, time=0.0, target=None) -> dict[str, torch.Tensor]:
     """One-env observation with agents at ``agents [(x, y)]`` (m) and tasks
-    ``[(x, y, tau_rem, served)]``; only the keys the global allocators read."""
+    ``[(x, y, tau_rem, served)]``, agent i flying to column ``target[i]`` (-1: none); only
+    the keys the global allocators read."""
     n, a = len(agents), len(tasks)
     agent = torch.zeros(1, n, 6)
     agent[0, :, :2] = torch.tensor(agents, dtype=torch.float32) / CFG.world_size
@@ -118,6 +120,7 @@ def make_obs(agents, tasks, in_service=None, time=0.0) -> dict[str, torch.Tensor
         "global_task_mask": torch.ones(1, a, dtype=bool),
         "in_service": busy,
         "time": torch.tensor([time]),
+        "global_target": torch.tensor([[-1] * n if target is None else target]),
     }
 
 
@@ -154,6 +157,37 @@ def test_served_tasks_and_agents_in_service_are_left_alone():
     )
     for policy in (HungarianPolicy(CFG), DeadlineHungarianPolicy(CFG)):
         assert policy.act(obs).tolist() == [[KEEP, 1]]
+
+
+def test_committed_hungarian_keeps_travelling_agents_and_their_tasks():
+    # agent 0 flies to task 0 although agent 1 is nearer to it: hungarian-dl swaps them
+    # (1 -> 0, 0 -> 1); under eq. 3 agent 0 keeps task 0 and agent 1 gets task 1
+    obs = make_obs(
+        [(1000, 1000), (1450, 1000)],
+        [(1500, 1000, 60.0, 0), (1000, 1100, 60.0, 0)],
+        target=[0, -1],
+    )
+    assert DeadlineHungarianPolicy(CFG).act(obs).tolist() == [[1, 0]]
+    assert CommittedHungarianPolicy(CFG).act(obs).tolist() == [[KEEP, 1]]
+    # a free agent with no untargeted feasible task is released, not sent to a taken one
+    obs = make_obs([(1000, 1000), (1450, 1000)], [(1500, 1000, 60.0, 0)], target=[0, -1])
+    assert CommittedHungarianPolicy(CFG).act(obs).tolist() == [[KEEP, RELEASE]]
+
+
+def test_committed_hungarian_never_retargets_in_a_rollout():
+    retargeted = {}
+    for name in ("hungarian-dl", "hungarian-dl-commit"):
+        steps = list(rollout(name))
+        retargeted[name] = sum(
+            int(
+                (
+                    (obs["target"] >= 0) & (nxt["target"] >= 0) & (nxt["target"] != obs["target"])
+                ).sum()
+            )
+            for obs, nxt, _ in steps
+        )
+        assert torch.equal(steps[-1][2]["episode"]["acr"], torch.zeros(4, dtype=torch.float64))
+    assert retargeted["hungarian-dl"] > 0 and retargeted["hungarian-dl-commit"] == 0
 
 
 def test_hungarian_recomputes_only_every_interval():
@@ -225,6 +259,7 @@ def test_hungarian_changes_targets_only_on_recomputation_steps():
 def test_registry():
     assert POLICIES["hungarian"] is HungarianPolicy
     assert POLICIES["hungarian-dl"] is DeadlineHungarianPolicy
+    assert POLICIES["hungarian-dl-commit"] is CommittedHungarianPolicy
     assert make_policy("hungarian", SMALL).interval == 10
     assert make_policy("hungarian-dl", SMALL).interval == 1
     assert make_policy("hungarian", SMALL, interval=5).interval == 5

@@ -108,7 +108,8 @@ def test_quick_tables_are_well_formed(quick: Path) -> None:
 
 # per-episode metrics of every cell of `stagrl reproduce all --quick`, as the code wrote them
 # before reproduce.py was split into experiments/sweep/ (JSON floats round-trip exactly); rows
-# added to the tables since (stagrl-complete, least-cost-reach) as the commit adding them wrote them
+# added to the tables since (stagrl-complete, least-cost-reach; Table 4 on ours-relay-complete) as
+# the commits adding them wrote them
 REFERENCE = Path(__file__).parent / "data" / "reproduce_quick_cells.json"
 
 
@@ -263,22 +264,32 @@ def test_table4_uses_the_ablation_checkpoints_present(tmp_path: Path) -> None:
     assert any("zero-padding: not available" in n for n in notices)
 
 
-RELAY = repo_root() / "checkpoints" / "stagrl-relay-n30-l0.6.pt"
+OURS_FULL = {  # a block of Table 4 on our recipes: (row prefix, allocator, its full model)
+    "ours": ("stagrl-relay", repo_root() / "checkpoints" / "stagrl-relay-n30-l0.6.pt"),
+    "complete": ("stagrl-complete", repo_root() / "checkpoints" / "stagrl-complete-n30-l0.6.pt"),
+}
 
 
-@pytest.mark.skipif(not RELAY.is_file(), reason="no shipped stagrl-relay checkpoint")
-def test_table4_ours_rows_are_summarised_across_seeds(tmp_path: Path) -> None:
+@pytest.mark.parametrize("key", sorted(OURS_FULL))
+def test_table4_ours_rows_are_summarised_across_seeds(tmp_path: Path, key: str) -> None:
     from stagrl.algorithms import get_algorithm
     from stagrl.env.metrics import mean_ci
     from stagrl.experiments.sweep.plan import ours_checkpoint
 
+    policy, full = OURS_FULL[key]
+    if not full.is_file():
+        pytest.skip(f"no shipped {policy} checkpoint")
     ckpts = tmp_path / "ckpts"
     ckpts.mkdir()
-    (ckpts / RELAY.name).write_bytes(RELAY.read_bytes())  # the full model, seed 0
-    data = torch.load(RELAY, map_location="cpu", weights_only=True)
+    (ckpts / full.name).write_bytes(full.read_bytes())  # the full model, seed 0
+    data = torch.load(full, map_location="cpu", weights_only=True)
     spec = get_algorithm(data["algo"])
+    base = data["actor_config"]
     for seed in (0, 1):  # no-gate seeds 0 and 1 (fresh weights, seed 1 without the prior)
-        data["actor_config"] = {**data["actor_config"], "gate": False, "prior": 2.0 * (1 - seed)}
+        data["actor_config"] = {**base, "gate": False}
+        if seed:  # and without what needs it
+            off = {"prior": 0.0, "prior_reach": 0.0, "prior_flight_weight": 0.0, "commit": False}
+            data["actor_config"].update({k: v for k, v in off.items() if k in base})
         torch.manual_seed(seed)
         actor = spec.make_actor(
             spec.actor_config.from_dict(data["actor_config"]),
@@ -286,22 +297,25 @@ def test_table4_ours_rows_are_summarised_across_seeds(tmp_path: Path) -> None:
         )
         torch.nn.init.normal_(actor.query.weight, std=float(seed))
         data["actor"], data["seed"] = actor.state_dict(), seed
-        torch.save(data, ours_checkpoint(ckpts, "no-gate", seed))
+        torch.save(data, ours_checkpoint(ckpts, "no-gate", seed, policy))
 
     out = tmp_path / "out"
     notices: list[str] = []
     rp.reproduce(["table4"], out, episodes=2, checkpoint_dir=ckpts, log=notices.append)
     rows = {r["row"]: r for r in _rows(out / "table4.csv")}
-    assert {"ours-full-s0", "ours-no-gate-s0", "ours-no-gate-s1"} <= set(rows)
-    assert not {"ours-full-s1", "ours-no-gate-s2", "ours-zero-padding-s0"} & set(rows)
-    assert {rows[k]["policy"] for k in rows if k.startswith("ours-")} == {"stagrl-relay"}
-    assert any("ours no-gate: not available: seed 2: no checkpoint" in n for n in notices)
+    assert {f"{key}-full-s0", f"{key}-no-gate-s0", f"{key}-no-gate-s1"} <= set(rows)
+    assert not {f"{key}-full-s1", f"{key}-no-gate-s2", f"{key}-zero-padding-s0"} & set(rows)
+    assert {rows[k]["policy"] for k in rows if k.startswith(f"{key}-")} == {policy}
+    assert any(f"{key} no-gate: not available: seed 2: no checkpoint" in n for n in notices)
+    other = next(k for k in OURS_FULL if k != key)  # the other block has no checkpoint
+    assert not any(k.startswith(f"{other}-") for k in rows)
 
-    tcr = [float(rows[f"ours-no-gate-s{s}"]["tcr"]) for s in (0, 1)]
+    tcr = [float(rows[f"{key}-no-gate-s{s}"]["tcr"]) for s in (0, 1)]
     mean, half, n = mean_ci(np.array(tcr))
     assert n == 2 and half > 0
-    md = (out / "table4.md").read_text().splitlines()
-    line = next(x for x in md if x.startswith("| no-gate ") and "| 0, 1 " in x)  # ours block
+    md = (out / "table4.md").read_text()
+    assert f"## On our recipe (`{policy}`, " in md
+    line = next(x for x in md.splitlines() if x.startswith("| no-gate ") and "| 0, 1 " in x)
     assert f"{mean:.1f} ± {half:.2f}" in line
     assert f"{tcr[0]:.1f} / {tcr[1]:.1f} / —" in line
 

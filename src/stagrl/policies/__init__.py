@@ -17,7 +17,11 @@ from stagrl.policies.greedy import (
     LeastSlackReachPolicy,
     LeastSlackYieldPolicy,
 )
-from stagrl.policies.hungarian import DeadlineHungarianPolicy, HungarianPolicy
+from stagrl.policies.hungarian import (
+    CommittedHungarianPolicy,
+    DeadlineHungarianPolicy,
+    HungarianPolicy,
+)
 from stagrl.policies.learned import (
     LearnedPolicy,
     MADDPGPolicy,
@@ -42,6 +46,7 @@ _CLASSES = (
     LeastCostReachPolicy,
     HungarianPolicy,
     DeadlineHungarianPolicy,
+    CommittedHungarianPolicy,
     HungarianETAPolicy,
     CBBAPolicy,
     RollingVRPTWPolicy,

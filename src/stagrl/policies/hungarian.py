@@ -11,6 +11,9 @@ assignment problem with :func:`scipy.optimize.linear_sum_assignment`.
   weakness of HA the paper points at.
 - :class:`DeadlineHungarianPolicy` (``"hungarian-dl"``, not in the paper) recomputes every
   step and never pairs an agent with a task it cannot reach before the task's deadline.
+- :class:`CommittedHungarianPolicy` (``"hungarian-dl-commit"``, ours) is ``hungarian-dl``
+  bound by eq. 3's commitment, as every decentralised allocator is: it matches only the
+  free agents, to the tasks no agent is flying to, and never re-targets a travelling one.
 """
 
 from __future__ import annotations
@@ -170,3 +173,31 @@ class DeadlineHungarianPolicy(HungarianPolicy):
 
     def __init__(self, config: ScenarioConfig, interval: int = 1) -> None:
         super().__init__(config, interval=interval)
+
+
+class CommittedHungarianPolicy(DeadlineHungarianPolicy):
+    """``hungarian-dl`` under eq. 3's commitment (ours): a reference, not a contender.
+
+    The centralised matchings may re-target travelling agents every step
+    (:meth:`SwarmEnv.step_global`); a decentralised agent, learned or fixed, keeps its task
+    until it completes it or the task disappears (eq. 3). This allocator sees what
+    ``hungarian-dl`` sees but acts as eq. 3 lets an agent act: each step it matches the
+    free agents (no target) to the open tasks no agent is flying to, deadline-feasible
+    pairs only, and every travelling agent keeps its task. The difference between the two
+    measures what re-targeting is worth (docs/results.md).
+    """
+
+    name = "hungarian-dl-commit"
+    description = "hungarian-dl matching only free agents to untargeted tasks (eq. 3)"
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        cost, agents = global_costs(obs, self.cfg, deadline_aware=True)  # [E, N, A], [E, N]
+        e, _n, a = cost.shape
+        target = obs["global_target"].numpy()  # [E, N] column targeted, -1 none
+        free = agents & (target < 0)
+        taken = np.zeros((e, a + 1), dtype=bool)  # column a: the agents with no target
+        taken[np.arange(e)[:, None], np.where(target >= 0, target, a)] = True
+        cost = np.where(free[:, :, None] & ~taken[:, None, :a], cost, np.inf)
+        pick = assign_batch(cost)  # [E, N]
+        out = np.where(free, np.where(pick >= 0, pick, RELEASE), KEEP)
+        return torch.from_numpy(out.astype(np.int64))

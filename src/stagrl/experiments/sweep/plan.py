@@ -242,11 +242,24 @@ def _check_ablation(path: Path, ablation: str) -> str | None:
     return None
 
 
-# Table 4 on our recipe: the shipped STA-GRL (``stagrl-relay``: ``ours-relay-fcfs`` with the
-# learning rate annealed) and the ablations that apply to it, each over OURS_SEEDS training
-# seeds (no-edges does not apply: the relayed flag is an edge feature; nor no-intent: the
-# recipe's prior and its claimed-slot mask read the claims)
-OURS_POLICY = "stagrl-relay"
+# Table 4 on our recipes: each learner of ours and the ablations that apply to it, each over
+# OURS_SEEDS training seeds (no-edges does not apply: the relayed flag is an edge feature;
+# nor no-intent: the recipes' prior and their claimed-slot mask read the claims)
+@dataclass(frozen=True)
+class OursRecipe:
+    """One block of Table 4 on our recipes: its rows are ``<key>-<variant>-s<seed>``, run
+    as the allocator ``policy`` with the checkpoint
+    ``<policy>[-<ablation>]-n30-l0.6[-s<seed>].pt`` (checkpoints/README.md)."""
+
+    key: str
+    policy: str
+    recipe: str  # how the block's heading names the training recipe
+
+
+OURS_RECIPES = (
+    OursRecipe("ours", "stagrl-relay", "`ours-relay-fcfs` with the learning rate annealed"),
+    OursRecipe("complete", "stagrl-complete", "`ours-relay-complete`, the shipped learner"),
+)
 OURS_ABLATIONS = ("no-gate", "standard-gcn", "zero-padding")
 OURS_SEEDS = (0, 1, 2)
 
@@ -257,9 +270,11 @@ def seed_stem(stem: str, seed: int) -> str:
     return stem if seed == 0 else f"{stem}-s{seed}"
 
 
-def ours_checkpoint(ckpt_dir: Path, variant: str, seed: int) -> Path:
-    """``stagrl-relay[-<ablation>]-n30-l0.6[-s<seed>].pt`` (seed 0 has no suffix)."""
-    name = OURS_POLICY if variant == "full" else f"{OURS_POLICY}-{variant}"
+def ours_checkpoint(
+    ckpt_dir: Path, variant: str, seed: int, policy: str = OURS_RECIPES[0].policy
+) -> Path:
+    """``<policy>[-<ablation>]-n30-l0.6[-s<seed>].pt`` (seed 0 has no suffix)."""
+    name = policy if variant == "full" else f"{policy}-{variant}"
     return ckpt_dir / f"{seed_stem(cell_key(name, TABLE4_AGENTS, TABLE4_RATE), seed)}.pt"
 
 
@@ -308,39 +323,44 @@ def plan_table4(p: Planner, ckpt: Path, ckpt_dir: Path) -> list[Row]:
 
 
 def plan_table4_ours(p: Planner, ckpt_dir: Path) -> list[Row]:
-    """Table 4 on our recipe: one row per (variant, training seed), named
-    ``ours-<variant>-s<seed>``, run as ``stagrl-relay`` with that checkpoint (so the full
-    model's seed 0 is Table 2's ``stagrl-relay`` cell)."""
+    """Table 4 on our recipes: per :data:`OURS_RECIPES` block one row per (variant,
+    training seed), named ``<key>-<variant>-s<seed>``, run as the block's allocator with
+    that checkpoint (so each full model's seed 0 is its Table 2 cell)."""
     cfg = ScenarioConfig(num_agents=TABLE4_AGENTS, arrival_rate=TABLE4_RATE)
     paper_row = _table4_paper_rows()
     rows = []
-    for variant in ("full", *OURS_ABLATIONS):
-        paper, desc = paper_row(variant)
-        missing: list[str] = []
-        for seed in OURS_SEEDS:
-            path = ours_checkpoint(ckpt_dir, variant, seed)
-            label = f"ours {variant}, seed {seed}"
-            if not path.is_file():
-                reason = f"no checkpoint {display(path)} (checkpoints/README.md gives the command)"
-            else:
-                reason = None if variant == "full" else _check_ablation(path, variant)
-            if reason is None:
-                kwargs = {"checkpoint": str(path), "deterministic": True}
-                row = p.row(path.stem, OURS_POLICY, label, cfg, kwargs)
-            else:
-                row = Row(name=OURS_POLICY, label=label, config=cfg, reason=reason)
-                missing.append(f"seed {seed}: {reason}")
-            row.name = f"ours-{variant}-s{seed}"
-            row.extra = {
-                "description": desc,
-                "paper": paper,
-                "recipe": "ours",
-                "variant": variant,
-                "seed": seed,
-            }
-            rows.append(row)
-        if missing:
-            p.notices.append(f"table4 ours {variant}: not available: {'; '.join(missing)}")
+    for recipe in OURS_RECIPES:
+        for variant in ("full", *OURS_ABLATIONS):
+            paper, desc = paper_row(variant)
+            missing: list[str] = []
+            for seed in OURS_SEEDS:
+                path = ours_checkpoint(ckpt_dir, variant, seed, recipe.policy)
+                label = f"{recipe.key} {variant}, seed {seed}"
+                if not path.is_file():
+                    reason = (
+                        f"no checkpoint {display(path)} (checkpoints/README.md gives the command)"
+                    )
+                else:
+                    reason = None if variant == "full" else _check_ablation(path, variant)
+                if reason is None:
+                    kwargs = {"checkpoint": str(path), "deterministic": True}
+                    row = p.row(path.stem, recipe.policy, label, cfg, kwargs)
+                else:
+                    row = Row(name=recipe.policy, label=label, config=cfg, reason=reason)
+                    missing.append(f"seed {seed}: {reason}")
+                row.name = f"{recipe.key}-{variant}-s{seed}"
+                row.extra = {
+                    "description": desc,
+                    "paper": paper,
+                    "recipe": recipe.key,
+                    "variant": variant,
+                    "seed": seed,
+                }
+                rows.append(row)
+            if missing:
+                p.notices.append(
+                    f"table4 {recipe.key} {variant}: not available: {'; '.join(missing)}"
+                )
     return rows
 
 

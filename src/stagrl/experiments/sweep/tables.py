@@ -16,7 +16,7 @@ from stagrl.env.metrics import mean_ci
 from stagrl.experiments.evaluate import PAPER_METRICS, TABLE_METRICS, paper_numbers, paper_results
 from stagrl.experiments.sweep.files import display
 from stagrl.experiments.sweep.plan import (
-    OURS_POLICY,
+    OURS_RECIPES,
     OURS_SEEDS,
     TABLE2_RATES,
     TABLE3_AGENTS,
@@ -284,9 +284,9 @@ def _per_seed(rows: Sequence[Row], metric: str) -> str:
     )
 
 
-def _table4_ours(rows: Sequence[Row], episodes: int) -> list[str]:
-    """The ours block of Table 4: one line per variant, its metrics across seeds, and the
-    per-seed TCR and completed/arrived."""
+def _table4_ours(rows: Sequence[Row], episodes: int, policy: str, recipe: str) -> list[str]:
+    """A block of Table 4 on one recipe of ours (``policy``'s): one line per variant, its
+    metrics across seeds, and the per-seed TCR and completed/arrived."""
     variants = list(dict.fromkeys(r.extra["variant"] for r in rows))
     header = ["variant", "paper's row", "seeds"]
     for m in METRICS:
@@ -307,8 +307,7 @@ def _table4_ours(rows: Sequence[Row], episodes: int) -> list[str]:
         body.append(line)
     return [
         "",
-        f"## On our recipe (`{OURS_POLICY}`, `ours-relay-fcfs` with the learning rate "
-        f"annealed), {len(OURS_SEEDS)} training seeds",
+        f"## On our recipe (`{policy}`, {recipe}), {len(OURS_SEEDS)} training seeds",
         "",
         "Each variant's numbers: mean ± 95% Student-t CI over its training seeds of the "
         f"seeds' {episodes}-episode means (the CI is across seeds, so it carries the "
@@ -324,9 +323,9 @@ def table4_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> st
     out = _head(
         "Table 4: ablation of the STA-GRL modules (N = 30, λ = 0.6)", rows, episodes, seed, command
     )
-    first = [r for r in rows if r.extra.get("recipe") != "ours"]
-    ours = [r for r in rows if r.extra.get("recipe") == "ours"]
-    if ours:
+    blocks = {b.key: [r for r in rows if r.extra.get("recipe") == b.key] for b in OURS_RECIPES}
+    first = [r for r in rows if r.extra.get("recipe") not in blocks]
+    if any(blocks.values()):
         out += ["## The first recipe (`stagrl`), one training seed", ""]
     body = []
     for r in first:
@@ -335,8 +334,9 @@ def table4_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> st
             [name, r.extra.get("description", ""), *_metric_cells(r, r.extra.get("paper") or {})]
         )
     out += _md_table(_metric_header(["variant", "paper's row"]), body)
-    if ours:
-        out += _table4_ours(ours, episodes)
+    for b in OURS_RECIPES:
+        if blocks[b.key]:
+            out += _table4_ours(blocks[b.key], episodes, b.policy, b.recipe)
     out += ["", "Checkpoints:"]
     for r in rows:
         if r.cell is not None:
