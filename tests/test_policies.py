@@ -260,6 +260,8 @@ def test_registry():
     assert POLICIES["hungarian"] is HungarianPolicy
     assert POLICIES["hungarian-dl"] is DeadlineHungarianPolicy
     assert POLICIES["hungarian-dl-commit"] is CommittedHungarianPolicy
+    with pytest.raises(TypeError):  # it matches every step: no interval to set
+        make_policy("hungarian-dl-commit", SMALL, interval=5)
     assert make_policy("hungarian", SMALL).interval == 10
     assert make_policy("hungarian-dl", SMALL).interval == 1
     assert make_policy("hungarian", SMALL, interval=5).interval == 5

@@ -190,6 +190,9 @@ class CommittedHungarianPolicy(DeadlineHungarianPolicy):
     name = "hungarian-dl-commit"
     description = "hungarian-dl matching only free agents to untargeted tasks (eq. 3)"
 
+    def __init__(self, config: ScenarioConfig) -> None:  # every step: no ``interval``
+        super().__init__(config)
+
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         cost, agents = global_costs(obs, self.cfg, deadline_aware=True)  # [E, N, A], [E, N]
         e, _n, a = cost.shape
