@@ -17,6 +17,7 @@ from stagrl.cli import main
 from stagrl.experiments import reproduce as rp
 from stagrl.experiments.evaluate import EVAL_SEED, paper_results
 from stagrl.experiments.sweep import cells as sweep_cells
+from stagrl.experiments.sweep.plan import OURS_RECIPES, ours_checkpoint
 from stagrl.experiments.train import ABLATIONS
 from stagrl.policies import POLICIES, make_policy
 from stagrl.policies.learned import DEFAULT_CHECKPOINT, repo_root
@@ -264,9 +265,9 @@ def test_table4_uses_the_ablation_checkpoints_present(tmp_path: Path) -> None:
     assert any("zero-padding: not available" in n for n in notices)
 
 
-OURS_FULL = {  # a block of Table 4 on our recipes: (row prefix, allocator, its full model)
-    "ours": ("stagrl-relay", repo_root() / "checkpoints" / "stagrl-relay-n30-l0.6.pt"),
-    "complete": ("stagrl-complete", repo_root() / "checkpoints" / "stagrl-complete-n30-l0.6.pt"),
+OURS_FULL = {  # a block of Table 4 on our recipes: row prefix -> (allocator, its full model)
+    r.key: (r.policy, ours_checkpoint(repo_root() / "checkpoints", "full", 0, r.policy))
+    for r in OURS_RECIPES
 }
 
 
@@ -274,7 +275,6 @@ OURS_FULL = {  # a block of Table 4 on our recipes: (row prefix, allocator, its 
 def test_table4_ours_rows_are_summarised_across_seeds(tmp_path: Path, key: str) -> None:
     from stagrl.algorithms import get_algorithm
     from stagrl.env.metrics import mean_ci
-    from stagrl.experiments.sweep.plan import ours_checkpoint
 
     policy, full = OURS_FULL[key]
     if not full.is_file():

@@ -270,9 +270,7 @@ def seed_stem(stem: str, seed: int) -> str:
     return stem if seed == 0 else f"{stem}-s{seed}"
 
 
-def ours_checkpoint(
-    ckpt_dir: Path, variant: str, seed: int, policy: str = OURS_RECIPES[0].policy
-) -> Path:
+def ours_checkpoint(ckpt_dir: Path, variant: str, seed: int, policy: str) -> Path:
     """``<policy>[-<ablation>]-n30-l0.6[-s<seed>].pt`` (seed 0 has no suffix)."""
     name = policy if variant == "full" else f"{policy}-{variant}"
     return ckpt_dir / f"{seed_stem(cell_key(name, TABLE4_AGENTS, TABLE4_RATE), seed)}.pt"

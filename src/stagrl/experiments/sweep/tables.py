@@ -21,6 +21,7 @@ from stagrl.experiments.sweep.plan import (
     TABLE2_RATES,
     TABLE3_AGENTS,
     TABLE3_RATE,
+    OursRecipe,
     Row,
     paper_label,
 )
@@ -284,9 +285,9 @@ def _per_seed(rows: Sequence[Row], metric: str) -> str:
     )
 
 
-def _table4_ours(rows: Sequence[Row], episodes: int, policy: str, recipe: str) -> list[str]:
-    """A block of Table 4 on one recipe of ours (``policy``'s): one line per variant, its
-    metrics across seeds, and the per-seed TCR and completed/arrived."""
+def _table4_ours(rows: Sequence[Row], episodes: int, block: OursRecipe) -> list[str]:
+    """A block of Table 4 on one recipe of ours: one line per variant, its metrics across
+    seeds, and the per-seed TCR and completed/arrived."""
     variants = list(dict.fromkeys(r.extra["variant"] for r in rows))
     header = ["variant", "paper's row", "seeds"]
     for m in METRICS:
@@ -307,7 +308,7 @@ def _table4_ours(rows: Sequence[Row], episodes: int, policy: str, recipe: str) -
         body.append(line)
     return [
         "",
-        f"## On our recipe (`{policy}`, {recipe}), {len(OURS_SEEDS)} training seeds",
+        f"## On our recipe (`{block.policy}`, {block.recipe}), {len(OURS_SEEDS)} training seeds",
         "",
         "Each variant's numbers: mean ± 95% Student-t CI over its training seeds of the "
         f"seeds' {episodes}-episode means (the CI is across seeds, so it carries the "
@@ -336,7 +337,7 @@ def table4_md(rows: Sequence[Row], episodes: int, seed: int, command: str) -> st
     out += _md_table(_metric_header(["variant", "paper's row"]), body)
     for b in OURS_RECIPES:
         if blocks[b.key]:
-            out += _table4_ours(blocks[b.key], episodes, b.policy, b.recipe)
+            out += _table4_ours(blocks[b.key], episodes, b)
     out += ["", "Checkpoints:"]
     for r in rows:
         if r.cell is not None:
