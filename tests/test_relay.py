@@ -443,3 +443,47 @@ def test_commit_removes_idle_exactly_where_the_rule_works():
     assert works > 0 and rests > 0
     with pytest.raises(ValueError, match="commit needs a prior"):
         ActorConfig(commit=True)
+
+
+@pytest.mark.parametrize("margin", [0.0, 1000.0])
+def test_retarget_rule_is_least_cost_reach_for_free_agents_and_local_when_switching(margin):
+    # least-cost-reach-retarget: free agents get least-cost-reach's task; agents in service
+    # are kept; a travelling agent moves only to a task of its own observation, and with a
+    # margin beyond any cost only off a task a nearer heard agent flies to
+    from stagrl.env import KEEP, RELEASE
+
+    cfg = ScenarioConfig(num_agents=30, relay_hops=1, relay_claims=True)
+    rule = make_policy("least-cost-reach", cfg)
+    retarget = make_policy("least-cost-reach-retarget", cfg, margin=margin)
+    assert retarget.mode == "global"
+    env = SwarmEnv(cfg, num_envs=2, seed=11)
+    obs = env.reset()
+    switches = lost_moves = 0
+    for _ in range(200):
+        out = retarget.act(obs)  # [E, N] columns of obs["global_tasks"], RELEASE or KEEP
+        if obs["global_task_id"].shape[1] == 0:  # no task yet
+            assert torch.equal(out, torch.where(obs["free"], RELEASE, KEEP))
+            obs, *_ = env.step_global(out)
+            continue
+        col = out.clamp_min(0)
+        task = torch.where(out >= 0, obs["global_task_id"].gather(1, col), -1)
+        pick = rule.act(obs)  # [E, N] slots, 0 = idle
+        slot_task = obs["task_id"].gather(-1, (pick - 1).clamp_min(0).unsqueeze(-1))[..., 0]
+        free = obs["free"]
+        assert torch.equal(task[free], torch.where(pick > 0, slot_task, -1)[free])
+        assert (out[free] != KEEP).all() and (out[obs["in_service"]] == KEEP).all()
+        moved = ~free & ~obs["in_service"] & (out != KEEP)
+        own = obs["task_id"] == obs["target"].unsqueeze(-1)  # [E, N, K]
+        claims = obs["claims"]
+        lost = (own & (claims[..., 0] > 0) & (claims[..., 1] > 0)).any(-1)
+        seen = (obs["task_id"] == task.unsqueeze(-1)).any(-1)
+        assert (seen | (out == RELEASE))[moved].all()  # a task it observes, or released
+        assert (task != obs["target"])[moved].all()
+        if margin >= 1000:
+            assert lost[moved].all()
+        switches += int(moved.sum())
+        lost_moves += int((moved & lost).sum())
+        obs, *_ = env.step_global(out)
+    assert switches > lost_moves if margin == 0 else switches == lost_moves
+    with pytest.raises(ValueError, match="margin must be"):
+        make_policy("least-cost-reach-retarget", cfg, margin=-1.0)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from stagrl.config import ScenarioConfig
+from stagrl.env import KEEP, RELEASE
 from stagrl.env.rules import (
     Kinematics,
     finishes_in_time,
@@ -207,3 +210,70 @@ class LeastCostReachPolicy(LeastSlackReachPolicy):
         if not (is_num(w) and 0 <= w < 1e3):
             raise ValueError(f"least-cost-reach: flight_weight must be in [0, 1000), got {w!r}")
         self.flight_weight = float(w)
+
+
+class LeastCostReachRetargetPolicy(LeastCostReachPolicy):
+    """``least-cost-reach`` whose travelling agents may change their minds (ours; relaxes
+    eq. 3). Each step every agent not in service applies the rule to its own observation.
+    Its current target stays a candidate (reachable and preferred, whatever the slack and
+    finish estimates say) unless a heard agent nearer to it flies there too, and is ranked
+    ``margin`` seconds cheaper than :func:`~stagrl.env.rules.slot_cost` makes it.
+
+    A free agent acts as in ``least-cost-reach``. A travelling agent whose target is among
+    its slots switches to the rule's pick when that is another task; it keeps its task when
+    the pick is its task or none; it is released when its task is lost to a nearer agent
+    and it has nothing else to take. Each agent still decides alone, from what it observes
+    and hears; only the switch needs ``SwarmEnv.step_global``, eq. 3's env entry having no
+    way to re-target.
+
+    Option ``margin`` (s, default 0): how much cheaper another task must be to switch to;
+    a margin beyond any cost (e.g. 1000) leaves only the release of lost tasks. A reference,
+    not a table row: what re-targeting is worth to a decentralised rule, beside
+    ``hungarian-dl`` and ``hungarian-dl-commit`` (docs/results.md)."""
+
+    name = "least-cost-reach-retarget"
+    mode = "global"
+    description = "least-cost-reach whose travelling agents switch to the rule's pick"
+
+    def __init__(
+        self,
+        config: ScenarioConfig,
+        reach: float = 600.0,
+        flight_weight: float = 2.0,
+        margin: float = 0.0,
+    ) -> None:
+        super().__init__(config, reach, flight_weight)
+        if not (is_num(margin) and margin >= 0 and math.isfinite(margin)):
+            raise ValueError(
+                f"least-cost-reach-retarget: margin must be seconds >= 0, got {margin!r}"
+            )
+        self.margin = float(margin)
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        ids = obs["task_id"]  # [E, N, K] global task id of each slot (-1: padding)
+        free, target = obs["free"], obs["target"]  # [E, N]
+        if ids.shape[-1] == 0:
+            return torch.where(free, RELEASE, KEEP)
+        own = (ids == target.unsqueeze(-1)) & (target >= 0).unsqueeze(-1)  # [E, N, K]
+        claims = obs["claims"]  # [E, N, K, 3]: a heard claimant nearer to the own target
+        lost = own & (claims[..., 0] > 0) & (claims[..., 1] > 0)  # wins it: leave it
+        keep = own & ~lost
+        kin = Kinematics.of(self.cfg)
+        eta = slot_flight_seconds(obs["edges"], kin)
+        slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)
+        prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin, eta)
+        # its own task stays a candidate whatever the estimates say (it is on its way)
+        slack = torch.where(keep, slack.clamp_min(0.0), slack)
+        prefer = prefer | keep
+        cost = slot_cost(slack, eta, self.flight_weight)
+        cost = (slack if cost is None else cost) - self.margin * keep
+        pick = least_slack_slot(self.allowed(obs) | keep, slack, prefer, cost)  # [E, N]
+        picked = ids.gather(-1, (pick - 1).clamp_min(0).unsqueeze(-1)).squeeze(-1)  # [E, N]
+        # the picked task's column of obs["global_tasks"]
+        gid = obs["global_task_id"]  # [E, W]
+        column = (gid.unsqueeze(1) == picked.unsqueeze(-1)).to(torch.uint8).argmax(-1)
+        switch = ~free & own.any(-1) & (pick > 0) & (picked != target)
+        out = torch.where(free, torch.where(pick > 0, column, RELEASE), KEEP)
+        out = torch.where(switch, column, out)
+        out = torch.where(lost.any(-1) & (pick == 0), RELEASE, out)  # nothing else to take
+        return torch.where(obs["in_service"], KEEP, out)  # [E, N]
