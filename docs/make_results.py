@@ -31,9 +31,10 @@ def main(results: Path) -> None:
         "",
         "![Figure 1](figures/fig1.png)",
         "",
-        "Held-out TCR during training (32 episodes from the first test seed every 5 "
-        "iterations), mean over the training seeds and the band from the lowest to the "
-        "highest:",
+        "Held-out TCR during training (32 episodes every 5 iterations, from the first "
+        "test seed, or from the first validation seed for `stagrl-complete`, whose runs "
+        "were evaluated on those), mean over the training seeds and the band from the "
+        "lowest to the highest; `hungarian-dl` on each set of 32 episodes:",
         "",
         "![Figure 1, seeds](figures/fig1-seeds.png)",
         "",

@@ -146,7 +146,16 @@ def test_quick_figures_and_manifest(quick: Path) -> None:
     assert rp.sha256_file(CKPT) in manifest["checkpoints"].values()
     assert "STA-GRL" in manifest["artefacts"]["fig1"]["logs"]
     seeds = manifest["artefacts"]["fig1"]["seeds"]["logs"]  # one log per training seed
-    assert len(seeds["STA-GRL, ours (stagrl-relay)"]) == 3
+    assert len(seeds["STA-GRL, ours, expiry-priced (stagrl-relay)"]) == 3
+    assert len(seeds["STA-GRL, ours (stagrl-complete), validation episodes"]) == 3
+    # a reference line per set of episodes the logs evaluate: hungarian-dl on those 32
+    from stagrl.experiments.evaluate import VALID_SEED, run_episodes
+
+    refs = manifest["artefacts"]["fig1"]["seeds"]["references"]
+    cfg = rp.ScenarioConfig(num_agents=30, arrival_rate=0.6)
+    for which, first in (("test", EVAL_SEED), ("validation", VALID_SEED)):
+        tcr = run_episodes("hungarian-dl", cfg, 32, first, progress=False)["tcr"]
+        assert refs[f"hungarian-dl, the same 32 {which} episodes"] == float(np.nanmean(tcr))
     assert manifest["artefacts"]["fig2"]["labels"] == ["Task A", "Task B", "Task C"]
 
 

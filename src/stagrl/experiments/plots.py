@@ -272,7 +272,9 @@ def seed_bands(
     fig = Figure(figsize=(7.5, 4.4), dpi=110)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
-    for (label, runs), color in zip(groups.items(), ("C0", "C1", "C2", "C3", "C4"), strict=False):
+    if len(groups) > 10:
+        raise ValueError(f"at most 10 groups (one colour each), got {len(groups)}")
+    for (label, runs), color in zip(groups.items(), [f"C{i}" for i in range(10)], strict=False):
         logs = [read_progress(r) for r in runs]
         if any(metric not in log for log in logs):
             raise ValueError(f"{label}: a run's progress.csv has no column {metric!r}")

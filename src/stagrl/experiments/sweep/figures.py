@@ -4,7 +4,6 @@ three tasks over an execution window of a real episode, ``fig2.png`` + ``fig2.cs
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any
@@ -15,12 +14,11 @@ import torch
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.env.tasks import EXPIRED
-from stagrl.experiments.evaluate import EVAL_SEED, _jsonable
+from stagrl.experiments.evaluate import EVAL_SEED, VALID_SEED, _jsonable, run_episodes
 from stagrl.experiments.sweep.files import display, sha256_file
 from stagrl.experiments.sweep.plan import (
     TABLE4_AGENTS,
     TABLE4_RATE,
-    cell_key,
     paper_label,
     seed_stem,
 )
@@ -32,18 +30,25 @@ FIG1_ALGOS: tuple[tuple[str, str | None], ...] = tuple(
     (algo, paper_label(algo)) for algo in ("maddpg", "mappo", "stagrl")
 )
 FIG2_AGENTS, FIG2_RATE, FIG2_WINDOW = 30, 0.6, 60  # Figure 2
-# Figure 1 with seed bands (fig1-seeds.png): label -> the checkpoint stem of seed 0 (seed s:
-# stem-s<s>), from our recipe's STA-GRL and the MLP baselines on its inputs
-FIG1_SEED_GROUPS: tuple[tuple[str, str], ...] = (
-    ("STA-GRL, ours (stagrl-relay)", "stagrl-relay-n30-l0.6"),
-    ("MAPPO on the same inputs", "mappo-fcfs-n30-l0.6"),
-    ("MADDPG on the same inputs", "maddpg-fcfs-n30-l0.6"),
-    ("MADDPG on the same inputs, imitation start", "maddpg-fcfs-bc-n30-l0.6"),
-    ("STA-GRL, paper's recipe (retrained)", "stagrl-paper-retrain-n30-l0.6"),
+# Figure 1 with seed bands (fig1-seeds.png): (label, the checkpoint stem of seed 0 (seed s:
+# stem-s<s>), the first seed of the episodes its log evaluates), from our recipes' STA-GRL
+# and the MLP baselines on the inputs of stagrl-relay; the shipped learner's runs evaluated
+# on validation episodes, the others on test episodes
+FIG1_SEED_GROUPS: tuple[tuple[str, str, int], ...] = (
+    (
+        "STA-GRL, ours (stagrl-complete), validation episodes",
+        "stagrl-complete-n30-l0.6",
+        VALID_SEED,
+    ),
+    ("STA-GRL, ours, expiry-priced (stagrl-relay)", "stagrl-relay-n30-l0.6", EVAL_SEED),
+    ("MAPPO on stagrl-relay's inputs", "mappo-fcfs-n30-l0.6", EVAL_SEED),
+    ("MADDPG on stagrl-relay's inputs", "maddpg-fcfs-n30-l0.6", EVAL_SEED),
+    ("MADDPG on stagrl-relay's inputs, imitation start", "maddpg-fcfs-bc-n30-l0.6", EVAL_SEED),
+    ("STA-GRL, paper's recipe (retrained)", "stagrl-paper-retrain-n30-l0.6", EVAL_SEED),
 )
 FIG1_SEEDS = (0, 1, 2)
-# its reference line: this allocator's Table 2 cell at N = 30, lambda = 0.6, on the episodes
-# the training logs evaluate (--eval-episodes 32 from the first test seed)
+# its reference lines: this allocator at N = 30, lambda = 0.6 on the episodes the training
+# logs evaluate (--eval-episodes 32 from each group's first seed)
 FIG1_REFERENCE, FIG1_EVAL_EPISODES = "hungarian-dl", 32
 
 
@@ -114,28 +119,30 @@ def figure1(out: Path, ckpt: Path, ckpt_dir: Path, notices: list[str]) -> dict[s
 
 def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, Any]:
     """``fig1-seeds.png``: the held-out TCR logged during training (``eval/tcr``, 32
-    episodes from the first test seed) of each group of :data:`FIG1_SEED_GROUPS`, mean and
-    band over the training seeds whose logs are in ``ckpt_dir``."""
+    episodes from the group's first seed) of each group of :data:`FIG1_SEED_GROUPS`, mean
+    and band over the training seeds whose logs are in ``ckpt_dir``; a reference line per
+    set of episodes drawn (:data:`FIG1_REFERENCE` on the same episodes)."""
     from stagrl.experiments.plots import seed_bands
 
     groups: dict[str, list[Path]] = {}
     missing: dict[str, str] = {}
-    for label, stem in FIG1_SEED_GROUPS:
+    first_seeds: list[int] = []  # of the episodes the drawn groups' logs evaluate
+    for label, stem, first in FIG1_SEED_GROUPS:
         stems = [seed_stem(stem, s) for s in FIG1_SEEDS]
         found = [p for x in stems if (p := ckpt_dir / f"{x}.progress.csv").is_file()]
         if found:
             groups[label] = found
+            first_seeds += [first] if first not in first_seeds else []
         else:
             missing[label] = f"no training log ({display(ckpt_dir / f'{stem}.progress.csv')})"
             notices.append(f"fig1-seeds {label}: {missing[label]}")
+    cfg = ScenarioConfig(num_agents=TABLE4_AGENTS, arrival_rate=TABLE4_RATE)
     references = {}
-    cell = out / "table2" / "cells" / f"{cell_key(FIG1_REFERENCE, TABLE4_AGENTS, TABLE4_RATE)}.json"
-    if cell.is_file():  # a cell of this sweep (tables run before figures)
-        data = json.loads(cell.read_text())
-        tcr = np.asarray(data["per_episode"]["tcr"], dtype=np.float64)[:FIG1_EVAL_EPISODES]
-        if data["spec"]["seed"] == EVAL_SEED and len(tcr) == FIG1_EVAL_EPISODES:
-            label = f"{FIG1_REFERENCE}, the same {FIG1_EVAL_EPISODES} episodes"
-            references[label] = float(np.nanmean(tcr))
+    for first in first_seeds:
+        which = "test" if first == EVAL_SEED else "validation"
+        tcr = run_episodes(FIG1_REFERENCE, cfg, FIG1_EVAL_EPISODES, first, progress=False)["tcr"]
+        label = f"{FIG1_REFERENCE}, the same {FIG1_EVAL_EPISODES} {which} episodes"
+        references[label] = float(np.nanmean(tcr))
     png = seed_bands(groups, out / "fig1-seeds.png", references=references)
     return {
         "png": display(png),
