@@ -114,13 +114,21 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     finish = False  # True: prefer the tasks it can finish before the horizon (env/rules.py)
     flight_weight = 0.0  # > 0: rank by slack + weight x flight time (least-cost-reach)
 
-    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+    def estimates(
+        self, obs: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """``[E, N, K]`` per slot: the flight time (s), the slack (s) and, with ``finish``,
+        whether the service can end before the horizon (else None)."""
         kin = Kinematics.of(self.cfg)
-        eta = slot_flight_seconds(obs["edges"], kin)  # [E, N, K]
+        eta = slot_flight_seconds(obs["edges"], kin)
         slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)
         prefer = None
         if self.finish:
             prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin, eta)
+        return eta, slack, prefer
+
+    def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        eta, slack, prefer = self.estimates(obs)
         cost = slot_cost(slack, eta, self.flight_weight)
         return least_slack_slot(self.allowed(obs), slack, prefer, cost)  # [E, N]; 0 = idle
 
@@ -258,10 +266,7 @@ class LeastCostReachRetargetPolicy(LeastCostReachPolicy):
         claims = obs["claims"]  # [E, N, K, 3]: a heard claimant nearer to the own target
         lost = own & (claims[..., 0] > 0) & (claims[..., 1] > 0)  # wins it: leave it
         keep = own & ~lost
-        kin = Kinematics.of(self.cfg)
-        eta = slot_flight_seconds(obs["edges"], kin)
-        slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)
-        prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin, eta)
+        eta, slack, prefer = self.estimates(obs)  # finish is on: prefer is a tensor
         # its own task stays a candidate whatever the estimates say (it is on its way)
         slack = torch.where(keep, slack.clamp_min(0.0), slack)
         prefer = prefer | keep

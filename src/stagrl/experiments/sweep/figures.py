@@ -126,19 +126,18 @@ def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, An
 
     groups: dict[str, list[Path]] = {}
     missing: dict[str, str] = {}
-    first_seeds: list[int] = []  # of the episodes the drawn groups' logs evaluate
-    for label, stem, first in FIG1_SEED_GROUPS:
+    for label, stem, _ in FIG1_SEED_GROUPS:
         stems = [seed_stem(stem, s) for s in FIG1_SEEDS]
         found = [p for x in stems if (p := ckpt_dir / f"{x}.progress.csv").is_file()]
         if found:
             groups[label] = found
-            first_seeds += [first] if first not in first_seeds else []
         else:
             missing[label] = f"no training log ({display(ckpt_dir / f'{stem}.progress.csv')})"
             notices.append(f"fig1-seeds {label}: {missing[label]}")
     cfg = ScenarioConfig(num_agents=TABLE4_AGENTS, arrival_rate=TABLE4_RATE)
     references = {}
-    for first in first_seeds:
+    # one line per set of episodes the drawn groups' logs evaluate
+    for first in dict.fromkeys(f for label, _, f in FIG1_SEED_GROUPS if label in groups):
         which = "test" if first == EVAL_SEED else "validation"
         tcr = run_episodes(FIG1_REFERENCE, cfg, FIG1_EVAL_EPISODES, first, progress=False)["tcr"]
         label = f"{FIG1_REFERENCE}, the same {FIG1_EVAL_EPISODES} {which} episodes"
