@@ -694,3 +694,78 @@ def test_yield_claimed_masks_every_claimed_slot() -> None:
 
     roll_actor(net, SwarmEnv(cfg, num_envs=4, seed=9), 120, act)
     assert masked > 0
+
+
+def _packed_against_reference(actor, cfg, e, steps, seed) -> int:
+    """Steps ``e`` episodes with the reference forward's argmax; at every step the packed
+    inference step's logits equal the reference's within 1e-4 with the same argmax.
+    Returns the number of decisions compared (agents with a choice)."""
+    from stagrl.models.stgga_packed import PackedSTGGA
+    from stagrl.policies.learned import ActorPolicy
+
+    env_cfg = ActorPolicy(cfg, actor).env_config(cfg)
+    env = SwarmEnv(env_cfg, num_envs=e, seed=seed)
+    packed = PackedSTGGA(actor)
+    obs = env.reset()
+    ref_state, state = (
+        actor.initial_state(e, cfg.num_agents),
+        packed.initial_state(e, cfg.num_agents),
+    )
+    decisions = 0
+    for _ in range(steps):
+        with torch.no_grad():
+            ref, ref_state, _ = actor(obs, ref_state)
+            logits, state = packed.step(obs, state)
+        assert_close(logits, ref, atol=1e-4, rtol=0)
+        choice = (ref > MASKED_LOGIT / 2).sum(-1) > 1  # [E, N]
+        assert torch.equal(logits.argmax(-1)[choice], ref.argmax(-1)[choice])
+        assert_close(state["gru"], ref_state["gru"], atol=1e-5, rtol=0)
+        decisions += int(choice.sum())
+        obs, _, done, _ = env.step(ref.argmax(-1))
+        if bool(done.all()):
+            break
+    return decisions
+
+
+@pytest.mark.parametrize("name", ["stagrl-complete", "stagrl-paper"])
+def test_packed_step_keeps_the_shipped_checkpoints_decisions(name) -> None:
+    # the packed inference step (models/stgga_packed.py) against the reference forward on
+    # whole evaluation episodes of a shipped checkpoint: every logit within 1e-4, the
+    # same greedy action for every agent with a choice, the same GRU state
+    from stagrl.policies import make_policy
+
+    cfg = ScenarioConfig(num_agents=30, arrival_rate=0.6)
+    actor = make_policy(name, cfg).actor
+    assert _packed_against_reference(actor, cfg, e=3, steps=300, seed=1_000_000) > 200
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"gate": False},
+        {"edge_features": False},
+        {"intent": False},
+        {"relay": True, "prior": 2.0, "slack": True, "finish": True, "commit": True,
+         "prior_reach": 600.0, "prior_flight_weight": 2.0, "yield_claimed": True},
+    ],
+)  # fmt: skip
+def test_packed_step_equals_reference_for_every_switch(changes) -> None:
+    torch.manual_seed(1)
+    cfg = ScenarioConfig(num_agents=12, arrival_rate=0.6)
+    if changes.get("relay"):
+        cfg = cfg.replace(relay_hops=1, relay_claims=True)
+    actor = STGGAActor(ActorConfig(hidden=16, heads=2, head_dim=8, gru_hidden=16, **changes))
+    with torch.no_grad():  # a trained-like scale, so that the gate and the head matter
+        for p in actor.parameters():
+            p.mul_(4.0)
+    assert _packed_against_reference(actor.eval(), cfg, e=4, steps=120, seed=5) > 100
+
+
+def test_packed_step_refuses_the_zero_padding_ablation() -> None:
+    from stagrl.models.stgga_packed import PackedSTGGA
+    from stagrl.policies.learned import ActorPolicy
+
+    actor = STGGAActor(ActorConfig(masking=False, pad_width=4))
+    with pytest.raises(ValueError, match="masking"):
+        PackedSTGGA(actor)
+    assert not ActorPolicy(ScenarioConfig(), actor).packed  # falls back to the reference

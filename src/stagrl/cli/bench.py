@@ -37,6 +37,24 @@ def add_parser(sub: Any) -> None:
     bp.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
     bp.add_argument("--repeats", type=int, default=200, metavar="K", help="timed calls")
     bp.add_argument("--checkpoint", default=None, metavar="PATH", help="learned checkpoint")
+    bv = bsub.add_parser(
+        "evaluate",
+        help="evaluation cost of allocators in us per agent-step, beside least-cost-reach's",
+    )
+    bv.add_argument(
+        "--policy", dest="policies", action="append", default=None, metavar="NAME",
+        help="allocator to time, repeatable (default stagrl-complete)",
+    )  # fmt: skip
+    bv.add_argument("--baseline", default="least-cost-reach", metavar="NAME",
+                    help="allocator the ratios are to (least-cost-reach)")  # fmt: skip
+    bv.add_argument("--episodes", type=int, default=20, metavar="K", help="timed episodes (20)")
+    bv.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs (30)")
+    bv.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate (0.6)")
+    bv.add_argument("--num-envs", type=int, default=250, metavar="E", help="batch size (250)")
+    bv.add_argument(
+        "--reference", action="store_true",
+        help="also time each learned allocator with its reference forward (packed=False)",
+    )  # fmt: skip
     bt = bsub.add_parser(
         "train", help="end-to-end training throughput and its split, beside the simulator's"
     )
@@ -52,7 +70,22 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stagrl.experiments.bench import bench_env, bench_policy, bench_train
+    from stagrl.experiments.bench import bench_env, bench_evaluate, bench_policy, bench_train
+
+    if args.target == "evaluate":
+        policies = args.policies or ["stagrl-complete"]
+        check_policies([args.baseline, *policies])
+        for flag, value in (("--episodes", args.episodes), ("--num-envs", args.num_envs)):
+            if value <= 0:
+                raise ValueError(f"{flag} must be a positive integer, got {value}")
+        config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+        batch = min(args.num_envs, args.episodes)
+        check_memory({"--num-envs": env_bytes(batch, config)}, f"--num-envs {args.num_envs}")
+        bench_evaluate(
+            policies, args.baseline, args.episodes, args.agents, args.rate, args.num_envs,
+            args.reference,
+        )  # fmt: skip
+        return 0
 
     if args.target == "train":
         if args.algo not in ALGORITHMS:

@@ -243,3 +243,63 @@ def bench_train(
         f"{row['ratio']:.1f}x training"
     )
     return row
+
+
+def peak_rss_bytes() -> int:
+    """This process's peak resident set size so far (Linux ``ru_maxrss`` is in KiB)."""
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def bench_evaluate(
+    policies: Sequence[str] = ("stagrl-complete",),
+    baseline: str = "least-cost-reach",
+    episodes: int = 20,
+    num_agents: int = 30,
+    arrival_rate: float = 0.6,
+    num_envs: int = 250,
+    reference: bool = False,
+    seed: int = 1_000_000,
+    print_fn: Callable[[str], None] | None = print,
+) -> list[dict[str, float]]:
+    """Evaluation cost as a user meets it: ``run_episodes`` of each allocator on the same
+    ``episodes`` (batches of ``num_envs``), in µs per agent-step (episodes x horizon x N),
+    each with its ratio to ``baseline`` timed in the same run. Each allocator first runs 2
+    untimed episodes (numba and first-call costs). ``reference``: the learned allocators
+    also run with the reference forward (``packed=False``), the same decisions without the
+    packed inference step. Returns one row per timed run."""
+    from stagrl.experiments.evaluate import run_episodes
+    from stagrl.policies import POLICIES
+
+    config = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    runs: list[tuple[str, dict]] = [(baseline, {})]
+    for name in policies:
+        runs.append((name, {}))
+        if reference and getattr(POLICIES[name], "learned", False):
+            runs.append((name, {"packed": False}))
+    say = print_fn if print_fn is not None else (lambda _line: None)
+    say(
+        f"evaluate: N={num_agents} lambda={arrival_rate:g}, {episodes} episodes in batches of "
+        f"{num_envs}, torch threads={torch.get_num_threads()}"
+    )
+    say(f"{'allocator':>34} {'s':>8} {'us/agent-step':>14} {'x ' + baseline:>22} {'TCR':>6}")
+    rows: list[dict[str, float]] = []
+    agent_steps = episodes * config.horizon * num_agents
+    for name, kwargs in runs:
+        policy = make_policy(name, config, **kwargs)
+        run_episodes(policy, config, 2, seed, num_envs=2, progress=False)  # warm-up
+        t0 = time.perf_counter()
+        metrics = run_episodes(policy, config, episodes, seed, num_envs=num_envs, progress=False)
+        seconds = time.perf_counter() - t0
+        us = 1e6 * seconds / agent_steps
+        ratio = us / rows[0]["us_per_agent_step"] if rows else 1.0
+        label = name + (" (reference forward)" if kwargs else "")
+        tcr = float(metrics["tcr"].mean())
+        rows.append(
+            {"allocator": label, "seconds": seconds, "us_per_agent_step": us, "ratio": ratio,
+             "tcr": tcr, "peak_rss_bytes": peak_rss_bytes()}
+        )  # fmt: skip
+        say(f"{label:>34} {seconds:>8.2f} {us:>14.2f} {ratio:>22.2f} {tcr:>6.2f}")
+    say(f"peak RSS of this process: {peak_rss_bytes() / 2**20:,.0f} MiB")
+    return rows

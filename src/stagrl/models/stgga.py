@@ -37,6 +37,7 @@ multiplies e_spa in eq. 15 (ones when ablated). Design choices: docs/models-note
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -504,51 +505,24 @@ class STGGAActor(nn.Module):
         s_logits = s_amask.new_full(s_amask.shape, MASKED_LOGIT, dtype=h.dtype)  # [BN, S+1]
         s_logits[:, 0] = 0.0
         if rows.numel():
-            parts = [m_emb] + ([e_emb] if cfg.edge_features else [])
-            parts += [c_emb] if cfg.intent else []
-            parts.append(e_hat.transpose(1, 2))
-            parts = [x.index_select(0, rows) for x in parts]  # the rows with a choice
-            fin = None
-            if cfg.slack or cfg.prior or cfg.finish:
-                r_edges = s_edges.index_select(0, rows)  # [R, S, 3 (+1)]
-                r_tasks = s_tasks.index_select(0, rows)
-                eta = slot_flight_seconds(r_edges, self.kinematics)  # [R, S]
-                slack = slack_seconds(r_tasks, r_edges, self.kinematics, eta)
-            if cfg.slack:  # ours: [slack / time scale, reachable], [R, S, 2]
-                rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
-                parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
-            if cfg.finish:  # ours: [finishes before the horizon], [R, S, 1]
-                left = obs["time_left"].reshape(bn).index_select(0, rows)  # [R]
-                fin = finishes_in_time(r_tasks, r_edges, left, self.kinematics, eta)  # [R, S]
-                parts.append(fin.to(h.dtype).unsqueeze(-1))
-            feats = torch.cat(parts, -1)
-            key = self.key(feats)  # [R, S, d']
-            h_rows = h.index_select(0, rows)  # [R, H]
-            query = self.query(h_rows)  # [R, d']
-            pointer = torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(cfg.hidden)
-            head = torch.cat([self.idle(h_rows), pointer], -1)  # [R, S+1]
-            legal = s_amask.index_select(0, rows)  # [R, S+1]
-            if cfg.yield_claimed:  # ours: claimed slots are not actions
-                claimed = s_claims.index_select(0, rows)[..., 0] > 0  # [R, S]
-                legal = torch.cat([legal[:, :1], legal[:, 1:] & ~claimed], -1)
-            if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
-                lost = intent_lost(s_claims.index_select(0, rows), cfg.prior_yield)
-                allowed = legal[:, 1:] & ~lost
-                if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
-                    far = r_edges[..., EDGE_FEATURES] > 0  # [R, S] relayed
-                    if cfg.prior_reach:  # ... unless within prior_reach (least-slack-reach)
-                        far = relayed_beyond(far, r_edges, cfg.prior_reach, self.kinematics)
-                    allowed &= ~far
-                cost = slot_cost(slack, eta, cfg.prior_flight_weight)  # least-cost-reach
-                teacher = least_slack_slot(allowed, slack, fin, cost)  # [R]
-                head = head.scatter_add(
-                    1, teacher.unsqueeze(-1), head.new_full((rows.numel(), 1), cfg.prior)
-                )
-                if cfg.commit:  # ours: no idling where the rule works
-                    legal = torch.cat(
-                        [legal[:, :1] & (teacher == 0).unsqueeze(-1), legal[:, 1:]], -1
-                    )
-            s_logits = s_logits.index_copy(0, rows, head.masked_fill(~legal, MASKED_LOGIT))
+
+            def pick(x: Tensor | None) -> Tensor | None:
+                return None if x is None else x.index_select(0, rows)
+
+            left = obs["time_left"].reshape(bn) if cfg.finish else None
+            slot_parts = [pick(m_emb)] + ([pick(e_emb)] if cfg.edge_features else [])
+            slot_parts += [pick(c_emb)] if cfg.intent else []
+            slot_parts.append(e_hat.transpose(1, 2).index_select(0, rows))
+            head = self.policy_head(
+                h.index_select(0, rows),
+                slot_parts,
+                pick(s_tasks),
+                pick(s_edges),
+                pick(s_claims),
+                s_amask.index_select(0, rows),
+                pick(left),
+            )
+            s_logits = s_logits.index_copy(0, rows, head)
 
         if cfg.masking:
             logits, attention, gate_out, scale_out = s_logits, alpha, g, scale
@@ -575,6 +549,60 @@ class STGGAActor(nn.Module):
             "gate_scale": scale_out.reshape(b, n, cfg.heads, k),
         }
         return logits.view(b, n, k + 1), new_state, extras
+
+
+    def pointer(self, h: Tensor, parts: list[Tensor]) -> Tensor:
+        """``[R, S]`` scaled dot-product pointer scores: the key MLP on the slot features
+        ``parts`` (concatenated: [W_m h_k, W_e E_ik, W_c claims, e_hat, slot extras]), the
+        query from the GRU state ``h`` [R, H]."""
+        key = self.key(torch.cat(parts, -1))  # [R, S, d']
+        query = self.query(h)  # [R, d']
+        return torch.bmm(key, query.unsqueeze(-1)).squeeze(-1) / math.sqrt(self.cfg.hidden)
+
+    def policy_head(
+        self, h: Tensor, slot_parts: list[Tensor], tasks: Tensor, edges: Tensor,
+        claims: Tensor | None, legal: Tensor, time_left: Tensor | None,
+        pointer: Callable[[Tensor, list[Tensor]], Tensor] | None = None,
+    ) -> Tensor:  # fmt: skip
+        """The policy head on the R rows with a choice: idle score + scaled dot-product
+        pointer over their S slots, masked (illegal = ``MASKED_LOGIT``). ``h`` [R, H];
+        ``slot_parts`` the key's per-slot inputs before the slack and clock extras
+        (``[m_emb, e_emb, c_emb, e_hat]`` [R, S, *] for :meth:`pointer`); ``tasks``,
+        ``edges``, ``claims`` [R, S, F] (zero at padding); ``legal`` [R, S+1] (the action
+        mask and task mask); ``time_left`` [R]; ``pointer``: the scores' function
+        (:meth:`pointer`, or an exact refactoring of it). Returns [R, S+1]."""
+        cfg = self.cfg
+        parts = list(slot_parts)
+        fin = None
+        if cfg.slack or cfg.prior or cfg.finish:
+            eta = slot_flight_seconds(edges, self.kinematics)  # [R, S]
+            slack = slack_seconds(tasks, edges, self.kinematics, eta)
+        if cfg.slack:  # ours: [slack / time scale, reachable], [R, S, 2]
+            rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
+            parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
+        if cfg.finish:  # ours: [finishes before the horizon], [R, S, 1]
+            fin = finishes_in_time(tasks, edges, time_left, self.kinematics, eta)  # [R, S]
+            parts.append(fin.to(h.dtype).unsqueeze(-1))
+        scores = (pointer or self.pointer)(h, parts)  # [R, S]
+        head = torch.cat([self.idle(h), scores], -1)  # [R, S+1]
+        if cfg.yield_claimed:  # ours: claimed slots are not actions
+            claimed = claims[..., 0] > 0  # [R, S]
+            legal = torch.cat([legal[:, :1], legal[:, 1:] & ~claimed], -1)
+        if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
+            allowed = legal[:, 1:] & ~intent_lost(claims, cfg.prior_yield)
+            if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
+                far = edges[..., EDGE_FEATURES] > 0  # [R, S] relayed
+                if cfg.prior_reach:  # ... unless within prior_reach (least-slack-reach)
+                    far = relayed_beyond(far, edges, cfg.prior_reach, self.kinematics)
+                allowed &= ~far
+            cost = slot_cost(slack, eta, cfg.prior_flight_weight)  # least-cost-reach
+            teacher = least_slack_slot(allowed, slack, fin, cost)  # [R]
+            head = head.scatter_add(
+                1, teacher.unsqueeze(-1), head.new_full((h.shape[0], 1), cfg.prior)
+            )
+            if cfg.commit:  # ours: no idling where the rule works
+                legal = torch.cat([legal[:, :1] & (teacher == 0).unsqueeze(-1), legal[:, 1:]], -1)
+        return head.masked_fill(~legal, MASKED_LOGIT)
 
 
 def make_actor(

@@ -27,6 +27,8 @@ from torch import nn
 from stagrl.algorithms import get_algorithm
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import CLAIM_FEATURES, obs_layout
+from stagrl.models.stgga import STGGAActor
+from stagrl.models.stgga_packed import PackedSTGGA
 from stagrl.policies.base import Policy
 
 CHECKPOINT_FORMAT = "stagrl-checkpoint"
@@ -117,14 +119,21 @@ class ActorPolicy(Policy):
         actor: nn.Module,
         deterministic: bool = True,
         name: str | None = None,
+        packed: bool = True,
     ) -> None:
         super().__init__(config)
         if not isinstance(deterministic, bool):
             raise ValueError(f"deterministic must be a bool, got {deterministic!r}")
+        if not isinstance(packed, bool):
+            raise ValueError(f"packed must be a bool, got {packed!r}")
         if name is not None:
             self.name = name
         self.actor = actor
         self.deterministic = deterministic
+        # the packed inference step (models/stgga_packed.py) where it applies; the
+        # reference forward otherwise (MLP actors, the zero-padding ablation)
+        self.packed = packed and isinstance(actor, STGGAActor) and actor.cfg.masking
+        self._step: PackedSTGGA | None = None
         self.checkpoint: Path | None = None
         # the observation options the actor was trained with (ours: relayed information)
         self._relay = {"relay_hops": config.relay_hops, "relay_claims": config.relay_claims}
@@ -140,6 +149,8 @@ class ActorPolicy(Policy):
 
     def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
         self._state = None
+        # folded from the actor's current weights (a live actor changes during training)
+        self._step = PackedSTGGA(self.actor) if self.packed else None
         seeds = list(range(num_envs)) if seeds is None else list(seeds)
         if len(seeds) != num_envs:
             raise ValueError(f"expected {num_envs} seeds, got {len(seeds)}")
@@ -148,10 +159,16 @@ class ActorPolicy(Policy):
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         e, n = obs["agent"].shape[:2]
+        if self.packed and self._step is None:
+            self._step = PackedSTGGA(self.actor)
+        model = self._step if self.packed else self.actor
         if self._state is None or self._shape != (e, n):
-            self._state, self._shape = self.actor.initial_state(e, n), (e, n)
+            self._state, self._shape = model.initial_state(e, n), (e, n)
         with torch.inference_mode():
-            logits, self._state, _ = self.actor(obs, self._state)  # [E, N, K+1]
+            if self.packed:
+                logits, self._state = self._step.step(obs, self._state)  # [E, N, K+1]
+            else:
+                logits, self._state, _ = self.actor(obs, self._state)  # [E, N, K+1]
         if self.deterministic:
             return logits.argmax(-1)  # [E, N]
         if len(getattr(self, "_gens", ())) != e:
@@ -184,10 +201,12 @@ class LearnedPolicy(ActorPolicy):
         config: ScenarioConfig,
         checkpoint: str | Path | None = None,
         deterministic: bool = True,
+        packed: bool = True,
     ) -> None:
         path = resolve_checkpoint(checkpoint, self.default_checkpoint)
         data = read_checkpoint(path, algo=self.algo)
-        super().__init__(config, build_actor(data, f"checkpoint {path}"), deterministic)
+        actor = build_actor(data, f"checkpoint {path}")
+        super().__init__(config, actor, deterministic, packed=packed)
         self.checkpoint = path
         scenario = data.get("scenario", {})
         self._relay = {
