@@ -205,24 +205,30 @@ class DecisionBuffer:
     def add(
         self,
         obs: dict[str, Tensor],
-        state: dict[str, Tensor],
+        state: dict[str, Tensor] | Callable[[Tensor], dict[str, Tensor]],
         reset: Tensor,
         decides: Tensor,
         actions: Tensor,
         logp: Tensor,
     ) -> None:
         """Store step t's decisions: ``decides [E, N]`` bool, the actor ``state`` the actions
-        were computed from (before ``reset [E]`` is applied), ``actions``/``logp`` ``[E, N]``;
-        the graphs ``decides.any(1)`` are kept for :meth:`DecisionRollout.evaluate_graphs`."""
+        were computed from (before ``reset [E]`` is applied: ``[E, N, ...]`` tensors, or a
+        function of the deciding rows ``e * N + i`` [D] that gives their ``[D, 1, ...]``
+        state), ``actions``/``logp`` ``[E, N]``; the graphs ``decides.any(1)`` are kept for
+        :meth:`DecisionRollout.evaluate_graphs`."""
         t = len(self._rewards)
         e_idx, a_idx = decides.nonzero(as_tuple=True)  # [D_t] each
+        if callable(state):
+            rows_state = state(e_idx * decides.shape[1] + a_idx)
+        else:
+            rows_state = {k: v[e_idx, a_idx].unsqueeze(1) for k, v in state.items()}
         graphs = decides.any(1)  # [E]
         g_of_env = torch.cumsum(graphs.long(), 0) - 1 + self._num_graphs  # [E]
         if e_idx.numel():
             self._dec.append(
                 {
                     **{f"obs.{k}": obs[k][e_idx, a_idx].unsqueeze(1) for k in LOCAL_KEYS},
-                    **{f"state.{k}": v[e_idx, a_idx].unsqueeze(1) for k, v in state.items()},
+                    **{f"state.{k}": v for k, v in rows_state.items()},
                     "resets": reset[e_idx].bool(),
                     "actions": actions[e_idx, a_idx],
                     "logp": logp[e_idx, a_idx],

@@ -60,6 +60,10 @@ def add_parser(sub: Any) -> None:
     )
     bt.add_argument("algo", metavar="ALGO", help="stagrl, mappo or maddpg")
     bt.add_argument("--num-envs", type=int, default=None, metavar="E", help="envs per iteration")
+    bt.add_argument(
+        "--recipe", default=None, metavar="NAME",
+        help="stagrl train --recipe NAME's settings (PPO iterations only: bc_iterations=0)",
+    )  # fmt: skip
     bt.add_argument("--iterations", type=int, default=3, metavar="K", help="timed iterations (3)")
     bt.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
     bt.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
@@ -92,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"unknown algorithm {args.algo!r}; known: {', '.join(ALGORITHMS)}")
         bench_train(
             args.algo, args.num_envs, args.iterations, args.agents, args.rate,
-            parse_set(args.changes),
+            parse_set(args.changes), recipe=args.recipe,
         )  # fmt: skip
         return 0
     if args.target == "policy":

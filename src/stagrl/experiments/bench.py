@@ -68,6 +68,7 @@ def bench_env(
     seed: int = 0,
     print_fn: Callable[[str], None] | None = print,
     torchrl: bool = False,
+    scenario: ScenarioConfig | None = None,
 ) -> list[dict[str, float]]:
     """Time ``SwarmEnv(ScenarioConfig(num_agents, arrival_rate))`` with greedy actions.
 
@@ -81,7 +82,7 @@ def bench_env(
     sizes = list(num_envs)
     if not sizes or any(not isinstance(e, int) or isinstance(e, bool) or e <= 0 for e in sizes):
         raise ValueError(f"num_envs must be positive integers, got {sizes!r}")
-    config = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    config = scenario or ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
     say = print_fn if print_fn is not None else (lambda _line: None)
     with torch.inference_mode():
         _time_one(config, 1, min(steps, 10), seed)  # warm-up: first-call overheads
@@ -168,6 +169,7 @@ def bench_train(
     changes: dict | None = None,
     seed: int = 0,
     print_fn: Callable[[str], None] | None = print,
+    recipe: str | None = None,
 ) -> dict[str, float]:
     """End-to-end training throughput of ``algo`` (``stagrl``, ``mappo``, ``maddpg``).
 
@@ -176,7 +178,10 @@ def bench_train(
     agent-steps per wall second and per CPU second of this process (rollout + update +
     logging + checkpoint), the split rollout / update / other, decisions per second, and the
     simulator's own agent-steps/s (:func:`bench_env`) at the same E, N, lambda with the
-    ratio. ``changes``: trainer config fields (``--ppo`` / ``--maddpg`` key=value)."""
+    ratio. ``changes``: trainer config fields (``--ppo`` / ``--maddpg`` key=value).
+    ``recipe`` (``stagrl`` only, ``stagrl train --recipe``): its scenario, PPO, actor and
+    critic settings, with no imitation iterations (``bc_iterations = 0``: every timed
+    iteration is a PPO one); the simulator row then runs the recipe's scenario too."""
     import csv
     import tempfile
     from pathlib import Path
@@ -188,7 +193,21 @@ def bench_train(
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
     config_cls = config_class(algo)
     scenario = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
-    fields_ = dict(changes or {})
+    fields_: dict = {}
+    actor_cfg = critic_cfg = None
+    if recipe is not None:
+        from stagrl.experiments.train import recipe as get_recipe
+        from stagrl.models import ActorConfig, CriticConfig
+
+        if algo != "stagrl":
+            raise ValueError(f"recipe applies to stagrl, not {algo}")
+        chosen = get_recipe(recipe)
+        scenario = scenario.replace(**chosen.scenario)
+        fields_ = {k: v for k, v in chosen.ppo.items() if k != "bc_teacher"}
+        fields_["bc_iterations"] = 0
+        actor_cfg = ActorConfig.from_dict(chosen.actor)
+        critic_cfg = CriticConfig.from_dict(chosen.critic)
+    fields_.update(changes or {})
     if num_envs is not None:
         fields_["num_envs"] = num_envs
     cfg = config_cls.from_dict(fields_)
@@ -196,8 +215,8 @@ def bench_train(
     say = print_fn if print_fn is not None else (lambda _line: None)
     with tempfile.TemporaryDirectory(prefix="stagrl-bench-") as tmp:
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        run(algo, scenario, cfg, None, None, Path(tmp), iterations=1 + iterations, seed=seed,
-            progress=False, eval_every=0, checkpoint_every_s=1e9)  # fmt: skip
+        run(algo, scenario, cfg, actor_cfg, critic_cfg, Path(tmp), iterations=1 + iterations,
+            seed=seed, progress=False, eval_every=0, checkpoint_every_s=1e9)  # fmt: skip
         cpu_total, wall_total = time.process_time() - cpu0, time.perf_counter() - wall0
         with (Path(tmp) / "progress.csv").open(newline="") as fh:
             rows = list(csv.DictReader(fh))
@@ -211,8 +230,8 @@ def bench_train(
     # CPU seconds of the timed iterations: the whole run's CPU time scaled by their share of
     # its wall time (the warm-up and setup are not timed)
     cpu = cpu_total * wall / wall_total
-    env_rate = bench_env([e], steps=300, num_agents=num_agents, arrival_rate=arrival_rate,
-                         seed=seed, print_fn=None)[0]["agent_steps_per_s"]  # fmt: skip
+    env_rate = bench_env([e], steps=300, seed=seed, print_fn=None, scenario=scenario)
+    env_rate = env_rate[0]["agent_steps_per_s"]
     row = {
         "agent_steps_per_s": steps / wall,
         "agent_steps_per_cpu_s": steps / cpu,
@@ -226,7 +245,8 @@ def bench_train(
         "num_envs": e,
     }
     say(
-        f"train {algo}: N={num_agents} lambda={arrival_rate:g} E={e}, {iterations} timed "
+        f"train {algo}{f' --recipe {recipe}' if recipe else ''}: N={num_agents} "
+        f"lambda={arrival_rate:g} E={e}, {iterations} timed "
         f"iterations after 1 warm-up, torch threads={torch.get_num_threads()}"
     )
     say(

@@ -12,6 +12,7 @@ looked up in ``stagrl.algorithms.ALGORITHMS``; the PPO code is the same for all.
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -49,6 +50,8 @@ from stagrl.experiments.run_loop import (
     train_seeds,
 )
 from stagrl.limits import rollout_bytes
+from stagrl.models.stgga import STGGAActor
+from stagrl.models.stgga_packed import PackedSTGGA
 from stagrl.policies.base import OwnSlotsPolicy, Policy
 
 __all__ = [
@@ -490,7 +493,10 @@ def collect_decisions(
     actor, critic, value_norm = learner.actor, learner.critic, learner.value_norm
     obs = env.reset(seeds=seeds)
     e, n = obs["agent"].shape[:2]
-    state = actor.initial_state(e, n)
+    # the packed inference step where it applies (the same decisions, models/stgga_packed.py);
+    # each decision's state is stored in the reference's layout, which the update replays
+    packed = PackedSTGGA(actor) if isinstance(actor, STGGAActor) and actor.cfg.masking else None
+    state = (packed or actor).initial_state(e, n)
     reset = torch.ones(e, dtype=torch.bool)  # [E]
     buffer = DecisionBuffer()
     info: dict[str, Any] = {}
@@ -501,7 +507,13 @@ def collect_decisions(
         by_teacher = (torch.arange(e) < teacher_envs).unsqueeze(1)  # [E, 1]
     with torch.inference_mode():
         for _ in range(env.cfg.horizon):
-            logits, next_state, _ = actor(obs, state, reset)  # [E, N, K+1]
+            if packed is not None:
+                logits, next_state = packed.step(obs, state, reset)  # [E, N, K+1]
+                # the state before reset, as the reference forward is given it
+                stored = functools.partial(packed.reference_state, state)
+            else:
+                logits, next_state, _ = actor(obs, state, reset)  # [E, N, K+1]
+                stored = state
             probs = torch.softmax(logits, -1).reshape(e * n, -1)
             actions = torch.multinomial(probs, 1, generator=learner.generator).reshape(e, n)
             logp, _ = log_prob_entropy(logits, actions)  # [E, N]
@@ -510,7 +522,7 @@ def collect_decisions(
             if teacher is not None:  # label every decision; the teacher acts in some envs
                 actions = teacher.act(obs)  # [E, N]
                 acted = torch.where(by_teacher, actions, acted)
-            buffer.add(obs, state, reset, decides, actions, logp)
+            buffer.add(obs, stored, reset, decides, actions, logp)
             next_obs, reward, done, info = env.step(acted)
             buffer.add_step(reward, done)
             obs, state, reset = next_obs, next_state, done

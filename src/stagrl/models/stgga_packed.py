@@ -90,6 +90,7 @@ class PackedSTGGA:
             "row": none,
             "task_id": none,
             "start": none,
+            "member": none,
             "runs": none,
             "gate": p.new_zeros(0, self.actor.cfg.hidden),
         }
@@ -153,7 +154,8 @@ class PackedSTGGA:
             g_prev = state["gate"].index_select(0, old.index_select(0, open_))
             g.index_add_(0, open_, F.linear(g_prev, actor.u_g.weight))
         g = torch.sigmoid_(g)
-        new = {"row": row, "task_id": ids, "start": start, "runs": runs, "gate": g}
+        new = {"row": row, "task_id": ids, "start": start, "member": member}
+        new.update(runs=runs, gate=g)
         return g, member, new
 
     def _pointer(self, h: Tensor, parts: list[Tensor]) -> Tensor:
@@ -169,14 +171,56 @@ class PackedSTGGA:
         scores = scores + (query @ second.bias).unsqueeze(-1)
         return scores / math.sqrt(actor.cfg.hidden)
 
+    def reference_state(self, state: dict[str, Tensor], rows: Tensor) -> dict[str, Tensor]:
+        """``state`` of the agent rows ``rows`` [D] (``e * N + i``) in the reference's
+        layout (:meth:`STGGAActor.initial_state`), one agent each: ``gru`` [D, 1, H],
+        ``gate`` [D, 1, K', d'] and ``gate_ids`` [D, 1, K'] (K' = the most edges any of them
+        had, -1 / zeros after its own): what :meth:`STGGAActor.forward` replays them from."""
+        cfg = self.actor.cfg
+        d = rows.numel()
+        gru = state["gru"].reshape(-1, cfg.gru_hidden).index_select(0, rows).unsqueeze(1)
+        if not cfg.gate or state["row"].numel() == 0 or d == 0:
+            empty = gru.new_zeros(d, 1, 0, cfg.hidden)
+            return {"gru": gru, "gate": empty, "gate_ids": torch.full((d, 1, 0), -1)}
+        pos = torch.full((int(state["gru"].shape[0] * state["gru"].shape[1]),), -1)
+        pos[rows] = torch.arange(d)
+        at = pos.index_select(0, state["row"])  # [P'] which of the D rows, -1 = none
+        sel = (at >= 0).nonzero().squeeze(-1)
+        owner = at.index_select(0, sel)  # [S] row among the D of each kept edge
+        # each kept edge's column: its rank among its row's edges (rows are contiguous)
+        first = torch.ones_like(owner, dtype=torch.bool)
+        first[1:] = owner[1:] != owner[:-1]
+        start = torch.cummax(torch.where(first, torch.arange(owner.numel()), 0), 0).values
+        col = torch.arange(owner.numel()) - start
+        width = int(col.max()) + 1 if col.numel() else 0
+        gate = gru.new_zeros(d, width, cfg.hidden)
+        ids = torch.full((d, width), -1)
+        gate[owner, col] = state["gate"].index_select(0, state["member"].index_select(0, sel))
+        ids[owner, col] = state["task_id"].index_select(0, sel)
+        return {"gru": gru, "gate": gate.unsqueeze(1), "gate_ids": ids.unsqueeze(1)}
+
+    @staticmethod
+    def _reset(state: dict[str, Tensor], reset: Tensor, n: int) -> dict[str, Tensor]:
+        """``state`` with the envs ``reset`` [B] (or agent rows, [B, N]) cleared."""
+        rows = (reset.unsqueeze(1).expand(-1, n) if reset.dim() == 1 else reset).reshape(-1)
+        gru = state["gru"] * (~rows).view(state["gru"].shape[:2]).unsqueeze(-1)
+        keep = (~rows.bool()).index_select(0, state["row"]).nonzero().squeeze(-1)
+        out = {**state, "gru": gru}
+        for key in ("row", "task_id", "start", "member"):
+            out[key] = state[key].index_select(0, keep)
+        return out
+
     @torch.no_grad()
     def step(
-        self, obs: dict[str, Tensor], state: dict[str, Tensor]
+        self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """One decision step for every agent: ``(logits [B, N, K+1], new_state)``."""
+        """One decision step for every agent: ``(logits [B, N, K+1], new_state)``;
+        ``reset`` ([B] or [B, N] bool) clears those rows' state first (episode starts)."""
         actor, cfg = self.actor, self.actor.cfg
         b, n = check_agent_obs(obs, AGENT_FEATURES)
         bn, heads = b * n, cfg.heads
+        if reset is not None and bool(reset.any()):
+            state = self._reset(state, reset.bool(), n)
         mask = obs["task_mask"].reshape(bn, -1)  # [BN, K]
         k = mask.shape[1]
         flat = mask.reshape(-1).nonzero().squeeze(-1)  # [P] row * K + slot, row-major
