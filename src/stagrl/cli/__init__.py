@@ -9,7 +9,8 @@
     stagrl bench env [--num-envs E ...] [--steps K] [--torchrl]
     stagrl bench train ALGO [--num-envs E] [--iterations K]
     stagrl train ALGO --out DIR [--agents N] [--rate L] [--minutes M | --iterations K]
-                 [--ablation NAME] [--num-envs E] [--seed S] [--resume] [--ppo key=value ...]
+                 [--recipe NAME | --config FILE] [--ablation NAME] [--num-envs E] [--seed S]
+                 [--resume] [--ppo key=value ...]
                  [--maddpg key=value ...]
     stagrl sweep train --seeds S ... --out DIR [--workers W] [--ray ADDRESS] -- TRAIN_ARGS
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
@@ -17,6 +18,7 @@
     stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
                      [--frames F] [--num-envs E] [--eval-episodes K] [--seed S]
                      [--evaluate-checkpoint PT]
+    stagrl zoo [--check] [--name NAME ...] [--zoo PATH]
 
 One module per command (``stagrl/cli/<command>.py``) holds its ``add_parser(sub)`` and its
 ``run(args) -> exit status``; :data:`COMMANDS` lists them in ``--help`` order. Handlers
@@ -34,7 +36,17 @@ from types import ModuleType
 import torch
 
 from stagrl import __version__
-from stagrl.cli import bench, benchmarl, evaluate, plot, render, reproduce, sweep, train
+from stagrl.cli import (
+    bench,
+    benchmarl,
+    evaluate,
+    plot,
+    render,
+    reproduce,
+    sweep,
+    train,
+    zoo,
+)
 from stagrl.cli.common import (
     EXIT_USAGE,
     PROG,
@@ -56,6 +68,7 @@ COMMANDS: dict[str, ModuleType] = {
     "sweep": sweep,
     "reproduce": reproduce,
     "benchmarl": benchmarl,
+    "zoo": zoo,
 }
 
 

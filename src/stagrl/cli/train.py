@@ -22,7 +22,7 @@ from stagrl.cli.common import (
 )
 from stagrl.experiments.evaluate import EVAL_SEED, VALID_SEED
 from stagrl.experiments.run_loop import SELECT_ON
-from stagrl.experiments.train import RECIPES
+from stagrl.experiments.train import RECIPES, Recipe
 
 
 def _trainer_options() -> list[tuple[str, type, str]]:
@@ -109,6 +109,15 @@ def add_parser(sub: Any) -> None:
         "notes.md, *Recipes*); --set/--ppo/--actor/--critic still override it",
     )
     tr.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a recipe file (TOML: configs/*.toml, the shipped recipes; sections scenario, "
+        "ppo, actor, critic), instead of --recipe; --set SECTION.KEY=VALUE overrides one "
+        "of its fields, and --set/--ppo/--actor/--critic still override it",
+    )
+    tr.add_argument(
         "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (64)"
     )
     tr.add_argument("--seed", type=int, default=0, metavar="S", help="training seed (default 0)")
@@ -178,6 +187,31 @@ def add_parser(sub: Any) -> None:
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _chosen_recipe(args: argparse.Namespace) -> Recipe | None:
+    """The recipe of ``--recipe`` or ``--config`` (None: neither), with the dotted
+    ``--set SECTION.KEY=VALUE`` items applied (and taken out of ``args.set``)."""
+    from stagrl.experiments.config_files import load_config, override
+    from stagrl.experiments.train import recipe
+
+    if args.recipe is not None and args.config is not None:
+        raise ValueError("--recipe and --config: give one (a recipe name or its file)")
+    dotted = [item for item in args.set or [] if "." in item.partition("=")[0]]
+    if args.recipe is not None:
+        if args.algo != "stagrl":
+            raise ValueError(f"--recipe applies to stagrl, not {args.algo}")
+        chosen = recipe(args.recipe)
+    elif args.config is not None:
+        algo, chosen = load_config(args.config)
+        if args.algo != algo:
+            raise ValueError(f"--config {args.config} is a recipe for {algo}, not {args.algo}")
+    elif dotted:
+        raise ValueError(f"--set {dotted[0]}: SECTION.KEY needs --config or --recipe")
+    else:
+        return None
+    args.set = [item for item in args.set or [] if item not in dotted]
+    return override(chosen, parse_set(dotted), args.algo) if dotted else chosen
+
+
 def run(args: argparse.Namespace) -> int:
     from stagrl.algorithms import get_algorithm
     from stagrl.experiments.train import apply_ablation, train
@@ -189,13 +223,8 @@ def run(args: argparse.Namespace) -> int:
     check_positive(args, "--eval-every", "--seed", zero=True)
     if args.allow_empty_replay and key != "maddpg":
         raise ValueError(f"--allow-empty-replay applies to maddpg, not {args.algo}")
-    chosen = None
-    if args.recipe is not None:
-        from stagrl.experiments.train import recipe
-
-        if args.algo != "stagrl":
-            raise ValueError(f"--recipe applies to stagrl, not {args.algo}")
-        chosen = recipe(args.recipe)
+    chosen = _chosen_recipe(args)
+    if chosen is not None:
         # the recipe's settings, except those the user's --set / --ppo give
         for flag, changes in (("set", chosen.scenario), ("ppo", chosen.ppo)):
             given = getattr(args, flag) or []
