@@ -32,7 +32,7 @@ SMALL = ScenarioConfig(
 )
 
 
-@pytest.mark.parametrize("name", default_policies())
+@pytest.mark.parametrize("name", default_policies(experimental=True))
 def test_episode_metrics_do_not_depend_on_batching(name: str) -> None:
     one = run_episodes(name, SMALL, episodes=5, seed=11, num_envs=1, progress=False)
     three = run_episodes(name, SMALL, episodes=5, seed=11, num_envs=3, progress=False)

@@ -45,7 +45,10 @@ def add_parser(sub: Any) -> None:
         action="append",
         default=None,
         metavar="NAME",
-        help=f"allocator (repeatable; default: every available one of {', '.join(POLICIES)})",
+        help="allocator (repeatable; default: every available one of "
+        f"{', '.join(n for n, c in POLICIES.items() if not c.experimental)}; experimental "
+        "(probes and superseded allocators, run only when named): "
+        f"{', '.join(n for n, c in POLICIES.items() if c.experimental)})",
     )
     add_scenario_args(ev)
     ev.add_argument(
@@ -88,11 +91,11 @@ def add_parser(sub: Any) -> None:
     ev.add_argument(
         "--offline-episodes",
         type=int,
-        default=OFFLINE_EPISODES,
+        default=None,
         metavar="K",
-        help="episodes for the OR-Tools planners (clairvoyant, rolling-vrptw) when they run "
-        f"as part of the default comparison (default {OFFLINE_EPISODES}; name one with "
-        "--policy for all --episodes)",
+        help="episodes for the OR-Tools planners (clairvoyant, rolling-vrptw): their first K "
+        f"(default: {OFFLINE_EPISODES} in the default comparison; a planner named with "
+        "--policy runs all --episodes unless this is given)",
     )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -111,9 +114,11 @@ def run(args: argparse.Namespace) -> int:
     kwargs = learned_kwargs(args, names)
     for name, opts in parse_policy_opts(args.policy_opt, names).items():
         kwargs.setdefault(name, {}).update(opts)
-    # a planner named with --policy runs on all --episodes; in the default comparison on
-    # the first --offline-episodes only
-    offline = None if args.policy else args.offline_episodes
+    # a planner named with --policy runs on all --episodes unless --offline-episodes is
+    # given; in the default comparison on the first --offline-episodes only
+    offline = args.offline_episodes
+    if offline is None and not args.policy:
+        offline = OFFLINE_EPISODES
     results = evaluate(
         names, config, args.episodes, args.seed, args.num_envs, progress,
         policy_kwargs=kwargs, offline_episodes=offline,
@@ -141,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
                 f"on average (max {solver['max_solve_seconds']:.2f} s), time limit hit in "
                 f"{solver['hit_time_limit']:.0f}"
             )
+    for n in results:
+        if POLICIES[n].experimental:
+            print(f"{n}: experimental (a probe or superseded allocator: not in the default set)")
     times = ", ".join(f"{name} {r['seconds']:.1f} s" for name, r in results.items())
     print(f"wall time: {times}; total {wall:.1f} s")
     if args.json is not None:

@@ -66,9 +66,14 @@ _CLASSES = (
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 
 
-def default_policies() -> list[str]:
-    """Registered policies that can run with their defaults, in registry order."""
-    return [name for name, cls in POLICIES.items() if cls.available()]
+def default_policies(experimental: bool = False) -> list[str]:
+    """Registered policies that can run with their defaults, in registry order; the
+    ``experimental`` ones (probes, superseded allocators) only when asked for."""
+    return [
+        name
+        for name, cls in POLICIES.items()
+        if cls.available() and (experimental or not cls.experimental)
+    ]
 
 
 def make_policy(name: str, config: ScenarioConfig, **kwargs) -> Policy:

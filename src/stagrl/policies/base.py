@@ -34,6 +34,15 @@ class Policy:
     table_label: ClassVar[str | None] = None
     # relative cost per episode-agent (1 = a greedy step): sweeps start the slow shards first
     cost: ClassVar[float] = 1.0
+    # a probe or a superseded allocator: runs when named (``--policy NAME``) but is left out
+    # of the default comparison (``default_policies``), the tables and ``make demo``. Not
+    # inherited: each class that is one says so in its own body.
+    experimental: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs: object) -> None:
+        super().__init_subclass__(**kwargs)
+        if "experimental" not in vars(cls):
+            cls.experimental = False
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config

@@ -111,6 +111,7 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     name = "least-slack"
     mode = "local"
     description = "greedy-intent's tasks, least slack first among the reachable"
+    experimental = True  # a step towards least-cost-reach, which the tables list
     finish = False  # True: prefer the tasks it can finish before the horizon (env/rules.py)
     flight_weight = 0.0  # > 0: rank by slack + weight x flight time (least-cost-reach)
 
@@ -142,6 +143,7 @@ class LeastSlackYieldPolicy(LeastSlackPolicy):
     name = "least-slack-yield"
     mode = "local"
     description = "least-slack that leaves every task a heard neighbour is flying to"
+    experimental = True  # a step towards least-cost-reach (and stagrl-relay's teacher)
     yield_claimed = True
 
 
@@ -155,6 +157,7 @@ class LeastSlackFinishPolicy(LeastSlackYieldPolicy):
     name = "least-slack-finish"
     mode = "local"
     description = "least-slack-yield that prefers tasks it can finish before the horizon"
+    experimental = True  # a step towards least-cost-reach
     finish = True
 
 
@@ -173,6 +176,7 @@ class LeastSlackReachPolicy(LeastSlackFinishPolicy):
     name = "least-slack-reach"
     mode = "local"
     description = "least-slack-finish that also takes relayed tasks within reach (600 m)"
+    experimental = True  # a step towards least-cost-reach
 
     def __init__(self, config: ScenarioConfig, reach: float = 600.0) -> None:
         super().__init__(config)
@@ -242,6 +246,7 @@ class LeastCostReachRetargetPolicy(LeastCostReachPolicy):
     name = "least-cost-reach-retarget"
     mode = "global"
     description = "least-cost-reach whose travelling agents switch to the rule's pick"
+    experimental = True  # a probe: what re-targeting is worth to a decentralised rule
 
     def __init__(
         self,

@@ -189,6 +189,7 @@ class CommittedHungarianPolicy(DeadlineHungarianPolicy):
 
     name = "hungarian-dl-commit"
     description = "hungarian-dl matching only free agents to untargeted tasks (eq. 3)"
+    experimental = True  # a probe: what re-targeting is worth to hungarian-dl
 
     def __init__(self, config: ScenarioConfig) -> None:  # every step: no ``interval``
         super().__init__(config)

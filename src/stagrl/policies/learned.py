@@ -217,6 +217,7 @@ class STAGRLOursPolicy(LearnedPolicy):
     paper_label = None
     default_checkpoint = "checkpoints/stagrl-ours-n30-l0.6.pt"
     description = "STA-GRL, our recipe (docs/training-notes.md, Recipes)"
+    experimental = True  # superseded by stagrl-relay and stagrl-complete
 
 
 class STAGRLRelayPolicy(LearnedPolicy):
@@ -255,6 +256,7 @@ class STAGRLFinishPolicy(LearnedPolicy):
     table_label = "STA-GRL, ours, with the clock"
     default_checkpoint = "checkpoints/stagrl-finish-n30-l0.6.pt"
     description = "STA-GRL, stagrl-relay's recipe with the time to the horizon (ours)"
+    experimental = True  # superseded by stagrl-complete
 
 
 class STAGRLGeneralistPolicy(LearnedPolicy):
