@@ -1,7 +1,10 @@
-# make demo         create .venv if missing, install from the lock, run the main job (every
-#                   registered allocator, N = 30, lambda = 0.6, 500 episodes; the OR-Tools
-#                   planners clairvoyant and rolling-vrptw on the first 10 only; table on
-#                   stdout, record in results/)
+# make demo         create .venv if missing, install from the lock, rank the products (the
+#                   paper's baselines, the strongest heuristics, the clairvoyant ceiling, the
+#                   shipped learners; N = 30, lambda = 0.6, 100 episodes with 95% CIs, the
+#                   clairvoyant planner on the first 5; table on stdout, record in results/).
+#                   The full comparison (every non-experimental allocator, 500 episodes,
+#                   the OR-Tools planners on the first 10): .venv/bin/stagrl evaluate
+#                   --offline-episodes 10
 # make test         create .venv if missing, install the test lock, ruff check, pytest
 # make lint         ruff check only
 # make lock         re-resolve pyproject.toml's ranges into requirements/lock*.txt (pip-tools)
@@ -21,10 +24,14 @@ TEST_LOCK := requirements/lock-test.txt
 PIP_TOOLS := pip-tools==7.7.0
 COMPILE := $(BIN)/pip-compile -q --strip-extras --no-emit-index-url --no-emit-find-links
 
-# Empty = every registered allocator (stagrl evaluate's default); e.g. DEMO_POLICIES="greedy".
-DEMO_POLICIES ?=
-# The OR-Tools planners take seconds per episode: 10 episodes keep the demo to minutes.
-DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 500 --offline-episodes 10 --json results/demo.json
+# The products: the paper's baselines (greedy, hungarian, mappo, maddpg, stagrl), the strongest
+# heuristics (centralised hungarian-dl and hungarian-eta, decentralised least-cost-reach), the
+# ceiling (clairvoyant: it knows the future) and the shipped learners (stagrl-complete,
+# stagrl-generalist). Empty = every non-experimental allocator (stagrl evaluate's default).
+DEMO_POLICIES ?= greedy hungarian mappo maddpg stagrl hungarian-dl hungarian-eta \
+	least-cost-reach clairvoyant stagrl-complete stagrl-generalist
+# 100 episodes (the CIs say what that buys); the OR-Tools planner takes seconds per episode
+DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 100 --offline-episodes 5 --json results/demo.json
 
 .PHONY: demo test lint lock test-latest
 

@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         if r["episodes"] < args.episodes:
             print(
                 f"{n}: first {r['episodes']} episodes only (OR-Tools planner; "
-                f"`--policy {n}` evaluates all {args.episodes})"
+                f"`--policy {n}` without --offline-episodes evaluates all {args.episodes})"
             )
     for n, r in results.items():
         plan = r.get("plan")
