@@ -30,8 +30,10 @@ COMPILE := $(BIN)/pip-compile -q --strip-extras --no-emit-index-url --no-emit-fi
 # stagrl-generalist). Empty = every non-experimental allocator (stagrl evaluate's default).
 DEMO_POLICIES ?= greedy hungarian mappo maddpg stagrl hungarian-dl hungarian-eta \
 	least-cost-reach clairvoyant stagrl-complete stagrl-generalist
-# 100 episodes (the CIs say what that buys); the OR-Tools planner takes seconds per episode
-DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 100 --offline-episodes 5 --json results/demo.json
+# 100 episodes (the CIs say what that buys); the OR-Tools planner takes seconds per episode;
+# the leaderboard gives each allocator's paired difference from the best heuristic
+DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 100 --offline-episodes 5 \
+	--paired least-cost-reach --json results/demo.json
 
 .PHONY: demo test lint lock test-latest
 

@@ -27,6 +27,7 @@ from stagrl.experiments.evaluate import (
     results_payload,
     write_json,
 )
+from stagrl.experiments.leaderboard import format_leaderboard
 from stagrl.limits import check_evaluation
 from stagrl.policies import POLICIES, default_policies
 
@@ -97,6 +98,13 @@ def add_parser(sub: Any) -> None:
         f"(default: {OFFLINE_EPISODES} in the default comparison; a planner named with "
         "--policy runs all --episodes unless this is given)",
     )
+    ev.add_argument(
+        "--paired",
+        default=None,
+        metavar="NAME",
+        help="also print a leaderboard ranked by TCR with each allocator's paired "
+        "difference from NAME (one of the evaluated allocators) on the same episodes",
+    )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -104,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     names = args.policy if args.policy else default_policies()
     check_policies(names)
+    if args.paired is not None and args.paired not in names:
+        raise ValueError(f"--paired {args.paired!r} is not among the evaluated allocators")
     check_positive(args, "--episodes", "--num-envs", "--offline-episodes")
     check_positive(args, "--seed", zero=True)
     check_evaluation(config, args.episodes, args.num_envs, policies=len(set(names)))
@@ -125,6 +135,10 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
     wall = time.perf_counter() - t0
     print(format_table(results, config, args.episodes, args.seed))
+    if args.paired is not None:
+        print()
+        print(format_leaderboard(results, args.paired))
+        print()
     for n, r in results.items():
         if r["episodes"] < args.episodes:
             print(
