@@ -41,6 +41,14 @@ def test_entries_agree_with_the_checkpoints_and_the_registry() -> None:
             assert (ROOT / e.config).is_file(), e.config
 
 
+def test_every_learned_default_is_a_zoo_model_of_its_allocator() -> None:
+    by_file = {e.file: e for e in load_zoo(ZOO)}
+    for name, cls in POLICIES.items():
+        if cls.learned:
+            entry = by_file.get(Path(cls.default_checkpoint).name)
+            assert entry is not None and entry.policy == name, name
+
+
 def _copy_zoo(tmp_path: Path, names: tuple[str, ...]) -> Path:
     """A zoo of the entries ``names`` (their files copied) in ``tmp_path``."""
     text = ZOO.read_text("utf-8")
