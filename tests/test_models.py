@@ -769,3 +769,43 @@ def test_packed_step_refuses_the_zero_padding_ablation() -> None:
     with pytest.raises(ValueError, match="masking"):
         PackedSTGGA(actor)
     assert not ActorPolicy(ScenarioConfig(), actor).packed  # falls back to the reference
+
+
+def test_packed_replay_has_the_reference_logits_and_gradients() -> None:
+    # the PPO update replays stored decisions through PackedSTGGA.replay: the same logits
+    # and the same gradients as the reference forward from the same stored states
+    from stagrl.algorithms.ppo import log_prob_entropy
+    from stagrl.models.stgga_packed import PackedSTGGA
+
+    torch.manual_seed(2)
+    cfg = ScenarioConfig(num_agents=10, arrival_rate=0.8).replace(relay_hops=1, relay_claims=True)
+    changes = {"relay": True, "prior": 2.0, "slack": True, "finish": True, "commit": True,
+               "prior_reach": 600.0, "prior_flight_weight": 2.0, "yield_claimed": True}  # fmt: skip
+    actor = STGGAActor(ActorConfig(hidden=16, heads=2, head_dim=8, gru_hidden=16, **changes))
+    env = SwarmEnv(cfg, num_envs=3, seed=4)
+    obs, state = env.reset(), actor.initial_state(3, 10)
+    for _ in range(40):  # a state with remembered gates
+        with torch.no_grad():
+            logits, state, _ = actor(obs, state)
+        obs, _, _, _ = env.step(logits.argmax(-1))
+    from stagrl.env.observation import LOCAL_KEYS
+
+    rows = {k: obs[k].reshape(30, 1, *obs[k].shape[2:]) for k in LOCAL_KEYS if k in obs}
+    states = {k: v.reshape(30, 1, *v.shape[2:]) for k, v in state.items()}
+    resets = torch.zeros(30, dtype=torch.bool)
+    resets[:3] = True
+    actions = torch.multinomial(torch.softmax(logits.reshape(30, -1), -1), 1)
+    grads, outs = [], []
+    for replay in (
+        lambda: actor(rows, states, resets)[0],
+        lambda: PackedSTGGA(actor, differentiable=True).replay(rows, states, resets),
+    ):
+        actor.zero_grad()
+        out = replay()
+        logp, ent = log_prob_entropy(out, actions)
+        (logp.sum() + ent.sum()).backward()
+        grads.append([p.grad.clone() for p in actor.parameters()])
+        outs.append(out.detach())
+    assert_close(outs[1], outs[0], atol=1e-4, rtol=0)
+    for ref, got in zip(*grads, strict=True):
+        assert_close(got, ref, atol=1e-4, rtol=1e-3)

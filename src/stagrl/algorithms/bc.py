@@ -21,6 +21,7 @@ from stagrl.algorithms.ppo import (
     log_prob_entropy,
     value_loss,
 )
+from stagrl.models.stgga_packed import replay_logits
 
 
 def bc_loss(logits: Tensor, labels: Tensor) -> dict[str, Tensor]:
@@ -55,7 +56,7 @@ def bc_update(
     fresh = 0.0
     for epoch in range(cfg.epochs):
         for obs, states, resets, idx in rollout.actor_minibatches(cfg.num_minibatches, generator):
-            logits, _, _ = actor(obs, states, resets)  # [B, 1, K+1]
+            logits = replay_logits(actor, obs, states, resets)  # [B, 1, K+1]
             terms = bc_loss(logits, rollout.actions[idx])
             if epoch == 0:
                 fresh += float(terms["agreement"]) * idx.numel()

@@ -21,6 +21,7 @@ from torch import Tensor, nn
 from stagrl.algorithms.buffers import Rollout
 from stagrl.algorithms.decisions import DecisionRollout
 from stagrl.algorithms.gae import gae, smdp_gae
+from stagrl.models.stgga_packed import replay_logits
 from stagrl.utils import ConfigBase, doc_field, is_num
 
 
@@ -460,7 +461,7 @@ def decision_update(
     for epoch in range(cfg.epochs):
         # -- actor: one replayed step per decision (eq. 25, 28, 29)
         for obs, states, resets, idx in rollout.actor_minibatches(cfg.num_minibatches, generator):
-            logits, _, _ = actor(obs, states, resets)  # [B, 1, K+1]
+            logits = replay_logits(actor, obs, states, resets)  # [B, 1, K+1]
             logp, ent = log_prob_entropy(logits, rollout.actions[idx].unsqueeze(1))  # [B, 1]
             ones = torch.ones_like(logp, dtype=torch.bool)
             terms = policy_loss(

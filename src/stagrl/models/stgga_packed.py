@@ -28,7 +28,9 @@ reference's state layout; a policy keeps one or the other.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F
@@ -45,14 +47,14 @@ class PackedSTGGA:
     """Packed inference step of ``actor`` (see the module docstring). The folded weights are
     taken when it is built: build a new one after the actor's weights change."""
 
-    def __init__(self, actor: STGGAActor) -> None:
+    def __init__(self, actor: STGGAActor, differentiable: bool = False) -> None:
         if not isinstance(actor, STGGAActor):
             raise ValueError(f"actor must be an STGGAActor, got {type(actor).__name__}")
         if not actor.cfg.masking:
             raise ValueError("PackedSTGGA needs masking=True (the zero-padding ablation pads)")
         self.actor = actor
         cfg = actor.cfg
-        with torch.no_grad():
+        with torch.set_grad_enabled(differentiable):
             # eq. 13: a_spa^T [W_a h_a || W_m h_k || W_e E_ik] = (A_a W_a) h_a + (A_m W_m) h_k
             # + (A_e W_e) E_ik (+ the intent term, ours), one matrix per kind
             self.f_agent = actor.att_a.weight @ actor.w_a.weight  # [heads, 6]
@@ -158,17 +160,19 @@ class PackedSTGGA:
         new.update(runs=runs, gate=g)
         return g, member, new
 
-    def _pointer(self, h: Tensor, parts: list[Tensor]) -> Tensor:
-        """:meth:`STGGAActor.pointer` on raw slot inputs, folded: the key's first layer
-        from :attr:`key_w`, and its second folded into the query, since
+    def _pointer(self, h: Tensor, parts: list[Tensor], slots: Tensor) -> Tensor:
+        """:meth:`STGGAActor.pointer` on raw slot inputs [R, S, F], folded and on the
+        observed ``slots`` [R, S] only (elsewhere 0; the head masks them): the key's first
+        layer from :attr:`key_w`, its second folded into the query, since
         (W2 relu(k1) + b2) . q = relu(k1) . (W2^T q) + b2 . q."""
         actor = self.actor
-        hidden = F.relu(F.linear(torch.cat(parts, -1), self.key_w, actor.key[0].bias))
+        at = slots.nonzero(as_tuple=True)  # ([E'], [E']) the chosen rows' observed slots
+        hidden = F.relu(F.linear(torch.cat(parts, -1)[at], self.key_w, actor.key[0].bias))
         query = actor.query(h)  # [R, d']
         second = actor.key[2]
-        q_fold = query @ second.weight  # [R, d']
-        scores = torch.bmm(hidden, q_fold.unsqueeze(-1)).squeeze(-1)  # [R, S]
-        scores = scores + (query @ second.bias).unsqueeze(-1)
+        q_fold = (query @ second.weight).index_select(0, at[0])  # [E', d']
+        edge = (hidden * q_fold).sum(-1) + (query @ second.bias).index_select(0, at[0])
+        scores = hidden.new_zeros(slots.shape).index_put(at, edge)  # [R, S]
         return scores / math.sqrt(actor.cfg.hidden)
 
     def reference_state(self, state: dict[str, Tensor], rows: Tensor) -> dict[str, Tensor]:
@@ -216,13 +220,59 @@ class PackedSTGGA:
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """One decision step for every agent: ``(logits [B, N, K+1], new_state)``;
         ``reset`` ([B] or [B, N] bool) clears those rows' state first (episode starts)."""
-        actor, cfg = self.actor, self.actor.cfg
         b, n = check_agent_obs(obs, AGENT_FEATURES)
-        bn, heads = b * n, cfg.heads
         if reset is not None and bool(reset.any()):
             state = self._reset(state, reset.bool(), n)
-        mask = obs["task_mask"].reshape(bn, -1)  # [BN, K]
-        k = mask.shape[1]
+        new_state = {"t": state["t"] + 1}
+
+        def gates(tasks: Tensor, row: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
+            g, member, carried = self._gates(state, tasks, row, ids, n)  # [G, d'], [P]
+            new_state.update(carried)
+            return g, member
+
+        logits, h = self._core(obs, state["gru"].reshape(b * n, -1), gates)
+        new_state["gru"] = h.view(b, n, -1)
+        return logits.view(b, n, -1), new_state
+
+    def replay(
+        self, obs: dict[str, Tensor], state: dict[str, Tensor], reset: Tensor | None = None
+    ) -> Tensor:
+        """``[B, N, K+1]`` logits from a state in the reference's layout
+        (:meth:`STGGAActor.initial_state`, e.g. each stored decision's, N = 1), with
+        gradients: what the PPO update replays each decision with. The folds are taken when
+        this object is built, so build it inside the step that differentiates it."""
+        actor, cfg = self.actor, self.actor.cfg
+        b, n = check_agent_obs(obs, AGENT_FEATURES)
+        gru, gate, prev_ids = actor._reset(state, reset, b, n)
+        bn = b * n
+        prev_ids = prev_ids.reshape(bn, -1)  # [BN, K']
+        gate = gate.reshape(bn, prev_ids.shape[1], cfg.hidden)  # [BN, K', d']
+
+        def gates(tasks: Tensor, row: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
+            # eq. 14 on every edge: the previous gate of the same task id, zeros if none
+            g = F.linear(tasks, actor.w_g.weight, actor.w_g.bias)  # [P, d']
+            if prev_ids.shape[1]:
+                match = prev_ids.index_select(0, row) == ids.unsqueeze(1)  # [P, K']
+                seen = match.any(1).nonzero().squeeze(-1)
+                if seen.numel():
+                    j = match.index_select(0, seen).to(torch.int8).argmax(1)
+                    g_prev = gate[row.index_select(0, seen), j]  # [S, d']
+                    g = g.index_add(0, seen, F.linear(g_prev, actor.u_g.weight))
+            return torch.sigmoid(g), torch.arange(row.numel())
+
+        logits, _ = self._core(obs, gru.reshape(bn, cfg.gru_hidden), gates)
+        return logits.view(b, n, -1)
+
+    def _core(
+        self, obs: dict[str, Tensor], h_prev: Tensor,
+        gates: Callable[[Tensor, Tensor, Tensor], tuple[Tensor, Tensor]],
+    ) -> tuple[Tensor, Tensor]:  # fmt: skip
+        """eq. 13-21 and the head on the packed edges: ``(logits [BN, K+1], h [BN, H])``.
+        ``gates(tasks [P, 5], row [P], task_id [P])`` gives eq. 14's g of each edge's
+        group and the group of each edge (``[G, d']``, ``[P]``)."""
+        actor, cfg = self.actor, self.actor.cfg
+        mask = obs["task_mask"].reshape(h_prev.shape[0], -1)  # [BN, K]
+        bn, k, heads = mask.shape[0], mask.shape[1], cfg.heads
         flat = mask.reshape(-1).nonzero().squeeze(-1)  # [P] row * K + slot, row-major
         row, col = flat // k, flat % k  # [P] each
         tasks, edges, claims = self._slot_features(obs, flat)
@@ -233,39 +283,34 @@ class PackedSTGGA:
         score = F.linear(agent, self.f_agent).index_select(0, row)  # [P, heads]
         score = score + F.linear(torch.cat(slot, -1), self.f_slot)
         e_spa = F.leaky_relu(score, cfg.negative_slope)  # [P, heads]
-
-        ids = obs["task_id"].reshape(-1).index_select(0, flat)  # [P]
-        new_state = {"t": state["t"] + 1}
         if cfg.gate:
             # eq. 14: g = sigmoid(W_g h_k + U_g g_prev + b_g); g_prev = 0 for a new task
-            g, member, gates = self._gates(state, tasks, row, ids, n)  # [G, d'], [P]
-            new_state.update(gates)
-            # eq. 15: e_hat = e_spa * (a_g . g), the read-out taken once per run
+            ids = obs["task_id"].reshape(-1).index_select(0, flat)  # [P]
+            g, member = gates(tasks, row, ids)  # [G, d'], [P]
+            # eq. 15: e_hat = e_spa * (a_g . g), the read-out taken once per group
             e_hat = e_spa * F.linear(g, actor.a_g).index_select(0, member)  # [P, heads]
         else:
             e_hat = e_spa
 
         # eq. 16: softmax over each agent's own edges (segment max, exp, sum)
         index = row.unsqueeze(1).expand(-1, heads)  # [P, heads]
-        top = e_hat.new_full((bn, heads), -torch.inf).scatter_reduce(0, index, e_hat, "amax")
+        top = e_hat.new_full((bn, heads), -torch.inf)
+        top = top.scatter_reduce(0, index, e_hat.detach(), "amax")  # a constant shift
         ex = torch.exp(e_hat - top.index_select(0, row))  # [P, heads]
-        alpha = ex / e_hat.new_zeros(bn, heads).index_add_(0, row, ex).index_select(0, row)
+        alpha = ex / ex.new_zeros(bn, heads).index_add(0, row, ex).index_select(0, row)
 
         # eq. 17: z = ||_m (W^m W_m) sum_k alpha^m_k h_k; an agent that sees nothing: z = 0
         pooled = tasks.new_zeros(bn, heads, TASK_FEATURES)  # [BN, heads, 5]
-        pooled.index_add_(0, row, alpha.unsqueeze(-1) * tasks.unsqueeze(1))
+        pooled = pooled.index_add(0, row, alpha.unsqueeze(-1) * tasks.unsqueeze(1))
         z = torch.einsum("bhf,hdf->bhd", pooled, self.f_msg).reshape(bn, -1)  # [BN, heads*d'']
 
         # eq. 18-21: GRU on [z || W_a h_a], every agent (W_a folded into the input weights)
-        gru, h_prev = actor.gru, state["gru"].reshape(bn, cfg.gru_hidden)
+        gru = actor.gru
         h = torch.gru_cell(
             torch.cat([z, agent], -1), h_prev, self.gru_w_ih, gru.weight_hh, gru.bias_ih,
             gru.bias_hh,
         )  # [BN, H]  # fmt: skip
-
-        logits = self._head(obs, h, mask, e_hat, row, col, bn, k)
-        new_state["gru"] = h.view(b, n, cfg.gru_hidden)
-        return logits.view(b, n, k + 1), new_state
+        return self._head(obs, h, mask, e_hat, row, col, bn, k), h
 
     def _head(
         self, obs: dict[str, Tensor], h: Tensor, mask: Tensor, e_hat: Tensor,
@@ -310,7 +355,19 @@ class PackedSTGGA:
             claims,
             legal.index_select(0, rows)[:, : w + 1],
             left,
-            self._pointer,
+            functools.partial(self._pointer, slots=keep.squeeze(-1)),
         )
         logits[rows, : w + 1] = head
         return logits
+
+
+def replay_logits(
+    actor: torch.nn.Module, obs: dict[str, Tensor], states: dict[str, Tensor], reset: Tensor
+) -> Tensor:
+    """The logits of stored decisions replayed from their states (reference layout), with
+    gradients: :meth:`PackedSTGGA.replay` for an STGGA actor with masking, the actor's own
+    forward otherwise (MLP actors, the zero-padding ablation)."""
+    if isinstance(actor, STGGAActor) and actor.cfg.masking:
+        return PackedSTGGA(actor, differentiable=True).replay(obs, states, reset)
+    logits, _, _ = actor(obs, states, reset)
+    return logits
