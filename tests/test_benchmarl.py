@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import pickle
 import warnings
 from pathlib import Path
 
@@ -85,6 +86,9 @@ def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture
         rows = list(csv.reader(open(scalars / f"{name}.csv")))
         assert rows, name
     (checkpoint,) = out.glob("*/checkpoints/checkpoint_400.pt")  # BenchMARL's, at the end
+    # BenchMARL's config.pkl is never unpickled: a crafted one changes nothing
+    marker = tmp_path / "pwned"
+    (checkpoint.parent.parent / "config.pkl").write_bytes(pickle.dumps(_Payload(marker)))
     # reloaded, the checkpoint scores what the run scored
     again = ["benchmarl", "--out", str(tmp_path / "eval"), "--eval-episodes", "6"]
     assert cli.main([*again, "--evaluate-checkpoint", str(checkpoint)]) == 0
@@ -92,6 +96,76 @@ def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture
     assert reloaded["frames"] == 400 and reloaded["task"] == result["task"]
     assert reloaded["metrics"] == result["metrics"]
     assert reloaded["metrics_sampled"] == result["metrics_sampled"]
+    assert not marker.exists()
+
+
+class _Payload:
+    """Unpickling this creates ``path``: a stand-in for code an attacker would run."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+def _run_folder(tmp_path: Path, config_pkl: bytes, run_json: str | None = None) -> Path:
+    folder = tmp_path / "crafted" / "mappo_stagrl_run"
+    (folder / "checkpoints").mkdir(parents=True)
+    (folder / "config.pkl").write_bytes(config_pkl)
+    if run_json is not None:
+        (folder / bm.RUN_FILE).write_text(run_json)
+    checkpoint = folder / "checkpoints" / "checkpoint_400.pt"
+    torch.save({"state": {"total_frames": 400}}, checkpoint)
+    return checkpoint
+
+
+RECORD = {
+    "format": bm.RUN_FORMAT,
+    "algorithm": "mappo",
+    "task": {**bm.TaskConfig().__dict__, **TINY},
+    "seed": 0,
+    "frames_per_batch": 200,
+    "num_envs": 4,
+}
+
+
+@pytest.mark.parametrize(
+    ("config_pkl", "run_json", "needle"),
+    [
+        ("payload", None, "not in a stagrl benchmarl run folder"),
+        (b"", None, "BenchMARL's config.pkl is never loaded"),
+        ("payload", "{not json", "is not valid JSON"),
+        ("payload", json.dumps({**RECORD, "format": "x"}), "not a stagrl BenchMARL run record"),
+        ("payload", json.dumps({**RECORD, "algorithm": "maddpg"}), "unknown algorithm"),
+        ("payload", json.dumps({**RECORD, "seed": "os.system"}), "seed must be"),
+        ("payload", json.dumps({**RECORD, "task": {"nosuch": 1}}), "unknown stagrl/swarm"),
+        ("payload", json.dumps(RECORD), "does not fit the run"),  # a .pt of another run
+    ],
+)
+def test_foreign_config_pickle_never_runs(
+    config_pkl, run_json, needle, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    marker = tmp_path / "pwned"
+    data = pickle.dumps(_Payload(marker)) if config_pkl == "payload" else config_pkl
+    checkpoint = _run_folder(tmp_path, data, run_json)
+    argv = ["benchmarl", "--out", str(tmp_path / "eval"), "--eval-episodes", "2"]
+    rc = cli.main([*argv, "--evaluate-checkpoint", str(checkpoint)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert needle in err
+    assert not marker.exists()
+
+
+def test_crafted_checkpoint_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    marker = tmp_path / "pwned"
+    checkpoint = _run_folder(tmp_path, b"", json.dumps(RECORD))
+    checkpoint.write_bytes(pickle.dumps(_Payload(marker)))  # a raw pickle as the .pt
+    argv = ["benchmarl", "--out", str(tmp_path / "eval"), "--evaluate-checkpoint", str(checkpoint)]
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "is not a loadable checkpoint" in err and len(err.strip().splitlines()) == 1
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize(
@@ -102,6 +176,9 @@ def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture
         (["--frames", "0"], "--frames must be a positive integer"),
         (["--max-obs-tasks", "0"], "max_obs_tasks must be a positive integer"),
         (["--evaluate-checkpoint", "no/such.pt"], "checkpoint no/such.pt does not exist"),
+        (["--algorithm", "maddpg"], "--algorithm must be a discrete-action BenchMARL"),
+        (["--algorithm", "nope"], "--algorithm must be a discrete-action BenchMARL"),
+        (["--loggers", "nope"], "unknown logger 'nope'"),
     ],
 )
 def test_cli_bad_input_is_one_line(

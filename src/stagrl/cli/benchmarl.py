@@ -1,5 +1,5 @@
-"""``stagrl benchmarl``: BenchMARL's MAPPO on the stagrl/swarm task, scored on held-out
-seeds (needs ``stagrl[benchmarl]``)."""
+"""``stagrl benchmarl``: a BenchMARL algorithm (MAPPO by default) on the stagrl/swarm task,
+scored on held-out seeds (needs ``stagrl[benchmarl]``)."""
 
 from __future__ import annotations
 
@@ -13,10 +13,25 @@ from stagrl.cli.common import check_out_dir
 def add_parser(sub: Any) -> None:
     bm = sub.add_parser(
         "benchmarl",
-        help="train BenchMARL's MAPPO on the stagrl/swarm task, score it on held-out seeds",
-        description="BenchMARL's MAPPO (its default hyperparameters, MLP actor and critic) on "
-        "the batched TorchRL env; then argmax actions on held-out episode seeds 1000000+i. "
-        "Needs stagrl[benchmarl].",
+        help="train a BenchMARL algorithm on the stagrl/swarm task, score it on held-out seeds",
+        description="A BenchMARL algorithm (its default hyperparameters, MLP actor and critic) "
+        "on the batched TorchRL env; then argmax and sampled actions on held-out episode seeds "
+        "1000000+i. Needs stagrl[benchmarl].",
+    )
+    bm.add_argument(
+        "--algorithm",
+        default="mappo",
+        metavar="NAME",
+        help="a discrete-action BenchMARL algorithm: mappo, ippo, masac, isac, qmix, vdn, iql "
+        "(mappo)",
+    )
+    bm.add_argument(
+        "--loggers",
+        nargs="+",
+        default=["csv"],
+        metavar="NAME",
+        help="BenchMARL loggers: csv, tensorboard, wandb, mlflow (the last two when installed) "
+        "(csv)",
     )
     bm.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     bm.add_argument("--preset", default="paper-n30-l0.6", metavar="NAME", help="scenario preset")
@@ -55,7 +70,13 @@ def run(args: argparse.Namespace) -> int:
 
     if importlib.util.find_spec("benchmarl") is None:
         raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
-    from stagrl.experiments.benchmarl import evaluate_checkpoint, scenario_of, train_mappo
+    from stagrl.experiments.benchmarl import (
+        check_loggers,
+        discrete_algorithms,
+        evaluate_checkpoint,
+        scenario_of,
+        train,
+    )
 
     for flag, value in (
         ("--frames", args.frames),
@@ -64,6 +85,12 @@ def run(args: argparse.Namespace) -> int:
     ):
         if value <= 0:
             raise ValueError(f"{flag} must be a positive integer, got {value}")
+    if args.algorithm not in discrete_algorithms():
+        raise ValueError(
+            f"--algorithm must be a discrete-action BenchMARL algorithm "
+            f"{discrete_algorithms()}, got {args.algorithm!r}"
+        )
+    check_loggers(args.loggers)
     check_out_dir(args.out)
     if args.evaluate_checkpoint is not None:
         evaluate_checkpoint(args.evaluate_checkpoint, args.out, eval_episodes=args.eval_episodes)
@@ -77,10 +104,12 @@ def run(args: argparse.Namespace) -> int:
         "max_global_tasks": args.max_global_tasks,
     }
     scenario_of(task)  # bad preset or override: fail before BenchMARL starts
-    train_mappo(
+    train(
         task,
         args.out,
         frames=args.frames,
+        algorithm=args.algorithm,
+        loggers=tuple(args.loggers),
         num_envs=args.num_envs,
         eval_episodes=args.eval_episodes,
         seed=args.seed,

@@ -32,7 +32,9 @@ from __future__ import annotations
 import copy
 import json
 import math
+import sys
 import time
+import types
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,10 +51,18 @@ from stagrl.config import ScenarioConfig
 from stagrl.env.metrics import UNDEFINED
 from stagrl.env.torchrl import GROUP, SwarmTorchRLEnv
 from stagrl.presets import preset
-from stagrl.utils import is_int
+from stagrl.utils import atomic_write, is_int
 
-TASK_YAML = Path(__file__).resolve().parent.parent / "data" / "benchmarl-swarm.yaml"
+# hydra config folder of the task (task/stagrl/swarm.yaml), added to BenchMARL's search path
+# by hydra_plugins.stagrl_searchpath so that `python -m benchmarl.run task=stagrl/swarm` works
+HYDRA_CONF = Path(__file__).resolve().parent.parent / "data" / "hydra"
+TASK_YAML = HYDRA_CONF / "task" / "stagrl" / "swarm.yaml"
+RUN_FILE = "stagrl-run.json"  # our JSON record of a run, beside BenchMARL's config.pkl
+RUN_FORMAT = "stagrl-benchmarl-run-v1"
+# BenchMARL's loggers (torchrl.record.loggers) and the package each needs
+LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 ENV_NAME = "stagrl"
+SWARM_MODULE = f"benchmarl.environments.{ENV_NAME}.swarm"
 EVAL_SEED = 1_000_000  # held-out episode seeds, as stagrl evaluate's
 LOGGED = ("tcr", "art", "acr", "latency", "conflict_steps", "completed", "expired", "return")
 
@@ -191,6 +201,11 @@ def register() -> None:
         name = f"{ENV_NAME}/{task.name.lower()}"
         envs.task_config_registry[name] = task
         envs._task_class_registry[name.replace("/", "_")] = TaskConfig
+    # BenchMARL type-checks a task config with the TaskConfig of the module
+    # benchmarl.environments.<env>.<task> (else it warns "loaded without type checks")
+    for name in (SWARM_MODULE.rpartition(".")[0], SWARM_MODULE):
+        sys.modules.setdefault(name, types.ModuleType(name, "stagrl.experiments.benchmarl"))
+    sys.modules[SWARM_MODULE].TaskConfig = TaskConfig
     try:
         from hydra.core.config_store import ConfigStore
     except ImportError:  # pragma: no cover - hydra comes with benchmarl
@@ -233,7 +248,11 @@ class SwarmMetrics(Callback):
             self.experiment.logger.log(to_log, step=self.experiment.n_iters_performed)
 
 
-# ---------------------------------------------------------------------- MAPPO run
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write(path, lambda fh: fh.write(text))
+
+
+# ---------------------------------------------------------------------- training runs
 def evaluate_policy(
     policy: Callable[[TensorDictBase], TensorDictBase],
     task_config: dict[str, Any],
@@ -278,85 +297,168 @@ def evaluate_policy(
     return summarize({key: np.asarray(v) for key, v in per.items()})
 
 
-def train_mappo(
-    task_config: dict[str, Any],
-    out: Path,
-    frames: int,
-    num_envs: int = 20,
-    frames_per_batch: int | None = None,
-    eval_episodes: int = 500,
-    seed: int = 0,
-    print_fn: Callable[[str], None] | None = print,
-) -> dict[str, Any]:
-    """Train BenchMARL's MAPPO (its yaml defaults; batches of ``frames_per_batch`` frames,
-    default one horizon of each of ``num_envs`` envs) for ``frames`` frames (env steps of
-    one env; rounded up to whole batches), then score the policy on ``eval_episodes``
-    held-out episodes. Writes BenchMARL's folder (csv scalars, final checkpoint) and
-    ``result.json`` under ``out``; returns the result."""
-    from benchmarl.algorithms import MappoConfig
+def discrete_algorithms() -> list[str]:
+    """Names of BenchMARL's algorithms that support discrete actions (``mappo``, ``ippo``,
+    ``masac``, ``isac``, ``qmix``, ``vdn``, ``iql`` in BenchMARL 1.5)."""
+    from benchmarl.algorithms import algorithm_config_registry
+
+    return [n for n, c in algorithm_config_registry.items() if c.supports_discrete_actions()]
+
+
+def check_loggers(loggers: list[str]) -> list[str]:
+    """``loggers`` if each is one of :data:`LOGGERS` and its package is installed."""
+    import importlib.util
+
+    for name in loggers:
+        if name not in LOGGERS:
+            raise ValueError(f"unknown logger {name!r}; known: {list(LOGGERS)}")
+        module = LOGGERS[name]
+        if module is not None and importlib.util.find_spec(module) is None:
+            raise ValueError(f"logger {name!r} needs the {module} package: pip install {module}")
+    return list(loggers)
+
+
+def check_run_record(record: Any, where: str) -> dict[str, Any]:
+    """The :data:`RUN_FILE` record ``record`` (read from ``where``) with its schema checked:
+    ``format``, ``algorithm`` (a discrete-action BenchMARL algorithm), ``task`` (a valid
+    task config), ``seed``, ``frames_per_batch``, ``num_envs`` (integers)."""
+    if not isinstance(record, dict) or record.get("format") != RUN_FORMAT:
+        raise ValueError(f"{where} is not a stagrl BenchMARL run record (format {RUN_FORMAT!r})")
+    missing = [
+        k for k in ("algorithm", "task", "seed", "frames_per_batch", "num_envs") if k not in record
+    ]
+    if missing:
+        raise ValueError(f"{where} lacks {missing}")
+    if record["algorithm"] not in discrete_algorithms():
+        raise ValueError(f"{where}: unknown algorithm {record['algorithm']!r}")
+    if not isinstance(record["task"], dict):
+        raise ValueError(f"{where}: task must be a mapping, got {record['task']!r}")
+    for key in ("seed", "frames_per_batch", "num_envs"):
+        if not is_int(record[key]) or (key != "seed" and record[key] <= 0):
+            raise ValueError(f"{where}: {key} must be a positive integer, got {record[key]!r}")
+    scenario_of(record["task"])  # types and ranges of the task config
+    return record
+
+
+def build_experiment(
+    record: dict[str, Any],
+    save_folder: Path,
+    iterations: int,
+    loggers: list[str],
+    evaluation: bool = True,
+):
+    """BenchMARL's ``Experiment`` of a run record (see :func:`check_run_record`): the
+    algorithm and MLP actor/critic with their yaml defaults, batches of
+    ``frames_per_batch`` frames from ``num_envs`` envs on the CPU, ``iterations``
+    iterations, about 5 evaluations, a checkpoint at the end (without the replay buffer)."""
+    from benchmarl.algorithms import algorithm_config_registry
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig
 
     register()
-    say = print_fn if print_fn is not None else (lambda _line: None)
-    defaults = StagrlTask.SWARM.get_from_yaml().config
-    task = StagrlTask.SWARM.get_task(config=TaskConfig(**{**defaults, **task_config}).__dict__)
-    cfg = scenario_of(task.config)
-    batch = frames_per_batch or num_envs * cfg.horizon
-    if frames <= 0 or batch <= 0:
-        raise ValueError(f"frames and frames_per_batch must be > 0, got {frames}, {batch}")
-    iters = max(1, math.ceil(frames / batch))
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-
+    algorithm = algorithm_config_registry[record["algorithm"]].get_from_yaml()
+    task = StagrlTask.SWARM.get_task(config=dict(record["task"]))
+    batch, num_envs = record["frames_per_batch"], record["num_envs"]
     exp = ExperimentConfig.get_from_yaml()
     exp.sampling_device = exp.train_device = exp.buffer_device = "cpu"
-    exp.max_n_iters, exp.max_n_frames = iters, None
-    exp.on_policy_collected_frames_per_batch = batch
-    exp.on_policy_n_envs_per_worker = num_envs
+    exp.max_n_iters, exp.max_n_frames = iterations, None
+    exp.on_policy_collected_frames_per_batch = exp.off_policy_collected_frames_per_batch = batch
+    exp.on_policy_n_envs_per_worker = exp.off_policy_n_envs_per_worker = num_envs
     exp.on_policy_minibatch_size = min(exp.on_policy_minibatch_size, batch)
-    exp.evaluation = True
-    exp.evaluation_interval = batch * max(1, iters // 5)  # about 5 evaluations
+    exp.off_policy_train_batch_size = min(exp.off_policy_train_batch_size, batch)
+    exp.exclude_buffer_from_checkpoint = True
+    exp.evaluation = evaluation
+    exp.evaluation_interval = batch * max(1, iterations // 5)  # about 5 evaluations
     exp.evaluation_episodes = 4
     exp.render = False
-    exp.loggers = ["csv"]
+    exp.loggers = list(loggers)
     exp.create_json = False
-    exp.save_folder = str(out)
+    exp.save_folder = str(save_folder)
     exp.checkpoint_interval = 0
     exp.checkpoint_at_end = True
-    algorithm = MappoConfig.get_from_yaml()
-    model = MlpConfig.get_from_yaml()
-    critic = MlpConfig.get_from_yaml()
-    experiment = Experiment(
+    return Experiment(
         task=task,
         algorithm_config=algorithm,
-        model_config=model,
-        critic_model_config=critic,
-        seed=seed,
+        model_config=MlpConfig.get_from_yaml(),
+        critic_model_config=MlpConfig.get_from_yaml(),
+        seed=record["seed"],
         config=exp,
         callbacks=[SwarmMetrics()],
     )
+
+
+def train(
+    task_config: dict[str, Any],
+    out: Path,
+    frames: int,
+    algorithm: str = "mappo",
+    num_envs: int = 20,
+    frames_per_batch: int | None = None,
+    eval_episodes: int = 500,
+    seed: int = 0,
+    loggers: tuple[str, ...] = ("csv",),
+    print_fn: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Train BenchMARL's ``algorithm`` (any of :func:`discrete_algorithms`; its yaml
+    defaults) in batches of ``frames_per_batch`` frames (default one horizon of each of
+    ``num_envs`` envs) for ``frames`` frames (env steps of one env; rounded up to whole
+    batches), then score the policy on ``eval_episodes`` held-out episodes. Writes
+    BenchMARL's folder (``loggers``' scalars, final checkpoint, and :data:`RUN_FILE`, the
+    JSON record that :func:`evaluate_checkpoint` rebuilds the experiment from) and
+    ``result.json`` under ``out``; returns the result."""
+    register()
+    say = print_fn if print_fn is not None else (lambda _line: None)
+    if algorithm not in discrete_algorithms():
+        raise ValueError(
+            f"unknown or continuous-only BenchMARL algorithm {algorithm!r}; "
+            f"discrete-action ones: {discrete_algorithms()}"
+        )
+    loggers = check_loggers(list(loggers))
+    defaults = StagrlTask.SWARM.get_from_yaml().config
+    config = TaskConfig(**{**defaults, **task_config}).__dict__
+    cfg = scenario_of(config)
+    batch = frames_per_batch or num_envs * cfg.horizon
+    if frames <= 0 or batch <= 0 or num_envs <= 0:
+        raise ValueError(
+            f"frames, frames_per_batch and num_envs must be > 0, got {frames}, {batch}, {num_envs}"
+        )
+    iters = max(1, math.ceil(frames / batch))
+    record = {
+        "format": RUN_FORMAT,
+        "algorithm": algorithm,
+        "task": config,
+        "seed": seed,
+        "frames_per_batch": batch,
+        "num_envs": num_envs,
+        "iterations": iters,
+    }
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    experiment = build_experiment(record, out, iters, loggers)
+    # our own record of the run, beside BenchMARL's config.pkl, which we never load
+    atomic_write_text(Path(experiment.folder_name) / RUN_FILE, json.dumps(record, indent=2) + "\n")
     say(
-        f"BenchMARL MAPPO on stagrl/swarm {task.config}: {iters} iterations x {batch} frames "
-        f"({num_envs} envs), torch threads={torch.get_num_threads()}"
+        f"BenchMARL {algorithm} on stagrl/swarm {config}: {iters} iterations x {batch} "
+        f"frames ({num_envs} envs), torch threads={torch.get_num_threads()}"
     )
     t0 = time.perf_counter()
     experiment.run()
     train_s = time.perf_counter() - t0
     say(f"trained {experiment.total_frames} frames in {train_s / 60:.1f} min; evaluating")
     t1 = time.perf_counter()
-    metrics = evaluate_policy(experiment.policy, task.config, episodes=eval_episodes)
+    metrics = evaluate_policy(experiment.policy, config, episodes=eval_episodes)
     sampled = evaluate_policy(
-        experiment.policy, task.config, episodes=eval_episodes, deterministic=False
+        experiment.policy, config, episodes=eval_episodes, deterministic=False
     )
     result = {
-        "algorithm": "benchmarl-mappo",
-        "task": task.config,
+        "algorithm": f"benchmarl-{algorithm}",
+        "task": config,
         "seed": seed,
         "frames": int(experiment.total_frames),
         "iterations": iters,
         "frames_per_batch": batch,
         "num_envs": num_envs,
+        "loggers": loggers,
         "train_minutes": train_s / 60,
         "eval_minutes": (time.perf_counter() - t1) / 60,
         "eval_episodes": eval_episodes,
@@ -366,9 +468,14 @@ def train_mappo(
         "metrics": metrics,
         "metrics_sampled": sampled,
     }
-    (out / "result.json").write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "result.json", json.dumps(result, indent=2) + "\n")
     _say_metrics(say, eval_episodes, metrics, sampled)
     return result
+
+
+def train_mappo(task_config: dict[str, Any], out: Path, frames: int, **kwargs: Any):
+    """:func:`train` with BenchMARL's MAPPO."""
+    return train(task_config, out, frames, algorithm="mappo", **kwargs)
 
 
 def _say_metrics(say, episodes: int, argmax: dict, sampled: dict) -> None:
@@ -380,33 +487,65 @@ def _say_metrics(say, episodes: int, argmax: dict, sampled: dict) -> None:
         )
 
 
+def load_checkpoint(checkpoint: Path):
+    """BenchMARL's ``Experiment`` of a :func:`train` run, rebuilt from the run's own
+    :data:`RUN_FILE` (two folders above the checkpoint) with its weights loaded by
+    ``torch.load(weights_only=True)``: nothing in the folder is unpickled, so a
+    ``config.pkl`` written by anyone else (BenchMARL's ``reload_from_file`` would
+    unpickle it) is never read. Raises ``ValueError`` (one line) on anything else."""
+    import tempfile
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise ValueError(f"checkpoint {checkpoint} does not exist")
+    run_file = checkpoint.parent.parent / RUN_FILE
+    if not run_file.is_file():
+        raise ValueError(
+            f"{checkpoint} is not in a stagrl benchmarl run folder (no ../../{RUN_FILE}); "
+            "BenchMARL's config.pkl is never loaded (unpickling it could run code)"
+        )
+    try:
+        record = json.loads(run_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{run_file} is not valid JSON: {err}") from None
+    record = check_run_record(record, str(run_file))
+    try:
+        state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many types on foreign or damaged files
+        raise ValueError(
+            f"{checkpoint} is not a loadable checkpoint: {type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''}"
+        ) from None
+    with tempfile.TemporaryDirectory(prefix="stagrl-benchmarl-") as tmp:
+        experiment = build_experiment(record, Path(tmp), 1, loggers=[], evaluation=False)
+        try:
+            experiment.load_state_dict(state)
+        except (KeyError, TypeError, RuntimeError, ValueError, AttributeError) as err:
+            raise ValueError(
+                f"{checkpoint} does not fit the run of {run_file}: {type(err).__name__}: "
+                f"{str(err).splitlines()[0] if str(err) else ''}"
+            ) from None
+    return experiment, record
+
+
 def evaluate_checkpoint(
     checkpoint: Path,
     out: Path,
     eval_episodes: int = 500,
     print_fn: Callable[[str], None] | None = print,
 ) -> dict[str, Any]:
-    """Reload a BenchMARL checkpoint of a :func:`train_mappo` run
-    (``Experiment.reload_from_file``: the run's ``config.pkl`` two folders up) and score its
-    policy on the held-out seeds, argmax and sampled; writes ``out/eval.json``."""
-    from benchmarl.experiment import Experiment
-
-    register()
+    """Score the policy of a :func:`train` checkpoint (rebuilt by :func:`load_checkpoint`)
+    on the held-out seeds, argmax and sampled; writes ``out/eval.json``."""
     say = print_fn if print_fn is not None else (lambda _line: None)
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise ValueError(f"checkpoint {checkpoint} does not exist")
-    if not (checkpoint.parent.parent / "config.pkl").is_file():
-        raise ValueError(f"{checkpoint} is not in a BenchMARL run folder (no ../../config.pkl)")
-    experiment = Experiment.reload_from_file(str(checkpoint))
-    task_config = experiment.task.config
+    experiment, record = load_checkpoint(checkpoint)
+    task_config = record["task"]
     t1 = time.perf_counter()
     metrics = evaluate_policy(experiment.policy, task_config, episodes=eval_episodes)
     sampled = evaluate_policy(
         experiment.policy, task_config, episodes=eval_episodes, deterministic=False
     )
     result = {
-        "algorithm": "benchmarl-mappo",
+        "algorithm": f"benchmarl-{record['algorithm']}",
         "checkpoint": str(checkpoint),
         "task": task_config,
         "frames": int(experiment.total_frames),
@@ -418,6 +557,6 @@ def evaluate_checkpoint(
         "metrics_sampled": sampled,
     }
     Path(out).mkdir(parents=True, exist_ok=True)
-    (Path(out) / "eval.json").write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(Path(out) / "eval.json", json.dumps(result, indent=2) + "\n")
     _say_metrics(say, eval_episodes, metrics, sampled)
     return result
