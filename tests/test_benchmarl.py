@@ -188,3 +188,32 @@ def test_cli_bad_input_is_one_line(
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert err.startswith("stagrl: error: ") and needle in err
+
+
+def test_benchmarls_own_command_finds_the_type_checked_task() -> None:
+    """What ``python -m benchmarl.run task=stagrl/swarm algorithm=...`` composes: the task
+    yaml found through the hydra search-path plugin, its overrides type-checked by our
+    ``TaskConfig`` (no "loaded without type checks" warning)."""
+    import benchmarl.run  # noqa: F401  (a BenchMARL app: the plugin acts only there)
+    from benchmarl.hydra_config import load_task_config_from_hydra
+    from hydra import compose, initialize_config_module
+    from hydra.errors import ConfigCompositionException
+    from omegaconf.errors import ValidationError
+
+    def task_of(*overrides: str):
+        with initialize_config_module("benchmarl.conf", version_base=None):
+            cfg = compose("config", overrides=["task=stagrl/swarm", "algorithm=qmix", *overrides])
+        return load_task_config_from_hydra(cfg.task, "stagrl/swarm")
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        task = task_of("task.num_agents=4", "task.max_obs_tasks=8")
+    assert not [w for w in caught if "type checks" in str(w.message)]
+    assert isinstance(task, bm.StagrlClass)
+    assert task.config == {**bm.TaskConfig().__dict__, "num_agents": 4, "max_obs_tasks": 8}
+    with pytest.raises((ConfigCompositionException, ValidationError)):
+        task_of("task.num_agents=many")  # the schema's int | None
+    with pytest.raises(ConfigCompositionException):
+        task_of("task.nosuch=1")  # unknown key
+    with pytest.raises(ValueError, match="max_obs_tasks must be a positive integer"):
+        task_of("task.max_obs_tasks=0")
