@@ -147,7 +147,7 @@ def test_caps_are_padding_and_counted() -> None:
 
 
 def test_bad_actions_and_arguments() -> None:
-    env = SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=4)
+    env = SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=4, strict=True)
     td = env.reset()
     mask = td.get((GROUP, "action_mask"))
     banned = (~mask).nonzero()
@@ -157,9 +157,11 @@ def test_bad_actions_and_arguments() -> None:
     actions[ei, ai] = act
     with pytest.raises(ValueError, match="masked out"):
         env.step(td.set((GROUP, "action"), actions))
-    for bad in (torch.full_like(actions, -1), torch.full_like(actions, 5)):
-        with pytest.raises(ValueError, match="masked out"):
-            env.step(td.set((GROUP, "action"), bad))
+    for strict in (True, False):
+        env.strict = strict
+        for bad in (torch.full_like(actions, -1), torch.full_like(actions, 5)):
+            with pytest.raises(ValueError, match="out of range"):
+                env.step(td.set((GROUP, "action"), bad))
     with pytest.raises(ValueError, match="reset together"):
         env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))
     for kwargs, needle in (
@@ -178,3 +180,73 @@ def test_make_env_torchrl() -> None:
     env = make_env("paper-n30-l0.6", num_envs=2, backend="torchrl", max_obs_tasks=4)
     assert isinstance(env, SwarmTorchRLEnv) and env.batch_size == torch.Size([2])
     assert env.cfg.num_agents == 30 and env.cfg.arrival_rate == 0.6
+
+
+def test_masked_out_actions_are_the_no_op_by_default() -> None:
+    """A committed agent's action or an empty slot plays as 0, step for step."""
+    env = SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=4, seed=3)
+    ref = SwarmTorchRLEnv(DENSE, num_envs=2, max_obs_tasks=4, seed=3)
+    td, want = env.reset(), ref.reset()
+    gen = torch.Generator().manual_seed(0)
+    replaced = 0
+    for _ in range(DENSE.horizon):
+        actions = torch.randint(0, 5, (2, DENSE.num_agents), generator=gen)  # [E, N]
+        allowed = td.get((GROUP, "action_mask")).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        replaced += int((~allowed & (actions > 0)).sum())
+        td = env.step(td.set((GROUP, "action"), actions)).get("next")
+        legal = torch.where(allowed, actions, 0)
+        want = ref.step(want.set((GROUP, "action"), legal)).get("next")
+        assert (td == want).all()
+    assert replaced > 0
+
+
+def _small_env() -> SwarmTorchRLEnv:
+    return SwarmTorchRLEnv(
+        SMALL.replace(horizon=15), num_envs=2, max_obs_tasks=4, max_global_tasks=8
+    )
+
+
+@pytest.mark.parametrize("action_mask", [False, True])
+def test_torchrls_random_collector_across_episode_ends(action_mask: bool) -> None:
+    """TorchRL's ``SyncDataCollector(env, policy=None)`` (its random policy), with and
+    without the ``ActionMask`` transform, over three episodes."""
+    from torchrl.collectors import SyncDataCollector
+    from torchrl.envs import ActionMask, TransformedEnv
+
+    env = _small_env()
+    if action_mask:
+        env = TransformedEnv(env, ActionMask((GROUP, "action"), (GROUP, "action_mask")))
+    collector = SyncDataCollector(env, policy=None, frames_per_batch=20, total_frames=90)
+    batches = list(collector)
+    collector.shutdown()
+    done = sum(int(b.get(("next", "done")).sum()) for b in batches)
+    assert sum(b.numel() for b in batches) >= 90 and done == 2 * 3  # 2 envs x 3 episodes
+    # its draws ignore the mask (with the transform too): a strict env refuses them
+    strict = _small_env()
+    strict.strict = True
+    if action_mask:
+        strict = TransformedEnv(strict, ActionMask((GROUP, "action"), (GROUP, "action_mask")))
+    collector = SyncDataCollector(strict, policy=None, frames_per_batch=20, total_frames=90)
+    with pytest.raises(ValueError, match="masked out"):
+        list(collector)
+    collector.shutdown()
+
+
+def test_torchrls_multi_sync_collector_across_episode_ends(monkeypatch) -> None:
+    """``MultiSyncDataCollector`` over two worker processes, random policy, episode ends."""
+    import multiprocessing
+
+    import torchrl.collectors._multi_base as multi_base
+    from torchrl.collectors import MultiSyncDataCollector
+
+    # forked workers (TorchRL's default is spawn, seconds of imports per worker)
+    fork = multiprocessing.get_context("fork")
+    monkeypatch.setattr(multi_base, "_get_mp_ctx", lambda start_method=None: fork)
+    collector = MultiSyncDataCollector(
+        [_small_env, _small_env], policy=None, frames_per_batch=40, total_frames=160
+    )
+    try:
+        done = sum(int(b.get(("next", "done")).sum()) for b in collector)
+    finally:
+        collector.shutdown()
+    assert done >= 4  # each worker's 2 envs ended at least one episode

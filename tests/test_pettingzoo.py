@@ -140,8 +140,8 @@ def test_dropped_counter_under_a_tiny_cap() -> None:
     assert capped.env.metrics.sums["dropped"][0] == total
 
 
-def test_masked_out_actions_raise() -> None:
-    env = parallel_env(DENSE, max_obs_tasks=4, seed=0)
+def test_masked_out_actions_raise_when_strict() -> None:
+    env = parallel_env(DENSE, max_obs_tasks=4, seed=0, strict=True)
     obs, _ = env.reset(seed=0)
     rng = np.random.default_rng(0)
     found = False
@@ -169,7 +169,7 @@ def test_masked_out_actions_raise() -> None:
 
 
 def test_committed_agent_may_only_idle() -> None:
-    env = parallel_env(DENSE, max_obs_tasks=4, seed=0)
+    env = parallel_env(DENSE, max_obs_tasks=4, seed=0, strict=True)
     obs, infos = env.reset(seed=0)
     while env.agents:
         busy = [a for a in env.agents if not infos[a]["free"]]
@@ -183,6 +183,27 @@ def test_committed_agent_may_only_idle() -> None:
     assert infos[agent]["target"] >= 0
     with pytest.raises(ValueError, match="committed"):
         env.step({**dict.fromkeys(env.agents, 0), agent: 1})
+
+
+def test_masked_out_actions_are_the_no_op_by_default() -> None:
+    """A forbidden action (a committed agent's choice, an empty slot) plays as 0."""
+    env = parallel_env(DENSE, max_obs_tasks=4, seed=0)
+    ref = parallel_env(DENSE, max_obs_tasks=4, seed=0)
+    obs, _ = env.reset(seed=3)
+    ref.reset(seed=3)
+    rng = np.random.default_rng(0)
+    replaced = 0
+    while env.agents:
+        actions = {a: int(rng.integers(0, 5)) for a in env.agents}  # ignores the mask
+        legal = {a: act if obs[a]["action_mask"][act] else 0 for a, act in actions.items()}
+        replaced += sum(legal[a] != actions[a] for a in actions)
+        step, want = env.step(actions), ref.step(legal)
+        assert data_equivalence(step, want)
+        obs = step[0]
+    assert replaced > 0
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="out of range"):
+        env.step({**dict.fromkeys(env.agents, 0), "uav_0": 5})
 
 
 def test_unmasked_space_sampling_is_legal() -> None:
@@ -200,7 +221,7 @@ def test_bad_arguments_and_render() -> None:
     with pytest.raises(ValueError, match="max_obs_tasks"):
         parallel_env(SMALL, max_obs_tasks=0)
     with pytest.raises(ValueError, match="render_mode"):
-        parallel_env(SMALL, render_mode="human")
+        parallel_env(SMALL, render_mode="window")
     env = parallel_env(SMALL, max_obs_tasks=4, seed=0, render_mode="rgb_array")
     env.reset(seed=0)
     env.step(dict.fromkeys(env.agents, 0))
@@ -313,3 +334,36 @@ def test_pettingzoo_env_to_vec_env_whole_episode_with_masked_random_actions() ->
         actions = np.array([vec.action_space.sample() for _ in range(n)])
         assert all(info["action_mask"][act] for info, act in zip(infos, actions, strict=True))
         obs, rewards, terms, truncs, infos = vec.step(actions)
+
+
+# ----------------------------------------------------------------------------- AEC, TorchRL
+def test_aec_constructors_pass_api_and_render_tests() -> None:
+    from pettingzoo.test import api_test, render_test
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+    from stagrl.env import pettingzoo as pz
+
+    assert isinstance(pz.env(config=SMALL, max_obs_tasks=8), OrderEnforcingWrapper)
+    assert not isinstance(pz.raw_env(config=SMALL, max_obs_tasks=8), OrderEnforcingWrapper)
+    api_test(pz.env(config=SMALL, max_obs_tasks=8, seed=0), num_cycles=SMALL.horizon + 5)
+    tiny = ScenarioConfig(num_agents=2, arrival_rate=0.3, horizon=10)
+    render_test(
+        lambda render_mode=None: pz.env(config=tiny, max_obs_tasks=4, render_mode=render_mode)
+    )
+    human = parallel_env(tiny, max_obs_tasks=4, seed=0, render_mode="human")
+    human.reset(seed=0)
+    assert human.render() is None  # no display here: nothing shown
+    human.close()
+
+
+def test_torchrl_pettingzoo_wrapper_random_play_across_an_episode_end() -> None:
+    """TorchRL's own wrapper and random policy (which ignores the mask) play as they come."""
+    from torchrl.envs import PettingZooWrapper
+    from torchrl.envs.utils import check_env_specs
+
+    tiny = ScenarioConfig(num_agents=3, arrival_rate=1.0, horizon=12, obs_radius=1500.0)
+    env = PettingZooWrapper(parallel_env(tiny, max_obs_tasks=4, seed=0), use_mask=True)
+    check_env_specs(env)
+    rollout = env.rollout(2 * tiny.horizon + 3, break_when_any_done=False)
+    assert rollout.batch_size == (2 * tiny.horizon + 3,)
+    assert int(rollout.get(("next", "done")).sum()) == 2  # two episode ends, reset after each

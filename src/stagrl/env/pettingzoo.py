@@ -43,13 +43,17 @@ ranges) widened by ``BOUND_SLACK`` to absorb float32 rounding.
 
 Action mask: a *free* agent (no committed task) may take 0 or any slot it observes; a
 *committed* agent (travelling to or serving a task) has only 0 allowed, because the env
-ignores its choice until the task completes or disappears. Any action the mask forbids is
-a ``ValueError``. ``sample()`` without a mask is always legal: in ``"dict"`` mode each agent
-has its own space, which draws among the actions that agent's current mask allows (so
-unmasked random play, as in PettingZoo's seed test, is legal); in ``"box"`` mode one space
-object serves every agent (as a vectorised env's single ``action_space`` does), and it
-draws among the actions allowed to *every* live agent (0 always is). Masked random play
-passes each agent's own mask: ``space.sample(mask=infos[agent]["action_mask"])``.
+ignores its choice until the task completes or disappears. An action the mask forbids is
+the no-op 0 (as the wrapped env ignores a committed agent's choice), so libraries that
+sample without the mask (TorchRL's ``PettingZooWrapper`` random play) run as they come;
+``strict=True`` makes it a ``ValueError`` (for debugging a policy). An action outside
+``[0, K]`` or not an integer always is one. ``sample()`` without a mask is always legal:
+in ``"dict"`` mode each agent has its own space, which draws among the actions that
+agent's current mask allows (so unmasked random play, as in PettingZoo's seed test, is
+legal); in ``"box"`` mode one space object serves every agent (as a vectorised env's
+single ``action_space`` does), and it draws among the actions allowed to *every* live
+agent (0 always is). Masked random play passes each agent's own mask:
+``space.sample(mask=infos[agent]["action_mask"])``.
 
 Infos (per agent, the same flat keys at every step, numeric scalars only, so TorchRL's
 ``PettingZooWrapper`` and PettingZoo's seed test can read and compare them):
@@ -60,6 +64,13 @@ as floats, the episode so far; a metric that is undefined so far (TCR before any
 completed or expired, ART before any completion) is :data:`stagrl.env.metrics.UNDEFINED`
 (-1.0, never NaN: it compares equal to itself). In ``"box"`` mode the infos also hold
 ``action_mask`` (``int8 [K + 1]`` array).
+
+Constructors: :func:`parallel_env` (this ``ParallelEnv``), :func:`raw_env` (the AEC view,
+PettingZoo's ``parallel_to_aec`` conversion, agents acting in turn within a step) and
+:func:`env` (``raw_env`` with PettingZoo's order-enforcing wrapper), all with the same
+arguments. ``render_mode``: ``"rgb_array"`` (``render()`` returns the frame) or
+``"human"`` (shows it in a matplotlib window where an interactive backend exists, else
+nothing; ``render()`` returns ``None``).
 
 Seeding: ``reset(seed=s)`` starts the episode that ``SwarmEnv.reset(seed=s)`` starts (same
 seed, identical episode); ``reset()`` without a seed moves on to the next seed.
@@ -73,7 +84,9 @@ import gymnasium
 import numpy as np
 import torch
 from gymnasium import spaces
-from pettingzoo import ParallelEnv
+from pettingzoo import AECEnv, ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from stagrl.config import ScenarioConfig
 from stagrl.env import flat
@@ -81,10 +94,20 @@ from stagrl.env.flat import BOUND_SLACK, SLOT_FEATURES
 from stagrl.env.metrics import flat_episode_info
 from stagrl.env.swarm_env import SwarmEnv
 
-RENDER_MODES = ("rgb_array",)
+RENDER_MODES = ("rgb_array", "human")
+# matplotlib backends without a window: "human" rendering draws nothing there
+HEADLESS_BACKENDS = ("agg", "pdf", "pgf", "ps", "svg", "cairo", "template")
 OBSERVATION_MODES = ("dict", "box")
 
-__all__ = ["BOUND_SLACK", "OBSERVATION_MODES", "SLOT_FEATURES", "SwarmParallelEnv", "parallel_env"]
+__all__ = [
+    "BOUND_SLACK",
+    "OBSERVATION_MODES",
+    "SLOT_FEATURES",
+    "SwarmParallelEnv",
+    "env",
+    "parallel_env",
+    "raw_env",
+]
 
 
 class _MaskedDiscrete(spaces.Discrete):
@@ -118,6 +141,7 @@ class SwarmParallelEnv(ParallelEnv):
         seed: int | None = None,
         render_mode: str | None = None,
         observation: str = "dict",
+        strict: bool = False,
     ) -> None:
         if (
             not isinstance(max_obs_tasks, int)
@@ -140,6 +164,7 @@ class SwarmParallelEnv(ParallelEnv):
         self.max_obs_tasks = max_obs_tasks
         self.render_mode = render_mode
         self.observation_mode = observation
+        self.strict = bool(strict)
         if seed is None:  # unseeded: an arbitrary episode sequence, as in gymnasium
             seed = int(np.random.SeedSequence().generate_state(1)[0] >> 1)
         self.env = SwarmEnv(self.cfg, num_envs=1, seed=int(seed))
@@ -170,6 +195,7 @@ class SwarmParallelEnv(ParallelEnv):
         self._flat: np.ndarray | None = None  # [N, obs_dim] last observations
         self._mask: np.ndarray | None = None  # [N, K + 1] int8 last action masks
         self._renderer = None
+        self._window = None  # matplotlib figure of "human" rendering
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> spaces.Space:
@@ -238,10 +264,14 @@ class SwarmParallelEnv(ParallelEnv):
                     f"got {act!r} (dtype {a.dtype}, shape {a.shape})"
                 )
             i, a = self._index[agent], int(a)
-            if not (0 <= a <= self.max_obs_tasks and self._mask[i, a]):
-                allowed = np.flatnonzero(self._mask[i]).tolist()
-                why = "" if len(allowed) > 1 else " (agent is committed or sees no task)"
-                raise ValueError(f"action {a} of {agent} is masked out: allowed {allowed}{why}")
+            if not 0 <= a <= self.max_obs_tasks:
+                raise ValueError(f"action {a} of {agent} is out of range [0, {self.max_obs_tasks}]")
+            if not self._mask[i, a]:
+                if self.strict:
+                    allowed = np.flatnonzero(self._mask[i]).tolist()
+                    why = "" if len(allowed) > 1 else " (agent is committed or sees no task)"
+                    raise ValueError(f"action {a} of {agent} is masked out: allowed {allowed}{why}")
+                a = 0  # ignored, as SwarmEnv ignores a committed agent's choice (eq. 3)
             joint[i] = a
         return joint
 
@@ -285,7 +315,8 @@ class SwarmParallelEnv(ParallelEnv):
         return self._flat.reshape(-1).copy()
 
     def render(self) -> np.ndarray | None:
-        """``[H, W, 3]`` uint8 frame of the current state in ``"rgb_array"`` mode."""
+        """``[H, W, 3]`` uint8 frame of the current state in ``"rgb_array"`` mode; in
+        ``"human"`` mode the frame in a window (if there is a display) and ``None``."""
         if self.render_mode is None:
             gymnasium.logger.warn(
                 "render() called without a render_mode; pass "
@@ -294,16 +325,40 @@ class SwarmParallelEnv(ParallelEnv):
             return None
         if self._flat is None:
             raise RuntimeError("call reset() before render()")
+        if self.render_mode == "human":
+            self._show()
+            return None
+        return self._frame()
+
+    def _frame(self) -> np.ndarray:
         if self._renderer is None:
             from stagrl.env.render import FrameRenderer
 
             self._renderer = FrameRenderer(self.cfg)
         return self._renderer.draw(self.env, 0)
 
+    def _show(self) -> None:
+        import matplotlib
+
+        if matplotlib.get_backend().lower() in HEADLESS_BACKENDS:
+            return  # no display: nothing to show
+        import matplotlib.pyplot as plt
+
+        if self._window is None:
+            self._window = plt.figure("stagrl swarm")
+        self._window.clf()
+        self._window.figimage(self._frame())
+        plt.pause(1 / self.metadata["render_fps"])
+
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._window is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._window)
+            self._window = None
 
 
 def parallel_env(
@@ -312,6 +367,7 @@ def parallel_env(
     seed: int | None = None,
     render_mode: str | None = None,
     observation: str = "dict",
+    strict: bool = False,
 ) -> SwarmParallelEnv:
     """The swarm scenario ``config`` (default :class:`ScenarioConfig`) as a PettingZoo
     ``ParallelEnv``.
@@ -320,9 +376,10 @@ def parallel_env(
     ``config.replace(max_obs_tasks=K)`` (whatever cap ``config`` had), so it keeps each
     agent's K nearest observed tasks and counts the rest. ``seed`` is the first episode's seed when
     ``reset()`` is called without one (``None``: an arbitrary one). ``render_mode`` is
-    ``None`` or ``"rgb_array"``. ``observation`` is ``"dict"`` (observation and action mask
-    in one ``Dict``) or ``"box"`` (flat ``Box`` observation, action mask in the infos, one
-    action space for all agents), see the module docstring.
+    ``None``, ``"rgb_array"`` or ``"human"``. ``observation`` is ``"dict"`` (observation and
+    action mask in one ``Dict``) or ``"box"`` (flat ``Box`` observation, action mask in the
+    infos, one action space for all agents), see the module docstring. ``strict``: a
+    masked-out action is a ``ValueError`` instead of the no-op 0.
     """
     return SwarmParallelEnv(
         config,
@@ -330,4 +387,17 @@ def parallel_env(
         seed=seed,
         render_mode=render_mode,
         observation=observation,
+        strict=strict,
     )
+
+
+def raw_env(**kwargs) -> AECEnv:
+    """The AEC view of :func:`parallel_env` (same arguments): PettingZoo's
+    ``parallel_to_aec`` conversion, without the order-enforcing wrapper."""
+    return parallel_to_aec_wrapper(parallel_env(**kwargs))
+
+
+def env(**kwargs) -> AECEnv:
+    """:func:`raw_env` in PettingZoo's ``OrderEnforcingWrapper`` (same arguments), the
+    ``env()`` constructor of PettingZoo's own environments."""
+    return OrderEnforcingWrapper(raw_env(**kwargs))

@@ -32,7 +32,12 @@ key                                   shape / dtype     meaning
 ====================================  ================  =========================================
 
 The action spec's mask is updated at every step, so ``env.rand_step()`` and
-``check_env_specs`` draw only allowed actions; a forbidden action is a ``ValueError``.
+``check_env_specs`` draw only allowed actions. An action the mask forbids (a committed
+agent's choice, or a slot with no task) is the no-op 0, as :class:`SwarmEnv` ignores a
+committed agent's action: collectors and policies that do not read the mask (TorchRL's
+random ``SyncDataCollector(env, policy=None)``, a policy that reads a stale spec) run as
+they come. ``strict=True`` makes it a ``ValueError`` instead; an action outside
+``[0, K]`` always is.
 
 Episodes and seeds: all E envs share the horizon, so they are done, and reset, together;
 a partial ``"_reset"`` (some envs only) is a ``ValueError``. ``set_seed(s)`` (or
@@ -70,6 +75,8 @@ class SwarmTorchRLEnv(EnvBase):
         max_global_tasks: A, global task slots in ``"state"``.
         seed: the first reset's episode seed (env e plays ``seed + e``).
         device: only ``"cpu"`` (the simulator runs on the CPU).
+        strict: a masked-out action is a ``ValueError`` (for debugging a policy) instead
+            of the no-op 0.
     """
 
     batch_locked = True
@@ -82,6 +89,7 @@ class SwarmTorchRLEnv(EnvBase):
         max_global_tasks: int = 128,
         seed: int = 0,
         device: str | torch.device = "cpu",
+        strict: bool = False,
     ) -> None:
         for name, value in (
             ("num_envs", num_envs),
@@ -103,6 +111,7 @@ class SwarmTorchRLEnv(EnvBase):
         self.num_agents = self.cfg.num_agents
         self.max_obs_tasks = max_obs_tasks
         self.max_global_tasks = max_global_tasks
+        self.strict = bool(strict)
         self.group_map = {GROUP: [f"uav_{i}" for i in range(self.num_agents)]}
         self.sim = SwarmEnv(self.cfg, num_envs=num_envs, seed=seed)
         self._make_specs()
@@ -182,14 +191,25 @@ class SwarmTorchRLEnv(EnvBase):
                 f"('{GROUP}', 'action') must have shape {[self.num_envs, self.num_agents]} "
                 f"(categorical indices), got {list(actions.shape)}"
             )
-        allowed = self._mask.gather(-1, actions.clamp(0, self.max_obs_tasks).unsqueeze(-1))
-        bad = ~allowed.squeeze(-1) | (actions < 0) | (actions > self.max_obs_tasks)  # [E, N]
-        if bool(bad.any()):
-            ei, ai = (int(v) for v in bad.nonzero()[0])
-            ok = self._mask[ei, ai].nonzero().flatten().tolist()
+        out_of_range = (actions < 0) | (actions > self.max_obs_tasks)  # [E, N]
+        if bool(out_of_range.any()):
+            ei, ai = (int(v) for v in out_of_range.nonzero()[0])
             raise ValueError(
-                f"action {int(actions[ei, ai])} of env {ei} agent {ai} is masked out: allowed {ok}"
+                f"action {int(actions[ei, ai])} of env {ei} agent {ai} is out of range "
+                f"[0, {self.max_obs_tasks}]"
             )
+        allowed = self._mask.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # [E, N]
+        if not bool(allowed.all()):
+            if self.strict:
+                ei, ai = (int(v) for v in (~allowed).nonzero()[0])
+                ok = self._mask[ei, ai].nonzero().flatten().tolist()
+                raise ValueError(
+                    f"action {int(actions[ei, ai])} of env {ei} agent {ai} is masked out: "
+                    f"allowed {ok}"
+                )
+            # a committed agent's choice is ignored by SwarmEnv; a free agent's choice of
+            # an empty slot becomes idle: both are the no-op 0 (eq. 3)
+            actions = torch.where(allowed, actions, torch.zeros_like(actions))
         obs, reward, done, info = self.sim.step(actions)
         out = self._observation(obs, info["dropped_obs_tasks"].float())
         out.set((GROUP, "reward"), reward.unsqueeze(-1))  # [E, N, 1]
