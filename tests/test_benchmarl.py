@@ -179,6 +179,11 @@ def test_crafted_checkpoint_is_refused(tmp_path: Path, capsys: pytest.CaptureFix
         (["--algorithm", "maddpg"], "--algorithm must be a discrete-action BenchMARL"),
         (["--algorithm", "nope"], "--algorithm must be a discrete-action BenchMARL"),
         (["--loggers", "nope"], "unknown logger 'nope'"),
+        (["--experiment", "save_folder=x"], "--experiment save_folder: not an ExperimentConfig"),
+        (["--experiment", "nosuch=1"], "--experiment nosuch: not an ExperimentConfig"),
+        (["--experiment", "lr=fast"], "--experiment lr='fast': expected float"),
+        (["--experiment", "off_policy_n_optimizer_steps=1.5"], "expected int, as the default 1000"),
+        (["--experiment", "lr"], "--experiment expects key=value"),
     ],
 )
 def test_cli_bad_input_is_one_line(

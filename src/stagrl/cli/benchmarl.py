@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_out_dir
+from stagrl.cli.common import check_out_dir, parse_set
 
 
 def add_parser(sub: Any) -> None:
@@ -55,6 +55,14 @@ def add_parser(sub: Any) -> None:
     bm.add_argument(
         "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"
     )
+    bm.add_argument(
+        "--experiment",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides of BenchMARL's ExperimentConfig, e.g. off_policy_n_optimizer_steps=100 "
+        "lr=3e-4",
+    )
     bm.add_argument("--seed", type=int, default=0, metavar="S", help="training seed")
     bm.add_argument(
         "--evaluate-checkpoint",
@@ -71,6 +79,7 @@ def run(args: argparse.Namespace) -> int:
     if importlib.util.find_spec("benchmarl") is None:
         raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
     from stagrl.experiments.benchmarl import (
+        check_experiment_overrides,
         check_loggers,
         discrete_algorithms,
         evaluate_checkpoint,
@@ -91,6 +100,11 @@ def run(args: argparse.Namespace) -> int:
             f"{discrete_algorithms()}, got {args.algorithm!r}"
         )
     check_loggers(args.loggers)
+    try:
+        overrides = parse_set(args.experiment)
+    except ValueError as err:  # parse_set speaks of --set
+        raise ValueError(str(err).replace("--set", "--experiment")) from None
+    experiment = check_experiment_overrides(overrides)
     check_out_dir(args.out)
     if args.evaluate_checkpoint is not None:
         evaluate_checkpoint(args.evaluate_checkpoint, args.out, eval_episodes=args.eval_episodes)
@@ -110,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
         frames=args.frames,
         algorithm=args.algorithm,
         loggers=tuple(args.loggers),
+        experiment=experiment,
         num_envs=args.num_envs,
         eval_episodes=args.eval_episodes,
         seed=args.seed,

@@ -60,6 +60,16 @@ TASK_YAML = HYDRA_CONF / "task" / "stagrl" / "swarm.yaml"
 RUN_FILE = "stagrl-run.json"  # our JSON record of a run, beside BenchMARL's config.pkl
 RUN_FORMAT = "stagrl-benchmarl-run-v1"
 # BenchMARL's loggers (torchrl.record.loggers) and the package each needs
+# ExperimentConfig fields build_experiment sets (devices, batches, budget, output, checkpoints)
+OWN_EXPERIMENT_KEYS = frozenset(
+    {
+        "sampling_device", "train_device", "buffer_device", "max_n_iters", "max_n_frames",
+        "on_policy_collected_frames_per_batch", "off_policy_collected_frames_per_batch",
+        "on_policy_n_envs_per_worker", "off_policy_n_envs_per_worker", "loggers",
+        "create_json", "save_folder", "restore_file", "restore_map_location",
+        "checkpoint_interval", "checkpoint_at_end", "exclude_buffer_from_checkpoint", "render",
+    }
+)  # fmt: skip
 LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
 ENV_NAME = "stagrl"
 SWARM_MODULE = f"benchmarl.environments.{ENV_NAME}.swarm"
@@ -337,7 +347,38 @@ def check_run_record(record: Any, where: str) -> dict[str, Any]:
         if not is_int(record[key]) or (key != "seed" and record[key] <= 0):
             raise ValueError(f"{where}: {key} must be a positive integer, got {record[key]!r}")
     scenario_of(record["task"])  # types and ranges of the task config
+    check_experiment_overrides(record.get("experiment", {}))
     return record
+
+
+def check_experiment_overrides(overrides: Any) -> dict[str, Any]:
+    """``overrides`` if it maps fields of BenchMARL's ``ExperimentConfig`` (except the
+    ones this module sets itself, :data:`OWN_EXPERIMENT_KEYS`) to JSON scalars of the
+    field's type (an int where a float is wanted is fine)."""
+    from benchmarl.experiment import ExperimentConfig
+
+    if not isinstance(overrides, dict):
+        raise ValueError(f"experiment overrides must be a mapping, got {overrides!r}")
+    defaults = ExperimentConfig.get_from_yaml()
+    for key, value in overrides.items():
+        if key in OWN_EXPERIMENT_KEYS or not hasattr(defaults, key):
+            raise ValueError(
+                f"--experiment {key}: not an ExperimentConfig field that stagrl benchmarl "
+                f"lets you set (it sets {sorted(OWN_EXPERIMENT_KEYS)} itself)"
+            )
+        default = getattr(defaults, key)
+        ok = isinstance(value, bool) if isinstance(default, bool) else None
+        if ok is None and isinstance(default, int | float):
+            ok = is_int(value) if isinstance(default, int) else isinstance(value, int | float)
+            ok = ok and not isinstance(value, bool) and math.isfinite(value)
+        if ok is None:
+            ok = isinstance(value, str | int | float | type(None))
+        if not ok:
+            raise ValueError(
+                f"--experiment {key}={value!r}: expected {type(default).__name__}, "
+                f"as the default {default!r}"
+            )
+    return overrides
 
 
 def build_experiment(
@@ -376,6 +417,8 @@ def build_experiment(
     exp.save_folder = str(save_folder)
     exp.checkpoint_interval = 0
     exp.checkpoint_at_end = True
+    for key, value in record.get("experiment", {}).items():  # the user's overrides
+        setattr(exp, key, value)
     return Experiment(
         task=task,
         algorithm_config=algorithm,
@@ -397,6 +440,7 @@ def train(
     eval_episodes: int = 500,
     seed: int = 0,
     loggers: tuple[str, ...] = ("csv",),
+    experiment: dict[str, Any] | None = None,
     print_fn: Callable[[str], None] | None = print,
 ) -> dict[str, Any]:
     """Train BenchMARL's ``algorithm`` (any of :func:`discrete_algorithms`; its yaml
@@ -405,7 +449,8 @@ def train(
     batches), then score the policy on ``eval_episodes`` held-out episodes. Writes
     BenchMARL's folder (``loggers``' scalars, final checkpoint, and :data:`RUN_FILE`, the
     JSON record that :func:`evaluate_checkpoint` rebuilds the experiment from) and
-    ``result.json`` under ``out``; returns the result."""
+    ``result.json`` under ``out``; returns the result. ``experiment`` overrides fields of
+    BenchMARL's ``ExperimentConfig`` (e.g. ``off_policy_n_optimizer_steps``)."""
     register()
     say = print_fn if print_fn is not None else (lambda _line: None)
     if algorithm not in discrete_algorithms():
@@ -431,6 +476,7 @@ def train(
         "frames_per_batch": batch,
         "num_envs": num_envs,
         "iterations": iters,
+        "experiment": check_experiment_overrides(dict(experiment or {})),
     }
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -459,6 +505,7 @@ def train(
         "frames_per_batch": batch,
         "num_envs": num_envs,
         "loggers": loggers,
+        "experiment_overrides": record["experiment"],
         "train_minutes": train_s / 60,
         "eval_minutes": (time.perf_counter() - t1) / 60,
         "eval_episodes": eval_episodes,
