@@ -69,15 +69,20 @@ def test_log_info_means_over_ended_episodes() -> None:
     assert bm.StagrlClass.log_info(rollout[:, :10]) == {}  # nothing ended yet
 
 
-def test_tiny_mappo_run_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("algorithm", ["mappo", "qmix"])  # on- and off-policy
+def test_tiny_run_end_to_end(
+    algorithm: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     out = tmp_path / "run"
     argv = ["benchmarl", "--out", str(out), "--agents", "4", "--horizon", "50"]
+    argv += ["--algorithm", algorithm, "--experiment", "off_policy_n_optimizer_steps=2"]
     argv += ["--max-obs-tasks", "4", "--max-global-tasks", "16", "--num-envs", "4"]
     argv += ["--frames", "400", "--eval-episodes", "6"]
     assert cli.main(argv) == 0, capsys.readouterr().err
     result = json.loads((out / "result.json").read_text())
     assert result["frames"] == 400 and result["iterations"] == 2
     assert result["eval_episodes"] == 6 and result["eval_seeds"] == [1_000_000, 1_000_005]
+    assert result["algorithm"] == f"benchmarl-{algorithm}"
     assert result["metrics"]["acr"]["n"] == 6 and result["metrics_sampled"]["acr"]["n"] == 6
     said = capsys.readouterr().out
     assert "held-out (6 episodes, argmax)" in said and "held-out (6 episodes, sampled)" in said
