@@ -14,8 +14,9 @@
     stagrl sweep train --seeds S ... --out DIR [--workers W] [--ray ADDRESS] -- TRAIN_ARGS
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
-    stagrl benchmarl --out DIR [--preset NAME] [--agents N] [--rate L] [--horizon T]
-                     [--frames F] [--num-envs E] [--eval-episodes K] [--seed S]
+    stagrl benchmarl --out DIR [--algorithm NAME] [--loggers NAME ...] [--preset NAME]
+                     [--agents N] [--rate L] [--horizon T] [--frames F] [--num-envs E]
+                     [--eval-episodes K] [--seed S] [--experiment KEY=VALUE ...]
                      [--evaluate-checkpoint PT]
 
 One module per command (``stagrl/cli/<command>.py``) holds its ``add_parser(sub)`` and its
