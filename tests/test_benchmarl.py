@@ -78,7 +78,8 @@ def test_tiny_run_end_to_end(
     argv += ["--algorithm", algorithm, "--experiment", "off_policy_n_optimizer_steps=2"]
     argv += ["--max-obs-tasks", "4", "--max-global-tasks", "16", "--num-envs", "4"]
     argv += ["--frames", "400", "--eval-episodes", "6"]
-    assert cli.main(argv) == 0, capsys.readouterr().err
+    loggers = ["csv"] if algorithm == "mappo" else ["csv", "tensorboard"]
+    assert cli.main([*argv, "--loggers", *loggers]) == 0, capsys.readouterr().err
     result = json.loads((out / "result.json").read_text())
     assert result["frames"] == 400 and result["iterations"] == 2
     assert result["eval_episodes"] == 6 and result["eval_seeds"] == [1_000_000, 1_000_005]
@@ -86,6 +87,8 @@ def test_tiny_run_end_to_end(
     assert result["metrics"]["acr"]["n"] == 6 and result["metrics_sampled"]["acr"]["n"] == 6
     said = capsys.readouterr().out
     assert "held-out (6 episodes, argmax)" in said and "held-out (6 episodes, sampled)" in said
+    assert result["loggers"] == loggers
+    assert bool(list(out.glob("*/*/events.out.tfevents.*"))) == ("tensorboard" in loggers)
     scalars = next(out.glob("*/*/scalars"))
     for name in ("collection_episode_tcr", "collection_info_episode_tcr", "eval_episode_tcr"):
         rows = list(csv.reader(open(scalars / f"{name}.csv")))
