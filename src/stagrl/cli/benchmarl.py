@@ -77,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
     import importlib.util
 
     if importlib.util.find_spec("benchmarl") is None:
-        raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
+        raise ValueError(
+            "stagrl benchmarl needs BenchMARL: pip install -e '.[benchmarl]' in a stagrl checkout"
+        )
     from stagrl.experiments.benchmarl import (
         check_experiment_overrides,
         check_loggers,

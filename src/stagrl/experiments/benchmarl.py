@@ -1,6 +1,6 @@
-"""The swarm scenario as a BenchMARL task, and a MAPPO run on it (``stagrl benchmarl``).
+"""The swarm scenario as a BenchMARL task, and BenchMARL runs on it (``stagrl benchmarl``).
 
-BenchMARL (``pip install 'stagrl[benchmarl]'``) keeps its tasks as ``Task`` enums whose
+BenchMARL (``pip install -e '.[benchmarl]'``) keeps its tasks as ``Task`` enums whose
 members are built by a ``TaskClass`` from a config loaded from yaml and type-checked by a
 ``TaskConfig`` dataclass; ``benchmarl.environments`` lists the enums and maps
 ``"env/task"`` names to members. :func:`register` enters ours the same way:
@@ -11,7 +11,7 @@ members are built by a ``TaskClass`` from a config loaded from yaml and type-che
   action mask ``("agents", "action_mask")``, info ``("agents", "info")``, and the global
   ``"state"`` for centralised critics (MAPPO's).
 * :class:`TaskConfig` (``stagrl_swarm_config`` in hydra's ``ConfigStore``), defaults in
-  ``stagrl/data/benchmarl-swarm.yaml``: ``preset`` (a name of :mod:`stagrl.presets`),
+  ``stagrl/data/hydra/task/stagrl/swarm.yaml``: ``preset`` (a name of :mod:`stagrl.presets`),
   optional ``num_agents`` / ``arrival_rate`` / ``horizon`` overrides, ``max_obs_tasks``
   (K) and ``max_global_tasks`` (A).
 
@@ -22,9 +22,17 @@ batch, and :class:`SwarmMetrics` logs ``eval/episode/{tcr,art,acr}`` after each 
 evaluation. Undefined metrics (-1, :data:`stagrl.env.metrics.UNDEFINED`) are left out of
 means.
 
-:func:`train_mappo` runs BenchMARL's MAPPO (its yaml defaults, MLP actor and critic) and
-then :func:`evaluate_policy` scores the final policy on held-out episode seeds with
-argmax actions, the protocol of ``stagrl evaluate`` (seeds 1,000,000 + i).
+:func:`train` runs any discrete-action BenchMARL algorithm (:func:`discrete_algorithms`;
+its yaml defaults, MLP actor and critic; MAPPO by default, ``stagrl benchmarl``) and then
+:func:`evaluate_policy` scores the final policy on held-out episode seeds with argmax
+actions, the protocol of ``stagrl evaluate`` (seeds 1,000,000 + i). Beside BenchMARL's
+``config.pkl`` it writes :data:`RUN_FILE`, a JSON record of the run;
+:func:`load_checkpoint` rebuilds the experiment from that record and loads the weights
+with ``torch.load(weights_only=True)``, so no pickle of a run folder is ever loaded.
+
+BenchMARL's own command (``python -m benchmarl.run task=stagrl/swarm algorithm=...``)
+finds the task through the hydra search-path plugin ``hydra_plugins.stagrl_searchpath``,
+which calls :func:`register` and adds :data:`HYDRA_CONF` (``task/stagrl/swarm.yaml``).
 """
 
 from __future__ import annotations
@@ -191,7 +199,7 @@ class StagrlTask(Task):
 
     def get_from_yaml(self, path: str | None = None) -> TaskClass:
         """The task with the config of ``path`` (default: the shipped
-        ``stagrl/data/benchmarl-swarm.yaml``), type-checked by :class:`TaskConfig`."""
+        ``stagrl/data/hydra/task/stagrl/swarm.yaml``), type-checked by :class:`TaskConfig`."""
         from benchmarl.utils import _read_yaml_config
 
         config = _read_yaml_config(str(TASK_YAML if path is None else path))
