@@ -3,12 +3,13 @@ agents following their allocator, masked actions, seeding."""
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env, data_equivalence
 
 from stagrl import ScenarioConfig, SwarmEnv
-from stagrl.env.gymnasium import SwarmGymEnv
+from stagrl.env.gymnasium import ENV_ID, SwarmGymEnv
 from stagrl.policies import make_policy
 
 SMALL = ScenarioConfig(num_agents=4, arrival_rate=0.6, horizon=30, obs_radius=1500.0)
@@ -21,6 +22,9 @@ def test_gymnasium_env_checker() -> None:
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     env.close()
+    made = gymnasium.make(ENV_ID, config=SMALL, max_obs_tasks=6, render_mode="rgb_array")
+    check_env(made.unwrapped, skip_render_check=False)
+    assert made.unwrapped.others.name == "greedy"
 
 
 def test_others_follow_their_allocator_and_the_agent_its_action() -> None:

@@ -24,6 +24,9 @@ undefined). A masked-out action is the no-op 0, as in the PettingZoo and TorchRL
 (``strict=True``: a ``ValueError``). ``reset(seed=s)`` plays the episode that
 ``SwarmEnv.reset(seed=s)`` starts; ``reset()`` draws the next seed from the env's
 ``np_random`` (so a seeded first reset fixes every later episode).
+
+Importing this module registers the id :data:`ENV_ID` (``gymnasium.make("stagrl/Swarm-v0",
+others="least-slack", max_obs_tasks=16)``, with the constructor's arguments).
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ from stagrl.env import flat
 from stagrl.env.metrics import flat_episode_info
 from stagrl.env.swarm_env import SwarmEnv
 from stagrl.utils import is_int
+
+ENV_ID = "stagrl/Swarm-v0"
 
 
 class SwarmGymEnv(gymnasium.Env):
@@ -160,3 +165,7 @@ class SwarmGymEnv(gymnasium.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point=f"{__name__}:SwarmGymEnv")
