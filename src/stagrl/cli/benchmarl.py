@@ -1,5 +1,5 @@
-"""``stagrl benchmarl``: BenchMARL's MAPPO on the stagrl/swarm task, scored on held-out
-seeds (needs ``stagrl[benchmarl]``)."""
+"""``stagrl benchmarl``: a BenchMARL algorithm (MAPPO by default) on the stagrl/swarm task,
+scored on held-out seeds (needs ``stagrl[benchmarl]``)."""
 
 from __future__ import annotations
 
@@ -7,16 +7,31 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_out_dir
+from stagrl.cli.common import check_out_dir, parse_set
 
 
 def add_parser(sub: Any) -> None:
     bm = sub.add_parser(
         "benchmarl",
-        help="train BenchMARL's MAPPO on the stagrl/swarm task, score it on held-out seeds",
-        description="BenchMARL's MAPPO (its default hyperparameters, MLP actor and critic) on "
-        "the batched TorchRL env; then argmax actions on held-out episode seeds 1000000+i. "
-        "Needs stagrl[benchmarl].",
+        help="train a BenchMARL algorithm on the stagrl/swarm task, score it on held-out seeds",
+        description="A BenchMARL algorithm (its default hyperparameters, MLP actor and critic) "
+        "on the batched TorchRL env; then argmax and sampled actions on held-out episode seeds "
+        "1000000+i. Needs stagrl[benchmarl].",
+    )
+    bm.add_argument(
+        "--algorithm",
+        default="mappo",
+        metavar="NAME",
+        help="a discrete-action BenchMARL algorithm: mappo, ippo, masac, isac, qmix, vdn, iql "
+        "(mappo)",
+    )
+    bm.add_argument(
+        "--loggers",
+        nargs="+",
+        default=["csv"],
+        metavar="NAME",
+        help="BenchMARL loggers: csv, tensorboard, wandb, mlflow (the last two when installed) "
+        "(csv)",
     )
     bm.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
     bm.add_argument("--preset", default="paper-n30-l0.6", metavar="NAME", help="scenario preset")
@@ -40,6 +55,14 @@ def add_parser(sub: Any) -> None:
     bm.add_argument(
         "--eval-episodes", type=int, default=500, metavar="K", help="held-out episodes (500)"
     )
+    bm.add_argument(
+        "--experiment",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides of BenchMARL's ExperimentConfig, e.g. off_policy_n_optimizer_steps=100 "
+        "lr=3e-4",
+    )
     bm.add_argument("--seed", type=int, default=0, metavar="S", help="training seed")
     bm.add_argument(
         "--evaluate-checkpoint",
@@ -54,8 +77,17 @@ def run(args: argparse.Namespace) -> int:
     import importlib.util
 
     if importlib.util.find_spec("benchmarl") is None:
-        raise ValueError("stagrl benchmarl needs BenchMARL: pip install 'stagrl[benchmarl]'")
-    from stagrl.experiments.benchmarl import evaluate_checkpoint, scenario_of, train_mappo
+        raise ValueError(
+            "stagrl benchmarl needs BenchMARL: pip install -e '.[benchmarl]' in a stagrl checkout"
+        )
+    from stagrl.experiments.benchmarl import (
+        check_experiment_overrides,
+        check_loggers,
+        discrete_algorithms,
+        evaluate_checkpoint,
+        scenario_of,
+        train,
+    )
 
     for flag, value in (
         ("--frames", args.frames),
@@ -64,6 +96,17 @@ def run(args: argparse.Namespace) -> int:
     ):
         if value <= 0:
             raise ValueError(f"{flag} must be a positive integer, got {value}")
+    if args.algorithm not in discrete_algorithms():
+        raise ValueError(
+            f"--algorithm must be a discrete-action BenchMARL algorithm "
+            f"{discrete_algorithms()}, got {args.algorithm!r}"
+        )
+    check_loggers(args.loggers)
+    try:
+        overrides = parse_set(args.experiment)
+    except ValueError as err:  # parse_set speaks of --set
+        raise ValueError(str(err).replace("--set", "--experiment")) from None
+    experiment = check_experiment_overrides(overrides)
     check_out_dir(args.out)
     if args.evaluate_checkpoint is not None:
         evaluate_checkpoint(args.evaluate_checkpoint, args.out, eval_episodes=args.eval_episodes)
@@ -77,10 +120,13 @@ def run(args: argparse.Namespace) -> int:
         "max_global_tasks": args.max_global_tasks,
     }
     scenario_of(task)  # bad preset or override: fail before BenchMARL starts
-    train_mappo(
+    train(
         task,
         args.out,
         frames=args.frames,
+        algorithm=args.algorithm,
+        loggers=tuple(args.loggers),
+        experiment=experiment,
         num_envs=args.num_envs,
         eval_episodes=args.eval_episodes,
         seed=args.seed,
