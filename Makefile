@@ -55,11 +55,11 @@ demo: $(STAMP)
 	$(BIN)/stagrl evaluate $(foreach p,$(DEMO_POLICIES),--policy $(p)) $(DEMO_ARGS)
 
 test: $(TEST_STAMP)
-	$(BIN)/ruff check src tests
+	$(BIN)/ruff check src tests scripts
 	$(BIN)/pytest -q
 
 lint: $(TEST_STAMP)
-	$(BIN)/ruff check src tests
+	$(BIN)/ruff check src tests scripts
 
 lock: | $(BIN)/python
 	$(BIN)/python -m pip install $(PIP_TOOLS)
@@ -71,5 +71,5 @@ test-latest:
 	$(PYTHON) -m venv .venv-latest
 	.venv-latest/bin/python -m pip install --upgrade -e '.[test]'
 	.venv-latest/bin/python -m pip list
-	.venv-latest/bin/ruff check src tests
+	.venv-latest/bin/ruff check src tests scripts
 	.venv-latest/bin/pytest -q

@@ -1,11 +1,12 @@
-"""CPU time of one decision-engine update with and without the eq. 24 cache
-(docs/performance.md, *the propagation cache*).
+"""CPU time of one decision-engine update with and without the eq. 24 cache, printed on
+stdout (docs/performance.md, *the propagation cache*).
 
-    python docs/propagation_cache.py [E]      # E envs in the rollout (default 64)
+    python scripts/propagation_cache.py [E]      # E envs in the rollout (default 64)
 
 Collects one rollout of the untrained STA-GRL at N = 30, lambda = 0.6, times building the
 cache, then `decision_update` (default PPOConfig) twice without and twice with it, each from
-the same copies of the networks, on one thread.
+the same copies of the networks, on one thread. ``--set KEY=VALUE`` overrides a
+ScenarioConfig field (e.g. ``horizon=50``).
 """
 
 from __future__ import annotations
@@ -13,20 +14,27 @@ from __future__ import annotations
 import copy
 import sys
 import time
+from collections.abc import Sequence
 
 import torch
+from _common import UsageError, add_scenario, parser, run, scenario
 
 from stagrl.algorithms.ppo import PPOConfig, ValueNormalizer, decision_update, prepare_decisions
-from stagrl.config import ScenarioConfig
 from stagrl.env.swarm_env import SwarmEnv
 from stagrl.experiments.train import Learner, collect_decisions
 from stagrl.models import make_actor, make_critic
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser(__file__, __doc__)
+    p.add_argument("envs", type=int, nargs="?", default=64, metavar="E", help="envs (64)")
+    add_scenario(p, agents=False)
+    args = p.parse_args(argv)
+    if args.envs < 1:
+        raise UsageError(f"E must be at least 1, got {args.envs}")
+    cfg = scenario(args)
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    cfg = ScenarioConfig()
     actor, critic = make_actor(None, cfg), make_critic(None, cfg)
 
     def learner() -> Learner:
@@ -34,7 +42,7 @@ def main() -> None:
         return Learner(a, c, torch.optim.Adam(a.parameters()), torch.optim.Adam(c.parameters()),
                        ValueNormalizer(), torch.Generator().manual_seed(0))  # fmt: skip
 
-    e = int(sys.argv[1]) if len(sys.argv) > 1 else 64
+    e = args.envs
     start = time.process_time()
     rollout, _ = collect_decisions(SwarmEnv(cfg, num_envs=e), learner(), list(range(e)))
     cache = rollout.propagation
@@ -56,4 +64,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

@@ -1,10 +1,11 @@
 """Assemble docs/results.md's reproduced part from `stagrl reproduce all`'s output.
 
     stagrl reproduce all --offline-episodes 50 --out results
-    python docs/make_results.py results       # rewrites the block between the markers
+    python scripts/make_results.py results       # rewrites the block between the markers
 
 The tables are copied verbatim (headings demoted one level), the figures are copied to
-docs/figures/; nothing is typed by hand.
+docs/figures/; nothing is typed by hand. ``--docs DIR`` writes DIR/results.md and
+DIR/figures/ instead.
 """
 
 from __future__ import annotations
@@ -12,13 +13,19 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+
+from _common import DOCS, UsageError, parser, run
 
 BEGIN, END = "<!-- reproduce:begin -->", "<!-- reproduce:end -->"
 
 
-def main(results: Path) -> None:
-    docs = Path(__file__).parent
+def write(results: Path, docs: Path = DOCS) -> Path:
+    """Rewrite the reproduced block of ``docs``/results.md from ``results``; its path."""
+    path = docs / "results.md"
+    if BEGIN not in path.read_text() or END not in path.read_text():
+        raise UsageError(f"{path} has no {BEGIN} ... {END} block to rewrite")
     manifest = json.loads((results / "manifest.json").read_text())
     parts = [BEGIN, ""]
     for name in ("table2", "table3", "table4"):
@@ -47,12 +54,20 @@ def main(results: Path) -> None:
         "",
         END,
     ]
-    path = docs / "results.md"
     text = path.read_text()
     head, _, rest = text.partition(BEGIN)
     _, _, tail = rest.partition(END)
     path.write_text(head + "\n".join(parts) + tail)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser(__file__, __doc__)
+    p.add_argument("results", type=Path, nargs="?", default=Path("results"))
+    p.add_argument("--docs", type=Path, default=DOCS, help="the docs folder (default docs/)")
+    args = p.parse_args(argv)
+    print(f"wrote {write(args.results, args.docs)}")
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "results"))
+    sys.exit(run(main))

@@ -1,6 +1,8 @@
-"""Where a trained STA-GRL actor departs from a fixed rule, on its own trajectory.
+"""Where a trained STA-GRL actor departs from a fixed rule, on its own trajectory: counts
+of the ways they differ, on stdout.
 
-    python docs/departures.py checkpoints/stagrl-finish-n30-l0.6.pt --rule least-slack-finish
+    python scripts/departures.py checkpoints/stagrl-finish-n30-l0.6.pt \\
+        --rule least-slack-finish
 
 Runs the checkpoint's argmax actor on held-out episodes (validation seeds 2,000,000 ...
 by default; the scenario, relay options included, comes from the checkpoint) and, at
@@ -15,10 +17,12 @@ the actor's TCR and completed/arrived on these episodes.
 
 from __future__ import annotations
 
-import argparse
+import sys
 from collections import Counter
+from collections.abc import Sequence
 
 import torch
+from _common import UsageError, parser, run
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.env.rules import Kinematics, finishes_in_time, slack_seconds
@@ -38,7 +42,7 @@ def departures(checkpoint: str, rule: str, episodes: int, seed: int) -> tuple[Co
     teacher = make_policy(rule, scenario)
     cfg = actor.env_config(scenario)
     if teacher.env_config(scenario) != cfg:
-        raise SystemExit(f"{rule} does not read the observation of {checkpoint}")
+        raise UsageError(f"{rule} does not read the observation of {checkpoint}")
     env = SwarmEnv(cfg, num_envs=episodes, seed=0)
     obs = env.reset(seeds=list(range(seed, seed + episodes)))
     actor.reset(episodes)
@@ -48,6 +52,9 @@ def departures(checkpoint: str, rule: str, episodes: int, seed: int) -> tuple[Co
     info: dict = {}
     for _ in range(cfg.horizon):
         a, r = actor.act(obs), teacher.act(obs)
+        if obs["task_mask"].shape[-1] == 0:  # no task slot anywhere this step: no choice
+            obs, _, done, info = env.step(a)
+            continue
         choice = obs["free"] & obs["task_mask"].any(-1)
         differ = choice & (a != r)
         both = differ & (a > 0) & (r > 0)
@@ -76,14 +83,16 @@ def departures(checkpoint: str, rule: str, episodes: int, seed: int) -> tuple[Co
     return count, rates
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint")
-    parser.add_argument("--rule", default="least-cost-reach")
-    parser.add_argument("--episodes", type=int, default=16)
-    parser.add_argument("--seed", type=int, default=VALID_SEED)
-    args = parser.parse_args()
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser(__file__, __doc__)
+    p.add_argument("checkpoint")
+    p.add_argument("--rule", default="least-cost-reach")
+    p.add_argument("--episodes", type=int, default=16)
+    p.add_argument("--seed", type=int, default=VALID_SEED)
+    args = p.parse_args(argv)
     torch.set_num_threads(1)
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
     count, rates = departures(args.checkpoint, args.rule, args.episodes, args.seed)
     choices = max(count["choices"], 1)
     print(f"{args.checkpoint} against {args.rule}, {args.episodes} episodes, seed {args.seed:,}")
@@ -94,4 +103,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

@@ -1,6 +1,7 @@
-"""Where the availability-aware allocators gain and lose: per-step diagnostics.
+"""Where the availability-aware allocators gain and lose: a markdown table of per-step
+diagnostics on stdout.
 
-    python docs/availability_diagnostics.py --rate 0.8 --episodes 50 \\
+    python scripts/availability_diagnostics.py --rate 0.8 --episodes 50 \\
         --policy hungarian-dl --policy hungarian-eta --policy rolling-vrptw
 
 Runs each allocator on the same held-out episodes (seeds 1,000,000 ...) and prints, per
@@ -19,15 +20,19 @@ allocator, mean over episodes of:
   from ``greedy-intent``'s on the same observation (the ``service_intent`` rule at work);
 - ``seconds``: wall time of the run; ``solve ms``, ``capped`` (``rolling-vrptw`` only):
   mean wall time of one re-plan's solve and how many solves the time limit cut.
+
+``--set KEY=VALUE`` overrides any other ScenarioConfig field (e.g. ``horizon=50``).
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
 import time
+from collections.abc import Sequence
 
 import numpy as np
 import torch
+from _common import UsageError, add_scenario, parser, run, scenario
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.env.tasks import COMPLETED, EXPIRED
@@ -118,25 +123,31 @@ def diagnose(
     }
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser(__file__, __doc__)
     p.add_argument("--policy", action="append", required=True)
-    p.add_argument("--agents", type=int, default=30)
-    p.add_argument("--rate", type=float, default=0.6)
+    add_scenario(p)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1_000_000)
     p.add_argument("--opt", action="append", default=[], help="KEY=INT option of the last --policy")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
-    options = dict((k, int(v)) for k, v in (o.split("=") for o in args.opt))
+    cfg = scenario(args)
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+    try:
+        options = dict((k, int(v)) for k, v in (o.split("=") for o in args.opt))
+    except ValueError:
+        raise UsageError(f"--opt expects KEY=INT, got {args.opt}") from None
     rows = {}
     for i, n in enumerate(args.policy):
         opts = options if i == len(args.policy) - 1 else {}
         label = n + "".join(f" {k}={v}" for k, v in opts.items())
         rows[label] = diagnose(n, cfg, args.episodes, args.seed, **opts)
     keys = list(next(iter(rows.values())))
-    print(f"N = {args.agents}, λ = {args.rate:g}, {args.episodes} episodes from {args.seed}")
+    print(
+        f"N = {cfg.num_agents}, λ = {cfg.arrival_rate:g}, {args.episodes} episodes from {args.seed}"
+    )
     print("| allocator | " + " | ".join(keys) + " |")
     print("|---|" + "---|" * len(keys))
     for n, r in rows.items():
@@ -144,4 +155,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

@@ -1,7 +1,8 @@
-"""Where a local allocator's conflicts come from: per-decision diagnostics.
+"""Where a local allocator's conflicts come from: a markdown table of per-decision
+diagnostics on stdout.
 
-    python docs/conflict_sources.py --episodes 32 --policy least-slack --policy stagrl-relay \\
-        --policy stagrl-relay=runs/my-run/checkpoint.pt
+    python scripts/conflict_sources.py --episodes 32 --policy least-slack \\
+        --policy stagrl-relay --policy stagrl-relay=runs/my-run/checkpoint.pt
 
 Runs each allocator on the same held-out episodes (seeds 1,000,000 ...) in one batch and
 prints, per allocator:
@@ -21,13 +22,16 @@ prints, per allocator:
 
 A committed agent keeps its task (eq. 3), so a take of a claimed task leaves two agents
 flying to it until one starts service: that is the conflict ``least-slack-yield`` avoids.
+``--set KEY=VALUE`` overrides any other ScenarioConfig field (e.g. ``horizon=50``).
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
+from collections.abc import Sequence
 
 import torch
+from _common import UsageError, add_scenario, parser, run, scenario
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.policies import make_policy
@@ -96,15 +100,16 @@ def diagnose(name: str, cfg: ScenarioConfig, episodes: int) -> dict[str, float]:
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--policy", action="append", required=True)
-    parser.add_argument("--episodes", type=int, default=32)
-    parser.add_argument("--agents", type=int, default=30)
-    parser.add_argument("--rate", type=float, default=0.6)
-    args = parser.parse_args()
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser(__file__, __doc__)
+    p.add_argument("--policy", action="append", required=True)
+    p.add_argument("--episodes", type=int, default=32)
+    add_scenario(p)
+    args = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+    cfg = scenario(args)
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
     cols = ("tcr", "acr", "completion_rate", "relayed", "claimed", "take", "nearer_free")
     cols += ("conflict_heard", "conflict_unheard", "onsets", "simultaneous", "onset_relayed")
     cols += ("onset_unheard",)
@@ -116,4 +121,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

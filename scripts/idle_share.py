@@ -1,6 +1,7 @@
-"""How often a learned MLP allocator stays idle when it could commit.
+"""How often a learned MLP allocator stays idle when it could commit: one line per
+checkpoint and action mode on stdout.
 
-    python docs/idle_share.py --episodes 20 checkpoints/maddpg-fcfs-n30-l0.6.pt
+    python scripts/idle_share.py --episodes 20 checkpoints/maddpg-fcfs-n30-l0.6.pt
 
 For each checkpoint (MADDPG or MAPPO; the scenario, relay options included, comes from
 the checkpoint) runs the same held-out episodes (seeds 1,000,000 ...) in one batch, once
@@ -12,19 +13,22 @@ so (idle with a legal task in view), and the episodes' mean TCR.
 
 from __future__ import annotations
 
-import argparse
+import sys
+from collections.abc import Sequence
 
 import torch
+from _common import UsageError, parser, run
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.experiments.evaluate import EVAL_SEED
 from stagrl.policies import make_policy
+from stagrl.policies.learned import read_checkpoint
 
 
 def idle_share(
     checkpoint: str, episodes: int, deterministic: bool
 ) -> tuple[int, float, float, float]:
-    ckpt = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    ckpt = read_checkpoint(checkpoint)  # one-line ValueError when missing or not one
     cfg = ScenarioConfig(**ckpt["scenario"])
     env = SwarmEnv(cfg, num_envs=episodes, seed=EVAL_SEED)
     policy = make_policy(ckpt["algo"], cfg, checkpoint=checkpoint, deterministic=deterministic)
@@ -43,12 +47,14 @@ def idle_share(
     return decisions, 100.0 * idle / max(decisions, 1), 100.0 * idle / agent_steps, tcr
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = parser(__file__, __doc__)
     ap.add_argument("checkpoints", nargs="+")
     ap.add_argument("--episodes", type=int, default=20)
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
     for path in args.checkpoints:
         for det in (True, False):
             n, share, steps, tcr = idle_share(path, args.episodes, det)
@@ -60,4 +66,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

@@ -1,9 +1,10 @@
-"""TCR against completed/arrived: where each allocator sits on the trade (docs/results.md).
+"""TCR against completed/arrived: a PNG of where each allocator sits on the trade
+(docs/results.md).
 
-    python docs/frontier.py results/complete.json results/commit.json ... \
+    python scripts/frontier.py results/complete.json results/commit.json ... \\
         --out docs/figures/frontier.png
 
-Reads the ``--json`` files of ``docs/seed_table.py`` (one cell, the same test episodes in
+Reads the ``--json`` files of ``scripts/seed_table.py`` (one cell, the same test episodes in
 every file) and draws one point per fixed rule (its 95 % CI over episodes as bars) and per
 learned group (the mean over its training seeds, the 95 % CI over seeds as bars, each seed
 as a small dot). TCR can be raised by deferring work and completed/arrived cannot, so a
@@ -12,10 +13,12 @@ point up and to the right of another is better on both; one up and to the left t
 
 from __future__ import annotations
 
-import argparse
 import json
+import sys
+from collections.abc import Sequence
 from pathlib import Path
 
+from _common import UsageError, parser, run
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -32,15 +35,15 @@ def read(paths: list[Path], cell: str) -> tuple[dict, dict, tuple]:
     for path in paths:
         data = json.loads(path.read_text())
         if cell not in data:
-            raise SystemExit(f"frontier: {path} has no cell {cell!r} (has {', '.join(data)})")
+            raise UsageError(f"{path} has no cell {cell!r} (has {', '.join(data)})")
         entry = data[cell]
         these = (entry["episodes"], entry["seed"])
         if episodes not in (None, these):
-            raise SystemExit(f"frontier: {path} is on episodes {these}, the others on {episodes}")
+            raise UsageError(f"{path} is on episodes {these}, the others on {episodes}")
         episodes = these
         for name, r in entry.get("rules", {}).items():
             if name in rules and rules[name][Y]["mean"] != r[Y]["mean"]:
-                raise SystemExit(f"frontier: {name} differs between the files on one cell")
+                raise UsageError(f"{name} differs between the files on one cell")
             rules[name] = r
         for label, g in entry.items():
             if isinstance(g, dict) and "seeds" in g:
@@ -76,12 +79,12 @@ def draw(rules: dict, groups: dict, title: str, out: Path) -> None:
     atomic_write(out, lambda fh: fig.savefig(fh, format="png"), binary=True)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("json", type=Path, nargs="+", help="docs/seed_table.py --json files")
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = parser(__file__, __doc__)
+    ap.add_argument("json", type=Path, nargs="+", help="scripts/seed_table.py --json files")
     ap.add_argument("--cell", default="N=30,rate=0.6")
     ap.add_argument("--out", type=Path, default=Path("docs/figures/frontier.png"))
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     rules, groups, (episodes, seed) = read(args.json, args.cell)
     n, rate = (part.partition("=")[2] for part in args.cell.split(","))
     draw(rules, groups, f"N = {n}, λ = {rate}: {episodes} test episodes from seed {seed:,}",
@@ -90,4 +93,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

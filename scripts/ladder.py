@@ -1,8 +1,9 @@
-"""The online-allocator ladder and the share of the online -> clairvoyant gap each closes.
+"""The online-allocator ladder and the share of the online -> clairvoyant gap each closes:
+markdown tables on stdout, or (``--write``) docs/results.md's availability block.
 
     stagrl --threads 1 reproduce table2 --policy ... --out results/availability
-    python docs/ladder.py results/availability      # markdown on stdout
-    python docs/ladder.py results/availability --write   # into docs/results.md's block
+    python scripts/ladder.py results/availability      # markdown on stdout
+    python scripts/ladder.py results/availability --write   # into docs/results.md's block
 
 Prints four tables: TCR (mean ± 95 % CI) per allocator and cell; the share of the
 ``hungarian-dl`` -> clairvoyant gap each allocator closes; each cell's wall time (s, the
@@ -12,7 +13,8 @@ sum of its shards' own wall times, as `stagrl reproduce` records it); TCR, ART a
 Reads every cell of ``table2`` and ``table3`` under the results folder (per-episode
 metrics, as `stagrl reproduce` writes them). The clairvoyant reference is taken from the
 folder when it has that cell, else from the committed Table 2/3 block of docs/results.md
-(``stagrl reproduce all --offline-episodes 50``: its first 50 episodes). The gap is
+(``stagrl reproduce all --offline-episodes 50``: its first 50 episodes; none when that
+block is not there). ``--docs DIR`` reads and writes DIR/results.md instead. The gap is
 measured on the episodes every allocator of the cell ran (the first K, K = the capped
 planners' count), so all shares compare the same episodes:
 ``closed = (TCR_X - TCR_hungarian-dl) / (TCR_clairvoyant - TCR_hungarian-dl)``.
@@ -23,9 +25,11 @@ from __future__ import annotations
 import json
 import re
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from _common import DOCS, UsageError, parser, run
 
 LADDER = (
     "greedy",
@@ -44,26 +48,36 @@ def _cells(results: Path, table: str) -> dict[tuple[str, int, float], dict]:
     out = {}
     for path in sorted((results / table / "cells").glob("*.json")):
         data = json.loads(path.read_text())
+        if not isinstance(data, dict) or "spec" not in data:
+            raise UsageError(f"{path} is not a `stagrl reproduce` cell file (no 'spec')")
         spec = data["spec"]
         key = (spec["policy"], spec["config"]["num_agents"], spec["config"]["arrival_rate"])
         out[key] = data
     return out
 
 
-def _committed_clairvoyant() -> dict[tuple[int, float], tuple[float, int]]:
-    """TCR of the clairvoyant rows of docs/results.md's generated Tables 2 and 3."""
-    text = (Path(__file__).parent / "results.md").read_text()
+def _committed_clairvoyant(docs: Path) -> dict[tuple[int, float], tuple[float, int]]:
+    """TCR of the clairvoyant rows of docs/results.md's generated Tables 2 and 3 (none when
+    the page or its reproduced block is not there)."""
+    path = docs / "results.md"
+    text = path.read_text() if path.is_file() else ""
     block = text.partition("<!-- reproduce:begin -->")[2].partition("<!-- reproduce:end -->")[0]
     t2, _, t3 = block.partition("## Table 3")
-    out = {}
-    episodes = int(re.search(r"first (\d+) episodes", t2).group(1))
+    out: dict[tuple[int, float], tuple[float, int]] = {}
+    first = re.search(r"first (\d+) episodes", t2)
+    if first is None:
+        return out
+    episodes = int(first.group(1))
     for part in t2.split("### λ = ")[1:]:
         rate = float(part.split()[0])
         row = re.search(r"^\| clairvoyant\s*\| ([\d.]+)", part, re.M)
-        out[(30, rate)] = (float(row.group(1)), episodes)
-    row = re.search(r"^\| clairvoyant\s*\|(.*)$", t3, re.M).group(1)
-    values = [float(c.split("±")[0]) for c in row.split("|")[::2] if "±" in c]
-    for n, v in zip((20, 30, 40, 50, 60), values, strict=True):
+        if row is not None:
+            out[(30, rate)] = (float(row.group(1)), episodes)
+    row = re.search(r"^\| clairvoyant\s*\|(.*)$", t3, re.M)
+    values = (
+        [float(c.split("±")[0]) for c in row.group(1).split("|")[::2] if "±" in c] if row else []
+    )
+    for n, v in zip((20, 30, 40, 50, 60), values, strict=False):
         out.setdefault((n, 0.8), (v, episodes))
     return out
 
@@ -73,9 +87,11 @@ def _mean(x) -> float:
     return float(np.nanmean(x))
 
 
-def ladder(results: Path) -> str:
-    committed = _committed_clairvoyant()
+def ladder(results: Path, docs: Path = DOCS) -> str:
+    committed = _committed_clairvoyant(docs)
     cells = {**_cells(results, "table2"), **_cells(results, "table3")}
+    if not cells:
+        raise UsageError(f"{results} holds no table2/cells/*.json or table3/cells/*.json")
     scenarios = sorted({(k[1], k[2]) for k in cells}, key=lambda s: (s[0] != 30, s))
     lines = [
         "| N | λ | " + " | ".join(LADDER) + " |",
@@ -169,7 +185,7 @@ def ladder(results: Path) -> str:
 BEGIN, END = "<!-- availability:begin -->", "<!-- availability:end -->"
 
 
-def write_block(results: Path) -> None:
+def write_block(results: Path, docs: Path = DOCS) -> Path:
     """Rewrite docs/results.md between the availability markers: the folder's Table 2 and
     Table 3 (verbatim, headings demoted two levels) and the three ladder tables."""
     parts = [BEGIN, ""]
@@ -177,23 +193,33 @@ def write_block(results: Path) -> None:
         text = (results / f"{name}.md").read_text().strip().splitlines()
         parts += ["##" + line if line.startswith("#") else line for line in text] + [""]
     parts += [
-        "### Ladder, gap closed and wall time per cell (`python docs/ladder.py`)",
+        "### Ladder, gap closed and wall time per cell (`python scripts/ladder.py`)",
         "",
-        ladder(results).strip(),
+        ladder(results, docs).strip(),
         "",
         END,
     ]
-    path = Path(__file__).parent / "results.md"
+    path = docs / "results.md"
     text = path.read_text()
+    if BEGIN not in text or END not in text:
+        raise UsageError(f"{path} has no {BEGIN} ... {END} block to rewrite")
     head, _, rest = text.partition(BEGIN)
     _, _, tail = rest.partition(END)
     path.write_text(head + "\n".join(parts) + tail)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = parser(__file__, __doc__)
+    p.add_argument("results", type=Path, nargs="?", default=Path("results"))
+    p.add_argument("--write", action="store_true", help="rewrite docs/results.md's block")
+    p.add_argument("--docs", type=Path, default=DOCS, help="the docs folder (default docs/)")
+    args = p.parse_args(argv)
+    if args.write:
+        print(f"wrote {write_block(args.results, args.docs)}")
+    else:
+        print(ladder(args.results, args.docs))
 
 
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if a != "--write"]
-    folder = Path(args[0] if args else "results")
-    if "--write" in sys.argv[1:]:
-        write_block(folder)
-    else:
-        print(ladder(folder))
+    sys.exit(run(main))

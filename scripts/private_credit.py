@@ -1,6 +1,7 @@
-"""What one agent's own reward pays it for serving a task, under the `team` preset.
+"""What one agent's own reward pays it for serving a task, under the `team` preset: the
+break-even distances and the share of commitments beyond them, on stdout.
 
-    python docs/private_credit.py --episodes 20 --rule least-slack-yield
+    python scripts/private_credit.py --episodes 20 --rule least-slack-yield
 
 Under ``reward = "team"`` every start of the env pays each agent ``w_comp / N`` and every
 expiry costs each agent ``w_exp / N``, while the distance term ``w_dist * flown`` stays the
@@ -12,14 +13,17 @@ the expiry it saves if the task would otherwise expire), against ``w_comp - w_di
 ``stagrl-relay`` (seeds 1,000,000 ...), records the distance from each agent to its task
 at every commitment (a free agent taking a target), and prints the break-even distances
 and the share of the rule's commitments beyond them, i.e. the commitments that the
-committing agent's own return pays less for than they cost it.
+committing agent's own return pays less for than they cost it. ``--set KEY=VALUE``
+overrides a ScenarioConfig field (e.g. ``horizon=50``).
 """
 
 from __future__ import annotations
 
-import argparse
+import sys
+from collections.abc import Sequence
 
 import torch
+from _common import UsageError, add_scenario, parser, run, scenario
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.experiments.evaluate import EVAL_SEED
@@ -28,9 +32,10 @@ from stagrl.policies import make_policy
 RELAY = {"reward": "team", "w_exp": 3.0, "relay_hops": 1, "relay_claims": True}
 
 
-def commitment_distances(rule: str, episodes: int) -> tuple[ScenarioConfig, torch.Tensor, float]:
+def commitment_distances(
+    rule: str, episodes: int, cfg: ScenarioConfig
+) -> tuple[ScenarioConfig, torch.Tensor, float]:
     """The scenario, the agent-to-task distance (m) of every commitment, and the mean TCR."""
-    cfg = ScenarioConfig(num_agents=30, arrival_rate=0.6, **RELAY)
     env = SwarmEnv(cfg, num_envs=episodes, seed=EVAL_SEED)
     policy = make_policy(rule, cfg)
     dists = []
@@ -48,13 +53,19 @@ def commitment_distances(rule: str, episodes: int) -> tuple[ScenarioConfig, torc
     return cfg, torch.cat(dists), float(info["episode"]["tcr"].mean())
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = parser(__file__, __doc__)
     ap.add_argument("--rule", default="least-slack-yield")
     ap.add_argument("--episodes", type=int, default=20)
-    args = ap.parse_args()
+    add_scenario(ap, agents=False)
+    args = ap.parse_args(argv)
     torch.set_num_threads(1)
-    cfg, d, tcr = commitment_distances(args.rule, args.episodes)
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be at least 1, got {args.episodes}")
+    base = scenario(args, num_agents=30, arrival_rate=0.6, **RELAY)
+    cfg, d, tcr = commitment_distances(args.rule, args.episodes, base)
+    if d.numel() == 0:
+        raise UsageError(f"{args.rule} made no commitment in {args.episodes} episodes")
     n = cfg.num_agents
     start_only = cfg.w_comp / (n * cfg.w_dist)
     with_expiry = (cfg.w_comp + cfg.w_exp) / (n * cfg.w_dist)
@@ -72,4 +83,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))

@@ -1,7 +1,8 @@
-"""CPU milliseconds per batched simulator step, and a digest of the episode.
+"""CPU milliseconds per batched simulator step, and a digest of the episode: one line on
+stdout.
 
-    PYTHONPATH=OTHER/src python docs/step_cost.py --steps 300 --variant default
-    python docs/step_cost.py --steps 300 --variant relay
+    PYTHONPATH=OTHER/src python scripts/step_cost.py --steps 300 --variant default
+    python scripts/step_cost.py --steps 300 --variant relay
 
 Steps ``SwarmEnv`` (E = 256, N = 30, λ = 0.6) ``--steps`` times from the same reset, with
 the actions of a fixed rule (``greedy``; ``greedy-intent`` for ``--variant relay``, which
@@ -11,15 +12,18 @@ process ran, which a shared machine disturbs less than the wall clock) and a SHA
 every observation, reward and final metric of the first pass: two source trees that
 simulate the same bits print the same digest, so one command compares their speed and
 checks their equality (run it once per tree, e.g. with ``PYTHONPATH`` set to a checkout).
+``--num-envs`` and ``--repeats`` change E and the five passes.
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
+import sys
 import time
+from collections.abc import Sequence
 
 import torch
+from _common import UsageError, parser, run
 
 from stagrl import ScenarioConfig, SwarmEnv
 from stagrl.policies import make_policy
@@ -60,15 +64,19 @@ def step_cost(steps: int, variant: str, num_envs: int = 256, repeats: int = 5):
     return times[len(times) // 2], times[0], digest.hexdigest()[:16]
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = parser(__file__, __doc__)
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--variant", choices=sorted(VARIANTS), default="default")
-    args = ap.parse_args()
+    ap.add_argument("--num-envs", type=int, default=256, metavar="E")
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    if min(args.steps, args.num_envs, args.repeats) < 1:
+        raise UsageError("--steps, --num-envs and --repeats must be at least 1")
     torch.set_num_threads(1)
-    median, low, digest = step_cost(args.steps, args.variant)
+    median, low, digest = step_cost(args.steps, args.variant, args.num_envs, args.repeats)
     print(f"{args.variant}: {median:.3f} ms/step CPU (lowest {low:.3f}), digest {digest}")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run(main))
