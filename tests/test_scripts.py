@@ -80,9 +80,11 @@ def test_every_script_has_a_smoke_test():
     assert len(scripts) >= 13
     missing = [s for s in scripts if f"test_{s}" not in globals()]
     assert missing == []
-    for name in scripts:  # each says what it makes and the command
+    index = (SCRIPTS / "README.md").read_text()
+    for name in scripts:  # each says what it makes and the command, and is listed
         doc = load(name).__doc__
         assert f"python scripts/{name}.py" in doc, name
+        assert f"| `{name}.py` |" in index, name
 
 
 def test_availability_diagnostics(capsys):
