@@ -4,6 +4,8 @@ scenario overrides, and where the docs live.
 
 A script calls ``sys.exit(run(main))`` under ``if __name__ == "__main__"``; ``main(argv)``
 parses with :func:`parser` and raises :class:`UsageError` (or ``ValueError``) for bad input.
+Only :func:`scenario` imports stagrl, so a script that does not call it (``step_cost.py``)
+also runs against an older source tree (``PYTHONPATH=OTHER/src``).
 """
 
 from __future__ import annotations
@@ -14,11 +16,23 @@ import re
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from stagrl.cli.common import EXIT_USAGE, Parser, UsageError, parse_set
-from stagrl.config import ScenarioConfig
+if TYPE_CHECKING:
+    from stagrl.config import ScenarioConfig
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad command-line input; reported as one line, exit status 2."""
+
+
+class Parser(argparse.ArgumentParser):
+    # argparse would print the usage block and exit; we want one line (see run)
+    def error(self, message: str) -> None:  # type: ignore[override]
+        raise UsageError(message)
 
 
 def parser(script: str, doc: str | None) -> Parser:
@@ -40,6 +54,9 @@ def add_scenario(p: argparse.ArgumentParser, agents: bool = True) -> None:
 
 def scenario(args: argparse.Namespace, **fixed) -> ScenarioConfig:
     """ScenarioConfig defaults, then ``fixed``, then ``--agents`` / ``--rate`` / ``--set``."""
+    from stagrl.cli.common import parse_set
+    from stagrl.config import ScenarioConfig
+
     overrides = parse_set(args.set)
     for flag, key in (("--agents", "num_agents"), ("--rate", "arrival_rate")):
         value = getattr(args, key, None)
