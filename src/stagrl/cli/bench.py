@@ -14,7 +14,11 @@ from stagrl.limits import check_memory, check_time, env_bytes
 def add_parser(sub: Any) -> None:
     bn = sub.add_parser("bench", help="benchmarks")
     bsub = bn.add_subparsers(dest="target", required=True, metavar="TARGET")
-    be = bsub.add_parser("env", help="simulator agent-steps/s with greedy actions")
+    be = bsub.add_parser(
+        "env",
+        help="simulator agent-steps/s with greedy actions; with several --agents, the cost "
+        "per agent-step as the fleet grows (scaled scenarios, relay on and off)",
+    )
     be.add_argument(
         "--num-envs",
         type=int,
@@ -24,8 +28,33 @@ def add_parser(sub: Any) -> None:
         help="batch sizes to time (default 1 64 256)",
     )
     be.add_argument("--steps", type=int, default=300, metavar="K", help="steps per size")
-    be.add_argument("--agents", type=int, default=30, metavar="N", help="number of UAVs")
-    be.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
+    be.add_argument(
+        "--agents",
+        type=int,
+        nargs="+",
+        default=[30],
+        metavar="N",
+        help="number of UAVs; several: µs per agent-step for each N on the scaled scenario "
+        "(world 2000 sqrt(N/30) m, arrival rate --rate x N/30, E = --env-agents // N), "
+        "relay off and on, with peak RSS and bytes per agent and the ratio to N = 30",
+    )
+    be.add_argument(
+        "--rate", type=float, default=0.6, metavar="L", help="arrival rate (at N = 30 if scaled)"
+    )
+    be.add_argument(
+        "--policy",
+        default=None,
+        metavar="NAME",
+        help="allocator whose actions step the env (greedy; least-cost-reach with several "
+        "--agents); one N: on the scenario its env_config asks for (least-cost-reach: relay)",
+    )
+    be.add_argument(
+        "--env-agents",
+        type=int,
+        default=7680,
+        metavar="EN",
+        help="with several --agents: envs x agents per row (7680: E = 256 at N = 30)",
+    )
     be.add_argument(
         "--torchrl",
         action="store_true",
@@ -75,7 +104,13 @@ def run(args: argparse.Namespace) -> int:
 
         if importlib.util.find_spec("torchrl") is None:
             raise ValueError("--torchrl needs the torchrl package: pip install 'stagrl[torchrl]'")
-    config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
+    if any(n <= 0 for n in args.agents):
+        raise ValueError(f"--agents must be positive integers, got {args.agents}")
+    if len(args.agents) > 1:
+        return _run_scale(args)
+    policy = args.policy or "greedy"
+    check_policies([policy])
+    config = ScenarioConfig(num_agents=args.agents[0], arrival_rate=args.rate)
     for e in args.num_envs:
         if e <= 0:
             raise ValueError(f"--num-envs must be positive integers, got {e}")
@@ -84,8 +119,31 @@ def run(args: argparse.Namespace) -> int:
     bench_env(
         num_envs=args.num_envs,
         steps=args.steps,
-        num_agents=args.agents,
+        num_agents=args.agents[0],
         arrival_rate=args.rate,
         torchrl=args.torchrl,
+        policy=policy,
     )
+    return 0
+
+
+def _run_scale(args: argparse.Namespace) -> int:
+    from stagrl.experiments.bench import bench_env_scale, scaled_config
+
+    policy = args.policy or "least-cost-reach"
+    check_policies([policy])
+    if args.env_agents <= 0:
+        raise ValueError(f"--env-agents must be a positive integer, got {args.env_agents}")
+    if args.steps <= 0:
+        raise ValueError(f"--steps must be a positive integer, got {args.steps}")
+    if args.torchrl:
+        raise ValueError("--torchrl times one N: give a single --agents")
+    for n in args.agents:
+        scaled_config(n, args.rate)  # a bad --rate fails here, with the field's message
+        e = max(1, args.env_agents // n)
+        check_time(float(e) * args.steps * n * 2, f"--agents {n}", "--env-agents or --steps")
+    bench_env_scale(
+        args.agents, steps=args.steps, env_agents=args.env_agents, arrival_rate=args.rate,
+        policy=policy,
+    )  # fmt: skip
     return 0

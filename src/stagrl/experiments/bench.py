@@ -11,6 +11,8 @@ wrapper adds (padding, TensorDicts, the action-mask check) is the gap between th
 
 from __future__ import annotations
 
+import math
+import resource
 import time
 from collections.abc import Callable, Sequence
 
@@ -21,10 +23,13 @@ from stagrl.env import SwarmEnv
 from stagrl.policies import apply, make_policy
 
 
-def _time_one(config: ScenarioConfig, num_envs: int, steps: int, seed: int) -> tuple[float, float]:
-    """Seconds for the first reset, and for reset + ``steps`` steps in all."""
+def _time_one(
+    config: ScenarioConfig, num_envs: int, steps: int, seed: int, policy_name: str = "greedy"
+) -> tuple[float, float]:
+    """Seconds for the first reset, and for reset + ``steps`` steps in all, with
+    ``policy_name``'s actions on ``config`` as given (its ``env_config`` is not applied)."""
     env = SwarmEnv(config, num_envs=num_envs, seed=seed)
-    policy = make_policy("greedy", config)
+    policy = make_policy(policy_name, config)
     t0 = time.perf_counter()
     obs = env.reset()
     policy.reset(num_envs)
@@ -68,8 +73,11 @@ def bench_env(
     seed: int = 0,
     print_fn: Callable[[str], None] | None = print,
     torchrl: bool = False,
+    policy: str = "greedy",
 ) -> list[dict[str, float]]:
-    """Time ``SwarmEnv(ScenarioConfig(num_agents, arrival_rate))`` with greedy actions.
+    """Time ``SwarmEnv(ScenarioConfig(num_agents, arrival_rate))`` with ``policy``'s
+    actions (greedy by default) on the scenario its ``env_config`` asks for
+    (``least-cost-reach``: one relay hop with relayed claims).
 
     Returns one row per E: ``num_envs``, ``steps``, ``reset_s``, ``total_s`` (reset + steps)
     and ``agent_steps_per_s`` = E x N x steps / total_s, and ``env`` (``"SwarmEnv"``, or
@@ -81,14 +89,15 @@ def bench_env(
     sizes = list(num_envs)
     if not sizes or any(not isinstance(e, int) or isinstance(e, bool) or e <= 0 for e in sizes):
         raise ValueError(f"num_envs must be positive integers, got {sizes!r}")
-    config = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    base = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    config = make_policy(policy, base).env_config(base)
     say = print_fn if print_fn is not None else (lambda _line: None)
     with torch.inference_mode():
-        _time_one(config, 1, min(steps, 10), seed)  # warm-up: first-call overheads
+        _time_one(config, 1, min(steps, 10), seed, policy)  # warm-up: first-call overheads
         say(
             f"SwarmEnv N={config.num_agents} lambda={config.arrival_rate:g} "
-            f"horizon={config.horizon}, greedy actions, {steps} steps, "
-            f"torch {torch.__version__} threads={torch.get_num_threads()}"
+            f"horizon={config.horizon} relay_hops={config.relay_hops}, {policy} actions, "
+            f"{steps} steps, torch {torch.__version__} threads={torch.get_num_threads()}"
         )
         say(f"{'env':>8} {'E':>6} {'reset s':>9} {'total s':>9} {'agent-steps/s':>15}")
         timers = [("SwarmEnv", _time_one)]
@@ -98,7 +107,10 @@ def bench_env(
         rows = []
         for e in sizes:
             for name, timer in timers:
-                t_reset, total = timer(config, e, steps, seed)
+                if timer is _time_one:
+                    t_reset, total = timer(config, e, steps, seed, policy)
+                else:
+                    t_reset, total = timer(config, e, steps, seed)
                 rate = e * config.num_agents * steps / total
                 rows.append(
                     {
@@ -111,6 +123,136 @@ def bench_env(
                     }
                 )
                 say(f"{name:>8} {e:>6} {t_reset:>9.3f} {total:>9.3f} {rate:>15,.0f}")
+    return rows
+
+
+PAPER_AGENTS = 30  # the paper's fleet: 30 agents in a 2 km x 2 km world
+PAPER_WORLD = 2000.0  # m
+
+
+def scaled_config(num_agents: int, arrival_rate: float = 0.6) -> ScenarioConfig:
+    """The paper's scenario grown with the fleet (the ``scaled-n*`` presets): the world's
+    area in proportion to N at the paper's density (world side ``2000 sqrt(N / 30)`` m,
+    rounded to the metre) and the arrival rate in proportion to N (``arrival_rate`` at N =
+    30)."""
+    world = float(round(PAPER_WORLD * math.sqrt(num_agents / PAPER_AGENTS)))
+    return ScenarioConfig(
+        num_agents=num_agents,
+        arrival_rate=round(arrival_rate * num_agents / PAPER_AGENTS, 6),
+        world_size=world,
+    )
+
+
+def _memory_kib() -> tuple[int, int] | None:
+    """(resident, peak resident) of this process in KiB from /proc (Linux), else None."""
+    try:
+        with open("/proc/self/status") as fh:
+            fields = dict(line.split(":", 1) for line in fh if ":" in line)
+        return int(fields["VmRSS"].split()[0]), int(fields["VmHWM"].split()[0])
+    except (OSError, KeyError, ValueError):
+        return None
+
+
+def _reset_peak() -> bool:
+    """Reset the kernel's peak-RSS mark of this process (Linux ``clear_refs``)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _time_scaled(config: ScenarioConfig, num_envs: int, steps: int, seed: int, policy_name: str):
+    """One row of :func:`bench_env_scale`: CPU and wall seconds of reset + ``steps`` steps,
+    peak RSS during them and the RSS before the env existed (bytes; peak 0 if unknown)."""
+    import gc
+
+    gc.collect()
+    before = _memory_kib()
+    fresh = _reset_peak()
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    _time_one(config, num_envs, steps, seed, policy_name)
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    after = _memory_kib()
+    if before is not None and after is not None and fresh:
+        return cpu, wall, 1024 * after[1], 1024 * before[0]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # process-wide peak
+    return cpu, wall, peak, peak
+
+
+def bench_env_scale(
+    agents: Sequence[int] = (30, 100, 300, 1000, 3000, 10000),
+    steps: int = 300,
+    env_agents: int = 7680,
+    arrival_rate: float = 0.6,
+    policy: str = "least-cost-reach",
+    relay: Sequence[bool] = (False, True),
+    seed: int = 0,
+    print_fn: Callable[[str], None] | None = print,
+) -> list[dict[str, float]]:
+    """Cost per agent-step as the fleet grows: for each N in ``agents`` (N = 30 always runs
+    first, as the reference) and each relay setting, ``steps`` steps (observations built
+    every step) of E = max(1, ``env_agents`` // N) envs of :func:`scaled_config` with
+    ``policy``'s actions, relay on = one hop with relayed claims (the policy's
+    ``env_config`` is not applied, so relay off is the paper's observation).
+
+    Returns one row per (N, relay): ``num_agents``, ``num_envs``, ``relay``, ``steps``,
+    ``cpu_s``, ``wall_s``, ``us_per_agent_step`` (CPU µs per agent-step), ``ratio`` (that
+    over N = 30's with the same relay setting, same run), ``peak_rss`` (bytes) and
+    ``bytes_per_agent`` = (peak RSS during the row - RSS before it) / (E x N)."""
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
+        raise ValueError(f"steps must be a positive integer, got {steps!r}")
+    sizes = list(agents)
+    if not sizes or any(not isinstance(n, int) or isinstance(n, bool) or n <= 0 for n in sizes):
+        raise ValueError(f"agents must be positive integers, got {sizes!r}")
+    if not isinstance(env_agents, int) or isinstance(env_agents, bool) or env_agents <= 0:
+        raise ValueError(f"env_agents must be a positive integer, got {env_agents!r}")
+    sizes = [PAPER_AGENTS] + [n for n in dict.fromkeys(sizes) if n != PAPER_AGENTS]
+    say = print_fn if print_fn is not None else (lambda _line: None)
+
+    def setting(n: int, on: bool) -> ScenarioConfig:
+        cfg = scaled_config(n, arrival_rate)
+        return cfg.replace(relay_hops=1, relay_claims=True) if on else cfg
+
+    rows: list[dict[str, float]] = []
+    ref: dict[bool, float] = {}
+    with torch.inference_mode():
+        for on in relay:  # warm-up: first-call overheads
+            _time_one(setting(PAPER_AGENTS, on), 1, min(steps, 10), seed, policy)
+        say(
+            f"SwarmEnv scaled (world 2000 sqrt(N/30) m, lambda {arrival_rate:g} N/30), "
+            f"{policy} actions, observations every step, {steps} steps, E = max(1, "
+            f"{env_agents} // N), torch threads={torch.get_num_threads()}"
+        )
+        say(
+            f"{'N':>6} {'E':>4} {'relay':>5} {'cpu s':>8} {'wall s':>8} {'us/agent-step':>14} "
+            f"{'x N=30':>7} {'peak RSS MiB':>13} {'bytes/agent':>12}"
+        )
+        for n in sizes:
+            e = max(1, env_agents // n)
+            for on in relay:
+                cpu, wall, peak, before = _time_scaled(setting(n, on), e, steps, seed, policy)
+                us = 1e6 * cpu / (e * n * steps)
+                ref.setdefault(on, us)
+                row = {
+                    "num_agents": n,
+                    "num_envs": e,
+                    "relay": on,
+                    "steps": steps,
+                    "cpu_s": cpu,
+                    "wall_s": wall,
+                    "us_per_agent_step": us,
+                    "ratio": us / ref[on],
+                    "peak_rss": peak,
+                    "bytes_per_agent": (peak - before) / (e * n),
+                }
+                rows.append(row)
+                say(
+                    f"{n:>6} {e:>4} {'on' if on else 'off':>5} {cpu:>8.2f} {wall:>8.2f} "
+                    f"{us:>14.3f} {row['ratio']:>7.2f} {peak / 2**20:>13.0f} "
+                    f"{row['bytes_per_agent']:>12,.0f}"
+                )
     return rows
 
 
