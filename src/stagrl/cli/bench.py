@@ -115,7 +115,8 @@ def run(args: argparse.Namespace) -> int:
         if e <= 0:
             raise ValueError(f"--num-envs must be positive integers, got {e}")
         check_memory({"--num-envs": env_bytes(e, config)}, f"--num-envs {e}")
-        check_time(float(e) * args.steps * args.agents, f"--num-envs {e}", "--num-envs or --steps")
+        work = float(e) * args.steps * config.num_agents
+        check_time(work, f"--num-envs {e}", "--num-envs or --steps")
     bench_env(
         num_envs=args.num_envs,
         steps=args.steps,
