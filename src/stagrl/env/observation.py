@@ -17,9 +17,9 @@ import torch
 try:  # the compiled kernels are optional: torch computes the same observation
     if os.environ.get("STAGRL_NO_NUMBA"):
         raise ImportError("disabled by STAGRL_NO_NUMBA")
-    from stagrl.env import _kernels
+    from stagrl.env import _kernels, _neighbours
 except ImportError:  # pragma: no cover - depends on the installation
-    _kernels = None
+    _kernels = _neighbours = None
 
 FAR = 1e9  # position of padding tasks: never within any sensing radius
 
@@ -202,6 +202,7 @@ def local_graphs(
     backend: str = "auto",
     comm_radius: float = 0.0,
     relay_hops: int = 0,
+    graph: tuple | None = None,
 ) -> tuple[torch.Tensor, ...]:
     """Each agent's star graph (eq. 2): the unserved open tasks within R_obs, nearest first,
     then (``relay_hops > 0``, ours) the relayed ones, nearest first.
@@ -220,12 +221,35 @@ def local_graphs(
     (edges between agents with ``|p_i - p_j|^2 <= comm_radius^2``) has within its R_obs and
     i has not; ``relayed`` flags those slots. They are farther from i than R_obs, so the
     own tasks come first and the whole list is nearest first; their eq. 12 edge features
-    are from i itself, with ``d / R_obs > 1``.
+    are from i itself, with ``d / R_obs > 1``. ``graph``: :func:`comm_graph` of ``pos``
+    (numba backend; built here when None).
     """
     args = (pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops)
     if _use_kernels(backend):
-        return _local_graphs_numba(*args)
+        return _local_graphs_numba(*args, graph)
     return _local_graphs_torch(*args)
+
+
+def comm_graph(pos: torch.Tensor, comm_radius: float, backend: str = "auto") -> tuple | None:
+    """The comm graph's neighbour lists that the numba kernels share (None for the torch
+    backend): ``(start [E, N + 1], nbr, nbr_d2)``, agent i of env e hearing ``nbr[start[e,
+    i]:start[e, i + 1]]`` (j != i) at float32 squared distances ``nbr_d2``. The edges are
+    those within the larger of ``comm_radius**2`` and its float32 rounding, so each reader
+    selects its own threshold's edges; built with a uniform grid, O(N k)."""
+    if not _use_kernels(backend):
+        return None
+    e, n = pos.shape[:2]
+    pos_np = pos.contiguous().numpy()
+    r2 = max(_sq(comm_radius), float(np.float32(_sq(comm_radius))))
+    start = np.empty((e, n + 1), dtype=np.int64)
+    width = max(int(_WORK.get("comm_nbr", np.empty(0)).size), 16 * e * n, 1)
+    while True:
+        nbr = work_buffer("comm_nbr", (width,), np.int64)
+        nbr_d2 = work_buffer("comm_nbr_d2", (width,), np.float32)
+        need = _neighbours.comm_graph(pos_np, r2, start, nbr, nbr_d2)
+        if need <= width:
+            return start, nbr, nbr_d2
+        width = need + need // 4 + 16
 
 
 def _reach(pos: torch.Tensor, comm_radius: float, hops: int, backend: str = "torch"):
@@ -298,29 +322,42 @@ def work_buffer(name: str, shape: tuple[int, ...], dtype: type) -> np.ndarray:
     return buf[:size].reshape(shape)
 
 
+def _sq(radius: float) -> float:
+    """``radius**2`` as the kernels compute it (one float64 product)."""
+    r = float(radius)
+    return r * r
+
+
+_LIST_WIDTH = {"width": 16}  # slots per agent of the list buffers, grown on demand
+
+
 def _local_graphs_numba(
-    pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops
+    pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops, graph
 ):
     e, n = pos.shape[:2]
     u = max(upos.shape[1], 1)
     ucount = uvalid.sum(1).numpy()  # valid columns are left-aligned
-    order = work_buffer("order", (e, n, u), np.int32)
-    dist2 = work_buffer("dist2", (e, n, u), np.float32)
     pos_np = pos.contiguous().numpy()
     upos_np = upos.contiguous().numpy()
-    work = work_buffer("near_work", (3, u), np.float32)
-    own = _kernels.near_lists(pos_np, upos_np, ucount, float(obs_radius), order, dist2, work)
-    counts = own
-    if relay_hops:
-        level = work_buffer("relay_level", (n,), np.int64)
-        queue = work_buffer("relay_queue", (n + 1,), np.int64)
-        stamp = work_buffer("relay_stamp", (u,), np.int64)
-        counts = _kernels.relay_lists(
-            pos_np, upos_np, ucount, own, float(comm_radius), int(relay_hops), order, dist2,
-            level, queue, stamp,
-            work_buffer("relay_cand_u", (u + 1,), np.int32),
-            work_buffer("relay_cand_d", (u + 1,), np.float32),
-        )  # fmt: skip
+    if relay_hops and graph is None:
+        graph = comm_graph(pos, comm_radius, "numba")
+    while True:  # lists wider than the buffers: grow them and build again
+        width = _LIST_WIDTH["width"]
+        order = work_buffer("order", (e, n, width), np.int32)
+        dist2 = work_buffer("dist2", (e, n, width), np.float32)
+        own = _neighbours.near_lists(pos_np, upos_np, ucount, float(obs_radius), order, dist2)
+        counts = own
+        if relay_hops and own.size and int(own.max()) <= width:
+            counts = _neighbours.relay_lists(
+                pos_np, upos_np, ucount, own, _sq(comm_radius), int(relay_hops), order,
+                dist2, *graph, work_buffer("relay_stamp", (u,), np.int64),
+                work_buffer("relay_seen", (n,), np.int64),
+                work_buffer("relay_queue", (n,), np.int64),
+            )  # fmt: skip
+        most = int(counts.max()) if counts.size else 0
+        if most <= width:
+            break
+        _LIST_WIDTH["width"] = most + most // 4 + 8
     k = int(counts.max()) if counts.size else 0
     if cap is not None:
         k = min(k, cap)
@@ -445,6 +482,7 @@ def claims(
     obs_radius: float,
     num_task_ids: int,
     backend: str = "auto",
+    graph: tuple | None = None,
 ) -> torch.Tensor:
     """Neighbour intent per observed slot, ``[E, N, K, 3]`` (not in the paper; see
     docs/scenario.md, *Neighbour intent*).
@@ -458,27 +496,23 @@ def claims(
     N, 2]`` (m), targets ``target [E, N]`` (task id or -1), each agent's distance to its
     target ``target_dist [E, N]`` (m), the slots' task ids ``task_id [E, N, K]`` (-1 =
     padding) and distances ``slot_dist [E, N, K]`` (m), and every task's position
-    ``task_pos [E, M, 2]`` (m) indexed by task id; task ids are below ``num_task_ids``."""
+    ``task_pos [E, M, 2]`` (m) indexed by task id; task ids are below ``num_task_ids``.
+    ``graph``: :func:`comm_graph` of ``pos`` (numba backend; built here when None)."""
     e, n, k = task_id.shape
     if _use_kernels(backend):
+        if graph is None:
+            graph = comm_graph(pos, comm_radius, backend)
         out = torch.empty(e, n, k, CLAIM_FEATURES)  # the kernel writes every entry
         head = work_buffer("claim_head", (num_task_ids,), np.int64)
-        nxt = work_buffer("claim_next", (n,), np.int64)
-        free = work_buffer("claim_free", (n,), np.int64)
-        heard = work_buffer("claim_heard", (n,), np.int64)
-        heard_pos = work_buffer("claim_heard_pos", (2, n), np.float32)
         head.fill(-1)
-        _kernels.claims(
+        _neighbours.claims(
             *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist),
-            float(comm_radius),
-            float(obs_radius),
-            head,
-            nxt,
-            free,
-            heard,
-            heard_pos,
+            _sq(comm_radius), float(obs_radius), *graph, head,
+            work_buffer("claim_next", (n,), np.int64),
+            work_buffer("claim_heard", (n,), np.int64),
+            work_buffer("claim_heard_pos", (2, n), np.float32),
             out.numpy(),
-        )
+        )  # fmt: skip
         return out
     return _claims_torch(
         pos, target, target_dist, task_id, task_pos, slot_dist,
@@ -500,30 +534,37 @@ def relayed_claims(
     relay_hops: int,
     num_task_ids: int,
     backend: str = "auto",
+    graph: tuple | None = None,
 ) -> torch.Tensor:
     """``claim`` (:func:`claims`) with every relayed slot's entries computed over the agents
     within ``relay_hops + 1`` hops instead of the heard ones (ours,
     ``ScenarioConfig.relay_claims``): the agents that relay a task also pass on who they
     hear flying to it and who of them is free, so a relayed task's claimants and free
     competitors are known as far as the relay reaches. Own slots are unchanged. The numba
-    backend rewrites ``claim`` in place and visits only the relayed slots."""
+    backend rewrites ``claim`` in place and visits only the relayed slots, searching the
+    comm graph (``graph``, :func:`comm_graph`; built here when None) from each agent that
+    has one; the edges of that search are those within the float32 rounding of
+    ``comm_radius**2``, as the torch form's ``[E, N, N]`` reach compares."""
     if not bool(relayed.any()):
         return claim
-    reach = _reach(pos, comm_radius, relay_hops + 1, backend)  # [E, N, N]
     if _use_kernels(backend):
+        if graph is None:
+            graph = comm_graph(pos, comm_radius, backend)
         n = pos.shape[1]
         head = work_buffer("claim_head", (num_task_ids,), np.int64)
         head.fill(-1)
-        _kernels.relayed_claims(
-            *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist, relayed, reach),
-            float(obs_radius),
-            head,
+        _neighbours.relayed_claims(
+            *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist, relayed),
+            int(relay_hops) + 1, np.float32(_sq(comm_radius)), float(obs_radius), *graph, head,
             work_buffer("claim_next", (n,), np.int64),
             work_buffer("claim_free", (n,), np.int64),
             work_buffer("claim_heard_pos", (2, n), np.float32),
+            work_buffer("relay_seen", (n,), np.int64),
+            work_buffer("relay_queue", (n,), np.int64),
             claim.numpy(),
-        )
+        )  # fmt: skip
         return claim
+    reach = _reach(pos, comm_radius, relay_hops + 1, backend)  # [E, N, N]
     far = _claims_torch(pos, target, target_dist, task_id, task_pos, slot_dist, reach, obs_radius)
     return torch.where(relayed.unsqueeze(-1), far, claim)
 

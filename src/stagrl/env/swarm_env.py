@@ -389,6 +389,8 @@ class SwarmEnv:
         gvalid, gfeat, gpos, gid_p = gl["gvalid"], gl["gfeat"], gl["gpos"], gl["gid"]
         width = gvalid.shape[1]
 
+        # the comm graph's neighbour lists, shared by the relay and the claims (numba)
+        graph = ob.comm_graph(self.pos, cfg.comm_radius, self.backend)
         # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
         # (ours) with relay_hops, then the tasks heard from neighbours, flagged relayed
         lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
@@ -404,6 +406,7 @@ class SwarmEnv:
             self.backend,
             cfg.comm_radius,
             cfg.relay_hops,
+            graph,
         )
         k = mask.shape[-1]
         self._slots = counts.clamp_max(k)  # [E, N] observed slots, the valid actions 1..
@@ -417,11 +420,12 @@ class SwarmEnv:
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
         who = (self.pos, self.target, tdist, lid, tk.pos, edges[..., 2] * cfg.obs_radius)
         radii = (cfg.comm_radius, cfg.obs_radius)
-        claim = ob.claims(*who, *radii, self.num_task_slots, self.backend)
+        claim = ob.claims(*who, *radii, self.num_task_slots, self.backend, graph)
         if cfg.relay_claims:  # ours: the relayers pass on who they hear flying to a task
             claim = ob.relayed_claims(
-                claim, relayed, *who, *radii, cfg.relay_hops, self.num_task_slots, self.backend
-            )
+                claim, relayed, *who, *radii, cfg.relay_hops, self.num_task_slots, self.backend,
+                graph,
+            )  # fmt: skip
 
         free = self.target < 0
         if cfg.ground_when_empty:
