@@ -25,7 +25,7 @@ from stagrl.presets import load_presets, preset, preset_names, scenario
 def test_shipped_presets_are_the_paper_cells() -> None:
     cells = {(TABLE2_AGENTS, r) for r in TABLE2_RATES} | {(n, TABLE3_RATE) for n in TABLE3_AGENTS}
     cells.add((TABLE4_AGENTS, TABLE4_RATE))
-    presets = load_presets()
+    presets = {k: v for k, v in load_presets().items() if k.startswith("paper-")}
     assert {(c.num_agents, c.arrival_rate) for c in presets.values()} == cells
     for name, cfg in presets.items():
         assert name == f"paper-n{cfg.num_agents}-l{cfg.arrival_rate:g}"
@@ -33,6 +33,20 @@ def test_shipped_presets_are_the_paper_cells() -> None:
         assert cfg == ScenarioConfig(num_agents=cfg.num_agents, arrival_rate=cfg.arrival_rate)
     assert preset("paper-n30-l0.6") == ScenarioConfig(num_agents=30, arrival_rate=0.6)
     assert "paper-n60-l0.8" in preset_names()
+
+
+def test_scaled_presets_keep_the_paper_density() -> None:
+    """``scaled-n*``: 30 agents per 4 km^2 (world side rounded to the metre) and lambda =
+    0.6 N / 30, the rest the primary scenario."""
+    scaled = {k: v for k, v in load_presets().items() if k.startswith("scaled-")}
+    assert sorted(c.num_agents for c in scaled.values()) == [100, 300, 1000, 3000, 10000]
+    for name, cfg in scaled.items():
+        n = cfg.num_agents
+        assert name == f"scaled-n{n}"
+        assert abs(cfg.world_size**2 / n - 2000.0**2 / 30) / (2000.0**2 / 30) < 1e-3
+        assert cfg.arrival_rate == pytest.approx(0.6 * n / 30)
+        base = ScenarioConfig(num_agents=n, arrival_rate=cfg.arrival_rate)
+        assert cfg == base.replace(world_size=cfg.world_size)
 
 
 def test_scenario_from_every_kind_of_spec(tmp_path: Path) -> None:

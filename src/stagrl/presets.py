@@ -10,8 +10,10 @@ defaults)::
 
 The shipped presets are the paper's cells: ``paper-n30-l{0.4,0.6,0.8,1}`` (Table 2, the
 primary scenario N = 30, lambda = 0.6 also being Table 4's) and ``paper-n{20,30,40,50,60}-l0.8``
-(Table 3). :func:`scenario` turns a preset name, a TOML file of one scenario, a dict or a
-:class:`ScenarioConfig` into a :class:`ScenarioConfig`.
+(Table 3); ``scaled-n{100,300,1000,3000,10000}`` grow the primary scenario with the fleet
+at the paper's density (docs/scenario.md, *Scaled scenarios*). :func:`scenario` turns a
+preset name, a TOML file of one scenario, a dict or a :class:`ScenarioConfig` into a
+:class:`ScenarioConfig`.
 """
 
 from __future__ import annotations
