@@ -80,9 +80,10 @@ def bench_env(
     (``least-cost-reach``: one relay hop with relayed claims).
 
     Returns one row per E: ``num_envs``, ``steps``, ``reset_s``, ``total_s`` (reset + steps)
-    and ``agent_steps_per_s`` = E x N x steps / total_s, and ``env`` (``"SwarmEnv"``, or
-    ``"torchrl"`` for the rows of the TorchRL env when ``torchrl``); prints each row unless
-    ``print_fn`` is None.
+    and ``agent_steps_per_s`` = E x N x steps / total_s, ``cpu_s`` and
+    ``agent_steps_per_cpu_s`` (the same over this process's CPU time), and ``env``
+    (``"SwarmEnv"``, or ``"torchrl"`` for the rows of the TorchRL env when ``torchrl``);
+    prints each row unless ``print_fn`` is None.
     """
     if not isinstance(steps, int) or isinstance(steps, bool) or steps <= 0:
         raise ValueError(f"steps must be a positive integer, got {steps!r}")
@@ -99,7 +100,10 @@ def bench_env(
             f"horizon={config.horizon} relay_hops={config.relay_hops}, {policy} actions, "
             f"{steps} steps, torch {torch.__version__} threads={torch.get_num_threads()}"
         )
-        say(f"{'env':>8} {'E':>6} {'reset s':>9} {'total s':>9} {'agent-steps/s':>15}")
+        say(
+            f"{'env':>8} {'E':>6} {'reset s':>9} {'total s':>9} {'agent-steps/s':>15} "
+            f"{'per CPU-s':>12}"
+        )
         timers = [("SwarmEnv", _time_one)]
         if torchrl:
             _time_torchrl(config, 1, min(steps, 10), seed)
@@ -107,11 +111,14 @@ def bench_env(
         rows = []
         for e in sizes:
             for name, timer in timers:
+                cpu0 = time.process_time()
                 if timer is _time_one:
                     t_reset, total = timer(config, e, steps, seed, policy)
                 else:
                     t_reset, total = timer(config, e, steps, seed)
+                cpu = time.process_time() - cpu0
                 rate = e * config.num_agents * steps / total
+                cpu_rate = e * config.num_agents * steps / max(cpu, 1e-9)
                 rows.append(
                     {
                         "env": name,
@@ -120,9 +127,14 @@ def bench_env(
                         "reset_s": t_reset,
                         "total_s": total,
                         "agent_steps_per_s": rate,
+                        "cpu_s": cpu,
+                        "agent_steps_per_cpu_s": cpu_rate,
                     }
                 )
-                say(f"{name:>8} {e:>6} {t_reset:>9.3f} {total:>9.3f} {rate:>15,.0f}")
+                say(
+                    f"{name:>8} {e:>6} {t_reset:>9.3f} {total:>9.3f} {rate:>15,.0f} "
+                    f"{cpu_rate:>12,.0f}"
+                )
     return rows
 
 
