@@ -79,7 +79,10 @@ def layouts() -> list[tuple[torch.Tensor, torch.Tensor, float]]:
     far outside the tasks' bounds, and a sparse world far wider than the grid may be."""
     gen = torch.Generator().manual_seed(11)
     out = []
-    for n, u, world in ((7, 5, 1500.0), (40, 60, 2500.0), (25, 30, 1e6)):
+    # small sets (every pair), grids of 8-10 cells a side, a sparse world whose grid is
+    # capped (wide cells), and a crowd (more neighbours than the buffers first hold)
+    sizes = ((7, 5, 1500.0), (40, 60, 2500.0), (150, 200, 4000.0), (100, 80, 1e6), (90, 20, 700.0))
+    for n, u, world in sizes:
         pos = torch.round(torch.rand(3, n, 2, generator=gen) * world / 100) * 100
         tasks = torch.round(torch.rand(3, u, 2, generator=gen) * world / 100) * 100
         pos[:, 1] = pos[:, 0] + torch.tensor([300.0, 400.0])  # 500 m apart

@@ -25,6 +25,7 @@ from stagrl.env._kernels import _chain_claimants, _clear_claimants, _nearer_free
 
 MARGIN = 1.01  # cell side / radius: float32 rounding cannot reach past the 3 x 3 cells
 SMALL_SORT = 32  # lists up to this long sort by insertion, longer ones by np.sort
+SMALL_SET = 64  # point sets up to this size (or grids of <= 3 x 3 cells) skip the grid
 
 
 @njit(cache=True)
@@ -125,23 +126,32 @@ def near_lists(pos, upos, ucount, radius, order, dist):  # pragma: no cover - co
             continue
         ux, uy = upos[e, :, 0], upos[e, :, 1]
         lo_x, lo_y, cell, g = _geometry(ux, uy, uc, radius, 4 * uc + 16)
-        _bin(ux, uy, uc, lo_x, lo_y, cell, g, start, items, key)
+        small = g <= 3 or uc <= SMALL_SET
+        if not small:
+            _bin(ux, uy, uc, lo_x, lo_y, cell, g, start, items, key)
         for i in range(n_n):
             px, py = pos[e, i, 0], pos[e, i, 1]
-            ax, bx = _span(px, lo_x, cell, g)
-            ay, by = _span(py, lo_y, cell, g)
             c = 0
-            for cy in range(ay, by):
-                for cx in range(ax, bx):
-                    cc = cy * g + cx
-                    for q in range(start[cc], start[cc + 1]):
-                        u = items[q]
-                        dx = px - ux[u]
-                        dy = py - uy[u]
-                        d2s[0] = dx * dx + dy * dy
-                        if d2s[0] <= r2:
+            if small:  # every task, branch-free
+                for u in range(uc):
+                    dx = px - ux[u]
+                    dy = py - uy[u]
+                    d2s[0] = dx * dx + dy * dy
+                    keys[c] = _key(bits[0], u)
+                    c += d2s[0] <= r2
+            else:  # the tasks in the 3 x 3 cells around the agent
+                ax, bx = _span(px, lo_x, cell, g)
+                ay, by = _span(py, lo_y, cell, g)
+                for cy in range(ay, by):
+                    for cx in range(ax, bx):
+                        cc = cy * g + cx
+                        for q in range(start[cc], start[cc + 1]):
+                            u = items[q]
+                            dx = px - ux[u]
+                            dy = py - uy[u]
+                            d2s[0] = dx * dx + dy * dy
                             keys[c] = _key(bits[0], u)
-                            c += 1
+                            c += d2s[0] <= r2
             _sort_keys(keys, c)
             for m in range(min(c, cap)):
                 u = keys[m] & 0xFFFFFFFF
@@ -157,9 +167,9 @@ def near_lists(pos, upos, ucount, radius, order, dist):  # pragma: no cover - co
 def comm_graph(pos, r2, start, nbr, nbr_d2):  # pragma: no cover - compiled
     """The comm graph's neighbour lists: agent i of env e hears ``nbr[start[e, i]:start[e,
     i + 1]]`` (j != i with float32 squared distance ``nbr_d2 <= r2``; ``start [E, N + 1]``
-    offsets into the flat ``nbr``, ``nbr_d2``). Returns the entries needed: when that is
-    more than ``nbr`` holds, only the offsets are right and the caller calls again with
-    larger buffers."""
+    offsets into the flat ``nbr``, ``nbr_d2``). Returns the entries needed (plus N when a
+    branch-free row found too little room): when that is more than ``nbr`` holds, the
+    lists are incomplete and the caller calls again with larger buffers."""
     e_n, n_n = pos.shape[0], pos.shape[1]
     cap = nbr.shape[0]
     radius = np.sqrt(r2)
@@ -167,13 +177,32 @@ def comm_graph(pos, r2, start, nbr, nbr_d2):  # pragma: no cover - compiled
     items = np.empty(n_n, dtype=np.int64)
     key = np.empty(n_n, dtype=np.int64)
     total = 0
+    short = False  # a row was counted, not written (the branch-free pass needs N free)
     for e in range(e_n):
         xs, ys = pos[e, :, 0], pos[e, :, 1]
         lo_x, lo_y, cell, g = _geometry(xs, ys, n_n, radius, 4 * n_n + 16)
-        _bin(xs, ys, n_n, lo_x, lo_y, cell, g, cells, items, key)
+        small = g <= 3 or n_n <= SMALL_SET
+        if not small:
+            _bin(xs, ys, n_n, lo_x, lo_y, cell, g, cells, items, key)
         for i in range(n_n):
             start[e, i] = total
             px, py = xs[i], ys[i]
+            if small and total + n_n <= cap:  # every agent, branch-free
+                for j in range(n_n):
+                    dx = px - xs[j]
+                    dy = py - ys[j]
+                    d2 = dx * dx + dy * dy
+                    nbr[total] = j
+                    nbr_d2[total] = d2
+                    total += (d2 <= r2) & (j != i)
+                continue
+            if small:  # the buffers are full: count only
+                short = True
+                for j in range(n_n):
+                    dx = px - xs[j]
+                    dy = py - ys[j]
+                    total += (dx * dx + dy * dy <= r2) & (j != i)
+                continue
             ax, bx = _span(px, lo_x, cell, g)
             ay, by = _span(py, lo_y, cell, g)
             for cy in range(ay, by):
@@ -190,7 +219,7 @@ def comm_graph(pos, r2, start, nbr, nbr_d2):  # pragma: no cover - compiled
                                 nbr_d2[total] = d2
                             total += 1
         start[e, n_n] = total
-    return total
+    return total + n_n if short else total
 
 
 @njit(cache=True)
@@ -218,6 +247,42 @@ def _search(e, i, hops, r2, start, nbr, nbr_d2, seen, queue):  # pragma: no cove
 
 
 @njit(cache=True)
+def _link_words(e, n_n, r2, start, nbr, nbr_d2, link):  # pragma: no cover - compiled
+    """``link[i]``: bit j set when j is i's neighbour in env e (edges ``nbr_d2 <= r2``), or
+    j == i (N <= 64)."""
+    one = np.uint64(1)
+    for i in range(n_n):
+        w = one << np.uint64(i)
+        for q in range(start[e, i], start[e, i + 1]):
+            w |= (one << np.uint64(nbr[q])) * np.uint64(nbr_d2[q] <= r2)
+        link[i] = w
+
+
+@njit(cache=True)
+def _reach_word(i, n_n, hops, link, seen, queue):  # pragma: no cover - compiled
+    """:func:`_search` for N <= 64 from the bit rows ``link``: the agents within ``hops``
+    hops of i (i first) in ``queue[:tail]``, marked ``seen[j] == i``; returns ``tail``."""
+    one = np.uint64(1)
+    cur = link[i]
+    for _ in range(hops - 1):
+        nxt = cur
+        for j in range(n_n):
+            if (cur >> np.uint64(j)) & one:
+                nxt |= link[j]
+        cur = nxt
+    queue[0] = i
+    seen[i] = i
+    tail = 1
+    for j in range(n_n):
+        hit = ((cur >> np.uint64(j)) & one) != 0 and j != i
+        if hit:
+            seen[j] = i
+            queue[tail] = j
+            tail += 1
+    return tail
+
+
+@njit(cache=True)
 def relay_lists(
     pos, upos, ucount, counts, comm_r2, hops, order, dist, start, nbr, nbr_d2, stamp, seen, queue
 ):  # pragma: no cover - compiled
@@ -238,23 +303,28 @@ def relay_lists(
         for j in range(n_n):
             seen[j] = -1
         for i in range(n_n):
-            tail = _search(e, i, hops, comm_r2, start, nbr, nbr_d2, seen, queue)
+            if hops == 1:  # the neighbours themselves
+                tail = 1
+                for q in range(start[e, i], start[e, i + 1]):
+                    queue[tail] = nbr[q]
+                    tail += nbr_d2[q] <= comm_r2
+            else:
+                tail = _search(e, i, hops, comm_r2, start, nbr, nbr_d2, seen, queue)
             own = counts[e, i]
             for s in range(own):
                 stamp[order[e, i, s]] = i
-            nc = 0  # the tasks the others observe and i does not, each once
+            nc = 0  # the tasks the others observe and i does not, each once (branch-free)
             px, py = pos[e, i, 0], pos[e, i, 1]
             for q in range(1, tail):
                 j = queue[q]
                 for s in range(counts[e, j]):
                     u = order[e, j, s]
-                    if stamp[u] != i:
-                        stamp[u] = i
-                        dx = px - upos[e, u, 0]
-                        dy = py - upos[e, u, 1]
-                        d2s[0] = dx * dx + dy * dy
-                        keys[nc] = _key(bits[0], u)
-                        nc += 1
+                    dx = px - upos[e, u, 0]
+                    dy = py - upos[e, u, 1]
+                    d2s[0] = dx * dx + dy * dy
+                    keys[nc] = _key(bits[0], u)
+                    nc += stamp[u] != i
+                    stamp[u] = i
             _sort_keys(keys, nc)
             for m in range(max(min(nc, cap - own), 0)):
                 u = keys[m] & 0xFFFFFFFF
@@ -333,8 +403,9 @@ def relayed_claims(
     slot costs one pass over its row."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     fx, fy = far_pos[0], far_pos[1]
+    link = np.empty(n_n, dtype=np.uint64)
     for e in range(e_n):
-        chained = False
+        chained = linked = False
         for j in range(n_n):
             seen[j] = -1
         for i in range(n_n):
@@ -350,7 +421,13 @@ def relayed_claims(
             if not chained:  # claimants of each task, once per env with a relayed slot
                 _chain_claimants(target, e, head, nxt)
                 chained = True
-            tail = _search(e, i, hops, reach_r2, start, nbr, nbr_d2, seen, queue)
+            if n_n <= 64:  # one 64-bit word per agent: each hop ORs the reached rows
+                if not linked:
+                    _link_words(e, n_n, reach_r2, start, nbr, nbr_d2, link)
+                    linked = True
+                tail = _reach_word(i, n_n, hops, link, seen, queue)
+            else:
+                tail = _search(e, i, hops, reach_r2, start, nbr, nbr_d2, seen, queue)
             nf = 0  # the free agents within reach of i (i itself is queue[0])
             for q in range(1, tail):
                 j = queue[q]
