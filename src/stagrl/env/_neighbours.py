@@ -259,9 +259,9 @@ def _link_words(e, n_n, r2, start, nbr, nbr_d2, link):  # pragma: no cover - com
 
 
 @njit(cache=True)
-def _reach_word(i, n_n, hops, link, seen, queue):  # pragma: no cover - compiled
-    """:func:`_search` for N <= 64 from the bit rows ``link``: the agents within ``hops``
-    hops of i (i first) in ``queue[:tail]``, marked ``seen[j] == i``; returns ``tail``."""
+def _reach_word(i, n_n, hops, link):  # pragma: no cover - compiled
+    """:func:`_search` for N <= 64 from the bit rows ``link``: bit j set for the agents j
+    != i within ``hops`` hops of i."""
     one = np.uint64(1)
     cur = link[i]
     for _ in range(hops - 1):
@@ -270,16 +270,7 @@ def _reach_word(i, n_n, hops, link, seen, queue):  # pragma: no cover - compiled
             if (cur >> np.uint64(j)) & one:
                 nxt |= link[j]
         cur = nxt
-    queue[0] = i
-    seen[i] = i
-    tail = 1
-    for j in range(n_n):
-        hit = ((cur >> np.uint64(j)) & one) != 0 and j != i
-        if hit:
-            seen[j] = i
-            queue[tail] = j
-            tail += 1
-    return tail
+    return cur & ~(one << np.uint64(i))
 
 
 @njit(cache=True)
@@ -398,12 +389,17 @@ def relayed_claims(
     """Relayed intent (``observation.relayed_claims``; the all-pairs form read an ``[E, N,
     N]`` reach matrix): rewrites ``out[e, i, s]`` (the :func:`claims` output) for every
     relayed slot, over the agents j != i within ``hops`` hops of the comm graph (edges
-    ``nbr_d2 <= reach_r2``, a breadth-first search from i that marks ``seen[j] == i``)
-    instead of the heard ones. Own slots are left alone, and an agent without a relayed
-    slot costs one pass over its row."""
+    ``nbr_d2 <= reach_r2``: a breadth-first search from i that marks ``seen[j] == i``, or
+    for N <= 64 a bit row per agent) instead of the heard ones. Own slots are left alone,
+    and an agent without a relayed slot costs one pass over its row."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     fx, fy = far_pos[0], far_pos[1]
     link = np.empty(n_n, dtype=np.uint64)
+    free = np.empty(n_n, dtype=np.int64)
+    word = n_n <= 64
+    one = np.uint64(1)
+    bits = np.uint64(0)
+    n_free = 0
     for e in range(e_n):
         chained = linked = False
         for j in range(n_n):
@@ -421,21 +417,31 @@ def relayed_claims(
             if not chained:  # claimants of each task, once per env with a relayed slot
                 _chain_claimants(target, e, head, nxt)
                 chained = True
-            if n_n <= 64:  # one 64-bit word per agent: each hop ORs the reached rows
-                if not linked:
+            nf = 0  # the free agents within reach of i
+            if word:  # one 64-bit row per agent: each hop ORs the rows reached
+                if not linked:  # the rows and the env's free agents, once per env
                     _link_words(e, n_n, reach_r2, start, nbr, nbr_d2, link)
+                    n_free = 0
+                    for j in range(n_n):
+                        free[n_free] = j
+                        n_free += target[e, j] < 0
                     linked = True
-                tail = _reach_word(i, n_n, hops, link, seen, queue)
-            else:
-                tail = _search(e, i, hops, reach_r2, start, nbr, nbr_d2, seen, queue)
-            nf = 0  # the free agents within reach of i (i itself is queue[0])
-            for q in range(1, tail):
-                j = queue[q]
-                if target[e, j] < 0:
+                bits = _reach_word(i, n_n, hops, link)
+                for f in range(n_free):  # branch-free
+                    j = free[f]
                     far[nf] = j
                     fx[nf] = pos[e, j, 0]
                     fy[nf] = pos[e, j, 1]
-                    nf += 1
+                    nf += ((bits >> np.uint64(j)) & one) != 0
+            else:
+                tail = _search(e, i, hops, reach_r2, start, nbr, nbr_d2, seen, queue)
+                for q in range(1, tail):  # i itself is queue[0]
+                    j = queue[q]
+                    if target[e, j] < 0:
+                        far[nf] = j
+                        fx[nf] = pos[e, j, 0]
+                        fy[nf] = pos[e, j, 1]
+                        nf += 1
             pix, piy = pos[e, i, 0], pos[e, i, 1]
             for s in range(first, k_n):
                 t = task_id[e, i, s]
@@ -449,7 +455,11 @@ def relayed_claims(
                 best = np.inf
                 j = head[t]
                 while j >= 0:
-                    if j != i and seen[j] == i and target_dist[e, j] < best:
+                    if word:
+                        near = ((bits >> np.uint64(j)) & one) != 0
+                    else:
+                        near = j != i and seen[j] == i
+                    if near and target_dist[e, j] < best:
                         best = target_dist[e, j]
                     j = nxt[j]
                 _write_claim(out, e, i, s, best, slot_dist, obs_radius)
