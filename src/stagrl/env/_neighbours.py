@@ -274,6 +274,34 @@ def _reach_word(i, n_n, hops, link):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _free_rows(e, n_n, target, r2, start, nbr, nbr_d2, fstart, fnbr):  # pragma: no cover
+    """Each agent k's free neighbours in env e (edges ``nbr_d2 <= r2``, no target):
+    ``fnbr[fstart[k]:fstart[k + 1]]``."""
+    c = 0
+    for k in range(n_n):
+        fstart[k] = c
+        for q in range(start[e, k], start[e, k + 1]):
+            j = nbr[q]
+            fnbr[c] = j
+            c += (target[e, j] < 0) & (nbr_d2[q] <= r2)
+    fstart[n_n] = c
+
+
+@njit(cache=True, inline="always")
+def _in_reach(e, i, j, r2, start, nbr, nbr_d2, seen):  # pragma: no cover - compiled
+    """j != i is in the ball marked ``seen == i`` or a neighbour of it (symmetric edges
+    ``nbr_d2 <= r2``: j's own row is searched)."""
+    if j == i:
+        return False
+    if seen[j] == i:
+        return True
+    for q in range(start[e, j], start[e, j + 1]):
+        if seen[nbr[q]] == i and nbr_d2[q] <= r2:
+            return True
+    return False
+
+
+@njit(cache=True)
 def relay_lists(
     pos, upos, ucount, counts, comm_r2, hops, order, dist, start, nbr, nbr_d2, stamp, seen, queue
 ):  # pragma: no cover - compiled
@@ -389,14 +417,19 @@ def relayed_claims(
     """Relayed intent (``observation.relayed_claims``; the all-pairs form read an ``[E, N,
     N]`` reach matrix): rewrites ``out[e, i, s]`` (the :func:`claims` output) for every
     relayed slot, over the agents j != i within ``hops`` hops of the comm graph (edges
-    ``nbr_d2 <= reach_r2``: a breadth-first search from i that marks ``seen[j] == i``, or
-    for N <= 64 a bit row per agent) instead of the heard ones. Own slots are left alone,
+    ``nbr_d2 <= reach_r2``: a bit row per agent for N <= 64, else a breadth-first search
+    from i to ``hops - 1`` hops marking the ball ``seen[j] == i``, whose neighbours
+    complete the reach: the free ones from rows of free neighbours built once per env, a
+    claimant by a look at its own row) instead of the heard ones. Own slots are left alone,
     and an agent without a relayed slot costs one pass over its row."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     fx, fy = far_pos[0], far_pos[1]
     link = np.empty(n_n, dtype=np.uint64)
     free = np.empty(n_n, dtype=np.int64)
     word = n_n <= 64
+    fstart = np.empty(0 if word else n_n + 1, dtype=np.int64)
+    fnbr = np.empty(0 if word else nbr.shape[0], dtype=np.int64)
+    mark = np.full(n_n, -1, dtype=np.int64)
     one = np.uint64(1)
     bits = np.uint64(0)
     n_free = 0
@@ -404,6 +437,7 @@ def relayed_claims(
         chained = linked = False
         for j in range(n_n):
             seen[j] = -1
+            mark[j] = -1
         for i in range(n_n):
             first = -1
             for s in range(k_n):
@@ -433,15 +467,27 @@ def relayed_claims(
                     fx[nf] = pos[e, j, 0]
                     fy[nf] = pos[e, j, 1]
                     nf += ((bits >> np.uint64(j)) & one) != 0
-            else:
-                tail = _search(e, i, hops, reach_r2, start, nbr, nbr_d2, seen, queue)
-                for q in range(1, tail):  # i itself is queue[0]
-                    j = queue[q]
-                    if target[e, j] < 0:
-                        far[nf] = j
-                        fx[nf] = pos[e, j, 0]
-                        fy[nf] = pos[e, j, 1]
+            else:  # the ball B within hops - 1 of i; the reach is B and B's neighbours
+                if not linked:  # each agent's free neighbours, once per env
+                    _free_rows(e, n_n, target, reach_r2, start, nbr, nbr_d2, fstart, fnbr)
+                    linked = True
+                tail = _search(e, i, hops - 1, reach_r2, start, nbr, nbr_d2, seen, queue)
+                mark[i] = i
+                for q in range(tail):
+                    k = queue[q]
+                    if k != i and target[e, k] < 0 and mark[k] != i:
+                        mark[k] = i
+                        far[nf] = k
                         nf += 1
+                    for f in range(fstart[k], fstart[k + 1]):
+                        j = fnbr[f]
+                        if mark[j] != i:
+                            mark[j] = i
+                            far[nf] = j
+                            nf += 1
+                for f in range(nf):
+                    fx[f] = pos[e, far[f], 0]
+                    fy[f] = pos[e, far[f], 1]
             pix, piy = pos[e, i, 0], pos[e, i, 1]
             for s in range(first, k_n):
                 t = task_id[e, i, s]
@@ -458,7 +504,7 @@ def relayed_claims(
                     if word:
                         near = ((bits >> np.uint64(j)) & one) != 0
                     else:
-                        near = j != i and seen[j] == i
+                        near = _in_reach(e, i, j, reach_r2, start, nbr, nbr_d2, seen)
                     if near and target_dist[e, j] < best:
                         best = target_dist[e, j]
                     j = nxt[j]
