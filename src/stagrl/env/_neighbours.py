@@ -360,9 +360,9 @@ def claims(
     pos, target, target_dist, task_id, task_pos, slot_dist, comm_r2, obs_radius, start, nbr,
     nbr_d2, head, nxt, heard, heard_pos, out,
 ):  # pragma: no cover - compiled  # fmt: skip
-    """Neighbour intent per slot (``observation.claims``; the all-pairs form was
-    ``_kernels.claims``): ``out[e, i, s] = [claimed, lead, nearer_free]``, every entry
-    written. The free agents i hears are its comm-graph neighbours without a target (edges
+    """Neighbour intent per slot (``observation.claims``; the all-pairs form listed every
+    free agent for every agent): ``out[e, i, s] = [claimed, lead, nearer_free]``, every
+    entry written. The free agents i hears are its comm-graph neighbours without a target (edges
     ``nbr_d2 <= comm_r2``); claimants of each task are chained in ``head``/``nxt`` and
     heard when within ``comm_r2`` of i."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
