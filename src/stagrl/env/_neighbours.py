@@ -357,18 +357,39 @@ def relay_lists(
 
 @njit(cache=True)
 def claims(
-    pos, target, target_dist, task_id, task_pos, slot_dist, comm_r2, obs_radius, start, nbr,
-    nbr_d2, head, nxt, heard, heard_pos, out,
+    pos, target, target_dist, task_id, task_pos, slot_dist, comm_r2, obs_radius, graph, start,
+    nbr, nbr_d2, head, nxt, heard, heard_pos, out,
 ):  # pragma: no cover - compiled  # fmt: skip
     """Neighbour intent per slot (``observation.claims``; the all-pairs form listed every
     free agent for every agent): ``out[e, i, s] = [claimed, lead, nearer_free]``, every
-    entry written. The free agents i hears are its comm-graph neighbours without a target (edges
-    ``nbr_d2 <= comm_r2``); claimants of each task are chained in ``head``/``nxt`` and
-    heard when within ``comm_r2`` of i."""
+    entry written. The free agents i hears: with ``graph``, its comm-graph neighbours
+    without a target (edges ``nbr_d2 <= comm_r2``); without, the free agents within
+    ``comm_r2`` found in a grid of the free agents alone (every one of them when they are
+    few). Claimants of each task are chained in ``head``/``nxt`` and heard when within
+    ``comm_r2`` of i."""
     e_n, n_n, k_n = task_id.shape[0], task_id.shape[1], task_id.shape[2]
     hx, hy = heard_pos[0], heard_pos[1]
+    fidx = np.empty(n_n, dtype=np.int64)  # the env's free agents and their positions
+    fxs = np.empty(n_n, dtype=np.float32)
+    fys = np.empty(n_n, dtype=np.float32)
+    cells = np.empty(4 * n_n + 18, dtype=np.int64)
+    items = np.empty(n_n, dtype=np.int64)
+    key = np.empty(n_n, dtype=np.int64)
+    radius = np.sqrt(comm_r2)
+    nf, small, lo_x, lo_y, cell, g = 0, True, 0.0, 0.0, 1.0, 1
     for e in range(e_n):
         _chain_claimants(target, e, head, nxt)
+        if not graph:
+            nf = 0
+            for j in range(n_n):  # branch-free
+                fidx[nf] = j
+                fxs[nf] = pos[e, j, 0]
+                fys[nf] = pos[e, j, 1]
+                nf += target[e, j] < 0
+            lo_x, lo_y, cell, g = _geometry(fxs, fys, nf, radius, 4 * nf + 16)
+            small = g <= 3 or nf <= SMALL_SET
+            if not small:
+                _bin(fxs, fys, nf, lo_x, lo_y, cell, g, cells, items, key)
         for i in range(n_n):
             c = 0  # the agent's slots (left-aligned); the whole row starts at zero
             for s in range(k_n):
@@ -380,13 +401,36 @@ def claims(
                 continue
             pix, piy = pos[e, i, 0], pos[e, i, 1]
             nh = 0  # the free agents i hears
-            for q in range(start[e, i], start[e, i + 1]):
-                j = nbr[q]
-                if target[e, j] < 0 and nbr_d2[q] <= comm_r2:
-                    heard[nh] = j
-                    hx[nh] = pos[e, j, 0]
-                    hy[nh] = pos[e, j, 1]
-                    nh += 1
+            if graph:
+                for q in range(start[e, i], start[e, i + 1]):
+                    j = nbr[q]
+                    if target[e, j] < 0 and nbr_d2[q] <= comm_r2:
+                        heard[nh] = j
+                        hx[nh] = pos[e, j, 0]
+                        hy[nh] = pos[e, j, 1]
+                        nh += 1
+            elif small:  # every free agent, branch-free
+                for f in range(nf):
+                    dx = pix - fxs[f]
+                    dy = piy - fys[f]
+                    heard[nh] = fidx[f]
+                    hx[nh] = fxs[f]
+                    hy[nh] = fys[f]
+                    nh += (dx * dx + dy * dy <= comm_r2) & (fidx[f] != i)
+            else:  # the free agents in the 3 x 3 cells around i
+                ax, bx = _span(pix, lo_x, cell, g)
+                ay, by = _span(piy, lo_y, cell, g)
+                for cy in range(ay, by):
+                    for cx in range(ax, bx):
+                        cc = cy * g + cx
+                        for q in range(cells[cc], cells[cc + 1]):
+                            f = items[q]
+                            dx = pix - fxs[f]
+                            dy = piy - fys[f]
+                            heard[nh] = fidx[f]
+                            hx[nh] = fxs[f]
+                            hy[nh] = fys[f]
+                            nh += (dx * dx + dy * dy <= comm_r2) & (fidx[f] != i)
             for s in range(c):
                 t = task_id[e, i, s]
                 j = head[t]

@@ -497,17 +497,19 @@ def claims(
     target ``target_dist [E, N]`` (m), the slots' task ids ``task_id [E, N, K]`` (-1 =
     padding) and distances ``slot_dist [E, N, K]`` (m), and every task's position
     ``task_pos [E, M, 2]`` (m) indexed by task id; task ids are below ``num_task_ids``.
-    ``graph``: :func:`comm_graph` of ``pos`` (numba backend; built here when None)."""
+    ``graph``: :func:`comm_graph` of ``pos`` (numba backend; when None the kernel finds the
+    heard free agents in a grid of the free agents alone, cheaper without relay)."""
     e, n, k = task_id.shape
     if _use_kernels(backend):
-        if graph is None:
-            graph = comm_graph(pos, comm_radius, backend)
+        given = graph is not None  # else the kernel bins the free agents itself
+        if not given:
+            graph = (np.zeros((e, n + 1), np.int64), np.zeros(1, np.int64), np.zeros(1, np.float32))
         out = torch.empty(e, n, k, CLAIM_FEATURES)  # the kernel writes every entry
         head = work_buffer("claim_head", (num_task_ids,), np.int64)
         head.fill(-1)
         _neighbours.claims(
             *_arrays(pos, target, target_dist, task_id, task_pos, slot_dist),
-            _sq(comm_radius), float(obs_radius), *graph, head,
+            _sq(comm_radius), float(obs_radius), given, *graph, head,
             work_buffer("claim_next", (n,), np.int64),
             work_buffer("claim_heard", (n,), np.int64),
             work_buffer("claim_heard_pos", (2, n), np.float32),

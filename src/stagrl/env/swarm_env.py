@@ -389,8 +389,9 @@ class SwarmEnv:
         gvalid, gfeat, gpos, gid_p = gl["gvalid"], gl["gfeat"], gl["gpos"], gl["gid"]
         width = gvalid.shape[1]
 
-        # the comm graph's neighbour lists, shared by the relay and the claims (numba)
-        graph = ob.comm_graph(self.pos, cfg.comm_radius, self.backend)
+        # the comm graph's neighbour lists, shared by the relay and the claims (numba; without
+        # relay the claims need only the free agents and find them themselves)
+        graph = ob.comm_graph(self.pos, cfg.comm_radius, self.backend) if cfg.relay_hops else None
         # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
         # (ours) with relay_hops, then the tasks heard from neighbours, flagged relayed
         lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
