@@ -139,21 +139,27 @@ def test_help_has_no_doubled_percent() -> None:
 def test_stale_temps_are_removed_on_start_and_live_ones_kept(tmp_path: Path) -> None:
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
                           capture_output=True, text=True).stdout.strip()  # fmt: skip
-    stale = [
-        tmp_path / f".checkpoint.pt.{dead}.abcd1234.tmp",  # writer gone
-        tmp_path / ".replay.pt.abcd_123.tmp",  # an older name, without the pid
-        tmp_path / ".progress.csv.tmp",  # the run log's fixed-name temp
-    ]
+    stale = [tmp_path / f".checkpoint.pt.{dead}.abcd1234.tmp"]  # our name, writer gone
     live = tmp_path / f".checkpoint.pt.{os.getppid()}.abcd1234.tmp"  # its writer is alive
-    mine = tmp_path / "notes.tmp"  # not one of ours
-    for path in (*stale, live, mine):
+    kept = [  # not provably ours, or not provably abandoned: left alone
+        tmp_path / "notes.tmp",
+        tmp_path / ".replay.pt.abcd_123.tmp",  # no pid in the name
+        tmp_path / ".progress.csv.tmp",  # a fixed name: whose?
+        tmp_path / ".notes.tmp",
+        tmp_path / f".x.{dead}.ABCD1234.tmp",  # mkstemp never makes capitals
+    ]
+    for path in (*stale, live, *kept):
         path.write_bytes(b"x" * 10)
+    (tmp_path / f".d.{dead}.abcd1234.tmp").mkdir()  # a folder of that name is not a temp
     removed = outputs.remove_stale_temps(tmp_path)
     assert sorted(removed) == sorted(stale)
-    assert live.exists() and mine.exists()
+    assert live.exists() and all(p.exists() for p in kept)
+    (tmp_path / f".d.{dead}.abcd1234.tmp").rmdir()
     # the atomic write's own temp carries its pid, and is gone once the write is done
     atomic_write(tmp_path / "x.json", lambda fh: fh.write("{}"))
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([live.name, mine.name, "x.json"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [live.name, *(p.name for p in kept), "x.json"]
+    )
     # a train run removes the stale temps of its folder on start
     run = tmp_path / "run"
     run.mkdir()

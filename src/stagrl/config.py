@@ -16,6 +16,10 @@ RATE_PROFILES = ("ramp", "constant")
 REWARDS = ("paper", "tcr", "team", "team-done", "coop", "coop-done")  # stagrl.env.reward
 PAID_AT_COMPLETION = ("team-done", "coop-done")  # the presets that pay the completion
 SHARED_FLIGHT = ("coop", "coop-done")  # the presets that share the distance term
+MAX_MAGNITUDE = 1e9  # any float field: far below float32's overflow once squared
+MIN_POSITIVE = 1e-6  # a field that must be > 0: far above float32's underflow
+MAX_INT = 2**53  # any integer field: exact as a float (the estimates of stagrl.limits)
+MIN_DT = 1e-3  # s: u = (v_des - v) / dt and a_max * dt**2 stay finite in float32
 
 
 @dataclass(frozen=True)
@@ -97,6 +101,12 @@ class ScenarioConfig(ConfigBase):
             is_int(self.horizon) and self.horizon > 0,
             f"horizon must be a positive integer, got {self.horizon!r}",
         )
+        for name in ("num_agents", "horizon", "relay_hops", "max_obs_tasks"):
+            value = getattr(self, name)
+            need(
+                not is_int(value) or value <= MAX_INT,
+                f"{name} must be at most 2**53, got {value!r}",
+            )
         for name in (
             "arrival_rate",
             "world_size",
@@ -105,6 +115,7 @@ class ScenarioConfig(ConfigBase):
             "a_max",
             "arrival_radius",
             "obs_radius",
+            "comm_radius",
             "deadline_min",
             "deadline_max",
             "service_min",
@@ -118,6 +129,13 @@ class ScenarioConfig(ConfigBase):
             need(
                 is_num(getattr(self, name)),
                 f"{name} must be a finite number, got {getattr(self, name)!r}",
+            )
+            # the kernels run in float32 and square distances: keep every value far from
+            # its overflow (~3e38) and its underflow
+            need(
+                abs(getattr(self, name)) <= MAX_MAGNITUDE,
+                f"{name} must be at most {MAX_MAGNITUDE:g} in magnitude, "
+                f"got {getattr(self, name)!r}",
             )
         need(self.arrival_rate >= 0, f"arrival_rate must be >= 0, got {self.arrival_rate}")
         need(
@@ -134,6 +152,11 @@ class ScenarioConfig(ConfigBase):
             "energy_capacity",
         ):
             need(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")
+            need(
+                getattr(self, name) >= MIN_POSITIVE,
+                f"{name} must be >= {MIN_POSITIVE:g}, got {getattr(self, name)}",
+            )
+        need(self.dt >= MIN_DT, f"dt must be >= {MIN_DT:g} s, got {self.dt}")
         need(self.arrival_radius >= 0, f"arrival_radius must be >= 0, got {self.arrival_radius}")
         need(
             self.energy_per_metre >= 0,

@@ -27,7 +27,8 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import OBS_SPEC
@@ -44,14 +45,19 @@ PAIR_BYTES = 16  # [E, N, N]: dx, dy, distance, adjacency
 AGENT_TASK_BYTES = 32  # [E, N, A]: distances, costs, masks of observation and allocators
 AGENT_BYTES = 256  # [E, N] state, actions, rewards, metrics
 RECORD_BYTES = 8 * 16  # per evaluated episode: ~16 float64 metrics
+PARAM_COPIES = 6  # weights, gradients, Adam's two moments and MADDPG's two target nets
+ACTIVATION_COPIES = 2  # a forward's activations kept for the backward
+ACTIVATION_TASKS = 16  # tasks an agent's star graph holds at once (a low estimate)
+MAX_TASKS = 1e30  # task_slots' cap: far above any size that fits, below float overflow
 
 
 def task_slots(config: ScenarioConfig) -> tuple[int, int]:
     """``(M, A)``: task slots of one episode (an upper estimate) and tasks open at once."""
     peak = max(config.rate_at(0.0), config.rate_at(config.horizon * config.dt))
-    mean = peak * config.horizon * config.dt
+    # capped so that any finite config gives a (refusable) estimate, never an OverflowError
+    mean = min(peak * config.horizon * config.dt, MAX_TASKS)
     m = int(mean + 6.0 * math.sqrt(mean) + 2)
-    a = min(m, int(peak * (config.deadline_max + config.service_max) * 1.5) + 8)
+    a = min(m, int(min(peak * (config.deadline_max + config.service_max), MAX_TASKS) * 1.5) + 8)
     return m, a
 
 
@@ -92,6 +98,39 @@ def replay_bytes(buffer_size: int, num_agents: int, local_dim: int, k_pad: int, 
     n = num_agents
     row = 2 * (4 * n * local_dim + n * (k_pad + 1) + n + 4 * state_dim) + 8 * n + 4 * n + 1
     return buffer_size * row
+
+
+def count_parameters(*makers: Callable[[], Any]) -> tuple[int, int]:
+    """``(parameters, widest dimension)`` of the modules ``makers`` build, built on torch's
+    meta device: nothing is allocated, whatever the sizes."""
+    import torch
+
+    count, width = 0, 1
+    for make in makers:
+        try:
+            with torch.device("meta"):
+                module = make()
+        except RuntimeError as exc:  # a size torch cannot even describe
+            if "overflow" not in str(exc).lower():
+                raise
+            return 2**62, 2**62
+        for p in module.parameters():
+            count += p.numel()
+            width = max(width, *p.shape) if p.dim() else width
+    return count, width
+
+
+def model_bytes(spec: Any, actor_config: Any, critic_config: Any, config: ScenarioConfig,
+                num_envs: int) -> int:  # fmt: skip
+    """Bytes of the models a training run holds: their parameters (with gradients,
+    optimiser state and target copies) and the activations of one batch of ``num_envs``
+    envs at the widest layer (a low estimate: ACTIVATION_TASKS tasks per agent)."""
+    count, width = count_parameters(
+        lambda: spec.make_actor(actor_config, config),
+        lambda: spec.make_critic(critic_config, config),
+    )
+    rows = num_envs * config.num_agents * ACTIVATION_TASKS
+    return 4 * (PARAM_COPIES * count + ACTIVATION_COPIES * width * rows)
 
 
 def memory_limit() -> int:

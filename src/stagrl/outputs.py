@@ -1,27 +1,41 @@
-"""The one rule for output paths, and the clean-up of interrupted atomic writes.
+"""The rules for output paths, the run folder's lock, and the clean-up of interrupted
+atomic writes (``docs/errors.md`` says what each rule protects).
 
-**Output paths** (every ``--out``, ``--json`` and the run and results folders): missing
-parent folders are created, then the folder is checked writable by creating and removing
-a probe file in it, all before any work starts. A path that cannot be written (a file
-where a folder should be, ``/proc``, no permission, read-only) is one ``stagrl: error``
-line naming the flag, before any episode runs.
+**Output paths** (every ``--out``, ``--json`` and the run and results folders) are checked
+before any work starts, and nothing is created until the checks pass (:func:`check_file`,
+:func:`check_dir`): an empty path, a file path ending in ``/``, a folder where a file
+should be (or a file where a folder should be), an existing target that is not a regular
+file (a device such as ``/dev/full``, a pipe, a socket), a symlink whose target is missing
+or not a regular file, and a folder that cannot be written (``/proc``, no permission,
+read-only) are one ``stagrl: error`` line naming the flag. A symlink to a regular file is
+written through: the file it points to is replaced atomically, the link is kept
+(:func:`stagrl.utils.atomic_write`). Missing parent folders are created when the output is
+written.
+
+**Run folders** are locked while a run writes them (:func:`lock_dir`: an advisory
+``fcntl.flock`` on ``DIR/.stagrl.lock``, which holds the writer's pid): a second writer is
+refused with one line naming the holder's pid, instead of both overwriting each other. The
+kernel drops the lock when its process ends, however it ends.
 
 **Temporary files**: :func:`stagrl.utils.atomic_write` writes ``.<name>.<pid>.<random>.tmp``
 beside its target and renames it into place; a process killed mid-write leaves that file.
-:func:`remove_stale_temps` removes such files whose writer is no longer alive, and every
-command that writes into a folder calls it on start.
+:func:`remove_stale_temps` removes such files only when their name has exactly that form
+(the pid and mkstemp's 8-character random part), they are regular files owned by this
+user, and the pid in the name is no longer a live process; every command that writes into
+a folder calls it on start. Anything else is left alone, whatever its name.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import stat
 import tempfile
 from pathlib import Path
 
-# .<target name>.<writer pid>.<mkstemp's random part>.tmp (and older .<name>.<random>.tmp)
-_TEMP = re.compile(r"^\.(?P<name>.+?)(?:\.(?P<pid>\d+))?\.[A-Za-z0-9_]{8}\.tmp$")
-_FIXED_TEMP = re.compile(r"^\.(?P<name>.+)\.tmp$")  # fixed-name temps (progress.csv's)
+# .<target name>.<writer pid>.<mkstemp's random part>.tmp: what atomic_write makes
+_TEMP = re.compile(r"^\.(?P<name>.+)\.(?P<pid>[1-9]\d{0,9})\.[a-z0-9_]{8}\.tmp$")
+LOCK = ".stagrl.lock"  # a run folder's lock file (lock_dir)
 
 
 def _writable(folder: Path, flag: str, path: Path) -> None:
@@ -61,9 +75,7 @@ def _nearest_folder(start: Path, flag: str, path: Path) -> Path | None:
 def prepare_file(path: str | os.PathLike[str], flag: str) -> Path:
     """Make ``path`` ready to be written: parents created, folder writable, not a folder
     itself (``ValueError`` naming ``flag`` otherwise). Stale temps of it are removed."""
-    path = Path(path)
-    if path.is_dir():
-        raise ValueError(f"{flag} {path} is a folder; expected a file path")
+    path = check_file(path, flag)
     folder = path.parent if str(path.parent) else Path(".")
     _nearest_folder(folder, flag, path)
     _make_folder(folder, flag, path)
@@ -86,6 +98,8 @@ def prepare_dir(path: str | os.PathLike[str], flag: str) -> Path:
 def check_dir(path: str | os.PathLike[str], flag: str) -> Path:
     """Like :func:`prepare_dir` without creating anything: ``ValueError`` unless ``path``
     could be created and written (the nearest existing ancestor is a writable folder)."""
+    if not os.fspath(path):
+        raise ValueError(f"{flag} is empty; expected a folder")
     path = Path(path)
     folder = _nearest_folder(path, flag, path)
     if folder is not None:
@@ -109,8 +123,10 @@ def _alive(pid: int) -> bool:
 
 def remove_stale_temps(folder: str | os.PathLike[str], name: str | None = None) -> list[Path]:
     """Remove the temporary files of interrupted atomic writes in ``folder`` (only those of
-    the target ``name`` when given) whose writing process is gone; returns what went.
-    A temp of a live process (another command writing there now) is kept."""
+    the target ``name`` when given): the regular files of this user named as
+    :func:`stagrl.utils.atomic_write` names them whose writing process is gone; returns
+    what went. A temp of a live process (another command writing there now) is kept, and
+    so is every file of another name or owner."""
     folder = Path(folder)
     removed: list[Path] = []
     try:
@@ -119,21 +135,95 @@ def remove_stale_temps(folder: str | os.PathLike[str], name: str | None = None) 
         return removed
     for entry in entries:
         match = _TEMP.match(entry.name)
-        pid = match["pid"] if match else None
-        target = match["name"] if match else None
-        if match is None:
-            fixed = _FIXED_TEMP.match(entry.name)
-            if fixed is None:
-                continue
-            target = fixed["name"]
-        if name is not None and target != name:
+        if match is None or (name is not None and match["name"] != name):
             continue
-        if pid is not None and _alive(int(pid)):
+        if _alive(int(match["pid"])):
             continue
         try:
-            if entry.is_file() and not entry.is_symlink():
+            st = entry.lstat()
+            if stat.S_ISREG(st.st_mode) and st.st_uid == os.getuid():
                 entry.unlink()
                 removed.append(entry)
         except OSError:
             pass
     return removed
+
+
+# ---------------------------------------------------------------------- output paths
+def check_file(path: str | os.PathLike[str], flag: str) -> Path:
+    """``ValueError`` naming ``flag`` unless ``path`` can be written as a file (the rules
+    of the module docstring); creates nothing. Stale temps of it are removed."""
+    text = os.fspath(path)
+    if not text:
+        raise ValueError(f"{flag} is empty; expected a file path")
+    if text.endswith(("/", os.sep)):
+        raise ValueError(f"{flag} {text} ends with '/' (a folder); expected a file path")
+    path = Path(text)
+    _check_target(path, flag)
+    folder = path.parent
+    nearest = _nearest_folder(folder, flag, path)
+    _writable(nearest if nearest is not None else Path("."), flag, path)
+    if folder.is_dir():
+        remove_stale_temps(folder, path.name)
+    return path
+
+
+def _check_target(path: Path, flag: str) -> None:
+    """The existing target of a file output must be a regular file (through a symlink)."""
+    if path.is_symlink():
+        target = Path(os.path.realpath(path))
+        if not target.exists():
+            raise ValueError(f"{flag} {path} is a symlink to {target}, which does not exist")
+        if not target.is_file():
+            raise ValueError(f"{flag} {path} is a symlink to {target}, not to a regular file")
+        return
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a folder; expected a file path")
+    if path.exists() and not path.is_file():
+        raise ValueError(
+            f"{flag} {path} exists and is not a regular file (a device, pipe or socket); "
+            "refusing to replace it"
+        )
+
+
+class DirLock:
+    """An advisory lock held on a run folder (:func:`lock_dir`); :meth:`release` drops it."""
+
+    def __init__(self, fd: int, path: Path) -> None:
+        self.fd, self.path = fd, path
+
+    def release(self, remove: bool = False) -> None:
+        """Drop the lock (``remove``: delete the lock file first, for a folder that goes)."""
+        if self.fd < 0:
+            return
+        if remove:
+            self.path.unlink(missing_ok=True)
+        os.close(self.fd)  # closing the descriptor drops the flock
+        self.fd = -1
+
+
+def lock_dir(folder: str | os.PathLike[str], flag: str = "--out") -> DirLock:
+    """Lock ``folder`` (which exists) for this process: ``ValueError`` naming the holder's
+    pid when another process holds it. The lock is released by :meth:`DirLock.release` or
+    when this process ends."""
+    import fcntl
+
+    path = Path(folder) / LOCK
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+    except OSError as exc:
+        raise ValueError(
+            f"{flag} {folder}: cannot create its lock {path}: {_reason(exc)}"
+        ) from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
+        os.close(fd)
+        raise ValueError(
+            f"{flag} {folder} is in use by another run (pid {holder}); wait for it to end "
+            "or use another folder"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)
+    return DirLock(fd, path)

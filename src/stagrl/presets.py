@@ -85,5 +85,11 @@ def _read_toml(file: Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise ValueError(f"scenario file {file} does not exist") from None
+    except IsADirectoryError:
+        raise ValueError(f"scenario file {file} is a folder, not a TOML file") from None
+    except OSError as err:
+        raise ValueError(f"cannot read scenario file {file}: {err.strerror or err}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{file} is not valid TOML: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{file} is not valid TOML: {err}") from None

@@ -121,8 +121,12 @@ def atomic_write(
 ) -> Path:
     """Write ``path`` through ``write(fh)`` on a temporary file in the same folder, then
     rename it into place: a failure never leaves a half-written file, and the old one
-    stays until replaced."""
+    stays until replaced. Missing parent folders are created; a symlink is written
+    through (the file it points to is replaced, the link is kept)."""
     path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
     # the writer's pid in the name: a later start removes it only once this process is gone
     # (stagrl.outputs.remove_stale_temps)
     fd, tmp = tempfile.mkstemp(

@@ -26,6 +26,8 @@ ends with one line ``stagrl: error: <message>`` on stderr and exit status 2.
 
 from __future__ import annotations
 
+import math
+import os
 import re
 import sys
 from collections.abc import Sequence
@@ -81,6 +83,38 @@ def _one_line(message: str) -> str:
 
 
 _LOWER = "lower --num-envs, --episodes, --agents, --rate or horizon"
+MAX_INT = 2**53  # any integer flag (--seed, --episodes, ...): exact as a float
+MAX_THREADS = 256  # torch / OpenBLAS thread creation crashes (SIGSEGV) far above the cores
+_FLAGS = {"num_agents": "--agents", "arrival_rate": "--rate", "changes": "--set"}
+
+
+def max_threads() -> int:
+    """The most ``--threads`` allowed: 4 x the usable CPUs, at most MAX_THREADS."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(MAX_THREADS, 4 * cpus))
+
+
+def _check_numbers(args) -> None:
+    """Every number a flag gave, checked before any command looks at it: integers within
+    +-2**53 (seeds >= 0), floats finite (``ValueError`` naming the flag)."""
+    for dest, value in vars(args).items():
+        flag = _FLAGS.get(dest, "--" + dest.replace("_", "-"))
+        stack = [value]
+        while stack:
+            item = stack.pop()
+            if isinstance(item, list | tuple):
+                stack.extend(item)
+            elif isinstance(item, bool):
+                continue
+            elif isinstance(item, int):
+                low = 0 if dest in ("seed", "seeds", "eval_seed") else -MAX_INT
+                if not low <= item <= MAX_INT:
+                    raise ValueError(f"{flag} must be an integer in [{low}, 2**53], got {item}")
+            elif isinstance(item, float) and not math.isfinite(item):
+                raise ValueError(f"{flag} must be a finite number, got {item}")
 
 
 def _error(message: str) -> int:
@@ -91,11 +125,19 @@ def _error(message: str) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the ``stagrl`` command; returns the exit status (2 for bad input)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    from stagrl.experiments.lifecycle import sigterm_as_interrupt, watch_parent_from_env
+
+    watch_parent_from_env()  # a child of `stagrl sweep train` ends with it
+    restore = sigterm_as_interrupt()  # SIGTERM ends any command as Ctrl-C does, start to end
     try:
         args = build_parser().parse_args(argv)
         args.argv = argv
-        if args.threads <= 0:
-            raise ValueError(f"--threads must be a positive integer, got {args.threads}")
+        if not 1 <= args.threads <= max_threads():
+            raise ValueError(
+                f"--threads must be an integer in [1, {max_threads()}] (4 x the usable CPUs, "
+                f"at most {MAX_THREADS}), got {args.threads}"
+            )
+        _check_numbers(args)
         torch.set_num_threads(args.threads)
         return COMMANDS[args.command].run(args)
     except SystemExit as exc:  # --help / --version
@@ -111,9 +153,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # a file we were given or told to write
         where = f"{exc.filename}: " if exc.filename else ""
         return _error(f"{where}{exc.strerror or _one_line(str(exc))}")
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        sig = exc.args[0] if exc.args and isinstance(exc.args[0], str) else ""
+        why = f" by {sig}" if sig.startswith("SIG") else ""
+        print(f"{PROG}: interrupted{why}", file=sys.stderr)
         return 130
+    finally:
+        restore()
 
 
 __all__ = [

@@ -6,9 +6,10 @@ import argparse
 from typing import Any
 
 from stagrl.algorithms import ALGORITHMS
-from stagrl.cli.common import check_policies, parse_set
+from stagrl.cli.common import check_policies, check_positive, parse_set
 from stagrl.config import ScenarioConfig
 from stagrl.limits import check_memory, check_time, env_bytes
+from stagrl.policies import POLICIES
 
 
 def add_parser(sub: Any) -> None:
@@ -64,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.target == "policy":
         check_policies([args.policy])
+        if args.checkpoint is not None and not POLICIES[args.policy].learned:
+            raise ValueError(f"--checkpoint applies to a learned policy, not {args.policy}")
+        check_positive(args, "--repeats", "--agents")
         config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
         check_memory({"--agents or --rate": env_bytes(1, config)}, "this benchmark")
         bench_policy(

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from stagrl.config import ScenarioConfig
-from stagrl.outputs import check_dir, prepare_file
+from stagrl.outputs import check_dir, check_file
 from stagrl.policies import POLICIES
 
 PROG = "stagrl"
@@ -70,7 +70,13 @@ def build_config(args: argparse.Namespace) -> ScenarioConfig:
         if key in overrides and overrides[key] != value:
             raise ValueError(f"{flag} {value} conflicts with --set {key}={overrides[key]}")
         overrides[key] = value
-    return ScenarioConfig.from_dict(overrides)
+    try:
+        return ScenarioConfig.from_dict(overrides)
+    except ValueError as exc:  # name the flag that gave the field
+        for flag, key in (("--agents", "num_agents"), ("--rate", "arrival_rate")):
+            if getattr(args, key) is not None and f" {key} " in str(exc):
+                raise ValueError(f"{flag} {getattr(args, key)}: {exc}") from None
+        raise
 
 
 def fields_help(title: str, config_cls: type, width: int = 18) -> list[str]:
@@ -174,10 +180,28 @@ def learned_kwargs(args: argparse.Namespace, names: Sequence[str]) -> dict[str, 
 
 
 def check_out_path(path: Path, flag: str) -> None:
-    """Fail before a long run, not after it, when the output cannot be written there: the
-    one output rule (:mod:`stagrl.outputs`): missing parent folders are created, then the
-    folder must be writable."""
-    prepare_file(path, flag)
+    """Fail before a long run, not after it, when the output cannot be written there (the
+    rules of :mod:`stagrl.outputs`); nothing is created: missing parent folders are made
+    when the file is written."""
+    check_file(path, flag)
+
+
+def out_file(text: str) -> Path:
+    """argparse ``type`` of a file output (``--json``, a figure's ``--out``): refuses an
+    empty path and one ending in ``/`` while the text still shows it (``Path`` drops it)."""
+    if not text:
+        raise argparse.ArgumentTypeError("is empty; expected a file path")
+    if text.endswith("/"):
+        raise argparse.ArgumentTypeError(f"{text} ends with '/' (a folder); expected a file path")
+    return Path(text)
+
+
+def out_dir(text: str) -> Path:
+    """argparse ``type`` of a folder output (``--out DIR``): refuses an empty path (``Path``
+    would make it the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("is empty; expected a folder")
+    return Path(text)
 
 
 def check_out_dir(path: Path, flag: str = "--out") -> None:

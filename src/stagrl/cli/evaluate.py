@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 from typing import Any
 
 from stagrl.cli.common import (
@@ -16,6 +15,7 @@ from stagrl.cli.common import (
     check_positive,
     fields_epilog,
     learned_kwargs,
+    out_file,
     parse_policy_opts,
     progress_mode,
 )
@@ -71,7 +71,7 @@ def add_parser(sub: Any) -> None:
     )
     ev.add_argument(
         "--json",
-        type=Path,
+        type=out_file,
         default=None,
         metavar="PATH",
         help="also write per-episode and aggregate metrics here (atomically)",

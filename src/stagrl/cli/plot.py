@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_out_path, parse_value
+from stagrl.cli.common import check_out_path, out_file, parse_value
 
 
 def add_parser(sub: Any) -> None:
@@ -14,7 +13,7 @@ def add_parser(sub: Any) -> None:
     psub = pl.add_subparsers(dest="figure", required=True, metavar="FIGURE")
     pt = psub.add_parser("training", help="TCR against training wall time")
     pt.add_argument("runs", nargs="+", metavar="RUN", help="run folders (with progress.csv)")
-    pt.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
+    pt.add_argument("--out", required=True, type=out_file, metavar="PNG", help="output image")
     pt.add_argument("--label", action="append", default=None, help="legend label per run")
     pt.add_argument(
         "--reference",
@@ -38,7 +37,7 @@ def add_parser(sub: Any) -> None:
         metavar="LABEL=RUN,RUN,...",
         help="one recipe's seed run folders (repeatable)",
     )
-    ps.add_argument("--out", required=True, type=Path, metavar="PNG", help="output image")
+    ps.add_argument("--out", required=True, type=out_file, metavar="PNG", help="output image")
     ps.add_argument(
         "--reference", action="append", default=[], metavar="NAME=VALUE",
         help="horizontal reference line (repeatable)",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 from typing import Any
 
 from stagrl.cli.common import (
@@ -14,6 +13,7 @@ from stagrl.cli.common import (
     check_policies,
     fields_epilog,
     learned_kwargs,
+    out_file,
     progress_mode,
 )
 from stagrl.experiments.evaluate import EVAL_SEED
@@ -31,7 +31,7 @@ def add_parser(sub: Any) -> None:
     rd.add_argument(
         "--policy", required=True, metavar="NAME", help=f"allocator: one of {', '.join(POLICIES)}"
     )
-    rd.add_argument("--out", required=True, type=Path, metavar="PATH", help="output GIF")
+    rd.add_argument("--out", required=True, type=out_file, metavar="PATH", help="output GIF")
     add_learned_args(rd)
     add_scenario_args(rd)
     rd.add_argument(

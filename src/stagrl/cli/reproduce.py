@@ -7,7 +7,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_out_dir, check_policies, check_positive, progress_mode
+from stagrl.cli.common import (
+    check_out_dir,
+    check_policies,
+    check_positive,
+    out_dir,
+    progress_mode,
+)
 from stagrl.config import ScenarioConfig
 from stagrl.experiments.evaluate import EVAL_SEED, OFFLINE_EPISODES
 from stagrl.limits import check_memory, check_time, env_bytes
@@ -50,7 +56,7 @@ def add_parser(sub: Any) -> None:
     )
     rp.add_argument(
         "--out",
-        type=Path,
+        type=out_dir,
         default=Path("results"),
         metavar="DIR",
         help="output folder (default results/)",

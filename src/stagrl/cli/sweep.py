@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
+
+from stagrl.cli.common import out_dir
 
 
 def add_parser(sub: Any) -> None:
@@ -20,7 +21,7 @@ def add_parser(sub: Any) -> None:
         "stagrl --recipe ours --minutes 60",
     )
     st.add_argument("--seeds", type=int, nargs="+", required=True, metavar="S")
-    st.add_argument("--out", type=Path, required=True, metavar="DIR", help="sweep folder")
+    st.add_argument("--out", type=out_dir, required=True, metavar="DIR", help="sweep folder")
     st.add_argument(
         "--workers", type=int, default=1, metavar="W", help="local processes at a time (1)"
     )

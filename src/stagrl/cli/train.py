@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import fields
-from pathlib import Path
 from typing import Any
 
 from stagrl.algorithms import ALGORITHMS
@@ -17,6 +16,7 @@ from stagrl.cli.common import (
     check_positive,
     fields_epilog,
     fields_help,
+    out_dir,
     parse_set,
     progress_mode,
 )
@@ -58,7 +58,7 @@ def add_parser(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tr.add_argument("algo", metavar="ALGO", help=f"algorithm: one of {', '.join(ALGORITHMS)}")
-    tr.add_argument("--out", required=True, type=Path, metavar="DIR", help="run folder")
+    tr.add_argument("--out", required=True, type=out_dir, metavar="DIR", help="run folder")
     add_scenario_args(tr)
     budget = tr.add_mutually_exclusive_group()
     budget.add_argument(

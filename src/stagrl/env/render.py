@@ -360,9 +360,13 @@ def render_episode(
     steps = config.horizon if max_steps is None else min(max_steps, config.horizon)
 
     out_path = os.fspath(out_path)
+    if os.path.islink(out_path):  # written through, as stagrl.utils.atomic_write does
+        out_path = os.path.realpath(out_path)
     folder = os.path.dirname(os.path.abspath(out_path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{os.path.basename(out_path)}.", suffix=".tmp")
+    # the writer's pid in the name, as atomic_write's (stagrl.outputs.remove_stale_temps)
+    prefix = f".{os.path.basename(out_path)}.{os.getpid()}."
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=prefix, suffix=".tmp")
     os.close(fd)
     try:
         env = SwarmEnv(policy.env_config(config), num_envs=1)  # + any key the policy reads

@@ -13,8 +13,11 @@ interrupt stops the running jobs (pool workers terminated, Ray tasks cancelled);
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable, Sequence
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
@@ -106,18 +109,11 @@ class RayExecutor:
         self.address = address
 
     def run(self, fn: Callable[..., Any], jobs: Sequence[Job], done: Done) -> None:
-        ray = import_ray()
-        started = False
+        with ray_session(None if self.address == "auto" else self.address) as ray:
+            self._run(ray, fn, jobs, done)
+
+    def _run(self, ray: Any, fn: Callable[..., Any], jobs: Sequence[Job], done: Done) -> None:
         pending: dict[Any, Job] = {}
-        if not ray.is_initialized():
-            address = None if self.address == "auto" else self.address
-            try:
-                ray.init(address=address, log_to_driver=False)
-            except (ConnectionError, RuntimeError, ValueError) as exc:
-                raise ValueError(
-                    f"cannot start or reach Ray at {self.address!r}: {_one_line(exc)}"
-                ) from exc
-            started = True
         try:
             # a worker that dies (OOM, lost node) is rerun by Ray up to max_retries times
             remote = ray.remote(max_retries=3, num_cpus=1)(fn)
@@ -138,9 +134,36 @@ class RayExecutor:
             for ref in list(pending):
                 ray.cancel(ref, force=True)
             raise
-        finally:
-            if started:
-                ray.shutdown()
+
+
+@contextlib.contextmanager
+def ray_session(address: str | None) -> Iterator[Any]:
+    """The ``ray`` module, connected to the cluster at ``address`` (None: a new local one)
+    unless it already is. A cluster started here is shut down on exit and its temporary
+    folder (sockets, logs, spilled objects) removed; one reached is left as it was.
+    ``ValueError`` (one line) when Ray is missing or the cluster cannot be reached."""
+    ray = import_ray()
+    if ray.is_initialized():
+        yield ray
+        return
+    temp = None
+    kwargs: dict[str, Any] = {"address": address, "log_to_driver": False}
+    if address is None and not os.environ.get("RAY_ADDRESS"):
+        temp = tempfile.mkdtemp(prefix="stagrl-ray-")  # ours alone: removed on exit
+        kwargs["_temp_dir"] = temp
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        if temp is not None:
+            shutil.rmtree(temp, ignore_errors=True)
+        raise ValueError(f"cannot start or reach Ray at {address or 'a new local cluster'!r}: "
+                         f"{_one_line(exc)}") from exc  # fmt: skip
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+        if temp is not None:
+            shutil.rmtree(temp, ignore_errors=True)
 
 
 def make_executor(

@@ -24,18 +24,29 @@ def read_progress(run: str | Path) -> dict[str, np.ndarray]:
         path = path / "progress.csv"
     if not path.is_file():
         raise ValueError(f"no training log at {path}")
-    with path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise ValueError(f"training log {path} is not a CSV file: {exc}") from None
     if not rows:
         raise ValueError(f"training log {path} has no rows")
 
-    def num(text: str) -> float:
+    def num(text: str | None) -> float:
         try:
-            return float(text)
-        except ValueError:
+            return float(text)  # type: ignore[arg-type]
+        except (TypeError, ValueError):  # empty, missing (a short row) or not a number
             return math.nan
 
-    return {key: np.array([num(r.get(key, "")) for r in rows]) for key in rows[0]}
+    # a long row's extra values come under the key None: not a column
+    keys = [key for key in rows[0] if isinstance(key, str)]
+    missing = [key for key in PROGRESS_KEYS if key not in keys]
+    if missing:
+        raise ValueError(f"training log {path} has no column {missing[0]!r}")
+    return {key: np.array([num(r.get(key)) for r in rows]) for key in keys}
+
+
+PROGRESS_KEYS = ("iteration", "env_steps")  # what every figure of a training log reads
 
 
 def smooth(x: np.ndarray, window: int) -> np.ndarray:
@@ -71,6 +82,10 @@ def training_curve(
     fig = Figure(figsize=(7 * len(axes_x), 4.2), dpi=110)
     FigureCanvasAgg(fig)
     logs = [read_progress(run) for run in runs]
+    for run, log in zip(runs, logs, strict=True):
+        lacking = [k for k in ("wall_s", "tcr", "eval/tcr") if k not in log]
+        if lacking:
+            raise ValueError(f"training log of {run} has no column {lacking[0]!r}")
     for col, which in enumerate(axes_x):
         ax = fig.add_subplot(1, len(axes_x), col + 1)
         for log, label, color in zip(logs, labels, ("C0", "C1", "C2", "C3", "C4"), strict=False):

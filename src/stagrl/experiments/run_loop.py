@@ -37,12 +37,14 @@ from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.experiments.evaluate import EVAL_SEED, TEST_EPISODES, VALID_SEED, run_episodes
 from stagrl.experiments.lifecycle import sigterm_as_interrupt
-from stagrl.limits import check_memory, env_bytes
-from stagrl.outputs import prepare_dir
+from stagrl.limits import check_memory, env_bytes, model_bytes
+from stagrl.outputs import LOCK, lock_dir, prepare_dir
 from stagrl.policies.learned import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
+    RUN_FIELDS,
     LearnedPolicy,
+    check_fields,
     obs_layout,
     read_checkpoint,
 )
@@ -285,6 +287,9 @@ def run(
         {
             "--num-envs, --agents, --rate or horizon": env_bytes(cfg.num_envs, largest),
             **plugin.memory(largest, cfg, actor_config, critic_config),
+            "--actor/--critic sizes (hidden, layers, heads)": model_bytes(
+                spec, actor_config, critic_config, largest, cfg.num_envs
+            ),
             "--eval-episodes": env_bytes(rc.eval_episodes, eval_largest) if rc.eval_every else 0,
         },
         "this training run",
@@ -292,10 +297,7 @@ def run(
     created = not out.exists()
     new_folder = created or not any(out.iterdir())
     prepare_dir(out, "--out")  # creates it; removes temps of an interrupted write
-    torch.manual_seed(rc.seed)
-    learner = plugin.make_learner(
-        spec, scenario, cfg, actor_config, critic_config, rc.seed, out, saved
-    )
+    lock = lock_dir(out, "--out")  # held to the end: a second writer of the folder is refused
     it, env_steps, wall_before = 0, 0, 0.0
     if saved is not None:
         it, env_steps, wall_before = saved["iteration"], saved["env_steps"], saved["wall_s"]
@@ -310,12 +312,17 @@ def run(
     if ranges:  # generalist: each iteration's cell is drawn from the ranges
         configs["ranges"] = ranges
     try:
+        torch.manual_seed(rc.seed)
+        learner = plugin.make_learner(
+            spec, scenario, cfg, actor_config, critic_config, rc.seed, out, saved
+        )
         log = RunLog(out, csv_path, it, env_steps, rc.resume)
         write_run_config(out, configs)
         env = SwarmEnv(scenario, num_envs=cfg.num_envs)
     except BaseException:
         if new_folder:
             _discard_new_run(out, created)
+        lock.release()
         raise
     t_start = time.perf_counter()
 
@@ -341,7 +348,7 @@ def run(
         dynamic_ncols=True,
     )  # fmt: skip
     restore = sigterm_as_interrupt()  # SIGTERM writes the last iteration too
-    failed = False
+    failed = finished = False
     try:
         while not over():
             check_parameters(learner.nets, f" before iteration {it + 1}")
@@ -411,6 +418,7 @@ def run(
             if done or time.perf_counter() - last_save >= rc.checkpoint_every_s:
                 save(snapshot, True)
                 on_disk, last_save = it, time.perf_counter()
+        finished = True
     except NonFiniteError as exc:
         # the learner's data now holds the failed iteration's: only the checkpoint is written
         if snapshot["iteration"] > on_disk or not ckpt_path.exists():
@@ -439,8 +447,13 @@ def run(
         if failed and new_folder and not ckpt_path.exists():
             # nothing half-written: a new run that made no checkpoint
             _discard_new_run(out, created)
-    if snapshot["iteration"] > on_disk or not ckpt_path.exists():
-        save(snapshot, True)
+        if not finished:  # leaving with an error: the lock goes now
+            lock.release()
+    try:
+        if snapshot["iteration"] > on_disk or not ckpt_path.exists():
+            save(snapshot, True)
+    finally:
+        lock.release()
     return {
         "iteration": it,
         "env_steps": env_steps,
@@ -471,7 +484,7 @@ def _discard_new_run(out: Path, created: bool) -> None:
     """Remove what a new run wrote before it failed (no checkpoint: nothing to resume)."""
     import shutil
 
-    for name in (PROGRESS, "config.json", f".{PROGRESS}.tmp"):
+    for name in (PROGRESS, "config.json", f".{PROGRESS}.tmp", LOCK):
         (out / name).unlink(missing_ok=True)
     shutil.rmtree(out / "tb", ignore_errors=True)
     if created:
@@ -571,6 +584,7 @@ def resolve_configs(
     saved: dict[str, Any] | None = None
     if resume:
         saved = read_checkpoint(ckpt_path, algo=algo)
+        check_fields(saved, ckpt_path, {**RUN_FIELDS, algo_config[1]: dict})
         scenario, algo_cfg, actor_config, critic_config = _match_saved(
             saved, seed, scenario, algo_cfg, actor_config, critic_config, spec, algo_config
         )
@@ -644,12 +658,13 @@ class RunLog:
         if resume and csv_path.exists():
             with csv_path.open(newline="") as fh:
                 rows = [r for r in csv.DictReader(fh) if int(r["iteration"]) <= iteration]
-        tmp = csv_path.with_name(f".{csv_path.name}.tmp")
-        with tmp.open("w", newline="") as fh:
+
+        def write(fh) -> None:
             writer = csv.DictWriter(fh, COLUMNS, extrasaction="ignore", restval="")
             writer.writeheader()
             writer.writerows(rows)
-        os.replace(tmp, csv_path)
+
+        atomic_write(csv_path, write)  # a temp named with our pid (outputs.remove_stale_temps)
         self.last_eval = next((r["eval/tcr"] for r in reversed(rows) if r.get("eval/tcr")), "-")
         self._fh = csv_path.open("a", newline="")
         self._csv = csv.DictWriter(self._fh, COLUMNS, extrasaction="ignore", restval="")

@@ -6,8 +6,11 @@ Seed ``s`` trains into ``OUT/seed-s`` with the given ``stagrl train`` arguments 
 Every seed is one ``stagrl train`` process: its budget (``--minutes`` / ``--iterations``),
 checkpoints, log and error handling are the trainer's own. Local processes run at most
 ``workers`` at a time, each in its own process group, and are stopped with the parent
-(SIGINT / SIGTERM). With Ray, each seed is a task that runs the same process on a worker
-(the folders must be on a file system the workers share).
+(SIGINT / SIGTERM); a parent killed outright (SIGKILL) takes them along too: each child
+gets SIGTERM when its parent ends (:func:`stagrl.experiments.lifecycle.child_env`), so it
+writes its last iteration and exits. Nothing is created before the arguments are checked
+(and, with Ray, the cluster reached). With Ray, each seed is a task that runs the same
+process on a worker (the folders must be on a file system the workers share).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from stagrl.experiments.lifecycle import sigterm_as_interrupt
+from stagrl.experiments.lifecycle import child_env, sigterm_as_interrupt
 from stagrl.experiments.run_loop import CHECKPOINT
 
 RESERVED = ("--seed", "--out", "--resume")  # set by the sweep, per seed
@@ -49,7 +52,7 @@ def seed_command(
 def _run_one(cmd: list[str], log: str) -> int:
     """One seed's process, its output appended to ``log`` (a Ray task runs this too)."""
     with open(log, "a") as fh:
-        return subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT)
+        return subprocess.call(cmd, stdout=fh, stderr=subprocess.STDOUT, env=child_env())
 
 
 def sweep_train(
@@ -69,11 +72,11 @@ def sweep_train(
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"--workers must be a positive integer, got {workers!r}")
     root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
     cmds = {s: seed_command(train_args, s, root, threads) for s in seeds}
     logs = {s: str(root / f"seed-{s}.log") for s in seeds}
     if ray_address is not None:
-        return _sweep_ray(cmds, logs, ray_address, log)
+        return _sweep_ray(cmds, logs, ray_address, log, root)
+    root.mkdir(parents=True, exist_ok=True)
     return _sweep_local(cmds, logs, workers, log)
 
 
@@ -91,7 +94,11 @@ def _sweep_local(cmds, logs, workers: int, log) -> dict[int, int]:
                 # its own process group: a terminal's Ctrl-C reaches the sweep, which stops
                 # each seed with SIGTERM (the trainer writes its last iteration)
                 proc = subprocess.Popen(
-                    cmds[seed], stdout=fh, stderr=subprocess.STDOUT, start_new_session=True
+                    cmds[seed],
+                    stdout=fh,
+                    stderr=subprocess.STDOUT,
+                    start_new_session=True,
+                    env=child_env(),  # SIGTERM when the sweep ends, however it ends
                 )
                 running[seed] = (proc, fh)
                 log(f"seed {seed}: started (log {logs[seed]})")
@@ -119,21 +126,20 @@ def _sweep_local(cmds, logs, workers: int, log) -> dict[int, int]:
     return status
 
 
-def _sweep_ray(cmds, logs, address: str, log) -> dict[int, int]:
-    from stagrl.experiments.distributed import import_ray
+def _sweep_ray(cmds, logs, address: str, log, root: Path) -> dict[int, int]:
+    from stagrl.experiments.distributed import ray_session
 
-    ray = import_ray()
-    if not ray.is_initialized():
-        ray.init(address=None if address == "local" else address, log_to_driver=False)
-    task = ray.remote(num_cpus=1)(_run_one)
-    refs = {seed: task.remote(cmds[seed], logs[seed]) for seed in cmds}
-    status: dict[int, int] = {}
-    try:
-        for seed, ref in refs.items():
-            status[seed] = int(ray.get(ref))
-            log(f"seed {seed}: exit {status[seed]}")
-    except KeyboardInterrupt:
-        for ref in refs.values():
-            ray.cancel(ref, force=True)
-        raise
+    with ray_session(None if address == "local" else address) as ray:
+        root.mkdir(parents=True, exist_ok=True)
+        task = ray.remote(num_cpus=1)(_run_one)
+        refs = {seed: task.remote(cmds[seed], logs[seed]) for seed in cmds}
+        status: dict[int, int] = {}
+        try:
+            for seed, ref in refs.items():
+                status[seed] = int(ray.get(ref))
+                log(f"seed {seed}: exit {status[seed]}")
+        except KeyboardInterrupt:
+            for ref in refs.values():
+                ray.cancel(ref, force=True)
+            raise
     return status

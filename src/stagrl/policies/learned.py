@@ -74,6 +74,7 @@ def read_checkpoint(path: str | Path, algo: str | None = None) -> dict[str, Any]
             f"checkpoint {p} has format version {data.get('format_version')!r}, "
             f"expected {CHECKPOINT_VERSION}"
         )
+    check_fields(data, p, ACTOR_FIELDS)
     if algo is not None and data.get("algo") != algo:
         raise ValueError(f"checkpoint {p} is for algorithm {data.get('algo')!r}, not {algo!r}")
     layout = data.get("obs_layout")
@@ -89,12 +90,42 @@ def read_checkpoint(path: str | Path, algo: str | None = None) -> dict[str, Any]
     return data
 
 
+def check_fields(data: dict[str, Any], path: str | Path, wanted: dict[str, Any]) -> None:
+    """``ValueError`` naming the first field of ``wanted`` (name -> type or types) that
+    the checkpoint dict ``data`` lacks or holds with another type."""
+    for key, kind in wanted.items():
+        if key not in data:
+            raise ValueError(f"checkpoint {path} lacks the field {key!r}")
+        value = data[key]
+        if not isinstance(value, kind) or isinstance(value, bool):
+            names = " or ".join(k.__name__ for k in (kind if isinstance(kind, tuple) else (kind,)))
+            raise ValueError(
+                f"checkpoint {path}: field {key!r} must be a {names}, got {type(value).__name__}"
+            )
+
+
+# the fields an actor is rebuilt from, and those a resumed run needs besides
+ACTOR_FIELDS: dict[str, Any] = {
+    "algo": str, "obs_layout": dict, "actor_config": dict, "scenario": dict, "actor": dict,
+}  # fmt: skip
+RUN_FIELDS: dict[str, Any] = {
+    "seed": int, "iteration": int, "env_steps": int, "wall_s": (int, float),
+    "critic_config": dict, "critic": dict,
+}  # fmt: skip
+
+
 def build_actor(data: dict[str, Any], source: str = "checkpoint") -> nn.Module:
-    """The actor of a checkpoint dict, weights loaded, in eval mode."""
+    """The actor of a checkpoint dict, weights loaded, in eval mode; its size is checked
+    against the memory limit (:mod:`stagrl.limits`) before it is built."""
+    from stagrl.limits import check_memory, count_parameters
+
     spec = get_algorithm(data["algo"])
     try:
         actor_cfg = spec.actor_config.from_dict(data["actor_config"])
-        actor = spec.make_actor(actor_cfg, ScenarioConfig.from_dict(data["scenario"]))
+        scenario = ScenarioConfig.from_dict(data["scenario"])
+        count, _ = count_parameters(lambda: spec.make_actor(actor_cfg, scenario))
+        check_memory({f"the actor_config of {source}": 4 * count}, f"the actor of {source}")
+        actor = spec.make_actor(actor_cfg, scenario)
         actor.load_state_dict(data["actor"])
     except (KeyError, RuntimeError, TypeError, ValueError) as exc:
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
