@@ -142,7 +142,7 @@ def test_default_is_every_registered_policy(
         str(path),
     )
     assert rc == 0, err
-    assert list(json.loads(path.read_text())["policies"]) == default_policies()
+    assert json.loads(path.read_text())["policy_order"] == default_policies()
 
 
 def test_failed_run_keeps_existing_json(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

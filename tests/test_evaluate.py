@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,12 +14,15 @@ from stagrl import ScenarioConfig
 from stagrl.env.metrics import summarize
 from stagrl.experiments.evaluate import (
     EVAL_SEED,
+    canonical_json,
     evaluate,
     format_table,
     paper_numbers,
     paper_results,
     results_payload,
+    results_sha256,
     run_episodes,
+    write_json,
 )
 from stagrl.policies import default_policies
 
@@ -154,3 +159,25 @@ def test_payload_is_strict_json() -> None:
     back = json.loads(text)
     assert back["policies"]["greedy"]["per_episode"]["tcr"] == [None, None]
     assert back["config"]["horizon"] == 5
+
+
+def test_json_results_are_canonical_and_run_metadata_apart(tmp_path: Path) -> None:
+    cfg = SMALL.replace(horizon=20)
+    out = evaluate(["greedy"], cfg, episodes=2, seed=0, progress=False)
+    a = results_payload(out, cfg, episodes=2, seed=0, num_envs=2, extra={"argv": ["x"]})
+    out2 = evaluate(["greedy"], cfg, episodes=2, seed=0, num_envs=1, progress=False)
+    b = results_payload(out2, cfg, episodes=2, seed=0, num_envs=2, extra={"argv": ["y"]})
+    # the run's own facts (time, seconds, argv) are under "run" alone
+    assert set(a["run"]) >= {"created_utc", "seconds", "argv", "results_sha256"}
+    assert "created_utc" not in a and "seconds" not in a["policies"]["greedy"]
+    assert a["run"]["argv"] != b["run"]["argv"]
+    # the rest is the same bytes whatever the batch size, and its sha256 is recorded
+    assert canonical_json(a) == canonical_json(b)
+    assert a["run"]["results_sha256"] == results_sha256(b)
+    assert a["run"]["results_sha256"] == hashlib.sha256(canonical_json(a).encode()).hexdigest()
+    write_json(tmp_path / "a.json", a, sort_keys=True)
+    back = json.loads((tmp_path / "a.json").read_text())
+    assert results_sha256(back) == a["run"]["results_sha256"]  # the file gives it back
+    assert back["policy_order"] == ["greedy"]
+    changed = results_payload(out, cfg.replace(w_exp=0.25), episodes=2, seed=0, num_envs=2)
+    assert results_sha256(changed) != results_sha256(a)  # other inputs, another digest

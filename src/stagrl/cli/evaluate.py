@@ -150,10 +150,10 @@ def run(args: argparse.Namespace) -> int:
             args.episodes,
             args.seed,
             args.num_envs,
-            extra={"argv": list(args.argv)},
+            extra={"argv": list(args.argv), "wall_s": round(wall, 3)},
         )
         try:
-            write_json(args.json, payload)
+            write_json(args.json, payload, sort_keys=True)
         except OSError as exc:
             raise ValueError(f"cannot write --json {args.json}: {exc}") from exc
         print(f"wrote {args.json}")

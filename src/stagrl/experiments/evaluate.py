@@ -8,12 +8,15 @@ so per-episode results do not depend on ``num_envs`` or on which batch an episod
   aggregates (mean and 95% Student-t CI).
 - :func:`format_table`: the comparison table, with the paper's Table 2 / Table 3 numbers
   (``stagrl/data/paper_results.json``) where the paper has them.
-- :func:`results_payload` / :func:`write_json`: the ``--json`` record, written atomically.
+- :func:`results_payload` / :func:`write_json`: the ``--json`` record, written atomically:
+  results in a canonical form (:func:`canonical_json`, :func:`results_sha256`), run
+  metadata (time, argv, wall seconds) apart under ``"run"``.
 """
 
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
 import math
 import os
@@ -346,6 +349,15 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
+def _split_timings(stats: Mapping[str, Any] | None) -> tuple[Any, dict[str, Any]]:
+    """``(results, wall-clock timings)`` of a planner's stats: the ``*seconds`` keys are
+    the timings."""
+    if not stats:
+        return stats, {}
+    timed = {k: v for k, v in stats.items() if k.endswith("seconds")}
+    return {k: v for k, v in stats.items() if k not in timed}, timed
+
+
 def results_payload(
     results: Mapping[str, Mapping[str, Any]],
     config: ScenarioConfig,
@@ -355,38 +367,77 @@ def results_payload(
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The ``--json`` record: per-episode and aggregate metrics per policy, the paper's
-    numbers where they exist, and everything needed to rerun (config, seeds, version)."""
+    numbers where they exist, and everything needed to rerun (config, seeds, version).
+
+    Everything that depends on the run rather than on its inputs (the time it was made,
+    wall-clock seconds, the solvers' timings, ``extra`` such as argv) is under the one
+    top-level key ``"run"``; the rest, in its canonical form (:func:`canonical_json`), is
+    the same bytes for the same inputs, and ``run["results_sha256"]`` is its sha256.
+    ``policy_order`` keeps the order the policies ran in (the file's keys are sorted)."""
     from stagrl import __version__
 
-    payload: dict[str, Any] = {
-        "stagrl_version": __version__,
-        "torch_version": torch.__version__,
+    policies: dict[str, Any] = {}
+    seconds: dict[str, Any] = {}
+    timings: dict[str, Any] = {}
+    for name, result in results.items():
+        plan, plan_t = _split_timings(result.get("plan"))
+        solver, solver_t = _split_timings(result.get("solver"))
+        policies[name] = {
+            "summary": result["summary"],
+            "paper": paper_numbers(name, config) or None,
+            "plan": plan,
+            "solver": solver,
+            "per_episode": result["per_episode"],
+        }
+        seconds[name] = result.get("seconds")
+        if plan_t or solver_t:
+            timings[name] = {**({"plan": plan_t} if plan_t else {}),
+                             **({"solver": solver_t} if solver_t else {})}  # fmt: skip
+    payload: dict[str, Any] = _jsonable(
+        {
+            "stagrl_version": __version__,
+            "torch_version": torch.__version__,
+            "config": config.to_dict(),
+            "seed": seed,
+            "episodes": episodes,
+            "num_envs": num_envs,
+            "episode_seeds": [seed, seed + episodes - 1],
+            "paper_note": paper_note(config),
+            "policy_order": list(results),
+            "policies": policies,
+        }
+    )
+    run = {
         "created_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "config": config.to_dict(),
-        "seed": seed,
-        "episodes": episodes,
-        "num_envs": num_envs,
-        "episode_seeds": [seed, seed + episodes - 1],
-        "paper_note": paper_note(config),
-        "policies": {
-            name: {
-                "summary": result["summary"],
-                "paper": paper_numbers(name, config) or None,
-                "seconds": result.get("seconds"),
-                "plan": result.get("plan"),
-                "solver": result.get("solver"),
-                "per_episode": result["per_episode"],
-            }
-            for name, result in results.items()
-        },
+        "seconds": seconds,
+        **({"timings": timings} if timings else {}),
+        **(extra or {}),
+        "results_sha256": results_sha256(payload),
     }
-    if extra:
-        payload.update(extra)
-    return _jsonable(payload)
+    payload["run"] = _jsonable(run)
+    return payload
 
 
-def write_json(path: str | os.PathLike[str], payload: Mapping[str, Any]) -> Path:
+RUN_KEY = "run"  # the --json record's run metadata: not part of its results
+
+
+def canonical_json(payload: Mapping[str, Any]) -> str:
+    """The results of a ``--json`` record (all but ``"run"``) as canonical JSON: sorted
+    keys, no whitespace, strict (no NaN)."""
+    results = {k: v for k, v in payload.items() if k != RUN_KEY}
+    return json.dumps(results, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def results_sha256(payload: Mapping[str, Any]) -> str:
+    """sha256 of :func:`canonical_json`: equal for two runs of the same inputs."""
+    return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()
+
+
+def write_json(
+    path: str | os.PathLike[str], payload: Mapping[str, Any], sort_keys: bool = False
+) -> Path:
     """Write ``payload`` to ``path`` via a temporary file in the same folder and an atomic
-    rename, so a reader never sees a half-written file and a failure leaves any old one."""
-    text = json.dumps(payload, indent=2, allow_nan=False) + "\n"
+    rename, so a reader never sees a half-written file and a failure leaves any old one.
+    ``sort_keys``: the stable layout of the ``--json`` record."""
+    text = json.dumps(payload, indent=2, allow_nan=False, sort_keys=sort_keys) + "\n"
     return atomic_write(path, lambda fh: fh.write(text))
