@@ -164,11 +164,13 @@ class ScenarioConfig(ConfigBase):
         )
         need(
             0 < self.deadline_min <= self.deadline_max,
-            f"deadline range [{self.deadline_min}, {self.deadline_max}] is empty or not > 0",
+            f"deadline range [deadline_min, deadline_max] = [{self.deadline_min}, "
+            f"{self.deadline_max}] is empty or not > 0",
         )
         need(
             0 < self.service_min <= self.service_max,
-            f"service range [{self.service_min}, {self.service_max}] is empty or not > 0",
+            f"service range [service_min, service_max] = [{self.service_min}, "
+            f"{self.service_max}] is empty or not > 0",
         )
         need(
             self.reward in REWARDS,

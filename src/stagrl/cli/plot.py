@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
                 raise ValueError(f"--group expects LABEL=RUN,RUN,..., got {item!r}")
             groups[label] = runs.split(",")
         refs = _references(args.reference)
+        check_out_path(args.out, "--out")
         path = seed_bands(groups, args.out, references=refs, metric=SEED_METRICS[args.metric])
         print(f"wrote {path}")
         return 0

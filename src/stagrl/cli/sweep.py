@@ -6,7 +6,7 @@ import argparse
 import sys
 from typing import Any
 
-from stagrl.cli.common import out_dir
+from stagrl.cli.common import check_out_dir, check_positive, out_dir
 
 
 def add_parser(sub: Any) -> None:
@@ -40,6 +40,8 @@ def run(args: argparse.Namespace) -> int:
         train_args = train_args[1:]
     if not train_args:
         raise ValueError("sweep train: give the `stagrl train` arguments after --")
+    check_positive(args, "--workers")
+    check_out_dir(args.out)
     # the train arguments are checked here, before any process starts
     build_parser().parse_args(["train", *train_args, "--out", str(args.out / "seed-0")])
     status = sweep_train(
