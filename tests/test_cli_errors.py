@@ -233,3 +233,33 @@ def test_kill_9_of_reproduce_leaves_no_worker(tmp_path: Path) -> None:
     while time.monotonic() < deadline and any(_alive(p) for p in workers):
         time.sleep(0.2)
     assert workers and not [p for p in workers if _alive(p)]
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
+def test_a_sweep_child_gets_sigterm_when_its_parent_is_killed(tmp_path: Path) -> None:
+    marker = tmp_path / "got-sigterm"
+    child = (
+        "import signal, sys, time\n"
+        "from stagrl.experiments.lifecycle import watch_parent_from_env\n"
+        f"signal.signal(signal.SIGTERM, lambda *a: (open({str(marker)!r}, 'w').close(), "
+        "sys.exit(0)))\n"
+        "watch_parent_from_env()\n"
+        "time.sleep(120)\n"
+    )
+    parent = (
+        "import subprocess, sys, time\n"
+        "from stagrl.experiments.lifecycle import child_env\n"
+        f"p = subprocess.Popen([sys.executable, '-c', {child!r}], env=child_env(), "
+        "start_new_session=True)\n"  # as sweep starts its seeds: out of the parent's group
+        "print(p.pid, flush=True)\n"
+        "time.sleep(120)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True)
+    pid = int(proc.stdout.readline())
+    time.sleep(3)  # the child imports stagrl and installs its handler
+    proc.kill()  # SIGKILL: nothing runs in the parent
+    proc.wait()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.2)
+    assert not _alive(pid) and marker.exists()  # it ended, through its SIGTERM handler

@@ -186,7 +186,6 @@ def reproduce(
     tables = plan_tables(targets, planner, ckpt, ckpt_dir, policies)
     if "fig2" in targets and not ckpt.is_file():
         raise ValueError(f"Figure 2 needs an STA-GRL checkpoint; {display(ckpt)} not found")
-    out.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)  # of tables and figures being written when a run was killed
     for line in notices:
         log(f"stagrl: notice: {line}")
@@ -199,6 +198,8 @@ def reproduce(
             sweep = run_cells(tables, out, shard_size, workers, ray_address, threads, progress)
         finally:
             restore()
+    # made once the workers (or the Ray cluster) ran: a sweep that cannot start leaves none
+    out.mkdir(parents=True, exist_ok=True)
     for table, rows in tables.items():
         head, body = csv_rows(rows, table)
         write_csv(out / f"{table}.csv", head, body)
