@@ -139,6 +139,9 @@ FLAG_CASES = [
     (["bench", "policy", "--agents", "0"], "--agents"),
     (["bench", "policy", "--agents", "100000"], "lower --agents"),
     (["bench", "train", "nope"], "unknown algorithm 'nope'"),
+    (["bench", "train", "stagrl", "--iterations", "0"], "--iterations must be > 0"),
+    (["bench", "train", "stagrl", "--num-envs", "0"], "--num-envs must be > 0"),
+    (["bench", "env", "--steps", "0"], "--steps must be > 0"),
     (["bench"], "required"),
     # train
     ([*T, "--seed", "-1"], "--seed"),

@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
     if args.target == "train":
         if args.algo not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {args.algo!r}; known: {', '.join(ALGORITHMS)}")
+        check_positive(args, "--num-envs", "--iterations", "--agents")
         bench_train(
             args.algo, args.num_envs, args.iterations, args.agents, args.rate,
             parse_set(args.changes),
@@ -79,6 +80,7 @@ def run(args: argparse.Namespace) -> int:
 
         if importlib.util.find_spec("torchrl") is None:
             raise ValueError("--torchrl needs the torchrl package: pip install 'stagrl[torchrl]'")
+    check_positive(args, "--steps")
     config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
     for e in args.num_envs:
         if e <= 0:

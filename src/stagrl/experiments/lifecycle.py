@@ -54,14 +54,15 @@ def sigterm_as_interrupt():
 PR_SET_PDEATHSIG = 1
 
 
-def _pdeathsig(sig: int = signal.SIGKILL) -> None:
+def _pdeathsig(sig: int = signal.SIGKILL) -> bool:
+    """Ask the kernel for ``sig`` when the parent exits; whether it was granted."""
     if not sys.platform.startswith("linux"):
-        return
+        return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
     except (OSError, AttributeError):
-        pass  # the watchdog thread still runs
+        return False  # the watchdog thread still runs
 
 
 def parent_alive(pid: int) -> bool:
@@ -78,8 +79,7 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> None:
     """End this process when ``parent_pid`` ends (call it first in a worker): at once
     (``sig`` SIGKILL) or by ``sig`` (SIGTERM: a clean stop, then os._exit after GRACE_S)."""
     direct = os.getppid() == parent_pid
-    if direct:
-        _pdeathsig(sig)
+    kernel = direct and _pdeathsig(sig)  # the kernel sends sig itself
 
     def orphaned() -> bool:
         # a direct child is re-parented the moment its parent exits (even while the parent
@@ -89,12 +89,15 @@ def die_with_parent(parent_pid: int, sig: int = signal.SIGKILL) -> None:
     def end() -> None:
         if sig == signal.SIGKILL:
             os._exit(1)
-        os.kill(os.getpid(), sig)  # the process's own handler stops it cleanly
+        if not kernel:  # one signal only: a second would cut the handler's clean stop short
+            os.kill(os.getpid(), sig)  # the process's own handler stops it cleanly
         time.sleep(GRACE_S)
         os._exit(1)
 
-    if orphaned() and sig == signal.SIGKILL:
-        os._exit(1)  # the parent died before we got here
+    if orphaned():  # the parent died before we got here (before prctl too, it may be)
+        kernel = False
+        if sig == signal.SIGKILL:
+            os._exit(1)
 
     def watch() -> None:
         while not orphaned():
