@@ -6,9 +6,10 @@ import argparse
 from typing import Any
 
 from stagrl.algorithms import ALGORITHMS
-from stagrl.cli.common import check_policies, parse_set
+from stagrl.cli.common import check_policies, check_positive, parse_set
 from stagrl.config import ScenarioConfig
 from stagrl.limits import check_memory, check_time, env_bytes
+from stagrl.policies import POLICIES
 
 
 def add_parser(sub: Any) -> None:
@@ -108,9 +109,7 @@ def run(args: argparse.Namespace) -> int:
     if args.target == "evaluate":
         policies = args.policies or ["stagrl-complete"]
         check_policies([args.baseline, *policies])
-        for flag, value in (("--episodes", args.episodes), ("--num-envs", args.num_envs)):
-            if value <= 0:
-                raise ValueError(f"{flag} must be a positive integer, got {value}")
+        check_positive(args, "--episodes", "--num-envs", "--agents")
         config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
         batch = min(args.num_envs, args.episodes)
         check_memory({"--num-envs": env_bytes(batch, config)}, f"--num-envs {args.num_envs}")
@@ -123,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
     if args.target == "train":
         if args.algo not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {args.algo!r}; known: {', '.join(ALGORITHMS)}")
+        check_positive(args, "--num-envs", "--iterations", "--agents")
         bench_train(
             args.algo, args.num_envs, args.iterations, args.agents, args.rate,
             parse_set(args.changes), recipe=args.recipe,
@@ -130,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.target == "policy":
         check_policies([args.policy])
+        if args.checkpoint is not None and not POLICIES[args.policy].learned:
+            raise ValueError(f"--checkpoint applies to a learned policy, not {args.policy}")
+        check_positive(args, "--repeats", "--agents")
         config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
         check_memory({"--agents or --rate": env_bytes(1, config)}, "this benchmark")
         bench_policy(
@@ -143,6 +146,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--torchrl needs the torchrl package: pip install 'stagrl[torchrl]'")
     if any(n <= 0 for n in args.agents):
         raise ValueError(f"--agents must be positive integers, got {args.agents}")
+    check_positive(args, "--steps")
     if len(args.agents) > 1:
         return _run_scale(args)
     policy = args.policy or "greedy"

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 from typing import Any
 
 from stagrl.cli.common import (
@@ -16,6 +15,7 @@ from stagrl.cli.common import (
     check_positive,
     fields_epilog,
     learned_kwargs,
+    out_file,
     parse_policy_opts,
     progress_mode,
 )
@@ -75,7 +75,7 @@ def add_parser(sub: Any) -> None:
     )
     ev.add_argument(
         "--json",
-        type=Path,
+        type=out_file,
         default=None,
         metavar="PATH",
         help="also write per-episode and aggregate metrics here (atomically)",
@@ -172,10 +172,10 @@ def run(args: argparse.Namespace) -> int:
             args.episodes,
             args.seed,
             args.num_envs,
-            extra={"argv": list(args.argv)},
+            extra={"argv": list(args.argv), "wall_s": round(wall, 3)},
         )
         try:
-            write_json(args.json, payload)
+            write_json(args.json, payload, sort_keys=True)
         except OSError as exc:
             raise ValueError(f"cannot write --json {args.json}: {exc}") from exc
         print(f"wrote {args.json}")
