@@ -132,7 +132,7 @@ FLAG_CASES = [
     (["bench", "env", "--num-envs", "100000000"], "lower --num-envs"),
     (["bench", "env", "--rate", "1e308"], "arrival_rate"),
     (["bench", "env", "--rate", "inf"], "--rate"),
-    (["bench", "env", "--agents", "0"], "num_agents"),
+    (["bench", "env", "--agents", "0"], "--agents"),
     (["bench", "policy", "--policy", "nope"], "unknown policy 'nope'"),
     (["bench", "policy", "--policy", "greedy", "--checkpoint", "x.pt"], "--checkpoint applies"),
     (["bench", "policy", "--repeats", "0"], "--repeats"),
