@@ -141,9 +141,11 @@ class SwarmEnv:
         return self._obs
 
     # ------------------------------------------------------------------ actions
-    def step(self, actions: torch.Tensor):
+    def step(self, actions: torch.Tensor, waypoint: torch.Tensor | None = None):
         """Advance one step with local actions (eq. 3). Returns ``(obs, reward [E, N],
-        done [E], info)``."""
+        done [E], info)``. ``waypoint [E, N, 2]`` (optional, ours: idle positioning,
+        docs/scenario.md *Waypoints*): a point in metres where an agent left idle by this
+        step flies instead of home; NaN = home."""
         obs = self._require_obs()
         actions = self._check_actions(actions)
         free = obs["free"]
@@ -163,7 +165,9 @@ class SwarmEnv:
             else torch.full_like(actions, -1)
         )
         new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
-        return self._advance(new_target)
+        if waypoint is None:
+            return self._advance(new_target)
+        return self._advance(new_target, point=self._check_point(waypoint))
 
     def step_global(self, assignment: torch.Tensor, waypoint: torch.Tensor | None = None):
         """Advance one step with a centralised assignment ``[E, N]``: ``j >= 0`` sends the
@@ -172,7 +176,8 @@ class SwarmEnv:
         service are never changed. ``waypoint [E, N]`` (optional): a task id ``k >= 0`` of
         the episode (arrived or not) makes a released agent idle flying to that task's
         position instead of home (the waypoint of offline planners, e.g. clairvoyant); -1
-        = home."""
+        = home. A float ``waypoint [E, N, 2]`` instead gives points in metres, as in
+        :meth:`step`: every agent left idle flies there (NaN = home)."""
         obs = self._require_obs()
         assignment = self._check_actions(assignment)
         width = obs["global_task_id"].shape[1]
@@ -197,6 +202,8 @@ class SwarmEnv:
         new_target = torch.where(self.in_service, self.target, new_target)
         if waypoint is None:
             return self._advance(new_target)
+        if torch.is_tensor(waypoint) and waypoint.dtype.is_floating_point:
+            return self._advance(new_target, point=self._check_point(waypoint))
         waypoint = self._check_actions(waypoint)
         toward = (waypoint >= 0) & ~self.in_service  # [E, N]
         wrong = (waypoint >= 0) & (assignment != RELEASE)
@@ -227,10 +234,37 @@ class SwarmEnv:
             raise ValueError(f"actions must be integers, got {actions.dtype}")
         return actions.long()
 
+    def _check_point(self, point) -> torch.Tensor:
+        """``[E, N, 2]`` float32 idle points in metres (NaN = home), inside the world."""
+        point = torch.as_tensor(point)
+        shape = (self.num_envs, self.num_agents, 2)
+        if tuple(point.shape) != shape or not point.dtype.is_floating_point:
+            raise ValueError(
+                f"waypoint points must be floats of shape {list(shape)}, got "
+                f"{point.dtype} {list(point.shape)}"
+            )
+        point = point.float()
+        given = ~torch.isnan(point)
+        if bool((given & ((point < 0) | (point > self.cfg.world_size))).any()) or bool(
+            (given[..., 0] != given[..., 1]).any()
+        ):
+            raise ValueError(
+                f"waypoint points must lie in [0, {self.cfg.world_size}] m (both coordinates"
+                " or NaN for home)"
+            )
+        return point
+
     # ------------------------------------------------------------------ dynamics
-    def _advance(self, target: torch.Tensor, waypoint: torch.Tensor | None = None):
+    def _advance(
+        self,
+        target: torch.Tensor,
+        waypoint: torch.Tensor | None = None,
+        point: torch.Tensor | None = None,
+    ):
         """One step t -> t + dt, stage by stage as docs/scenario.md orders them (stage 1,
-        the arrivals, happened when the observation the actions refer to was built)."""
+        the arrivals, happened when the observation the actions refer to was built).
+        ``waypoint``: task ids idle agents fly to; ``point [E, N, 2]``: positions (NaN:
+        home)."""
         cfg, tk = self.cfg, self.tasks
         e, n = self.num_envs, self.num_agents
         t_new = self.t + cfg.dt
@@ -245,6 +279,8 @@ class SwarmEnv:
         if waypoint is not None:  # step_global's waypoints (task ids, -1 none)
             wpos = self.task_positions(waypoint)  # [E, N, 2]
             home = torch.where((waypoint >= 0).unsqueeze(-1), wpos, home)
+        if point is not None:  # idle positioning (ours): points in metres, NaN = home
+            home = torch.where(torch.isnan(point), home, point)
         tpos = self.task_positions(target)  # [E, N, 2]
         goal = torch.where(has.unsqueeze(-1), tpos, home)  # [E, N, 2]
         if cfg.ground_when_empty:

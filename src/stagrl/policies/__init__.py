@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from stagrl.config import ScenarioConfig
+from stagrl.policies.auction import AuctionCoverPolicy, LeastCostReachCoverPolicy
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
 from stagrl.policies.clairvoyant import ClairvoyantPolicy
@@ -34,6 +35,7 @@ from stagrl.policies.learned import (
     STAGRLPaperPolicy,
     STAGRLRelayPolicy,
 )
+from stagrl.policies.matching import JointMatchPolicy, MatchCoverPolicy
 from stagrl.policies.rolling import RollingVRPTWPolicy
 
 _CLASSES = (
@@ -62,6 +64,10 @@ _CLASSES = (
     STAGRLPaperPolicy,
     MAPPOPolicy,
     MADDPGPolicy,
+    JointMatchPolicy,
+    MatchCoverPolicy,
+    LeastCostReachCoverPolicy,
+    AuctionCoverPolicy,
 )
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 

@@ -56,8 +56,9 @@ class Policy:
         ``seeds`` so that an episode is the same whatever batch it runs in."""
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``LongTensor [E, N]`` of actions for the observation ``obs`` (a ``"global"``
-        planner may return ``(assignment, waypoint)``: :meth:`SwarmEnv.step_global`)."""
+        """``LongTensor [E, N]`` of actions for the observation ``obs`` (an allocator may
+        return ``(actions, waypoint)``: idle agents' points, :meth:`SwarmEnv.step` and
+        :meth:`SwarmEnv.step_global`)."""
         raise NotImplementedError
 
 
@@ -87,7 +88,6 @@ class OwnSlotsPolicy(Policy):
 def apply(env, policy: Policy, obs: dict[str, torch.Tensor]):
     """Ask ``policy`` for actions and step ``env`` through the matching entry point."""
     actions = policy.act(obs)
-    if policy.mode == "global":
-        # a planner may also return waypoints for its released agents
-        return env.step_global(*actions) if isinstance(actions, tuple) else env.step_global(actions)
-    return env.step(actions)
+    step = env.step_global if policy.mode == "global" else env.step
+    # an allocator may also return waypoints for its idle agents: (actions, waypoint)
+    return step(*actions) if isinstance(actions, tuple) else step(actions)
