@@ -98,6 +98,20 @@ def test_matching_reach_limit_and_most_pairs_first() -> None:
     assert JointMatchPolicy(CFG, reach=200).act(obs).tolist() == [[RELEASE, RELEASE]]
 
 
+def test_matching_can_count_travelling_agents_at_their_finish() -> None:
+    # agent 0 flies to task 0 (100 m away, 40 s of service); task 1 is 50 m beyond it.
+    # Agent 1 is free, 1400 m from task 1: ETA 61 s against agent 0's 9 + 40 + 6 s
+    obs = global_obs(
+        [(1550, 1000), (0, 1000)],
+        [(1450, 1000, 40, 100, 0), (1400, 1000, 60, 100, 0)],
+        target=[0, -1],
+    )
+    assert JointMatchPolicy(CFG).act(obs).tolist() == [[KEEP, 1]]
+    policy = JointMatchPolicy(CFG, travelling=True)
+    assert policy.act(obs).tolist() == [[KEEP, RELEASE]]
+    assert policy.reserved.tolist() == [[1, -1]]
+
+
 def test_matching_prefers_a_task_it_can_finish() -> None:
     # 70 s to the horizon: the task with tau_req 80 cannot end in time, the one with 40 can
     obs = global_obs(

@@ -38,6 +38,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env import KEEP, RELEASE
 from stagrl.env.rules import flight_time
 from stagrl.policies.base import Policy
+from stagrl.policies.clairvoyant import service_steps
 from stagrl.policies.coverage import SCHEMES, IdlePositioning
 from stagrl.policies.eta import ServiceClock
 from stagrl.policies.hungarian import assign_batch, pair_distances
@@ -54,24 +55,40 @@ def match_costs(
     flight_weight: float = 2.0,
     reach: float | None = None,
     finish: bool = True,
+    travelling: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Cost matrices of a batch for :func:`assign_batch` (module docstring: the rule).
 
-    ``left [E, N]``: steps until each agent is free (0 when not in service). Returns
-    ``(cost [E, N, A], free [E, N], in_service [E, N])``: cost in seconds (``inf`` for
-    forbidden pairs) and the two kinds of rows."""
+    ``left [E, N]``: steps until each agent is free (0 when not in service). With
+    ``travelling`` the travelling agents are rows too, counted at their task's site when
+    its service would end (flight there, then ``tau_req``). Returns ``(cost [E, N, A],
+    free [E, N], busy [E, N])``: cost in seconds (``inf`` for forbidden pairs), the free
+    rows and the rows that only reserve (in service, or travelling)."""
     in_service = obs["in_service"].numpy()  # [E, N]
     free = (obs["target"] < 0).numpy() & ~in_service  # [E, N]
-    _agent, feats, agents, tasks, dist = pair_distances(obs, config, free | in_service)
+    target = obs["global_target"].numpy()  # [E, N] column, -1 none
+    flying = (target >= 0) & ~in_service  # [E, N]
+    busy = in_service | flying if travelling else in_service
+    _agent, feats, agents, tasks, dist = pair_distances(obs, config, free | busy)
     e, _n, a = dist.shape
     # columns: open, unserved tasks no travelling agent flies to (no re-targeting)
-    target = obs["global_target"].numpy()  # [E, N] column, -1 none
-    travelling = (target >= 0) & ~in_service
     flown_to = np.zeros((e, a + 1), dtype=bool)  # column a: sink
-    flown_to[np.arange(e)[:, None], np.where(travelling, target, a)] = True
+    flown_to[np.arange(e)[:, None], np.where(flying, target, a)] = True
     tasks = tasks & ~flown_to[:, :a]  # [E, A]
     time_scale = np.float32(max(config.deadline_max, config.service_max))
     ready = left.astype(np.float64) * config.dt  # [E, N] s until free
+    if travelling and a:
+        # a travelling agent: from its task's site, once it has flown there and served it
+        col = np.maximum(target, 0)[..., None]  # [E, N, 1]
+        site = np.take_along_axis(feats[..., :2], col, axis=1)  # [E, N, 2] normalised
+        scale = np.float32(config.world_size)
+        there = np.take_along_axis(dist, col, axis=2)[..., 0]  # [E, N] m
+        d_site = np.sqrt(((site[:, :, None] - feats[:, None, :, :2]) ** 2).sum(-1)) * scale
+        dist = np.where(flying[..., None], d_site, dist)  # [E, N, A] m
+        req = np.take_along_axis(feats[..., 2], col[..., 0], axis=1) * time_scale  # [E, N]
+        trip = flight_time(torch.from_numpy(there), config.v_max, config.a_max).numpy()
+        trip = trip + service_steps(req, config) * config.dt
+        ready = np.where(flying, trip, ready)
     fly = flight_time(torch.from_numpy(dist), config.v_max, config.a_max).numpy()
     eta = ready[:, :, None] + fly  # [E, N, A] s
     remaining = feats[..., 3] * time_scale  # [E, A] tau_rem (s)
@@ -84,16 +101,18 @@ def match_costs(
         time_left = obs["time_left"].numpy()[..., None] * time_scale  # [E, N, 1] s
         late = eta + feats[:, None, :, 2] * time_scale > time_left  # [E, N, A]
         cost = cost + np.where(late, FINISH_PENALTY, 0.0)
-    return np.where(allowed, cost, np.inf), agents & free, agents & in_service
+    return np.where(allowed, cost, np.inf), agents & free, agents & busy
 
 
 class JointMatchPolicy(Policy):
     """The joint matching of free and in-service agents to the open tasks (module
     docstring). Options: ``reach`` (m, default 0 = no limit; ``least-cost-reach``'s is
     600), ``flight_weight`` (default 2, ``least-cost-reach``'s), ``finish`` (default True)
-    and ``cover`` (idle positioning scheme, :data:`~stagrl.policies.coverage.SCHEMES`;
-    default ``home``). After each :meth:`act`, ``reserved [E, N]`` holds the column each
-    agent in service reserves (-1 none)."""
+    ``cover`` (idle positioning scheme, :data:`~stagrl.policies.coverage.SCHEMES`;
+    default ``home``) and ``travelling`` (default False: True counts travelling agents
+    too, at their task's site when its service would end; they only reserve). After each
+    :meth:`act`, ``reserved [E, N]`` holds the column each agent in service (or, with
+    ``travelling``, travelling) reserves (-1 none)."""
 
     name = "match"
     mode = "global"
@@ -107,6 +126,7 @@ class JointMatchPolicy(Policy):
         flight_weight: float = 2.0,
         finish: bool = True,
         cover: str | None = None,
+        travelling: bool = False,
     ) -> None:
         super().__init__(config)
         if not (is_num(reach) and reach >= 0):
@@ -115,8 +135,10 @@ class JointMatchPolicy(Policy):
             raise ValueError(
                 f"{self.name}: flight_weight must be in [0, 1000), got {flight_weight!r}"
             )
-        if not isinstance(finish, bool):
-            raise ValueError(f"{self.name}: finish must be true or false, got {finish!r}")
+        for key, flag in (("finish", finish), ("travelling", travelling)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"{self.name}: {key} must be true or false, got {flag!r}")
+        self.travelling = travelling
         cover = self.cover_default if cover is None else cover
         if cover not in SCHEMES:
             raise ValueError(
@@ -135,12 +157,12 @@ class JointMatchPolicy(Policy):
 
     def act(self, obs: dict[str, torch.Tensor]):
         left = self.clock.update(obs)  # [E, N] steps
-        cost, free, in_service = match_costs(
-            obs, self.cfg, left, self.flight_weight, self.reach, self.finish
+        cost, free, busy = match_costs(
+            obs, self.cfg, left, self.flight_weight, self.reach, self.finish, self.travelling
         )
         pick = assign_batch(cost)  # [E, N] column or -1
         out = np.where(free, np.where(pick >= 0, pick, RELEASE), KEEP)  # [E, N]
-        self.reserved = np.where(in_service, pick, -1)
+        self.reserved = np.where(busy, pick, -1)
         assignment = torch.from_numpy(out.astype(np.int64))
         if self.cover.scheme == "home":
             return assignment
