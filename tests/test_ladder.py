@@ -353,3 +353,31 @@ def test_same_seed_same_episode_whatever_the_batch(name: str) -> None:
     alone = run_episodes(name, cfg, episodes=1, seed=6, num_envs=1, progress=False)
     for key in ("tcr", "completed", "expired", "acr"):
         np.testing.assert_array_equal(both[key][1:], alone[key], err_msg=key)
+
+
+# ----------------------------------------------------------------- the warm-started ceiling
+def test_clairvoyant_warm_start_from_executed_routes() -> None:
+    pytest.importorskip("ortools")
+    from stagrl.env.tasks import sample_episode
+    from stagrl.policies.clairvoyant import (
+        ClairvoyantPolicy,
+        PlanOptions,
+        executed_routes,
+        plan_episode,
+        schedule,
+    )
+
+    cfg = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=120)
+    (routes,) = executed_routes("match-cover", cfg, [1000000])
+    assert len(routes) == 6 and sum(map(len, routes)) > 0
+    starts = [j for r in routes for j in r]
+    assert len(starts) == len(set(starts))  # a task is started once
+    plan = plan_episode(cfg, 1000000, PlanOptions(time_limit=2.0), routes)
+    assert plan.stats["warm"]
+    # the search only improves on its start, and a drop costs more than any distance:
+    # the plan serves at least the tasks the executed routes complete
+    ep = sample_episode(cfg, 1000000)
+    done = schedule(routes, ep.home, ep.pos, ep.arrival, ep.deadline, ep.service, cfg)
+    assert sum(map(len, plan.routes)) >= done.completed > 0
+    with pytest.raises(ValueError, match="warm_start must be an online allocator"):
+        ClairvoyantPolicy(cfg, warm_start="clairvoyant")

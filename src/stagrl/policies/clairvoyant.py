@@ -171,6 +171,7 @@ def plan_tasks(
     options: PlanOptions | None = None,
     seed: int | None = None,
     ready: np.ndarray | None = None,
+    initial: list[list[int]] | None = None,
 ) -> Plan:
     """Plan every agent's route for one episode's tasks (module docstring: the model).
 
@@ -181,6 +182,11 @@ def plan_tasks(
     clairvoyant plan, computed exactly as before). Returns the :class:`Plan`, its schedule
     recomputed forward from the routes (each service starts as early as the windows and the
     travel model allow).
+
+    ``initial`` (optional, ours): per agent the task ids of a first solution to start the
+    local search from (a warm start, e.g. an online allocator's executed routes; tasks the
+    model leaves out are dropped). When the solver rejects it the search starts cold;
+    ``Plan.stats["warm"]`` says which happened.
     """
     from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 
@@ -250,7 +256,18 @@ def plan_tasks(
     # give it the whole budget so that only time_limit can make the search speed-dependent
     params.lns_time_limit.FromMilliseconds(max(1, int(1000 * options.time_limit)))
     t0 = time.perf_counter()
-    solution = routing.SolveWithParameters(params)
+    start = None
+    if initial is not None:
+        node = {int(j): n + q for q, j in enumerate(keep)}  # task id -> model node
+        if len(initial) != n:
+            raise ValueError(f"initial must hold {n} routes, got {len(initial)}")
+        first_routes = [[node[int(j)] for j in r if int(j) in node] for r in initial]
+        routing.CloseModelWithParameters(params)
+        start = routing.ReadAssignmentFromRoutes(first_routes, True)
+    if start is not None:
+        solution = routing.SolveFromAssignmentWithParameters(start, params)
+    else:
+        solution = routing.SolveWithParameters(params)
     seconds = time.perf_counter() - t0
     status = routing.status()
     hit_time_limit = seconds >= 0.98 * options.time_limit or status == 4  # ROUTING_FAIL_TIMEOUT
@@ -265,6 +282,7 @@ def plan_tasks(
     plan = schedule(routes, home, pos, arrival, deadline, service, cfg, ready)
     plan.seed, plan.solve_seconds, plan.hit_time_limit = seed, seconds, hit_time_limit
     plan.stats = {"modelled": int(k), "tasks": int(m), "status": int(status)}
+    plan.stats["warm"] = start is not None
     return plan
 
 
@@ -317,9 +335,14 @@ def schedule(
     )
 
 
-def plan_episode(cfg: ScenarioConfig, seed: int, options: PlanOptions | None = None) -> Plan:
+def plan_episode(
+    cfg: ScenarioConfig,
+    seed: int,
+    options: PlanOptions | None = None,
+    initial: list[list[int]] | None = None,
+) -> Plan:
     """:func:`plan_tasks` for the episode the env draws from ``seed``, with the env's own
-    float32 task values (``TaskTable``)."""
+    float32 task values (``TaskTable``); ``initial``: a warm start (:func:`plan_tasks`)."""
     ep = sample_episode(cfg, seed)
     f32 = np.float32
     return plan_tasks(
@@ -331,11 +354,34 @@ def plan_episode(cfg: ScenarioConfig, seed: int, options: PlanOptions | None = N
         cfg,
         options,
         seed=seed,
+        initial=initial,
     )
 
 
-def _plan_job(job: tuple[ScenarioConfig, int, PlanOptions]) -> Plan:
+def _plan_job(job: tuple) -> Plan:
     return plan_episode(*job)
+
+
+def executed_routes(name: str, cfg: ScenarioConfig, seeds: list[int]) -> list[list[list[int]]]:
+    """Per episode of ``seeds``, per agent, the task ids the online allocator ``name``
+    started serving, in order (its executed routes: a warm start for :func:`plan_tasks`)."""
+    from stagrl.env.swarm_env import SwarmEnv
+    from stagrl.policies import apply, make_policy
+
+    policy = make_policy(name, cfg)
+    if policy.offline:
+        raise ValueError(f"warm_start must be an online allocator, got {name!r}")
+    env = SwarmEnv(policy.env_config(cfg), num_envs=len(seeds), record_events=True)
+    with torch.inference_mode():
+        obs = env.reset(seeds=list(seeds))
+        policy.reset(len(seeds), list(seeds))
+        for _ in range(cfg.horizon):
+            obs, *_ = apply(env, policy, obs)
+    routes = [[[] for _ in range(cfg.num_agents)] for _ in seeds]
+    for ev in env.events:  # in time order
+        if ev["kind"] == "start":
+            routes[ev["env"]][ev["agent"]].append(int(ev["task"]))
+    return routes
 
 
 # ---------------------------------------------------------------------- the policy
@@ -349,8 +395,11 @@ class ClairvoyantPolicy(Policy):
     default, or ``"GUIDED_LOCAL_SEARCH"``, which needs ``solution_limit`` to stop before
     ``time_limit``); ``workers`` (default ``os.cpu_count()``): processes
     planning episodes in parallel (the plans do not depend on it); ``progress`` (default
-    ``None``: a bar on a terminal only). Plans are cached by seed, so a second reset with
-    the same seeds does not plan again. :meth:`plan_metrics` gives the plans' own numbers.
+    ``None``: a bar on a terminal only); ``warm_start`` (default None; ours): the name of
+    an online allocator whose executed routes on the same episode
+    (:func:`executed_routes`) start the search. Plans are cached by seed, so a second
+    reset with the same seeds does not plan again. :meth:`plan_metrics` gives the plans'
+    own numbers.
     """
 
     name = "clairvoyant"
@@ -369,9 +418,18 @@ class ClairvoyantPolicy(Policy):
         metaheuristic: str = "GREEDY_DESCENT",
         workers: int | None = None,
         progress: bool | None = None,
+        warm_start: str | None = None,
     ) -> None:
         super().__init__(config)
         self.options = PlanOptions(time_limit, solution_limit, first_solution, metaheuristic)
+        from stagrl.policies import POLICIES
+
+        if warm_start is not None and (warm_start not in POLICIES or POLICIES[warm_start].offline):
+            online = ", ".join(n for n, c in POLICIES.items() if not c.offline)
+            raise ValueError(
+                f"warm_start must be an online allocator ({online}), got {warm_start!r}"
+            )
+        self.warm_start = warm_start
         if workers is None:
             workers = os.cpu_count() or 1
         _check_positive("workers", workers, integer=True)
@@ -388,7 +446,11 @@ class ClairvoyantPolicy(Policy):
         from tqdm.auto import tqdm
 
         todo = [s for s in dict.fromkeys(seeds) if s not in self.plans]
-        jobs = [(self.cfg, s, self.options) for s in todo]
+        if self.warm_start is not None and todo:
+            first = executed_routes(self.warm_start, self.cfg, todo)
+            jobs = [(self.cfg, s, self.options, r) for s, r in zip(todo, first, strict=True)]
+        else:
+            jobs = [(self.cfg, s, self.options) for s in todo]
         show = None if self.progress is None else self.progress  # None: on a terminal only
         bar = tqdm(
             total=len(jobs),
@@ -431,6 +493,7 @@ class ClairvoyantPolicy(Policy):
             "open": np.array([p.open for p in plans], dtype=np.float64),
             "solve_seconds": np.array([p.solve_seconds for p in plans]),
             "hit_time_limit": np.array([p.hit_time_limit for p in plans]),
+            "warm": np.array([bool(p.stats.get("warm", False)) for p in plans]),
         }
 
     # -- execution ------------------------------------------------------------------------
