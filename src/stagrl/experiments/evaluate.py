@@ -200,6 +200,7 @@ def evaluate(
                 "predicted_tcr": float(plan["predicted_tcr"].mean()),
                 "solve_seconds": float(plan["solve_seconds"].mean()),
                 "hit_time_limit": float(plan["hit_time_limit"].sum()),
+                "warm_started": float(plan["warm"].sum()),
             }
         if hasattr(policy, "solver_stats"):  # rolling planners: their re-plans' cost
             out[name]["solver"] = policy.solver_stats()
