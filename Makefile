@@ -25,15 +25,16 @@ PIP_TOOLS := pip-tools==7.7.0
 COMPILE := $(BIN)/pip-compile -q --strip-extras --no-emit-index-url --no-emit-find-links
 
 # The products: the paper's baselines (greedy, hungarian, mappo, maddpg, stagrl), the strongest
-# heuristics (centralised hungarian-dl and hungarian-eta, decentralised least-cost-reach), the
-# ceiling (clairvoyant: it knows the future) and the shipped learners (stagrl-complete,
-# stagrl-generalist). Empty = every non-experimental allocator (stagrl evaluate's default).
+# heuristics (centralised match-cover, hungarian-dl and hungarian-eta; decentralised
+# auction-cover and least-cost-reach), the ceiling (clairvoyant: it knows the future) and the
+# shipped learners (stagrl-complete, stagrl-generalist). Empty = every non-experimental
+# allocator (stagrl evaluate's default).
 DEMO_POLICIES ?= greedy hungarian mappo maddpg stagrl hungarian-dl hungarian-eta \
-	least-cost-reach clairvoyant stagrl-complete stagrl-generalist
+	match-cover least-cost-reach auction-cover clairvoyant stagrl-complete stagrl-generalist
 # 100 episodes (the CIs say what that buys); the OR-Tools planner takes seconds per episode;
 # the leaderboard gives each allocator's paired difference from the best heuristic
 DEMO_ARGS ?= --agents 30 --rate 0.6 --episodes 100 --offline-episodes 5 \
-	--paired least-cost-reach --json results/demo.json
+	--paired match-cover --json results/demo.json
 
 .PHONY: demo test lint lock test-latest
 

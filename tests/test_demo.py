@@ -35,7 +35,8 @@ def test_demo_names_the_products() -> None:
         assert name in POLICIES and not POLICIES[name].experimental, name
     paper = {n for n, c in POLICIES.items() if c.paper_label}
     assert paper <= set(names)  # the paper's baselines
-    assert {"hungarian-dl", "least-cost-reach", "clairvoyant", "stagrl-complete"} <= set(names)
+    strongest = {"match-cover", "auction-cover", "hungarian-dl", "least-cost-reach"}
+    assert strongest | {"clairvoyant", "stagrl-complete"} <= set(names)
     args = _make_var("DEMO_ARGS").split()
     assert "--offline-episodes" in args and "--episodes" in args
 
