@@ -93,4 +93,19 @@ def error(prog: str, message: str) -> int:
     return EXIT_USAGE
 
 
-__all__ = ["DOCS", "UsageError", "add_scenario", "error", "parser", "run", "scenario"]
+def rewrite_block(path: Path, begin: str, end: str, lines: Sequence[str]) -> Path:
+    """Replace ``path``'s text from ``begin`` to ``end`` (both markers included) by
+    ``lines`` (which hold the markers), keeping the rest of the page; ``UsageError`` when
+    either marker is missing."""
+    text = path.read_text()
+    if begin not in text or end not in text:
+        raise UsageError(f"{path} has no {begin} ... {end} block to rewrite")
+    head, _, rest = text.partition(begin)
+    _, _, tail = rest.partition(end)
+    path.write_text(head + "\n".join(lines) + tail)
+    return path
+
+
+__all__ = [
+    "DOCS", "UsageError", "add_scenario", "error", "parser", "rewrite_block", "run", "scenario",
+]  # fmt: skip

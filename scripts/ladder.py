@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from _common import DOCS, UsageError, parser, run
+from _common import DOCS, UsageError, parser, rewrite_block, run
 
 LADDER = (
     "greedy",
@@ -200,13 +200,7 @@ def write_block(results: Path, docs: Path = DOCS) -> Path:
         END,
     ]
     path = docs / "results.md"
-    text = path.read_text()
-    if BEGIN not in text or END not in text:
-        raise UsageError(f"{path} has no {BEGIN} ... {END} block to rewrite")
-    head, _, rest = text.partition(BEGIN)
-    _, _, tail = rest.partition(END)
-    path.write_text(head + "\n".join(parts) + tail)
-    return path
+    return rewrite_block(path, BEGIN, END, parts)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

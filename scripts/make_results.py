@@ -16,7 +16,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from _common import DOCS, UsageError, parser, run
+from _common import DOCS, UsageError, parser, rewrite_block, run
 
 BEGIN, END = "<!-- reproduce:begin -->", "<!-- reproduce:end -->"
 
@@ -54,11 +54,7 @@ def write(results: Path, docs: Path = DOCS) -> Path:
         "",
         END,
     ]
-    text = path.read_text()
-    head, _, rest = text.partition(BEGIN)
-    _, _, tail = rest.partition(END)
-    path.write_text(head + "\n".join(parts) + tail)
-    return path
+    return rewrite_block(path, BEGIN, END, parts)
 
 
 def main(argv: Sequence[str] | None = None) -> None:

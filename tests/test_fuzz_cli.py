@@ -266,6 +266,7 @@ FILE_FLAGS = [  # a command whose output file is its last argument
 DIR_FLAGS = [
     (["train", "stagrl", "--iterations", "1", "--out"], "--out"),
     (["reproduce", "table4", "--quick", "--out"], "--out"),
+    (["benchmarl", "--out"], "--out"),
     (["sweep", "train", "--seeds", "0", "--out", "{path}", "--", "stagrl"], "--out"),
 ]
 PATH_CASES = [

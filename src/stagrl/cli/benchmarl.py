@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from stagrl.cli.common import check_out_dir, parse_set
+from stagrl.cli.common import check_out_dir, out_dir, parse_set
 
 
 def add_parser(sub: Any) -> None:
@@ -33,7 +33,7 @@ def add_parser(sub: Any) -> None:
         help="BenchMARL loggers: csv, tensorboard, wandb, mlflow (the last two when installed) "
         "(csv)",
     )
-    bm.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    bm.add_argument("--out", type=out_dir, required=True, metavar="DIR", help="output folder")
     bm.add_argument("--preset", default="paper-n30-l0.6", metavar="NAME", help="scenario preset")
     bm.add_argument("--agents", type=int, default=None, metavar="N", help="override N")
     bm.add_argument("--rate", type=float, default=None, metavar="L", help="override lambda")
