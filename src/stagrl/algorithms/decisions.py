@@ -257,7 +257,12 @@ class DecisionBuffer:
             raise RuntimeError("empty rollout")
         rewards, dones = torch.stack(self._rewards), torch.stack(self._dones)
         if not self._dec:
-            raise RuntimeError("the rollout holds no decision (no agent ever had a choice)")
+            # a scenario in which no agent ever chooses (too few steps or tasks): the user's
+            # input, so a ValueError, one line from the CLI
+            raise ValueError(
+                "the rollout holds no decision: no agent ever had a task to choose; give "
+                "the scenario more steps, tasks or agents (--set horizon=..., --rate)"
+            )
         dec = {k: pad_cat([d[k] for d in self._dec]) for k in self._dec[0]}
         gr = {k: pad_cat([g[k] for g in self._graphs]) for k in self._graphs[0]}
 

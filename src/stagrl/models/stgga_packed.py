@@ -1,29 +1,38 @@
-"""The STGGA actor's inference step on packed slots: the same decisions, only the real work.
+"""The STGGA actor on packed slots: the same decisions, only the real work.
 
 :class:`PackedSTGGA` runs :class:`~stagrl.models.stgga.STGGAActor` (``masking=True``, the
-only layout it packs) for evaluation and rollouts without gradients. Instead of padding
-every agent's star graph to the batch's widest K, it keeps the P observed (agent, task)
-edges of the whole batch in one list (``[P, F]``, agent rows in row-major order) and:
+only layout it packs): :meth:`~PackedSTGGA.step` for evaluation and rollouts (no
+gradients), :meth:`~PackedSTGGA.replay` for the PPO and imitation updates (gradients, from
+a stored state in the reference's layout). Instead of padding every agent's star graph to
+the batch's widest K, it keeps the P observed (agent, task) edges of the whole batch in one
+list (``[P, F]``, agent rows in row-major order) and:
 
 - folds the linear chains that are exact to fold: eq. 13's ``a^T W x`` becomes one
-  ``[heads, F]`` matrix per node or edge kind, eq. 17's ``W^m W_m`` one ``[heads d'', 5]``;
+  ``[heads, F]`` matrix per node or edge kind; eq. 17's ``W^m W_m`` is applied to the
+  attention-weighted sum of the 5 task features (the sum and the projection commute); the
+  GRU's input weights absorb W_a (eq. 18-21); the pointer's key MLP takes the raw slot
+  inputs and its second layer is folded into the query;
 - takes eq. 16's softmax per agent over its own edges (segment max, exp, sum);
-- carries the temporal gates g_k (eq. 14) as the same packed list, matched to the next
-  step's edges by (agent row, task id); a task seen for the first time has g_prev = 0, so
-  ``U_g g_prev`` is computed only where a previous gate exists;
-- runs the policy head (:meth:`STGGAActor.policy_head`, shared with the reference) and the
-  slot embeddings it reads only on the rows with a choice (free, with more than one legal
-  action), trimmed to the widest of those rows.
+- computes the temporal gate g (eq. 14) once per run of (env, task, first step seen): a
+  task's eq. 11 features are the same for every agent, so agents that have watched it
+  since the same step hold the same g; ``U_g g_prev`` only where a previous gate exists
+  (a new edge has g_prev = 0);
+- runs the policy head (:meth:`STGGAActor.policy_head`, shared with the reference) only on
+  the rows with a choice (free, with more than one legal action), and its key MLP only on
+  their observed slots.
 
 Every agent's GRU state and gates advance every step, exactly as in
 :meth:`STGGAActor.forward`: the logits agree with it to float32 rounding (the folds change
 the order of additions; ``tests/test_models.py`` holds them within 1e-4 and the argmax
-equal over whole evaluation episodes of the shipped checkpoint). Rows without a choice get
-the reference's logits: idle 0, everything else ``MASKED_LOGIT``.
+equal over whole evaluation episodes of the shipped checkpoints, and the replay's
+gradients equal the reference's). Rows without a choice get the reference's logits: idle
+0, everything else ``MASKED_LOGIT``.
 
-State (:meth:`initial_state`): ``gru`` [B, N, H]; ``row`` [P'] agent row (``e * N + i``),
-``task_id`` [P'] and ``gate`` [P', d'] of the previous step's edges. It is not the
-reference's state layout; a policy keeps one or the other.
+State of :meth:`~PackedSTGGA.step` (:meth:`~PackedSTGGA.initial_state`): ``t`` the step,
+``gru`` [B, N, H]; per previous edge ``row`` (``e * N + i``), ``task_id``, ``start`` (its
+run's first step) and ``member`` (its run) [P']; per run ``runs`` (the key) [G'] and
+``gate`` [G', d']. It is not the reference's layout: :meth:`~PackedSTGGA.reference_state`
+converts the rows a rollout stores.
 """
 
 from __future__ import annotations
