@@ -50,8 +50,7 @@ from stagrl.experiments.run_loop import (
     train_seeds,
 )
 from stagrl.limits import rollout_bytes
-from stagrl.models.stgga import STGGAActor
-from stagrl.models.stgga_packed import PackedSTGGA
+from stagrl.models.stgga_packed import PackedSTGGA, packs
 from stagrl.policies.base import OwnSlotsPolicy, Policy
 
 __all__ = [
@@ -495,7 +494,7 @@ def collect_decisions(
     e, n = obs["agent"].shape[:2]
     # the packed inference step where it applies (the same decisions, models/stgga_packed.py);
     # each decision's state is stored in the reference's layout, which the update replays
-    packed = PackedSTGGA(actor) if isinstance(actor, STGGAActor) and actor.cfg.masking else None
+    packed = PackedSTGGA(actor) if packs(actor) else None
     state = (packed or actor).initial_state(e, n)
     reset = torch.ones(e, dtype=torch.bool)  # [E]
     buffer = DecisionBuffer()

@@ -52,6 +52,12 @@ from stagrl.utils import check_agent_obs
 _SPAN = 1 << 21  # task ids and steps below this: (env, id, step) keys fit in int64
 
 
+def packs(actor: torch.nn.Module) -> bool:
+    """Whether :class:`PackedSTGGA` runs ``actor``: an STGGA actor with masking (not the
+    MLP baselines' actors, not the zero-padding ablation)."""
+    return isinstance(actor, STGGAActor) and actor.cfg.masking
+
+
 class PackedSTGGA:
     """Packed inference step of ``actor`` (see the module docstring). The folded weights are
     taken when it is built: build a new one after the actor's weights change."""
@@ -376,7 +382,7 @@ def replay_logits(
     """The logits of stored decisions replayed from their states (reference layout), with
     gradients: :meth:`PackedSTGGA.replay` for an STGGA actor with masking, the actor's own
     forward otherwise (MLP actors, the zero-padding ablation)."""
-    if isinstance(actor, STGGAActor) and actor.cfg.masking:
+    if packs(actor):
         return PackedSTGGA(actor, differentiable=True).replay(obs, states, reset)
     logits, _, _ = actor(obs, states, reset)
     return logits

@@ -27,8 +27,7 @@ from torch import nn
 from stagrl.algorithms import get_algorithm
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import CLAIM_FEATURES, obs_layout
-from stagrl.models.stgga import STGGAActor
-from stagrl.models.stgga_packed import PackedSTGGA
+from stagrl.models.stgga_packed import PackedSTGGA, packs
 from stagrl.policies.base import Policy
 
 CHECKPOINT_FORMAT = "stagrl-checkpoint"
@@ -163,7 +162,7 @@ class ActorPolicy(Policy):
         self.deterministic = deterministic
         # the packed inference step (models/stgga_packed.py) where it applies; the
         # reference forward otherwise (MLP actors, the zero-padding ablation)
-        self.packed = packed and isinstance(actor, STGGAActor) and actor.cfg.masking
+        self.packed = packed and packs(actor)
         self._step: PackedSTGGA | None = None
         self.checkpoint: Path | None = None
         # the observation options the actor was trained with (ours: relayed information)
