@@ -6,6 +6,7 @@ in validation, before any work, so the whole table runs in seconds."""
 
 from __future__ import annotations
 
+import json
 import os
 import pickle
 from dataclasses import fields
@@ -19,7 +20,7 @@ from stagrl.algorithms import get_algorithm
 from stagrl.config import ScenarioConfig
 from stagrl.env.observation import obs_layout
 from stagrl.experiments.run_loop import CHECKPOINT
-from stagrl.outputs import lock_dir
+from stagrl.outputs import lock_dir, lock_file
 from stagrl.policies.learned import CHECKPOINT_FORMAT, CHECKPOINT_VERSION
 from stagrl.presets import scenario
 
@@ -473,6 +474,23 @@ def test_a_locked_run_folder_refuses_a_second_writer(tmp_path: Path, capsys, mon
     finally:
         lock.release()
     lock_dir(run).release()  # free again once the holder let go
+
+
+def test_a_json_being_written_refuses_a_second_writer(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "sub" / "r.json"
+    argv = ["evaluate", "--policy", "greedy", "--agents", "3", "--episodes", "1",
+            "--set", "horizon=10", "--json", str(out)]  # fmt: skip
+    lock = lock_file(out)  # another evaluate writing this file now
+    try:
+        rc = cli.main(argv)
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1, err
+        assert f"--json {out} is in use by another run (pid {os.getpid()})" in err
+        assert not out.exists()
+    finally:
+        lock.release(remove=True)
+    assert cli.main(argv) == 0 and json.loads(out.read_text())["policies"]
+    assert sorted(p.name for p in out.parent.iterdir()) == ["r.json"]  # no lock left
 
 
 def test_json_through_a_symlink_replaces_its_target_and_keeps_the_link(

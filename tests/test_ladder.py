@@ -381,3 +381,62 @@ def test_clairvoyant_warm_start_from_executed_routes() -> None:
     assert sum(map(len, plan.routes)) >= done.completed > 0
     with pytest.raises(ValueError, match="warm_start must be an online allocator"):
         ClairvoyantPolicy(cfg, warm_start="clairvoyant")
+
+
+def test_hop_margin_and_finish_shape_the_plan_model() -> None:
+    pytest.importorskip("ortools")
+    from stagrl.env.tasks import sample_episode
+    from stagrl.policies.clairvoyant import (
+        PlanOptions,
+        feasible_routes,
+        min_travel_steps,
+        plan_episode,
+        schedule,
+        service_steps,
+    )
+
+    cfg = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=120)
+    d = np.array([0.0, cfg.arrival_radius, 300.0])
+    # the margin is added to hops that move, not to a task where the agent already is
+    np.testing.assert_array_equal(min_travel_steps(d, cfg, 2) - min_travel_steps(d, cfg), [0, 0, 2])
+    ep = sample_episode(cfg, 1000000)
+    args = (ep.home, ep.pos, ep.arrival, ep.deadline, ep.service, cfg)
+    plan = plan_episode(cfg, 1000000, PlanOptions(time_limit=2.0, hop_margin=3))
+    # the plan keeps every window under its own (slower) travel model ...
+    schedule(plan.routes, *args, margin=3)
+    # ... and a route that breaks one under that model loses the task it cannot reach
+    fast = feasible_routes(plan.routes, *args, margin=3)
+    assert fast == [list(r) for r in plan.routes]
+    slow = feasible_routes(plan.routes, *args, margin=60)
+    assert sum(map(len, slow)) < sum(map(len, plan.routes))
+    assert all(set(s) <= set(r) for s, r in zip(slow, plan.routes, strict=True))
+    # finish: every planned service ends within the horizon
+    fin = plan_episode(cfg, 1000000, PlanOptions(time_limit=2.0, finish=True))
+    stay = service_steps(ep.service, cfg)
+    served = fin.agent >= 0
+    ends = np.rint(fin.start[served] / cfg.dt).astype(int) + stay[served]
+    assert served.any() and (ends <= cfg.horizon).all()
+    with pytest.raises(ValueError, match="hop_margin"):
+        PlanOptions(hop_margin=-1)
+    with pytest.raises(ValueError, match="finish"):
+        PlanOptions(finish="yes")
+
+
+def test_refine_continues_a_search_the_time_limit_cut() -> None:
+    pytest.importorskip("ortools")
+    from stagrl.policies.clairvoyant import ClairvoyantPolicy, PlanOptions, plan_episode
+
+    cfg = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=120)
+    once = plan_episode(cfg, 1000000, PlanOptions(time_limit=1e-3), refine=0)
+    assert once.hit_time_limit and once.stats["searches"] == 1
+    more = plan_episode(cfg, 1000000, PlanOptions(time_limit=1e-3), refine=2)
+    assert more.stats["searches"] == 3 and more.completed >= once.completed
+    # a search that ends at a local optimum is not repeated
+    done = plan_episode(cfg, 1000000, PlanOptions(time_limit=5.0), refine=2)
+    assert not done.hit_time_limit and done.stats["searches"] == 1
+    with pytest.raises(ValueError, match="refine"):
+        ClairvoyantPolicy(cfg, refine=-1)
+    assert ClairvoyantPolicy(cfg).options.finish is False
+    from stagrl.policies import make_policy
+
+    assert make_policy("clairvoyant-finish", cfg).options.finish is True

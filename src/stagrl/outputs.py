@@ -15,7 +15,10 @@ written.
 **Run folders** are locked while a run writes them (:func:`lock_dir`: an advisory
 ``fcntl.flock`` on ``DIR/.stagrl.lock``, which holds the writer's pid): a second writer is
 refused with one line naming the holder's pid, instead of both overwriting each other. The
-kernel drops the lock when its process ends, however it ends.
+kernel drops the lock when its process ends, however it ends. An output file that a long
+command writes at its end (``evaluate --json``) is locked the same way for the command's
+whole run (:func:`lock_file`, ``.<name>.lock`` beside it, removed when the file is written),
+so two commands writing one file are refused instead of the last silently winning.
 
 **Temporary files**: :func:`stagrl.utils.atomic_write` writes ``.<name>.<pid>.<random>.tmp``
 beside its target and renames it into place; a process killed mid-write leaves that file.
@@ -206,23 +209,36 @@ def lock_dir(folder: str | os.PathLike[str], flag: str = "--out") -> DirLock:
     """Lock ``folder`` (which exists) for this process: ``ValueError`` naming the holder's
     pid when another process holds it. The lock is released by :meth:`DirLock.release` or
     when this process ends."""
+    return _lock(Path(folder) / LOCK, f"{flag} {folder}", "use another folder")
+
+
+def lock_file(target: str | os.PathLike[str], flag: str = "--json") -> DirLock:
+    """Lock the output file ``target`` for this process (``.<name>.lock`` beside it; its
+    folder is created): a second writer of the same file is refused with one line, as
+    :func:`lock_dir` refuses a second writer of a run folder. Release it with
+    ``release(remove=True)`` once the file is written."""
+    path = Path(target)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"{flag} {target}: cannot create its folder: {_reason(exc)}") from None
+    return _lock(path.parent / f".{path.name}.lock", f"{flag} {target}", "use another file")
+
+
+def _lock(path: Path, what: str, instead: str) -> DirLock:
     import fcntl
 
-    path = Path(folder) / LOCK
     try:
         fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
     except OSError as exc:
-        raise ValueError(
-            f"{flag} {folder}: cannot create its lock {path}: {_reason(exc)}"
-        ) from None
+        raise ValueError(f"{what}: cannot create its lock {path}: {_reason(exc)}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
         holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "unknown"
         os.close(fd)
         raise ValueError(
-            f"{flag} {folder} is in use by another run (pid {holder}); wait for it to end "
-            "or use another folder"
+            f"{what} is in use by another run (pid {holder}); wait for it to end or {instead}"
         ) from None
     os.ftruncate(fd, 0)
     os.pwrite(fd, f"{os.getpid()}\n".encode("ascii"), 0)

@@ -29,6 +29,7 @@ from stagrl.experiments.evaluate import (
 )
 from stagrl.experiments.leaderboard import format_leaderboard
 from stagrl.limits import check_evaluation
+from stagrl.outputs import lock_file
 from stagrl.policies import POLICIES, default_policies
 
 
@@ -117,8 +118,17 @@ def run(args: argparse.Namespace) -> int:
     check_positive(args, "--episodes", "--num-envs", "--offline-episodes")
     check_positive(args, "--seed", zero=True)
     check_evaluation(config, args.episodes, args.num_envs, policies=len(set(names)))
-    if args.json is not None:
-        check_out_path(args.json, "--json")
+    if args.json is None:
+        return _evaluate(args, config, names)
+    check_out_path(args.json, "--json")
+    lock = lock_file(args.json, "--json")  # a second writer of the same file is refused
+    try:
+        return _evaluate(args, config, names)
+    finally:
+        lock.release(remove=True)
+
+
+def _evaluate(args: argparse.Namespace, config, names: list[str]) -> int:
     progress = progress_mode(args)
     t0 = time.perf_counter()
     kwargs = learned_kwargs(args, names)

@@ -6,7 +6,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.policies.auction import AuctionCoverPolicy, LeastCostReachCoverPolicy
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
-from stagrl.policies.clairvoyant import ClairvoyantPolicy
+from stagrl.policies.clairvoyant import ClairvoyantFinishPolicy, ClairvoyantPolicy
 from stagrl.policies.eta import HungarianETAPolicy
 from stagrl.policies.greedy import (
     GreedyETAPolicy,
@@ -55,6 +55,7 @@ _CLASSES = (
     CBBAPolicy,
     RollingVRPTWPolicy,
     ClairvoyantPolicy,
+    ClairvoyantFinishPolicy,
     LearnedPolicy,
     STAGRLOursPolicy,
     STAGRLRelayPolicy,

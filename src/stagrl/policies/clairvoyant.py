@@ -90,9 +90,16 @@ class PlanOptions:
     solution_limit: int | None = None  # stop after this many solutions (None: no limit)
     first_solution: str = "PARALLEL_CHEAPEST_INSERTION"
     metaheuristic: str = "GREEDY_DESCENT"
+    hop_margin: int = 0  # steps added to every hop of the travel model (ours; 0: the bound)
+    finish: bool = False  # ours: a service counts only if it ends within the horizon
 
     def __post_init__(self) -> None:
         _check_positive("time_limit", self.time_limit, integer=False)
+        ok = isinstance(self.hop_margin, int) and not isinstance(self.hop_margin, bool)
+        if not (ok and 0 <= self.hop_margin <= 100):
+            raise ValueError(f"hop_margin must be whole steps in [0, 100], got {self.hop_margin!r}")
+        if not isinstance(self.finish, bool):
+            raise ValueError(f"finish must be true or false, got {self.finish!r}")
         if self.solution_limit is not None:
             _check_positive("solution_limit", self.solution_limit, integer=True)
         if self.metaheuristic not in METAHEURISTICS:
@@ -147,11 +154,15 @@ def min_travel_time(
     return np.where(x >= ramp, x / v_max + v_max / (2.0 * a_max), np.sqrt(2.0 * x / a_max))
 
 
-def min_travel_steps(dist: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
+def min_travel_steps(dist: np.ndarray, cfg: ScenarioConfig, margin: int = 0) -> np.ndarray:
     """:func:`min_travel_time` in whole control steps, rounded up (still a lower bound:
-    the env's arrivals happen at whole steps). ``int64``, same shape as ``dist``."""
+    the env's arrivals happen at whole steps), plus ``margin`` steps for every hop that
+    moves (beyond the arrival radius). ``int64``, same shape as ``dist``."""
     t = min_travel_time(dist, cfg.v_max, cfg.a_max, cfg.arrival_radius) / cfg.dt
-    return np.ceil(t - _EPS).astype(np.int64)
+    steps = np.ceil(t - _EPS).astype(np.int64)
+    if margin:
+        steps = steps + np.where(np.asarray(dist) > cfg.arrival_radius, margin, 0)
+    return steps
 
 
 def service_steps(service: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
@@ -206,6 +217,8 @@ def plan_tasks(
     first = np.rint(arrival / cfg.dt).astype(np.int64) + 1  # earliest start (steps)
     last = np.minimum(np.floor(deadline / cfg.dt + _EPS).astype(np.int64), horizon)
     stay = service_steps(service, cfg)  # [M]
+    if options.finish:  # only services that end by the horizon are worth planning
+        last = np.minimum(last, horizon - stay)
     can_complete = first + stay <= horizon
     can_expire = deadline < horizon * cfg.dt
     keep = np.flatnonzero((can_complete | can_expire) & (first <= last))  # tasks modelled
@@ -214,7 +227,7 @@ def plan_tasks(
     # nodes: 0..N-1 agents' starts, N..N+k-1 kept tasks, N+k the dummy end
     pts = np.concatenate([home, pos[keep]])  # [N + k, 2]
     dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)  # [N + k, N + k] m
-    travel = min_travel_steps(dist, cfg)  # [N + k, N + k] steps
+    travel = min_travel_steps(dist, cfg, options.hop_margin)  # [N + k, N + k] steps
     stay_node = np.concatenate([np.zeros(n, np.int64), stay[keep]])  # [N + k]
     size = n + k + 1
     transit = np.zeros((size, size), dtype=np.int64)
@@ -261,7 +274,12 @@ def plan_tasks(
         node = {int(j): n + q for q, j in enumerate(keep)}  # task id -> model node
         if len(initial) != n:
             raise ValueError(f"initial must hold {n} routes, got {len(initial)}")
-        first_routes = [[node[int(j)] for j in r if int(j) in node] for r in initial]
+        modelled = [[int(j) for j in r if int(j) in node] for r in initial]
+        margin = options.hop_margin
+        modelled = feasible_routes(
+            modelled, home, pos, arrival, deadline, service, cfg, ready, margin, options.finish
+        )
+        first_routes = [[node[j] for j in r] for r in modelled]
         routing.CloseModelWithParameters(params)
         start = routing.ReadAssignmentFromRoutes(first_routes, True)
     if start is not None:
@@ -279,7 +297,7 @@ def plan_tasks(
             while not routing.IsEnd(index):
                 routes[v].append(int(keep[manager.IndexToNode(index) - n]))
                 index = solution.Value(routing.NextVar(index))
-    plan = schedule(routes, home, pos, arrival, deadline, service, cfg, ready)
+    plan = schedule(routes, home, pos, arrival, deadline, service, cfg, ready, options.hop_margin)
     plan.seed, plan.solve_seconds, plan.hit_time_limit = seed, seconds, hit_time_limit
     plan.stats = {"modelled": int(k), "tasks": int(m), "status": int(status)}
     plan.stats["warm"] = start is not None
@@ -295,10 +313,12 @@ def schedule(
     service: np.ndarray,
     cfg: ScenarioConfig,
     ready: np.ndarray | None = None,
+    margin: int = 0,
 ) -> Plan:
-    """The earliest service starts of ``routes`` under the travel model, and the counts
-    the env's metric rules would give (``ValueError`` if a route breaks a window).
-    ``ready [N]``: the step each agent leaves its start (default 0)."""
+    """The earliest service starts of ``routes`` under the travel model (``margin``: its
+    :attr:`PlanOptions.hop_margin`), and the counts the env's metric rules would give
+    (``ValueError`` if a route breaks a window). ``ready [N]``: the step each agent leaves
+    its start (default 0)."""
     m = pos.shape[0]
     start = np.full(m, math.nan)
     agent = np.full(m, -1, dtype=np.int64)
@@ -312,7 +332,7 @@ def schedule(
         for h, j in enumerate(route, 1):
             if agent[j] >= 0:
                 raise ValueError(f"task {j} is in two routes (agents {agent[j]} and {v})")
-            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg))
+            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
             s = max(free_at + hop, int(first[j]))
             if s > last[j]:
                 raise ValueError(f"route of agent {v} reaches task {j} at step {s} > {last[j]}")
@@ -335,27 +355,72 @@ def schedule(
     )
 
 
+def feasible_routes(
+    routes: list[list[int]],
+    home: np.ndarray,
+    pos: np.ndarray,
+    arrival: np.ndarray,
+    deadline: np.ndarray,
+    service: np.ndarray,
+    cfg: ScenarioConfig,
+    ready: np.ndarray | None = None,
+    margin: int = 0,
+    finish: bool = False,
+) -> list[list[int]]:
+    """``routes`` with every task the travel model cannot reach inside its window dropped,
+    walking each route forward as :func:`schedule` does: what an online allocator
+    executed under the real dynamics can be late in a model with ``margin`` > 0, and the
+    solver rejects a first solution that breaks a window (it would then start cold).
+    ``finish``: :attr:`PlanOptions.finish`'s windows."""
+    first = np.rint(np.asarray(arrival) / cfg.dt).astype(np.int64) + 1
+    last = np.minimum(np.floor(np.asarray(deadline) / cfg.dt + _EPS), cfg.horizon)
+    stay = service_steps(service, cfg)
+    if finish:
+        last = np.minimum(last, cfg.horizon - stay)
+    out: list[list[int]] = []
+    for v, route in enumerate(routes):
+        free_at = 0 if ready is None else int(ready[v])
+        here, kept = np.asarray(home[v], dtype=np.float64), []
+        for j in route:
+            j = int(j)
+            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
+            s = max(free_at + hop, int(first[j]))
+            if s > last[j]:
+                continue
+            kept.append(j)
+            here, free_at = np.asarray(pos[j], dtype=np.float64), s + int(stay[j])
+        out.append(kept)
+    return out
+
+
 def plan_episode(
     cfg: ScenarioConfig,
     seed: int,
     options: PlanOptions | None = None,
     initial: list[list[int]] | None = None,
+    refine: int = 0,
 ) -> Plan:
     """:func:`plan_tasks` for the episode the env draws from ``seed``, with the env's own
-    float32 task values (``TaskTable``); ``initial``: a warm start (:func:`plan_tasks`)."""
+    float32 task values (``TaskTable``); ``initial``: a warm start (:func:`plan_tasks`).
+    ``refine`` (ours): while the last search stopped at the time limit, up to ``refine``
+    more searches, each starting from the previous plan's routes (a search that stopped at
+    a local optimum is not repeated: greedy descent would return it unchanged); the plan's
+    ``stats["searches"]`` counts them."""
     ep = sample_episode(cfg, seed)
     f32 = np.float32
-    return plan_tasks(
-        ep.home.astype(f32),
-        ep.pos.astype(f32),
-        ep.arrival.astype(f32),
-        ep.deadline.astype(f32),
-        ep.service.astype(f32),
-        cfg,
-        options,
-        seed=seed,
-        initial=initial,
-    )
+    tasks = (ep.pos.astype(f32), ep.arrival.astype(f32), ep.deadline.astype(f32))
+    args = (ep.home.astype(f32), *tasks, ep.service.astype(f32), cfg, options)
+    plan = plan_tasks(*args, seed=seed, initial=initial)
+    searches, seconds = 1, plan.solve_seconds
+    while plan.hit_time_limit and searches <= refine:
+        again = plan_tasks(*args, seed=seed, initial=plan.routes)
+        searches, seconds = searches + 1, seconds + again.solve_seconds
+        # greedy descent from a solution never ends worse in the model's own objective
+        plan = again if again.completed >= plan.completed else plan
+        plan.hit_time_limit = again.hit_time_limit
+    plan.solve_seconds = seconds
+    plan.stats["searches"] = searches
+    return plan
 
 
 def _plan_job(job: tuple) -> Plan:
@@ -397,9 +462,14 @@ class ClairvoyantPolicy(Policy):
     planning episodes in parallel (the plans do not depend on it); ``progress`` (default
     ``None``: a bar on a terminal only); ``warm_start`` (default None; ours): the name of
     an online allocator whose executed routes on the same episode
-    (:func:`executed_routes`) start the search. Plans are cached by seed, so a second
-    reset with the same seeds does not plan again. :meth:`plan_metrics` gives the plans'
-    own numbers.
+    (:func:`executed_routes`) start the search; ``refine`` (default 0; ours): up to that
+    many more searches from its own previous plan while the time limit cut the last one
+    (:func:`plan_episode`); ``hop_margin`` (whole steps, default 0; ours): added to every
+    hop of the travel model (:attr:`PlanOptions.hop_margin`: a plan the arrive controller
+    can keep, where the bound is optimistic); ``finish`` (default False here; ours): plan only
+    services that end by the horizon (:attr:`PlanOptions.finish`). Plans are cached by
+    seed, so a second reset with the same seeds does not plan again. :meth:`plan_metrics`
+    gives the plans' own numbers.
     """
 
     name = "clairvoyant"
@@ -408,6 +478,7 @@ class ClairvoyantPolicy(Policy):
     slow = True
     mode = "global"
     description = "offline VRPTW plan knowing every future task (OR-Tools), then followed"
+    finish_default = False
 
     def __init__(
         self,
@@ -419,9 +490,21 @@ class ClairvoyantPolicy(Policy):
         workers: int | None = None,
         progress: bool | None = None,
         warm_start: str | None = None,
+        refine: int = 0,
+        hop_margin: int = 0,
+        finish: bool | None = None,
     ) -> None:
         super().__init__(config)
-        self.options = PlanOptions(time_limit, solution_limit, first_solution, metaheuristic)
+        finish = self.finish_default if finish is None else finish
+        self.options = PlanOptions(
+            time_limit, solution_limit, first_solution, metaheuristic, hop_margin, finish
+        )
+        ok = isinstance(refine, int) and not isinstance(refine, bool)
+        if not (ok and 0 <= refine <= 100):
+            raise ValueError(
+                f"refine must be a whole number of searches in [0, 100], got {refine!r}"
+            )
+        self.refine = refine
         from stagrl.policies import POLICIES
 
         if warm_start is not None and (warm_start not in POLICIES or POLICIES[warm_start].offline):
@@ -448,9 +531,12 @@ class ClairvoyantPolicy(Policy):
         todo = [s for s in dict.fromkeys(seeds) if s not in self.plans]
         if self.warm_start is not None and todo:
             first = executed_routes(self.warm_start, self.cfg, todo)
-            jobs = [(self.cfg, s, self.options, r) for s, r in zip(todo, first, strict=True)]
+            jobs = [
+                (self.cfg, s, self.options, r, self.refine)
+                for s, r in zip(todo, first, strict=True)
+            ]
         else:
-            jobs = [(self.cfg, s, self.options) for s in todo]
+            jobs = [(self.cfg, s, self.options, None, self.refine) for s in todo]
         show = None if self.progress is None else self.progress  # None: on a terminal only
         bar = tqdm(
             total=len(jobs),
@@ -494,6 +580,7 @@ class ClairvoyantPolicy(Policy):
             "solve_seconds": np.array([p.solve_seconds for p in plans]),
             "hit_time_limit": np.array([p.hit_time_limit for p in plans]),
             "warm": np.array([bool(p.stats.get("warm", False)) for p in plans]),
+            "searches": np.array([p.stats.get("searches", 1) for p in plans], dtype=np.float64),
         }
 
     # -- execution ------------------------------------------------------------------------
@@ -565,3 +652,15 @@ class ClairvoyantPolicy(Policy):
         # a route task not yet arrived: idle, flying to where it will appear
         toward = np.where((task >= 0) & (tcol < 0) & ~serving, safe, -1)
         return torch.from_numpy(out.astype(np.int64)), torch.from_numpy(toward.astype(np.int64))
+
+
+class ClairvoyantFinishPolicy(ClairvoyantPolicy):
+    """The clairvoyant plan of services that end by the horizon only (``finish = True``):
+    the reference for completed/arrived. ``clairvoyant`` maximises what TCR counts, and a
+    service that starts before its deadline but ends after the horizon leaves TCR's
+    denominator; planning such services is worth TCR and costs completions, so one plan
+    cannot be the ceiling of both measures (docs/studies/01-ladder.md, *Two ceilings*)."""
+
+    name = "clairvoyant-finish"
+    description = "clairvoyant plan of the services that end by the horizon (completions)"
+    finish_default = True
