@@ -38,6 +38,8 @@ from stagrl.policies import POLICIES, make_policy
 from stagrl.utils import atomic_write
 
 ShardResult = tuple[dict[str, np.ndarray], float, float]
+# an offline planner's numbers stored per episode beside the metrics (``plan_<key>``)
+PLAN_METRICS = ("predicted_tcr", "hit_time_limit", "solve_seconds", "searches")
 
 
 # ---------------------------------------------------------------------- one shard
@@ -75,6 +77,10 @@ def run_shard(
     cfg = ScenarioConfig.from_dict(config)
     pol = make_policy(policy, cfg, **kw)
     out = run_episodes(pol, cfg, episodes, seed, num_envs=episodes, progress=False)
+    if hasattr(pol, "plan_metrics"):  # offline planners: each plan's search, per episode
+        plan = pol.plan_metrics(list(range(seed, seed + episodes)))
+        for key in PLAN_METRICS:
+            out[f"plan_{key}"] = np.asarray(plan[key], dtype=np.float64)
     return out, time.perf_counter() - t0, time.process_time() - c0
 
 

@@ -39,9 +39,14 @@ TABLE_ROWS = (
     "hungarian-dl",
     "hungarian-eta",
     "least-cost-reach",
+    "least-cost-reach-cover",
+    "auction-cover",
+    "match",
+    "match-cover",
     "cbba",
     "rolling-vrptw",
     "clairvoyant",
+    "clairvoyant-finish",
 )
 TABLE2_AGENTS, TABLE2_RATES = 30, (0.4, 0.6, 0.8, 1.0)  # Table 2 (+ section 4.4's 1.0)
 TABLE3_AGENTS, TABLE3_RATE = (20, 30, 40, 50, 60), 0.8  # Table 3
@@ -171,6 +176,14 @@ class Planner:
         return row
 
 
+# the ceilings' options in the tables (docs/studies/01-ladder.md): the search starts from
+# the routes the best online allocator executed, one step is added to each hop of the travel
+# model (the arrive controller needs 0 or 1 more), and a search the time limit cut is
+# continued once from its own plan
+CEILINGS = ("clairvoyant", "clairvoyant-finish")
+CEILING_OPTIONS: dict[str, Any] = {"warm_start": "match-cover", "hop_margin": 1, "refine": 1}
+
+
 def sweep_options(name: str, checkpoint: Path) -> dict[str, Any]:
     """Constructor options of allocator ``name`` in the sweep: the STA-GRL rows use
     ``checkpoint`` (``--checkpoint``), other learned policies their own default, all argmax
@@ -179,6 +192,8 @@ def sweep_options(name: str, checkpoint: Path) -> dict[str, Any]:
         return {"checkpoint": str(checkpoint), "deterministic": True}
     if name in POLICIES and POLICIES[name].learned:
         return {"deterministic": True}
+    if name in CEILINGS:
+        return {"workers": 1, "progress": False, **CEILING_OPTIONS}
     if name in POLICIES and POLICIES[name].offline:
         return {"workers": 1, "progress": False}
     return {}

@@ -167,11 +167,30 @@ def _offline_note(rows: Iterable[Row], episodes: int) -> list[str]:
     ]
 
 
+def _search_note(rows: Iterable[Row]) -> list[str]:
+    """Per planner, how many of each cell's plans the search's time limit stopped (their
+    plans depend on the machine's speed) and how many searches they took."""
+    cells: dict[str, list[str]] = {}
+    for r in rows:
+        per = (r.result or {}).get("per_episode", {})
+        if "plan_hit_time_limit" not in per:
+            continue
+        hit, n = int(np.sum(per["plan_hit_time_limit"])), len(per["plan_hit_time_limit"])
+        searches = float(np.mean(per.get("plan_searches", [1.0])))
+        where = f"N = {r.config.num_agents}, λ = {r.config.arrival_rate:g}"
+        cells.setdefault(r.label, []).append(f"{where}: {hit}/{n} ({searches:.2f} searches)")
+    return [
+        f"{label}: plans whose search stopped at its time limit — {'; '.join(parts)}."
+        for label, parts in cells.items()
+    ]
+
+
 def _head(title: str, rows: Sequence[Row], episodes: int, seed: int, command: str) -> list[str]:
+    notes = _offline_note(rows, episodes) + _search_note(rows)
     return [
         f"# {title}",
         "",
-        *[line for note in _offline_note(rows, episodes) for line in (note, "")],
+        *[line for note in notes for line in (note, "")],
         f"Ours: {episodes} episodes per cell, seeds {seed}..{seed + episodes - 1} (disjoint "
         'from training seeds), mean ± 95% Student-t CI. "paper": the paper\'s number '
         "(`stagrl/data/paper_results.json`), — where it has none.",
