@@ -116,6 +116,22 @@ def test_memory_estimate_grows_with_each_size_and_gives_the_flag() -> None:
         check_evaluation(base.replace(num_agents=1000), 4 * 10**6, 1)  # fits, takes 9 days
 
 
+def test_decentralised_runs_are_sized_by_the_local_kernels() -> None:
+    from stagrl.limits import GIB, local_slots
+    from stagrl.presets import preset
+
+    big = preset("scaled-n10000")  # 36.5 km, 200 tasks/s: a fleet at the paper's density
+    # every agent sees about what it sees at N = 30, so K does not grow with the fleet
+    assert abs(local_slots(big) - local_slots(preset("scaled-n100"))) <= 2
+    assert local_slots(big.replace(relay_hops=1)) > local_slots(big)
+    assert env_bytes(1, big, dense=False) < GIB < env_bytes(1, big)
+    check_evaluation(big, 1, 1, dense=False)  # decentralised: runs in about 0.5 GiB
+    with pytest.raises(ValueError, match="memory"):
+        check_evaluation(big, 1, 1)  # a centralised allocator holds [E, N, A]
+    base = ScenarioConfig()
+    assert env_bytes(8, base, dense=False) <= env_bytes(8, base)
+
+
 def test_outputs_create_parents_and_the_readme_example_works(tmp_path: Path) -> None:
     res = stagrl("evaluate", "--policy", "greedy", *TINY, "--episodes", "2",
                  "--json", "results/greedy.json", cwd=tmp_path)  # fmt: skip

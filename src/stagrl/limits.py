@@ -61,10 +61,33 @@ def task_slots(config: ScenarioConfig) -> tuple[int, int]:
     return m, a
 
 
-def obs_bytes(num_envs: int, config: ScenarioConfig, local_only: bool = False) -> int:
-    """Bytes of one observation of ``num_envs`` envs (:data:`OBS_SPEC` widths, K = A)."""
+def _in_disc(total: int, radius: float, config: ScenarioConfig) -> int:
+    """Of ``total`` points spread over the world, the most one disc of ``radius`` holds
+    (its expected share plus a six-sigma Poisson margin), at most ``total``."""
+    share = min(1.0, math.pi * radius * radius / (config.world_size * config.world_size))
+    mean = total * share
+    return min(total, int(mean + 6.0 * math.sqrt(mean) + 8))
+
+
+def local_slots(config: ScenarioConfig) -> int:
+    """K, the task slots of the widest local observation: the tasks within the sensing
+    radius, plus ``relay_hops`` comm hops with relay, of one agent (:func:`_in_disc`)."""
+    _, a = task_slots(config)
+    reach = config.obs_radius + (config.relay_hops or 0) * config.comm_radius
+    k = _in_disc(a, reach, config)
+    return k if config.max_obs_tasks is None else min(k, config.max_obs_tasks)
+
+
+def obs_bytes(
+    num_envs: int, config: ScenarioConfig, local_only: bool = False, dense: bool = True
+) -> int:
+    """Bytes of one observation of ``num_envs`` envs (:data:`OBS_SPEC` widths). ``dense``:
+    K = A, every open task in every agent's slots (the bound the training engine and the
+    centralised allocators' temporaries are sized by); else K = :func:`local_slots`."""
     _, a = task_slots(config)
     k = a if config.max_obs_tasks is None else min(a, config.max_obs_tasks)
+    if not dense:
+        k = local_slots(config)
     total = 0
     for key in OBS_SPEC:
         if key.optional or (local_only and not key.local):
@@ -74,12 +97,21 @@ def obs_bytes(num_envs: int, config: ScenarioConfig, local_only: bool = False) -
     return total
 
 
-def env_bytes(num_envs: int, config: ScenarioConfig) -> int:
-    """Peak bytes of E envs stepping (env state, allocator temporaries, observation)."""
+def env_bytes(num_envs: int, config: ScenarioConfig, dense: bool = True) -> int:
+    """Peak bytes of E envs stepping (env state, allocator temporaries, observation).
+
+    ``dense`` (the default, an upper bound): agent pairs ``[E, N, N]`` and agent-task
+    pairs ``[E, N, A]``, as centralised allocators and the training engine hold them.
+    Without it, the local path of the grid neighbour kernels: each agent's neighbours
+    within ``comm_radius`` and tasks within its reach (:func:`_in_disc`,
+    :func:`local_slots`), for runs whose allocators are all decentralised."""
     m, a = task_slots(config)
     n = config.num_agents
-    per_env = TASK_BYTES * m + PAIR_BYTES * n * n + AGENT_TASK_BYTES * n * a + AGENT_BYTES * n
-    return num_envs * per_env + 3 * obs_bytes(num_envs, config)
+    heard = n if dense else _in_disc(n, config.comm_radius, config)
+    slots = a if dense else local_slots(config)
+    per_env = TASK_BYTES * m + PAIR_BYTES * n * heard + AGENT_TASK_BYTES * n * slots
+    per_env += AGENT_BYTES * n
+    return num_envs * per_env + 3 * obs_bytes(num_envs, config, dense=dense)
 
 
 def rollout_bytes(num_envs: int, config: ScenarioConfig) -> int:
@@ -205,15 +237,21 @@ def check_time(agent_steps: float, what: str, driver: str) -> float:
 
 
 def check_evaluation(
-    config: ScenarioConfig, episodes: int, num_envs: int, policies: int = 1, what: str = ""
+    config: ScenarioConfig,
+    episodes: int,
+    num_envs: int,
+    policies: int = 1,
+    what: str = "",
+    dense: bool = True,
 ) -> None:
     """The bounds of an evaluation: ``policies`` allocators x ``episodes`` episodes in
-    batches of ``num_envs`` (``ValueError`` naming the flag to lower)."""
+    batches of ``num_envs`` (``ValueError`` naming the flag to lower); ``dense``: False
+    when every allocator is decentralised (:func:`env_bytes`)."""
     what = what or "this evaluation"
     batch = min(num_envs, episodes)
     check_memory(
         {
-            _driver(config, batch, "--num-envs"): env_bytes(batch, config),
+            _driver(config, batch, "--num-envs"): env_bytes(batch, config, dense),
             "--episodes": RECORD_BYTES * episodes * policies,
         },
         what,

@@ -61,13 +61,16 @@ def parse_set(items: Sequence[str]) -> dict[str, Any]:
 
 
 def build_config(args: argparse.Namespace) -> ScenarioConfig:
-    """ScenarioConfig defaults, then ``--agents`` / ``--rate``, then ``--set``."""
-    overrides = parse_set(args.set or [])
+    """ScenarioConfig defaults (or ``--scenario``'s preset or file), then ``--agents`` /
+    ``--rate``, then ``--set``."""
+    spec = getattr(args, "scenario", None)
+    base = {} if spec is None else _scenario_fields(spec)
+    overrides = {**base, **parse_set(args.set or [])}
     for flag, key in (("--agents", "num_agents"), ("--rate", "arrival_rate")):
         value = getattr(args, key)
         if value is None:
             continue
-        if key in overrides and overrides[key] != value:
+        if key in overrides and key not in base and overrides[key] != value:
             raise ValueError(f"{flag} {value} conflicts with --set {key}={overrides[key]}")
         overrides[key] = value
     try:
@@ -77,6 +80,27 @@ def build_config(args: argparse.Namespace) -> ScenarioConfig:
             if getattr(args, key) is not None and f" {key} " in str(exc):
                 raise ValueError(f"{flag} {getattr(args, key)}: {exc}") from None
         raise
+
+
+def _scenario_fields(spec: str) -> dict[str, Any]:
+    """The fields of ``--scenario``'s preset or TOML file (one-line ``ValueError``)."""
+    from stagrl.presets import scenario
+
+    try:
+        return scenario(spec).to_dict()
+    except (OSError, TypeError, ValueError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise ValueError(f"--scenario {spec}: {reason}") from None
+
+
+def add_scenario_file_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
+        help="start from a scenario preset (e.g. scaled-n1000; `stagrl.presets.preset_names()`) "
+        "or a TOML file of ScenarioConfig fields; --agents, --rate and --set apply on top",
+    )
 
 
 def fields_help(title: str, config_cls: type, width: int = 18) -> list[str]:

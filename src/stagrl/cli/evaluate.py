@@ -9,6 +9,7 @@ from typing import Any
 from stagrl.cli.common import (
     add_learned_args,
     add_scenario_args,
+    add_scenario_file_arg,
     build_config,
     check_out_path,
     check_policies,
@@ -53,6 +54,7 @@ def add_parser(sub: Any) -> None:
         f"{', '.join(n for n, c in POLICIES.items() if c.experimental)})",
     )
     add_scenario_args(ev)
+    add_scenario_file_arg(ev)
     ev.add_argument(
         "--episodes",
         type=int,
@@ -117,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--paired {args.paired!r} is not among the evaluated allocators")
     check_positive(args, "--episodes", "--num-envs", "--offline-episodes")
     check_positive(args, "--seed", zero=True)
-    check_evaluation(config, args.episodes, args.num_envs, policies=len(set(names)))
+    # decentralised allocators only: the local kernels' memory, not [E, N, N] / [E, N, A]
+    dense = any(POLICIES[n].mode != "local" for n in names)
+    check_evaluation(config, args.episodes, args.num_envs, len(set(names)), dense=dense)
     if args.json is None:
         return _evaluate(args, config, names)
     check_out_path(args.json, "--json")

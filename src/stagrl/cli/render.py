@@ -8,6 +8,7 @@ from typing import Any
 from stagrl.cli.common import (
     add_learned_args,
     add_scenario_args,
+    add_scenario_file_arg,
     build_config,
     check_out_path,
     check_policies,
@@ -34,6 +35,7 @@ def add_parser(sub: Any) -> None:
     rd.add_argument("--out", required=True, type=out_file, metavar="PATH", help="output GIF")
     add_learned_args(rd)
     add_scenario_args(rd)
+    add_scenario_file_arg(rd)
     rd.add_argument(
         "--seed",
         type=int,
