@@ -167,7 +167,13 @@ def model_bytes(spec: Any, actor_config: Any, critic_config: Any, config: Scenar
 
 def memory_limit() -> int:
     """Bytes a command may plan to use: ``STAGRL_MAX_MEMORY_GB`` GiB when set, else 80% of
-    ``MemAvailable`` (of the physical memory where /proc/meminfo is missing)."""
+    ``MemAvailable`` (of the physical memory where /proc/meminfo is missing); never more
+    than the address space an ``ulimit -v`` leaves this process."""
+    return _memory_limit()[0]
+
+
+def _memory_limit() -> tuple[int, str]:
+    """:func:`memory_limit` and what set it, for the messages."""
     text = os.environ.get(MEMORY_ENV)
     if text:
         try:
@@ -176,8 +182,30 @@ def memory_limit() -> int:
             value = math.nan
         if not (math.isfinite(value) and value > 0):
             raise ValueError(f"{MEMORY_ENV} must be a number of GiB > 0, got {text!r}")
-        return int(value * GIB)
-    return int(MEMORY_FRACTION * _available_bytes())
+        limit, why = int(value * GIB), f"{MEMORY_ENV}={text}"
+    else:
+        limit = int(MEMORY_FRACTION * _available_bytes())
+        why = f"80% of the memory available now; {MEMORY_ENV} sets it"
+    left = _address_space_left()
+    if left is not None and left < limit:
+        return left, "the address space that ulimit -v leaves this process"
+    return limit, why
+
+
+def _address_space_left() -> int | None:
+    """Bytes of address space this process may still map under ``RLIMIT_AS`` (None: no
+    limit, or unknown): the soft limit less the current ``VmSize``."""
+    try:
+        import resource
+
+        soft, _hard = resource.getrlimit(resource.RLIMIT_AS)
+        if soft == resource.RLIM_INFINITY or soft < 0:
+            return None
+        with open("/proc/self/status", encoding="ascii") as fh:
+            size = next(int(x.split()[1]) * 1024 for x in fh if x.startswith("VmSize:"))
+    except (ImportError, OSError, ValueError, StopIteration):
+        return None
+    return max(0, int(soft) - size)
 
 
 def _available_bytes() -> int:
@@ -195,6 +223,8 @@ def _available_bytes() -> int:
 
 
 def fmt_bytes(n: float) -> str:
+    if n >= 1024**5:
+        return f"{n / 1024**4:.2g} TiB"
     for unit, size in (("TiB", 1024**4), ("GiB", GIB), ("MiB", 1024**2)):
         if n >= size:
             return f"{n / size:.1f} {unit}"
@@ -212,13 +242,12 @@ def check_memory(parts: Mapping[str, int], what: str) -> int:
     """``ValueError`` naming the largest part unless the sum fits :func:`memory_limit`.
     ``parts``: ``{"the flags or fields that drive it": bytes}``."""
     total = sum(parts.values())
-    limit = memory_limit()
+    limit, why = _memory_limit()
     if total > limit:
         worst = max(parts, key=parts.__getitem__)
         raise ValueError(
             f"{what} needs about {fmt_bytes(total)} of memory ({fmt_bytes(parts[worst])} "
-            f"from {worst}), above the limit of {fmt_bytes(limit)} (80% of the memory "
-            f"available now; {MEMORY_ENV} sets it); lower {worst}"
+            f"from {worst}), above the limit of {fmt_bytes(limit)} ({why}); lower {worst}"
         )
     return total
 
