@@ -64,12 +64,19 @@ from stagrl.config import PAID_AT_COMPLETION, SHARED_FLIGHT, ScenarioConfig
 from stagrl.env import observation as ob
 from stagrl.env import reward as rw
 from stagrl.env import tasks as lifecycle
+from stagrl.env.actions import (  # KEEP, RELEASE re-exported
+    KEEP,  # noqa: F401
+    RELEASE,  # noqa: F401
+    check_actions,
+    check_point,
+    global_targets,
+    local_targets,
+    waypoint_agents,
+)
 from stagrl.env.dynamics import integrate
+from stagrl.env.events import step_events
 from stagrl.env.metrics import MetricAccumulator
 from stagrl.env.tasks import ACTIVE, COMPLETED, IN_SERVICE, TaskTable, sample_episode
-
-KEEP = -2  # step_global: leave the agent as it is
-RELEASE = -1  # step_global: drop any travelling target and idle
 
 
 class SwarmEnv:
@@ -148,23 +155,8 @@ class SwarmEnv:
         step flies instead of home; NaN = home."""
         obs = self._require_obs()
         actions = self._check_actions(actions)
-        free = obs["free"]
-        count = self._slots  # [E, N], = obs["task_mask"].sum(-1)
-        bad = free & ((actions < 0) | (actions > count))
-        if bool(bad.any()):
-            ei, ai = (int(v) for v in bad.nonzero()[0])
-            raise ValueError(
-                f"action {int(actions[ei, ai])} out of range for env {ei} agent {ai}: "
-                f"valid are 0..{int(count[ei, ai])}"
-            )
-        choose = free & (actions > 0)
-        slot = torch.where(choose, actions - 1, 0).unsqueeze(-1)  # [E, N, 1]
-        picked = (
-            obs["task_id"].gather(-1, slot).squeeze(-1)
-            if obs["task_id"].shape[-1]
-            else torch.full_like(actions, -1)
-        )
-        new_target = torch.where(choose, picked, torch.where(free, -1, self.target))
+        # self._slots [E, N] = obs["task_mask"].sum(-1)
+        new_target = local_targets(actions, obs, self._slots, self.target)
         if waypoint is None:
             return self._advance(new_target)
         return self._advance(new_target, point=self._check_point(waypoint))
@@ -180,40 +172,13 @@ class SwarmEnv:
         :meth:`step`: every agent left idle flies there (NaN = home)."""
         obs = self._require_obs()
         assignment = self._check_actions(assignment)
-        width = obs["global_task_id"].shape[1]
-        bad = (assignment >= width) | (assignment < KEEP)
-        col = assignment.clamp(0, max(width - 1, 0))
-        if width:
-            gid = obs["global_task_id"].gather(1, col)  # [E, N]
-            taken = obs["global_tasks"][..., 5].gather(1, col) > 0
-            bad |= (assignment >= 0) & ((gid < 0) | taken)
-        else:
-            gid = torch.full_like(assignment, -1)
-        bad &= ~self.in_service
-        if bool(bad.any()):
-            ei, ai = (int(v) for v in bad.nonzero()[0])
-            raise ValueError(
-                f"global assignment {int(assignment[ei, ai])} invalid for env {ei} agent {ai}:"
-                f" expected -2, -1 or a column of an unserved task in 0..{width - 1}"
-            )
-        new_target = torch.where(
-            assignment >= 0, gid, torch.where(assignment == RELEASE, -1, self.target)
-        )
-        new_target = torch.where(self.in_service, self.target, new_target)
+        new_target = global_targets(assignment, obs, self.in_service, self.target)
         if waypoint is None:
             return self._advance(new_target)
         if torch.is_tensor(waypoint) and waypoint.dtype.is_floating_point:
             return self._advance(new_target, point=self._check_point(waypoint))
         waypoint = self._check_actions(waypoint)
-        toward = (waypoint >= 0) & ~self.in_service  # [E, N]
-        wrong = (waypoint >= 0) & (assignment != RELEASE)
-        wrong |= (waypoint < -1) | (waypoint >= self.tasks.count.unsqueeze(1))
-        if bool(wrong.any()):
-            ei, ai = (int(v) for v in wrong.nonzero()[0])
-            raise ValueError(
-                f"waypoint {int(waypoint[ei, ai])} invalid for env {ei} agent {ai}: expected -1"
-                f" or a task id in 0..{int(self.tasks.count[ei]) - 1} for a released agent"
-            )
+        toward = waypoint_agents(waypoint, assignment, self.in_service, self.tasks.count)
         if not bool(toward.any()):
             return self._advance(new_target)
         return self._advance(new_target, torch.where(toward, waypoint, -1))
@@ -226,33 +191,10 @@ class SwarmEnv:
         return self._obs
 
     def _check_actions(self, actions) -> torch.Tensor:
-        actions = torch.as_tensor(actions)
-        shape = (self.num_envs, self.num_agents)
-        if tuple(actions.shape) != shape:
-            raise ValueError(f"actions must have shape {list(shape)}, got {list(actions.shape)}")
-        if actions.dtype.is_floating_point or actions.dtype == torch.bool:
-            raise ValueError(f"actions must be integers, got {actions.dtype}")
-        return actions.long()
+        return check_actions(actions, self.num_envs, self.num_agents)
 
     def _check_point(self, point) -> torch.Tensor:
-        """``[E, N, 2]`` float32 idle points in metres (NaN = home), inside the world."""
-        point = torch.as_tensor(point)
-        shape = (self.num_envs, self.num_agents, 2)
-        if tuple(point.shape) != shape or not point.dtype.is_floating_point:
-            raise ValueError(
-                f"waypoint points must be floats of shape {list(shape)}, got "
-                f"{point.dtype} {list(point.shape)}"
-            )
-        point = point.float()
-        given = ~torch.isnan(point)
-        if bool((given & ((point < 0) | (point > self.cfg.world_size))).any()) or bool(
-            (given[..., 0] != given[..., 1]).any()
-        ):
-            raise ValueError(
-                f"waypoint points must lie in [0, {self.cfg.world_size}] m (both coordinates"
-                " or NaN for home)"
-            )
-        return point
+        return check_point(point, self.num_envs, self.num_agents, self.cfg.world_size)
 
     # ------------------------------------------------------------------ dynamics
     def _advance(
@@ -265,16 +207,52 @@ class SwarmEnv:
         the arrivals, happened when the observation the actions refer to was built).
         ``waypoint``: task ids idle agents fly to; ``point [E, N, 2]``: positions (NaN:
         home)."""
-        cfg, tk = self.cfg, self.tasks
-        e, n = self.num_envs, self.num_agents
+        cfg = self.cfg
         t_new = self.t + cfg.dt
+        grounded = None
         if cfg.ground_when_empty:
             grounded = self.energy <= 0
             target = torch.where(grounded & ~self.in_service, -1, target)
         self.target = target
-        has = target >= 0
 
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
+        flown, arrived = self._move(target, waypoint, point, grounded)  # [E, N] m, [E, N]
+
+        # -- 2, 4-7: conflicts (on the targets that drove this motion), service starts,
+        # completions (eq. 8), expiry (eq. 6), freed targets; the task table in place
+        st = self._serve(target, arrived, t_new)
+        done_srv, t_arrival = st.done, st.t_arrival
+        latency = torch.where(done_srv, t_new - t_arrival, 0.0).sum(1)
+        response = torch.where(done_srv, st.t_start - t_arrival, 0.0).sum(1)  # ART
+
+        # -- the step's reward (eq. 7-10, or our presets; stagrl.env.reward)
+        reward = self._reward(st, flown)  # [E, N]
+
+        self.metrics.add("completed", st.completed)
+        self.metrics.add("expired", st.num_expired)
+        self.metrics.add("response", response)
+        self.metrics.add("latency", latency)
+        self.metrics.add("return", reward.sum(1))
+        if self.record_events:
+            self.events += step_events(
+                self.tasks, st.starts, done_srv, st.expired, self.t, t_new, target, st.travelling
+            )
+        self.t = t_new
+        self.steps += 1
+        self._obs = self._observe()
+        info: dict = {"dropped_obs_tasks": self._dropped}
+        done = torch.full((self.num_envs,), self.steps >= cfg.horizon)
+        if self.steps >= cfg.horizon:
+            info["episode"] = self.episode_metrics()
+        return self._obs, reward, done, info
+
+    def _move(self, target, waypoint, point, grounded):
+        """Motion (eq. 4-5): every agent flies toward its target task, or when idle to its
+        waypoint task, its idle point or home (a grounded agent stays put). Updates
+        position, velocity, heading and energy; returns ``(flown [E, N] m, arrived [E,
+        N])``."""
+        cfg = self.cfg
+        has = target >= 0
         home = self.home  # [E, N, 2] where idle agents fly
         if waypoint is not None:  # step_global's waypoints (task ids, -1 none)
             wpos = self.task_positions(waypoint)  # [E, N, 2]
@@ -303,9 +281,12 @@ class SwarmEnv:
             moving, torch.atan2(self.vel[..., 1], self.vel[..., 0]), self.heading
         )
         self.energy = (self.energy - cfg.energy_per_metre * flown).clamp_min(0.0)
+        return flown, arrived
 
-        # -- 2, 4-7: conflicts (on the targets that drove this motion), service starts,
-        # completions (eq. 8), expiry (eq. 6), freed targets; the task table in place
+    def _serve(self, target, arrived, t_new):
+        """Stages 2, 4-7 (``tasks.advance_tasks``): updates the task table, ``in_service``
+        and ``target`` in place and counts the step's targeting and conflicts; returns the
+        step's task events."""
         self.in_service, self.target, st = lifecycle.advance_tasks(
             target,
             self.in_service,
@@ -314,55 +295,41 @@ class SwarmEnv:
             self.start_time,
             self.end_time,
             self.server,
-            tk,
+            self.tasks,
             self.t,
             t_new,
             self.backend,
         )
-        starts, done_srv, t_start, t_arrival = st.starts, st.done, st.t_start, st.t_arrival
         self.metrics.add("targeting", st.targeting)
         self.metrics.add("shared", st.num_shared)
         self.metrics.add("conflict_steps", st.num_shared > 0)
         self.metrics.add("steps", self._ones)
-        latency = torch.where(done_srv, t_new - t_arrival, 0.0).sum(1)
-        response = torch.where(done_srv, t_start - t_arrival, 0.0).sum(1)  # ART
-        n_exp = st.num_expired  # [E]
-        expired = st.expired  # [E, M]
-        any_exp = bool(n_exp.any())
+        return st
 
-        # -- the step's reward (eq. 7-10, or our presets; stagrl.env.reward)
+    def _reward(self, st, flown: torch.Tensor) -> torch.Tensor:
+        """The step's reward ``[E, N]`` (eq. 7-10, or our presets; ``stagrl.env.reward``)
+        from its task events ``st`` and the distances flown ``flown [E, N]`` (m)."""
+        cfg = self.cfg
+        n_exp = st.num_expired  # [E]
+        any_exp = bool(n_exp.any())
         r_exp = None
         if cfg.reward == "paper":
-            margin = (st.t_deadline - t_start) / st.t_service  # tau_rem at service start / tau_req
-            r_comp = rw.r_comp(done_srv, margin)  # eq. 8
+            margin = (st.t_deadline - st.t_start) / st.t_service  # tau_rem at start / tau_req
+            r_comp = rw.r_comp(st.done, margin)  # eq. 8
             if any_exp:  # eq. 10: agents within R_obs of an expiring task
-                r_exp = rw.r_exp_tasks(self.pos, tk.pos, expired, cfg.obs_radius, self.backend)
+                r_exp = rw.r_exp_tasks(
+                    self.pos, self.tasks.pos, st.expired, cfg.obs_radius, self.backend
+                )
         else:  # tcr / team / coop pay the start, team-done / coop-done the completion;
             # expiries shared; coop / coop-done share the distance term too
             if cfg.reward == "tcr":
-                r_comp = rw.r_start(starts)
+                r_comp = rw.r_start(st.starts)
             else:
-                r_comp = rw.r_team(done_srv if cfg.reward in PAID_AT_COMPLETION else starts)
+                r_comp = rw.r_team(st.done if cfg.reward in PAID_AT_COMPLETION else st.starts)
             if any_exp:
-                r_exp = rw.r_exp_team(n_exp, n)
+                r_exp = rw.r_exp_team(n_exp, self.num_agents)
         r_dist = rw.r_dist_team(flown) if cfg.reward in SHARED_FLIGHT else rw.r_dist(flown)
-        reward = rw.combine(r_dist, r_comp, r_exp, cfg)  # eq. 7, [E, N]
-
-        self.metrics.add("completed", st.completed)
-        self.metrics.add("expired", n_exp)
-        self.metrics.add("response", response)
-        self.metrics.add("latency", latency)
-        self.metrics.add("return", reward.sum(1))
-        if self.record_events:
-            self._log(starts, done_srv, expired, t_new, target, st.travelling)
-        self.t = t_new
-        self.steps += 1
-        self._obs = self._observe()
-        info: dict = {"dropped_obs_tasks": self._dropped}
-        done = torch.full((e,), self.steps >= cfg.horizon)
-        if self.steps >= cfg.horizon:
-            info["episode"] = self.episode_metrics()
-        return self._obs, reward, done, info
+        return rw.combine(r_dist, r_comp, r_exp, cfg)  # eq. 7, [E, N]
 
     def episode_metrics(self) -> dict[str, torch.Tensor]:
         """Per-env metrics of the current episodes so far (``[E]`` float64 each)."""
@@ -375,46 +342,17 @@ class SwarmEnv:
             open_tasks, arrived_mask.sum(1), due.sum(1), (due & started).sum(1)
         )
 
-    def _log(self, starts, done, expired, t_new, decided, travelling) -> None:
-        """Event log for tests and figures (slow; only with ``record_events=True``)."""
-        rows = []
-        for kind, mask in (("start", starts), ("complete", done)):  # [E, N] per agent
-            for ei, ai in mask.nonzero().tolist():
-                rows.append((kind, ei, int(decided[ei, ai]), ai))
-        rows += [("expire", ei, j, -1) for ei, j in expired.nonzero().tolist()]
-        for kind, ei, j, ai in rows:
-            self.events.append(
-                {
-                    "t": t_new,
-                    "env": ei,
-                    "kind": kind,
-                    "task": j,
-                    "agent": ai,
-                    "arrival": float(self.tasks.arrival[ei, j]),
-                    "deadline": float(self.tasks.deadline[ei, j]),
-                    "service": float(self.tasks.service[ei, j]),
-                }
-            )
-        self.events.append(
-            {
-                "t": self.t,
-                "kind": "targets",
-                "target": decided.clone(),
-                "travelling": travelling.clone(),
-            }
-        )
-
     # ------------------------------------------------------------------ observation
     def _observe(self) -> dict[str, torch.Tensor]:
-        cfg, tk = self.cfg, self.tasks
+        cfg = self.cfg
         e, n = self.num_envs, self.num_agents
         # global list: every arrived task that is open (unstarted or in service)
         gl = ob.global_list(
             self.status,
-            tk.arrival,
-            tk.deadline,
-            tk.service,
-            tk.pos,
+            self.tasks.arrival,
+            self.tasks.deadline,
+            self.tasks.service,
+            self.tasks.pos,
             self.target,
             self.t,
             cfg.world_size,
@@ -422,54 +360,21 @@ class SwarmEnv:
             IN_SERVICE,
             self.backend,
         )
-        gvalid, gfeat, gpos, gid_p = gl["gvalid"], gl["gfeat"], gl["gpos"], gl["gid"]
+        gvalid, gfeat, gid_p = gl["gvalid"], gl["gfeat"], gl["gid"]
         width = gvalid.shape[1]
 
         # the comm graph's neighbour lists, shared by the relay and the claims (numba; without
         # relay the claims need only the free agents and find them themselves)
         graph = ob.comm_graph(self.pos, cfg.comm_radius, self.backend) if cfg.relay_hops else None
-        # local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
-        # (ours) with relay_hops, then the tasks heard from neighbours, flagged relayed
-        lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
-            self.pos,
-            gl["upos"],
-            gl["uvalid"],
-            gl["ucol"],
-            gfeat,
-            gpos,
-            gid_p,
-            cfg.obs_radius,
-            cfg.max_obs_tasks,
-            self.backend,
-            cfg.comm_radius,
-            cfg.relay_hops,
-            graph,
-        )
-        k = mask.shape[-1]
-        self._slots = counts.clamp_max(k)  # [E, N] observed slots, the valid actions 1..
-        self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
-        self.metrics.add("dropped", self._dropped)
-
-        gtarget = gl["gtarget"]  # where each agent's target sits in the global list
-
-        # neighbour intent (ours): who of the agents i hears flies to each of its tasks
-        tpos = self.task_positions(self.target)  # [E, N, 2]
-        tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
-        who = (self.pos, self.target, tdist, lid, tk.pos, edges[..., 2] * cfg.obs_radius)
-        radii = (cfg.comm_radius, cfg.obs_radius)
-        claim = ob.claims(*who, *radii, self.num_task_slots, self.backend, graph)
-        if cfg.relay_claims:  # ours: the relayers pass on who they hear flying to a task
-            claim = ob.relayed_claims(
-                claim, relayed, *who, *radii, cfg.relay_hops, self.num_task_slots, self.backend,
-                graph,
-            )  # fmt: skip
+        lfeat, edges, mask, lid, relayed = self._star_graphs(gl, graph)
+        claim = self._claims(lid, relayed, edges, graph)
 
         free = self.target < 0
         if cfg.ground_when_empty:
             free &= self.energy > 0
         extra = {}
         tslot = self.target.clamp_min(0)
-        ends = self.start_time.gather(1, tslot) + tk.service.gather(1, tslot)  # [E, N]
+        ends = self.start_time.gather(1, tslot) + self.tasks.service.gather(1, tslot)  # [E, N]
         left = torch.where(self.in_service, (ends - self.t).clamp_min(0.0), 0.0)  # [E, N] s
         if cfg.service_intent:  # optional (ours): what heard agents in service do next
             extra["service_intent"] = ob.service_intent(
@@ -510,14 +415,54 @@ class SwarmEnv:
             "global_tasks": gfeat[:, :width],
             "global_task_mask": gvalid,
             "global_task_id": gid_p[:, :width],
-            "global_target": gtarget,
+            "global_target": gl["gtarget"],  # where each agent's target sits in the list
             "service_left": left / self.time_scale,
             "time": torch.full((e,), self.t),
             **extra,
         }
 
-    def _arange(self, k: int) -> torch.Tensor:
-        return torch.arange(k).unsqueeze(0)
+    def _star_graphs(self, gl: dict[str, torch.Tensor], graph: tuple | None):
+        """Local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
+        (ours) with relay_hops, then the tasks heard from neighbours, flagged relayed.
+        Counts the slots (the valid actions) and what the cap drops; returns ``(tasks,
+        edges, mask, task_id, relayed)``."""
+        cfg = self.cfg
+        lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
+            self.pos,
+            gl["upos"],
+            gl["uvalid"],
+            gl["ucol"],
+            gl["gfeat"],
+            gl["gpos"],
+            gl["gid"],
+            cfg.obs_radius,
+            cfg.max_obs_tasks,
+            self.backend,
+            cfg.comm_radius,
+            cfg.relay_hops,
+            graph,
+        )
+        k = mask.shape[-1]
+        self._slots = counts.clamp_max(k)  # [E, N] observed slots, the valid actions 1..
+        self._dropped = (counts - k).clamp_min(0).sum(1)  # [E]
+        self.metrics.add("dropped", self._dropped)
+        return lfeat, edges, mask, lid, relayed
+
+    def _claims(self, lid, relayed, edges, graph) -> torch.Tensor:
+        """Neighbour intent (ours) ``[E, N, K, 3]``: who of the agents i hears flies to each
+        of its tasks (with relay_claims, over the relay's reach for relayed slots)."""
+        cfg = self.cfg
+        tpos = self.task_positions(self.target)  # [E, N, 2]
+        tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
+        who = (self.pos, self.target, tdist, lid, self.tasks.pos, edges[..., 2] * cfg.obs_radius)
+        radii = (cfg.comm_radius, cfg.obs_radius)
+        claim = ob.claims(*who, *radii, self.num_task_slots, self.backend, graph)
+        if cfg.relay_claims:  # ours: the relayers pass on who they hear flying to a task
+            claim = ob.relayed_claims(
+                claim, relayed, *who, *radii, cfg.relay_hops, self.num_task_slots, self.backend,
+                graph,
+            )  # fmt: skip
+        return claim
 
     # ------------------------------------------------------------------ raw state
     def task_positions(self, task_id: torch.Tensor) -> torch.Tensor:
