@@ -1,73 +1,34 @@
-"""The swarm scenario as a BenchMARL task, and BenchMARL runs on it (``stagrl benchmarl``).
-
-BenchMARL (``pip install -e '.[benchmarl]'``) keeps its tasks as ``Task`` enums whose
-members are built by a ``TaskClass`` from a config loaded from yaml and type-checked by a
-``TaskConfig`` dataclass; ``benchmarl.environments`` lists the enums and maps
-``"env/task"`` names to members. :func:`register` enters ours the same way:
-
-* ``StagrlTask.SWARM`` (``"stagrl/swarm"``): :class:`StagrlClass` builds the batched
-  :class:`~stagrl.env.torchrl.SwarmTorchRLEnv` (``batch_size = [E]``, so BenchMARL steps it
-  as one vectorised env, as it does VMAS); observation ``("agents", "observation")``,
-  action mask ``("agents", "action_mask")``, info ``("agents", "info")``, and the global
-  ``"state"`` for centralised critics (MAPPO's).
-* :class:`TaskConfig` (``stagrl_swarm_config`` in hydra's ``ConfigStore``), defaults in
-  ``stagrl/data/hydra/task/stagrl/swarm.yaml``: ``preset`` (a name of :mod:`stagrl.presets`),
-  optional ``num_agents`` / ``arrival_rate`` / ``horizon`` overrides, ``max_obs_tasks``
-  (K) and ``max_global_tasks`` (A).
-
-Metrics: the env's ``("info", "episode_*")`` entries reach BenchMARL's own info logging
-(``collection/info/...``, means over frames); :meth:`StagrlClass.log_info` adds
-``collection/episode/{tcr,art,acr,...}``, the means over the episodes that ended in the
-batch, and :class:`SwarmMetrics` logs ``eval/episode/{tcr,art,acr}`` after each BenchMARL
-evaluation. Undefined metrics (-1, :data:`stagrl.env.metrics.UNDEFINED`) are left out of
-means.
-
-:func:`train` runs any discrete-action BenchMARL algorithm (:func:`discrete_algorithms`;
-its yaml defaults, MLP actor and critic; MAPPO by default, ``stagrl benchmarl``) and then
-:func:`evaluate_policy` scores the final policy on held-out episode seeds with argmax
-actions, the protocol of ``stagrl evaluate`` (seeds 1,000,000 + i). Beside BenchMARL's
-``config.pkl`` it writes :data:`RUN_FILE`, a JSON record of the run;
-:func:`load_checkpoint` rebuilds the experiment from that record and loads the weights
-with ``torch.load(weights_only=True)``, so no pickle of a run folder is ever loaded.
-
-BenchMARL's own command (``python -m benchmarl.run task=stagrl/swarm algorithm=...``)
-finds the task through the hydra search-path plugin ``hydra_plugins.stagrl_searchpath``,
-which calls :func:`register` and adds :data:`HYDRA_CONF` (``task/stagrl/swarm.yaml``).
-"""
+"""BenchMARL runs on ``stagrl/swarm``: :func:`train` (any discrete-action algorithm, then
+the held-out evaluation), the :data:`RUN_FILE` record and its checks, and
+:func:`load_checkpoint` / :func:`evaluate_checkpoint`, which rebuild a run from that record
+without unpickling anything."""
 
 from __future__ import annotations
 
-import copy
 import json
 import math
-import sys
 import time
-import types
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from benchmarl.environments import Task, TaskClass
-from benchmarl.experiment.callback import Callback
 from tensordict import TensorDictBase
-from torchrl.data import Composite
-from torchrl.envs import EnvBase
 
-from stagrl.config import ScenarioConfig
 from stagrl.env.metrics import UNDEFINED
-from stagrl.env.torchrl import GROUP, SwarmTorchRLEnv
-from stagrl.presets import preset
+from stagrl.env.torchrl import SwarmTorchRLEnv
+from stagrl.experiments.benchmarl.task import (
+    LOGGED,
+    StagrlTask,
+    SwarmMetrics,
+    TaskConfig,
+    register,
+    scenario_of,
+)
 from stagrl.utils import atomic_write, is_int
 
-# hydra config folder of the task (task/stagrl/swarm.yaml), added to BenchMARL's search path
-# by hydra_plugins.stagrl_searchpath so that `python -m benchmarl.run task=stagrl/swarm` works
-HYDRA_CONF = Path(__file__).resolve().parent.parent / "data" / "hydra"
-TASK_YAML = HYDRA_CONF / "task" / "stagrl" / "swarm.yaml"
 RUN_FILE = "stagrl-run.json"  # our JSON record of a run, beside BenchMARL's config.pkl
 RUN_FORMAT = "stagrl-benchmarl-run-v1"
-# BenchMARL's loggers (torchrl.record.loggers) and the package each needs
 # ExperimentConfig fields build_experiment sets (devices, batches, budget, output, checkpoints)
 OWN_EXPERIMENT_KEYS = frozenset(
     {
@@ -78,192 +39,9 @@ OWN_EXPERIMENT_KEYS = frozenset(
         "checkpoint_interval", "checkpoint_at_end", "exclude_buffer_from_checkpoint", "render",
     }
 )  # fmt: skip
+# BenchMARL's loggers (torchrl.record.loggers) and the package each needs
 LOGGERS = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
-ENV_NAME = "stagrl"
-SWARM_MODULE = f"benchmarl.environments.{ENV_NAME}.swarm"
 EVAL_SEED = 1_000_000  # held-out episode seeds, as stagrl evaluate's
-LOGGED = ("tcr", "art", "acr", "latency", "conflict_steps", "completed", "expired", "return")
-
-
-@dataclass
-class TaskConfig:
-    """BenchMARL config of ``stagrl/swarm`` (type-checks the yaml, as BenchMARL's own)."""
-
-    preset: str = "paper-n30-l0.6"
-    num_agents: int | None = None  # overrides of the preset (None: the preset's)
-    arrival_rate: float | None = None
-    horizon: int | None = None
-    max_obs_tasks: int = 16  # K observed-task slots per agent
-    max_global_tasks: int = 128  # A global task slots in the critic's state
-
-    def __post_init__(self) -> None:
-        for name in ("max_obs_tasks", "max_global_tasks"):
-            value = getattr(self, name)
-            if not is_int(value) or value <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-
-
-def scenario_of(config: dict[str, Any]) -> ScenarioConfig:
-    """The :class:`ScenarioConfig` a task config describes (preset plus overrides)."""
-    unknown = sorted(set(config) - set(TaskConfig.__dataclass_fields__))
-    if unknown:
-        raise ValueError(
-            f"unknown stagrl/swarm task option(s) {unknown}; "
-            f"known: {list(TaskConfig.__dataclass_fields__)}"
-        )
-    TaskConfig(**config)  # the types and ranges of K and A
-    cfg = preset(config.get("preset", TaskConfig.preset))
-    changes = {
-        key: config[key]
-        for key in ("num_agents", "arrival_rate", "horizon")
-        if config.get(key) is not None
-    }
-    return cfg.replace(**changes) if changes else cfg
-
-
-class StagrlClass(TaskClass):
-    """Builds the batched swarm env for BenchMARL (see the module docstring)."""
-
-    def get_env_fun(
-        self, num_envs: int, continuous_actions: bool, seed: int | None, device: Any
-    ) -> Callable[[], EnvBase]:
-        config = copy.deepcopy(self.config)
-        cfg = scenario_of(config)
-        k = config.get("max_obs_tasks", TaskConfig.max_obs_tasks)
-        a = config.get("max_global_tasks", TaskConfig.max_global_tasks)
-        return lambda: SwarmTorchRLEnv(
-            cfg,
-            num_envs=num_envs,
-            max_obs_tasks=k,
-            max_global_tasks=a,
-            seed=0 if seed is None else int(seed),
-            device=device,
-        )
-
-    def supports_continuous_actions(self) -> bool:
-        return False
-
-    def supports_discrete_actions(self) -> bool:
-        return True
-
-    def has_render(self, env: EnvBase) -> bool:
-        return False
-
-    def max_steps(self, env: EnvBase) -> int:
-        return scenario_of(self.config).horizon
-
-    def group_map(self, env: EnvBase) -> dict[str, list[str]]:
-        return env.group_map
-
-    def _group_entry(self, env: EnvBase, key: str) -> Composite:
-        spec = env.full_observation_spec_unbatched
-        entry = Composite({key: spec[GROUP, key].clone()}, shape=spec[GROUP].shape)
-        return Composite({GROUP: entry})
-
-    def observation_spec(self, env: EnvBase) -> Composite:
-        return self._group_entry(env, "observation")
-
-    def action_mask_spec(self, env: EnvBase) -> Composite:
-        return self._group_entry(env, "action_mask")
-
-    def info_spec(self, env: EnvBase) -> Composite:
-        return self._group_entry(env, "info")
-
-    def state_spec(self, env: EnvBase) -> Composite:
-        return Composite({"state": env.full_observation_spec_unbatched["state"].clone()})
-
-    def action_spec(self, env: EnvBase) -> Composite:
-        return env.full_action_spec_unbatched
-
-    @staticmethod
-    def env_name() -> str:
-        return ENV_NAME
-
-    @staticmethod
-    def log_info(batch: TensorDictBase) -> dict[str, float]:
-        """Means over the episodes that ended in ``batch`` of the episode metrics."""
-        return {
-            f"collection/episode/{key}": value
-            for key, value in episode_metrics(batch.get("next")).items()
-        }
-
-
-class StagrlTask(Task):
-    """Enum of the stagrl tasks in BenchMARL (``stagrl/swarm``)."""
-
-    SWARM = None
-
-    @staticmethod
-    def associated_class():
-        return StagrlClass
-
-    def get_from_yaml(self, path: str | None = None) -> TaskClass:
-        """The task with the config of ``path`` (default: the shipped
-        ``stagrl/data/hydra/task/stagrl/swarm.yaml``), type-checked by :class:`TaskConfig`."""
-        from benchmarl.utils import _read_yaml_config
-
-        config = _read_yaml_config(str(TASK_YAML if path is None else path))
-        config = TaskConfig(**config).__dict__
-        return self.get_task(config=config)
-
-
-def register() -> None:
-    """Enter ``stagrl/swarm`` in BenchMARL's registries, as its own tasks are: the task
-    list, ``task_config_registry`` (name -> enum member), ``_task_class_registry``
-    (name -> TaskConfig) and hydra's ``ConfigStore`` (``task/stagrl_swarm_config``)."""
-    import benchmarl.environments as envs
-
-    if StagrlTask not in envs.tasks:
-        envs.tasks.append(StagrlTask)
-    for task in StagrlTask:
-        name = f"{ENV_NAME}/{task.name.lower()}"
-        envs.task_config_registry[name] = task
-        envs._task_class_registry[name.replace("/", "_")] = TaskConfig
-    # BenchMARL type-checks a task config with the TaskConfig of the module
-    # benchmarl.environments.<env>.<task> (else it warns "loaded without type checks")
-    for name in (SWARM_MODULE.rpartition(".")[0], SWARM_MODULE):
-        sys.modules.setdefault(name, types.ModuleType(name, "stagrl.experiments.benchmarl"))
-    sys.modules[SWARM_MODULE].TaskConfig = TaskConfig
-    try:
-        from hydra.core.config_store import ConfigStore
-    except ImportError:  # pragma: no cover - hydra comes with benchmarl
-        return
-    ConfigStore.instance().store(name="stagrl_swarm_config", group="task", node=TaskConfig)
-
-
-# ---------------------------------------------------------------------- metrics
-def episode_metrics(next_td: TensorDictBase) -> dict[str, float]:
-    """Means over the episodes that end in ``next_td`` (``[..., E]`` "next" entries of a
-    rollout or batch) of ``("info", "episode_<metric>")``; UNDEFINED values are left out;
-    ``{}`` if no episode ended."""
-    done = next_td.get("done").squeeze(-1)  # [..., E]
-    out = {}
-    if not bool(done.any()):
-        return out
-    info = next_td.get("info")
-    for key in LOGGED:
-        value = info.get(f"episode_{key}")[done].double()  # [episodes]
-        value = value[value != UNDEFINED] if key in ("tcr", "art", "latency") else value
-        if value.numel():
-            out[key] = float(value.mean())
-    out["episodes"] = float(done.sum())
-    return out
-
-
-class SwarmMetrics(Callback):
-    """Logs ``eval/episode/<metric>`` (TCR, ART, ACR, ...) after each BenchMARL evaluation."""
-
-    def on_evaluation_end(self, rollouts: list[TensorDictBase]) -> None:
-        ends = [r.get("next")[-1:] for r in rollouts]  # each rollout's last step
-        values: dict[str, list[float]] = {}
-        for end in ends:
-            for key, value in episode_metrics(end).items():
-                values.setdefault(key, []).append(value)
-        to_log = {
-            f"eval/episode/{key}": sum(v) / len(v) for key, v in values.items() if key != "episodes"
-        }
-        if to_log:
-            self.experiment.logger.log(to_log, step=self.experiment.n_iters_performed)
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -467,25 +245,10 @@ def train(
             f"discrete-action ones: {discrete_algorithms()}"
         )
     loggers = check_loggers(list(loggers))
-    defaults = StagrlTask.SWARM.get_from_yaml().config
-    config = TaskConfig(**{**defaults, **task_config}).__dict__
-    cfg = scenario_of(config)
-    batch = frames_per_batch or num_envs * cfg.horizon
-    if frames <= 0 or batch <= 0 or num_envs <= 0:
-        raise ValueError(
-            f"frames, frames_per_batch and num_envs must be > 0, got {frames}, {batch}, {num_envs}"
-        )
-    iters = max(1, math.ceil(frames / batch))
-    record = {
-        "format": RUN_FORMAT,
-        "algorithm": algorithm,
-        "task": config,
-        "seed": seed,
-        "frames_per_batch": batch,
-        "num_envs": num_envs,
-        "iterations": iters,
-        "experiment": check_experiment_overrides(dict(experiment or {})),
-    }
+    record = _new_record(
+        task_config, frames, algorithm, num_envs, frames_per_batch, seed, experiment
+    )
+    config, batch, iters = record["task"], record["frames_per_batch"], record["iterations"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     experiment = build_experiment(record, out, iters, loggers)
@@ -499,11 +262,7 @@ def train(
     experiment.run()
     train_s = time.perf_counter() - t0
     say(f"trained {experiment.total_frames} frames in {train_s / 60:.1f} min; evaluating")
-    t1 = time.perf_counter()
-    metrics = evaluate_policy(experiment.policy, config, episodes=eval_episodes)
-    sampled = evaluate_policy(
-        experiment.policy, config, episodes=eval_episodes, deterministic=False
-    )
+    metrics, sampled, eval_minutes = _held_out(experiment.policy, config, eval_episodes)
     result = {
         "algorithm": f"benchmarl-{algorithm}",
         "task": config,
@@ -515,7 +274,7 @@ def train(
         "loggers": loggers,
         "experiment_overrides": record["experiment"],
         "train_minutes": train_s / 60,
-        "eval_minutes": (time.perf_counter() - t1) / 60,
+        "eval_minutes": eval_minutes,
         "eval_episodes": eval_episodes,
         "eval_seeds": [EVAL_SEED, EVAL_SEED + eval_episodes - 1],
         "torch_threads": torch.get_num_threads(),
@@ -526,6 +285,47 @@ def train(
     atomic_write_text(out / "result.json", json.dumps(result, indent=2) + "\n")
     _say_metrics(say, eval_episodes, metrics, sampled)
     return result
+
+
+def _new_record(
+    task_config: dict[str, Any],
+    frames: int,
+    algorithm: str,
+    num_envs: int,
+    frames_per_batch: int | None,
+    seed: int,
+    experiment: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """The :data:`RUN_FILE` record of a new :func:`train` run: the task config over the
+    shipped yaml's defaults, the batch (default one horizon of each env), the iterations
+    that cover ``frames`` and the checked ``ExperimentConfig`` overrides."""
+    defaults = StagrlTask.SWARM.get_from_yaml().config
+    config = TaskConfig(**{**defaults, **task_config}).__dict__
+    cfg = scenario_of(config)
+    batch = frames_per_batch or num_envs * cfg.horizon
+    if frames <= 0 or batch <= 0 or num_envs <= 0:
+        raise ValueError(
+            f"frames, frames_per_batch and num_envs must be > 0, got {frames}, {batch}, {num_envs}"
+        )
+    return {
+        "format": RUN_FORMAT,
+        "algorithm": algorithm,
+        "task": config,
+        "seed": seed,
+        "frames_per_batch": batch,
+        "num_envs": num_envs,
+        "iterations": max(1, math.ceil(frames / batch)),
+        "experiment": check_experiment_overrides(dict(experiment or {})),
+    }
+
+
+def _held_out(policy, task_config: dict[str, Any], episodes: int) -> tuple[dict, dict, float]:
+    """The policy's scores on the held-out seeds, argmax and sampled, and the minutes
+    they took."""
+    t1 = time.perf_counter()
+    metrics = evaluate_policy(policy, task_config, episodes=episodes)
+    sampled = evaluate_policy(policy, task_config, episodes=episodes, deterministic=False)
+    return metrics, sampled, (time.perf_counter() - t1) / 60
 
 
 def train_mappo(task_config: dict[str, Any], out: Path, frames: int, **kwargs: Any):
@@ -594,17 +394,13 @@ def evaluate_checkpoint(
     say = print_fn if print_fn is not None else (lambda _line: None)
     experiment, record = load_checkpoint(checkpoint)
     task_config = record["task"]
-    t1 = time.perf_counter()
-    metrics = evaluate_policy(experiment.policy, task_config, episodes=eval_episodes)
-    sampled = evaluate_policy(
-        experiment.policy, task_config, episodes=eval_episodes, deterministic=False
-    )
+    metrics, sampled, eval_minutes = _held_out(experiment.policy, task_config, eval_episodes)
     result = {
         "algorithm": f"benchmarl-{record['algorithm']}",
         "checkpoint": str(checkpoint),
         "task": task_config,
         "frames": int(experiment.total_frames),
-        "eval_minutes": (time.perf_counter() - t1) / 60,
+        "eval_minutes": eval_minutes,
         "eval_episodes": eval_episodes,
         "eval_seeds": [EVAL_SEED, EVAL_SEED + eval_episodes - 1],
         "torch_threads": torch.get_num_threads(),
