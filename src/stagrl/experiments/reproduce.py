@@ -50,6 +50,7 @@ from stagrl.experiments.sweep.figures import FIG1_ALGOS, FIG2_WINDOW, figure1, f
 from stagrl.experiments.sweep.files import display, sha256_file
 from stagrl.experiments.sweep.plan import (
     ALLOCATORS,
+    QUICK_OFFLINE_OPTIONS,
     TABLE2_AGENTS,
     TABLE2_RATES,
     TABLE3_AGENTS,
@@ -182,7 +183,8 @@ def reproduce(
     notices: list[str] = []
     if not isinstance(offline_episodes, int) or offline_episodes <= 0:
         raise ValueError(f"offline episodes must be a positive integer, got {offline_episodes!r}")
-    planner = Planner(episodes, seed, notices, offline_episodes)
+    quick_opts = QUICK_OFFLINE_OPTIONS if quick else None
+    planner = Planner(episodes, seed, notices, offline_episodes, quick_opts)
     tables = plan_tables(targets, planner, ckpt, ckpt_dir, policies)
     if "fig2" in targets and not ckpt.is_file():
         raise ValueError(f"Figure 2 needs an STA-GRL checkpoint; {display(ckpt)} not found")

@@ -129,17 +129,27 @@ class Planner:
 
     A planner that takes seconds per episode (``Policy.slow``) gets the first
     ``offline_episodes`` episodes of each cell only (:func:`~stagrl.experiments.evaluate.
-    episodes_for`); ``notices`` collects one line per allocator that cannot run."""
+    episodes_for`); ``notices`` collects one line per allocator that cannot run;
+    ``offline_options`` are merged into every OR-Tools planner's options (``--quick``: a
+    short search, :data:`QUICK_OFFLINE_OPTIONS`)."""
 
     def __init__(
-        self, episodes: int, seed: int, notices: list[str], offline_episodes: int | None = None
+        self,
+        episodes: int,
+        seed: int,
+        notices: list[str],
+        offline_episodes: int | None = None,
+        offline_options: dict[str, Any] | None = None,
     ) -> None:
         self.episodes, self.seed, self.notices = episodes, seed, notices
         self.offline_episodes = offline_episodes
+        self.offline_options = dict(offline_options or {})
         self._cache: dict[str, _Setup] = {}
         self._noticed: set[str] = set()
 
     def setup(self, name: str, config: ScenarioConfig, kwargs: dict[str, Any]) -> _Setup:
+        if name in POLICIES and POLICIES[name].offline:
+            kwargs = {**kwargs, **self.offline_options}
         ident = json.dumps([name, kwargs], sort_keys=True)
         if ident in self._cache:
             return self._cache[ident]
@@ -181,6 +191,8 @@ class Planner:
 # model (the arrive controller needs 0 or 1 more), and a search the time limit cut is
 # continued once from its own plan
 CEILINGS = ("clairvoyant", "clairvoyant-finish")
+# --quick (a smoke run): the OR-Tools planners search briefly (their cells are not pinned)
+QUICK_OFFLINE_OPTIONS: dict[str, Any] = {"time_limit": 0.2}
 CEILING_OPTIONS: dict[str, Any] = {"warm_start": "match-cover", "hop_margin": 1, "refine": 1}
 
 
