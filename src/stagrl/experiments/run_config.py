@@ -57,11 +57,21 @@ class RunConfig(ConfigBase):
         "generalist training (ours): each iteration draws lambda uniformly from [lo, hi]",
         default=None,
     )
+    loggers: tuple[str, ...] | None = doc_field(
+        "where metrics go beside progress.csv: any of tensorboard, wandb, mlflow (each must "
+        "be installed); default: tensorboard when installed",
+        default=None,
+    )
 
     def __post_init__(self) -> None:
         _check_budget(self.minutes, self.iterations, self.seed, self.eval_every,
                       self.eval_episodes, self.checkpoint_every_s)  # fmt: skip
         self.need_bools("resume", "keep_best")
+        if self.loggers is not None:
+            from stagrl.experiments.run_log import check_loggers
+
+            object.__setattr__(self, "loggers", tuple(self.loggers))  # a list from TOML
+            check_loggers(self.loggers, required=False)  # names here; packages at start
         self.need(
             self.select_on in SELECT_ON,
             f"select_on must be one of {', '.join(SELECT_ON)}, got {self.select_on!r}",

@@ -1,5 +1,12 @@
 """A run's log: ``progress.csv`` (one row per iteration, :data:`COLUMNS`; appended on
-resume), TensorBoard when installed, and the one-line progress of ``progress='lines'``."""
+resume, always written: it is the run's record), the loggers a run asks for
+(:data:`LOGGERS`: TensorBoard, Weights & Biases, MLflow; one interface, :class:`Logger`),
+and the one-line progress of ``progress='lines'``.
+
+Every logger gets the run's hyper-parameters when the run starts (:func:`hparams`: the
+scenario, algorithm, actor and critic configs and the seed), each iteration's scalars
+against env steps (so runs with different ``--num-envs`` line up), and the last metrics
+when it ends."""
 
 from __future__ import annotations
 
@@ -46,14 +53,168 @@ COLUMNS = (
     "bc/teacher_fraction",
 )
 PROGRESS = "progress.csv"
+# the loggers a run can use beside progress.csv, and the package each needs
+LOGGERS = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+DEFAULT_LOGGERS = ("tensorboard",)  # used when installed; a note otherwise
+HPARAM_GROUPS = ("ppo", "maddpg", "actor_config", "critic_config", "scenario")
+FINAL_METRICS = ("tcr", "eval/tcr", "eval/acr", "eval/completion_rate", "episode_return")
+
+
+def check_loggers(names: tuple[str, ...] | list[str], required: bool = True) -> list[str]:
+    """``names`` if each is one of :data:`LOGGERS` and, when ``required``, installed
+    (one-line ``ValueError`` otherwise)."""
+    import importlib.util
+
+    out = []
+    for name in names:
+        if name not in LOGGERS:
+            raise ValueError(f"unknown logger {name!r}; known: {', '.join(LOGGERS)}")
+        if importlib.util.find_spec(LOGGERS[name]) is None:
+            if required:
+                raise ValueError(f"logger {name!r} needs {LOGGERS[name]}: pip install {name}")
+            continue
+        out.append(name)
+    return out
+
+
+def hparams(configs: dict[str, Any]) -> dict[str, Any]:
+    """The run's hyper-parameters, flat (``group/key``), scalars only, and the seed."""
+    out: dict[str, Any] = {
+        f"{group}/{k}": v
+        for group in HPARAM_GROUPS
+        for k, v in configs.get(group, {}).items()
+        if isinstance(v, int | float | str | bool)
+    }
+    out["seed"] = configs.get("seed")
+    out["algo"] = configs.get("algo")
+    return out
+
+
+def _scalars(row: dict[str, Any]) -> dict[str, float]:
+    return {
+        k: float(v)
+        for k, v in row.items()
+        if k != "env_steps" and isinstance(v, int | float) and math.isfinite(v)
+    }
+
+
+class Logger:
+    """One destination of a run's metrics: :meth:`start` (hyper-parameters), :meth:`log`
+    (an iteration's scalars at ``step`` env steps), :meth:`close` (the last metrics)."""
+
+    def start(self, params: dict[str, Any]) -> None:
+        pass
+
+    def log(self, scalars: dict[str, float], step: int) -> None:
+        raise NotImplementedError
+
+    def close(self, params: dict[str, Any], last: dict[str, float], step: int) -> None:
+        pass
+
+
+class TensorBoardLogger(Logger):
+    """``OUT/tb``: scalars by env steps; the hyper-parameters as text at the start and as
+    TensorBoard's HPARAMS entry beside the last metrics at the end."""
+
+    def __init__(self, out: Path, env_steps: int) -> None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.tb = SummaryWriter(str(out / "tb"), purge_step=env_steps + 1)
+
+    def start(self, params: dict[str, Any]) -> None:
+        lines = [f"| {k} | {v} |" for k, v in params.items()]
+        self.tb.add_text("hparams", "\n".join(["| key | value |", "| --- | --- |", *lines]))
+
+    def log(self, scalars: dict[str, float], step: int) -> None:
+        for key, value in scalars.items():
+            self.tb.add_scalar(key, value, step)
+
+    def close(self, params: dict[str, Any], last: dict[str, float], step: int) -> None:
+        if last:
+            metrics = {f"hparam/{k}": v for k, v in last.items() if k in FINAL_METRICS}
+            clean = {k: v for k, v in params.items() if v is not None}
+            self.tb.add_hparams(clean, metrics, run_name=".", global_step=step)
+        self.tb.close()
+
+
+class WandbLogger(Logger):
+    """A Weights & Biases run in ``OUT`` (offline unless ``WANDB_MODE`` says otherwise:
+    nothing leaves the machine by default), named after the run folder."""
+
+    def __init__(self, out: Path, resume: bool) -> None:
+        import os
+
+        import wandb
+
+        self.wandb = wandb
+        mode = os.environ.get("WANDB_MODE", "offline")
+        self.run = wandb.init(
+            dir=str(out), name=out.name, mode=mode, resume="allow" if resume else None
+        )
+
+    def start(self, params: dict[str, Any]) -> None:
+        self.run.config.update(params, allow_val_change=True)
+
+    def log(self, scalars: dict[str, float], step: int) -> None:
+        self.run.log({**scalars, "env_steps": step})
+
+    def close(self, params: dict[str, Any], last: dict[str, float], step: int) -> None:
+        for k in FINAL_METRICS:
+            if k in last:
+                self.run.summary[k] = last[k]
+        self.run.finish()
+
+
+class MLflowLogger(Logger):
+    """An MLflow run (tracking URI from ``MLFLOW_TRACKING_URI``, else ``OUT/mlruns``)."""
+
+    def __init__(self, out: Path) -> None:
+        import os
+
+        import mlflow
+
+        self.mlflow = mlflow
+        if not os.environ.get("MLFLOW_TRACKING_URI"):
+            mlflow.set_tracking_uri((out / "mlruns").resolve().as_uri())
+        mlflow.start_run(run_name=out.name)
+
+    def start(self, params: dict[str, Any]) -> None:
+        self.mlflow.log_params({k: v for k, v in params.items() if v is not None})
+
+    def log(self, scalars: dict[str, float], step: int) -> None:
+        clean = {k.replace("/", "."): v for k, v in scalars.items()}
+        self.mlflow.log_metrics(clean, step=step)
+
+    def close(self, params: dict[str, Any], last: dict[str, float], step: int) -> None:
+        self.mlflow.end_run()
+
+
+def make_loggers(names: list[str], out: Path, env_steps: int, resume: bool) -> list[Logger]:
+    """The :class:`Logger` of each of ``names`` (checked by :func:`check_loggers`)."""
+    made: list[Logger] = []
+    for name in names:
+        if name == "tensorboard":
+            made.append(TensorBoardLogger(out, env_steps))
+        elif name == "wandb":
+            made.append(WandbLogger(out, resume))
+        elif name == "mlflow":
+            made.append(MLflowLogger(out))
+    return made
 
 
 class RunLog:
-    """``progress.csv`` (appended on resume, rows past the checkpoint dropped) and
-    TensorBoard when it is installed."""
+    """``progress.csv`` (appended on resume, rows past the checkpoint dropped) and the
+    run's loggers (``loggers``: names of :data:`LOGGERS`; by default TensorBoard when it is
+    installed, with a note when it is not)."""
 
     def __init__(
-        self, out: Path, csv_path: Path, iteration: int, env_steps: int, resume: bool
+        self,
+        out: Path,
+        csv_path: Path,
+        iteration: int,
+        env_steps: int,
+        resume: bool,
+        loggers: tuple[str, ...] | list[str] | None = None,
     ) -> None:
         rows: list[dict[str, str]] = []
         if resume and csv_path.exists():
@@ -65,52 +226,44 @@ class RunLog:
             writer.writeheader()
             writer.writerows(rows)
 
+        if loggers is None:
+            names = check_loggers(DEFAULT_LOGGERS, required=False)
+            if not names:
+                print(
+                    "stagrl: tensorboard is not installed; logging to progress.csv only",
+                    file=sys.stderr,
+                )
+        else:
+            names = check_loggers(list(loggers))
         atomic_write(csv_path, write)  # a temp named with our pid (outputs.remove_stale_temps)
         self.last_eval = next((r["eval/tcr"] for r in reversed(rows) if r.get("eval/tcr")), "-")
         self._fh = csv_path.open("a", newline="")
         self._csv = csv.DictWriter(self._fh, COLUMNS, extrasaction="ignore", restval="")
-        self._tb = None
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            print(
-                "stagrl: tensorboard is not installed; logging to progress.csv only",
-                file=sys.stderr,
-            )
-        else:
-            # x-axis: env steps, so runs with different --num-envs line up
-            self._tb = SummaryWriter(str(out / "tb"), purge_step=env_steps + 1)
+        self.loggers = make_loggers(names, out, env_steps, resume)
+        self._params: dict[str, Any] = {}
+
+    def start(self, configs: dict[str, Any]) -> None:
+        """Every logger gets the run's hyper-parameters (:func:`hparams`) now."""
+        self._params = hparams(configs)
+        for logger in self.loggers:
+            logger.start(self._params)
 
     def write(self, row: dict[str, Any]) -> None:
         self._csv.writerow({k: _fmt(v) for k, v in row.items()})
         self._fh.flush()
         if "eval/tcr" in row:
             self.last_eval = f"{row['eval/tcr']:.1f}"
-        if self._tb is not None:
-            for key, value in row.items():
-                if key != "env_steps" and isinstance(value, int | float) and math.isfinite(value):
-                    self._tb.add_scalar(key, value, row["env_steps"])
+        scalars = _scalars(row)
+        for logger in self.loggers:
+            logger.log(scalars, row["env_steps"])
 
     def close(self, configs: dict[str, Any], last: dict[str, Any]) -> None:
-        """Close the CSV; TensorBoard gets the run's hyper-parameters beside its last metrics."""
+        """Close the CSV; the loggers get the hyper-parameters beside the last metrics."""
         self._fh.close()
-        if self._tb is not None:
-            if last:
-                hparams = {
-                    f"{group}/{k}": v
-                    for group in ("ppo", "maddpg", "actor_config", "critic_config", "scenario")
-                    for k, v in configs.get(group, {}).items()
-                    if isinstance(v, int | float | str | bool)
-                }
-                hparams["seed"] = configs["seed"]
-                metrics = {
-                    f"hparam/{k}": v
-                    for k, v in last.items()
-                    if k in ("tcr", "eval/tcr", "eval/acr", "episode_return")
-                    and isinstance(v, int | float) and math.isfinite(v)
-                }  # fmt: skip
-                self._tb.add_hparams(hparams, metrics, run_name=".", global_step=last["env_steps"])
-            self._tb.close()
+        params = self._params or hparams(configs)
+        final = _scalars(last) if last else {}
+        for logger in self.loggers:
+            logger.close(params, final, last.get("env_steps", 0) if last else 0)
 
 
 def print_progress(

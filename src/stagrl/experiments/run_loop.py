@@ -142,8 +142,9 @@ def run(
         learner = plugin.make_learner(
             spec, scenario, cfg, actor_config, critic_config, rc.seed, out, saved
         )
-        log = RunLog(out, out / PROGRESS, it, env_steps, rc.resume)
+        log = RunLog(out, out / PROGRESS, it, env_steps, rc.resume, rc.loggers)
         write_run_config(out, configs)
+        log.start(configs)  # hyper-parameters at the start, not only at the end
         env = SwarmEnv(scenario, num_envs=cfg.num_envs)
     except BaseException:
         if new_folder:

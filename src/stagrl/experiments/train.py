@@ -302,6 +302,7 @@ def train(
     agents_range: tuple[int, int] | None = None,
     rate_range: tuple[float, float] | None = None,
     allow_empty_replay: bool = False,
+    loggers: tuple[str, ...] | None = None,
 ) -> dict[str, Any]:
     """Train ``algo`` with its registered trainer (PPO; MADDPG for ``"maddpg"``, whose
     config then goes in ``ppo_config``) until ``iterations`` iterations or ``minutes`` of
@@ -311,7 +312,9 @@ def train(
     ``agents_range`` / ``rate_range`` train a generalist: each iteration's N / lambda are
     drawn from them (evaluation stays on ``scenario``, or on the ``eval_cells``).
     ``allow_empty_replay`` (MADDPG): resume even when ``replay.pt`` is missing or belongs to
-    another iteration, with an empty replay buffer."""
+    another iteration, with an empty replay buffer. ``loggers``: where metrics go beside
+    ``progress.csv`` (:data:`~stagrl.experiments.run_log.LOGGERS`; default TensorBoard when
+    installed)."""
     from stagrl.experiments.trainers import trainer_for  # the registry imports this module
 
     rc = RunConfig(
@@ -319,7 +322,7 @@ def train(
         eval_every=eval_every, eval_episodes=eval_episodes, eval_seed=eval_seed,
         keep_best=keep_best, select_on=select_on, eval_cells=eval_cells,
         checkpoint_every_s=checkpoint_every_s,
-        agents_range=agents_range, rate_range=rate_range,
+        agents_range=agents_range, rate_range=rate_range, loggers=loggers,
     )  # fmt: skip
     cls = trainer_for(algo)
     if allow_empty_replay and cls.trainer != "maddpg":
