@@ -170,10 +170,11 @@ def test_paper_data_maps_every_ablation() -> None:
 # ---------------------------------------------------------------------- sharding and Ray
 @needs_ckpt
 def test_cells_do_not_depend_on_shard_size(tmp_path: Path) -> None:
-    kw = {"episodes": 3, "policies": ["hungarian"], "log": _quiet}
-    rp.reproduce(["table2", "table4"], tmp_path / "a", shard_size=3, **kw)
-    rp.reproduce(["table2", "table4"], tmp_path / "b", shard_size=1, **kw)
-    for table in ("table2", "table4"):
+    # a heuristic and the recurrent learner (its GRU state starts afresh in each shard)
+    kw = {"episodes": 3, "policies": ["hungarian", "stagrl"], "log": _quiet}
+    rp.reproduce(["table2"], tmp_path / "a", shard_size=3, **kw)
+    rp.reproduce(["table2"], tmp_path / "b", shard_size=1, **kw)
+    for table in ("table2",):
         a, b = _per_episode(tmp_path / "a", table), _per_episode(tmp_path / "b", table)
         assert a and a == b
 
@@ -181,14 +182,14 @@ def test_cells_do_not_depend_on_shard_size(tmp_path: Path) -> None:
 @needs_ckpt
 def test_ray_matches_local(tmp_path: Path) -> None:
     ray = pytest.importorskip("ray")
-    kw = {"episodes": 3, "shard_size": 2, "policies": ["greedy"], "log": _quiet}
-    rp.reproduce(["table2", "table4"], tmp_path / "local", **kw)
+    kw = {"episodes": 3, "shard_size": 2, "policies": ["greedy", "stagrl"], "log": _quiet}
+    rp.reproduce(["table2"], tmp_path / "local", **kw)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    try:
-        rp.reproduce(["table2", "table4"], tmp_path / "ray", ray_address="auto", **kw)
+    try:  # the checkpoint travels to the workers by value (cells.run_shard's blob)
+        rp.reproduce(["table2"], tmp_path / "ray", ray_address="auto", **kw)
     finally:
         ray.shutdown()
-    for table in ("table2", "table4"):
+    for table in ("table2",):
         local = _per_episode(tmp_path / "local", table)
         assert local and _per_episode(tmp_path / "ray", table) == local
         assert _numbers(tmp_path / "ray" / f"{table}.csv") == _numbers(
