@@ -15,6 +15,7 @@
     stagrl sweep train --seeds S ... --out DIR [--workers W] [--ray ADDRESS] -- TRAIN_ARGS
     stagrl reproduce table2|table3|table4|fig1|fig2|all [--episodes K] [--quick]
                      [--ray ADDRESS|auto] [--out DIR] [--workers W] [--checkpoint PATH]
+    stagrl report [--from DIR] [--data PATH] [--page PATH] [--check]
     stagrl benchmarl --out DIR [--algorithm NAME] [--loggers NAME ...] [--preset NAME]
                      [--agents N] [--rate L] [--horizon T] [--frames F] [--num-envs E]
                      [--eval-episodes K] [--seed S] [--experiment KEY=VALUE ...]
@@ -45,6 +46,7 @@ from stagrl.cli import (
     evaluate,
     plot,
     render,
+    report,
     reproduce,
     sweep,
     train,
@@ -70,6 +72,7 @@ COMMANDS: dict[str, ModuleType] = {
     "train": train,
     "sweep": sweep,
     "reproduce": reproduce,
+    "report": report,
     "benchmarl": benchmarl,
     "zoo": zoo,
 }

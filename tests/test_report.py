@@ -1,0 +1,116 @@
+"""`stagrl report`: docs/results.md is what the stored cells give, byte for byte; cells
+are stored exactly (TCR and completed/arrived recomputed from counts); missing cells are
+listed, never filled in; bad input is one line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stagrl.cli import main
+from stagrl.config import ScenarioConfig
+from stagrl.env.metrics import mean_ci
+from stagrl.experiments.evaluate import EVAL_SEED
+from stagrl.experiments.report import DEFAULT_DATA, DEFAULT_PAGE, load_data
+from stagrl.experiments.report_page import render
+from stagrl.experiments.sweep.plan import TABLE_ROWS
+from stagrl.policies.learned import repo_root
+
+ROOT = repo_root()
+QUICK = Path(__file__).parent / "data" / "reproduce_quick_cells.json"
+
+
+def test_the_page_is_current() -> None:
+    data = load_data(ROOT / DEFAULT_DATA)
+    page = ROOT / DEFAULT_PAGE
+    text = render(data, page.parent / "studies", page.parent / "figures")
+    assert text == page.read_text("utf-8"), "docs/results.md is stale: run `stagrl report`"
+    lines = text.splitlines()
+    assert len(lines) <= 200
+    head = "\n".join(lines[:30])  # the answer and the leaderboard come first
+    assert "**The answer at N = 30, λ = 0.6.**" in head and "| # | allocator |" in head
+    assert "Reproduce: `stagrl" in head
+
+
+def _write_cell(out: Path, table: str, key: str, policy: str, n: int, rate: float) -> dict:
+    per = json.loads(QUICK.read_text("utf-8"))[f"{table}/{key}"]
+    cfg = ScenarioConfig(num_agents=n, arrival_rate=rate).to_dict()
+    spec = {"policy": policy, "config": cfg, "seed": EVAL_SEED, "episodes": len(per["tcr"]),
+            "options": {}, "checkpoint_sha256": None}  # fmt: skip
+    path = out / table / "cells" / f"{key}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"spec": spec, "key": key, "created_utc": "2026-12-22T10:00:00+00:00",
+               "per_episode": per}  # fmt: skip
+    path.write_text(json.dumps(payload))
+    return per
+
+
+@pytest.fixture
+def results(tmp_path: Path) -> Path:
+    out = tmp_path / "results"
+    for policy in ("greedy", "cbba", "hungarian", "hungarian-dl"):
+        _write_cell(out, "table2", f"{policy}-n30-l0.6", policy, 30, 0.6)
+    _write_cell(out, "table3", "greedy-n20-l0.8", "greedy", 20, 0.8)
+    (out / "manifest.json").write_text(
+        json.dumps({"artefacts": {"table2": {"run": "stagrl reproduce table2 --quick"}}})
+    )
+    return out
+
+
+def test_report_from_cells(results: Path, tmp_path: Path, capsys) -> None:
+    data, page = tmp_path / "cells.jsonl", tmp_path / "docs" / "results.md"
+    args = ["report", "--data", str(data), "--page", str(page)]
+    assert main([*args, "--from", str(results)]) == 0
+    stored = load_data(data)
+    assert len(stored["cells"]) == 5 and set(stored["tables"]) == {"table2", "table3"}
+    ref = json.loads(QUICK.read_text("utf-8"))
+    for c in stored["cells"]:  # counts give the per-episode ratios bit for bit
+        assert c.per_episode is None
+        per = ref[f"{c.table}/{c.key}"]
+        assert np.array_equal(c.metric("tcr"), np.array(per["tcr"]), equal_nan=True)
+        done, arrived = np.array(per["completed"]), np.array(per["arrived"])
+        assert np.array_equal(c.metric("completion_rate"), 100.0 * done / arrived)
+    text = page.read_text("utf-8")
+    # the leaderboard: cbba is the best decentralised rule here, greedy paired against it
+    g, cb = (np.array(ref[f"table2/{p}-n30-l0.6"]["tcr"]) for p in ("greedy", "cbba"))
+    mean, half, _ = mean_ci(g - cb)
+    row = next(x for x in text.splitlines() if x.startswith("| ") and "| `greedy` |" in x)
+    assert f"{mean:+.1f} ± {half:.2f}" in row and "`cbba`" in row
+    assert "Command: `stagrl reproduce table2 --quick`" in text
+    assert "Command: `not recorded" in text  # table3: no manifest entry
+    rows = len(TABLE_ROWS)
+    assert f"Missing (planned, not in the data): {4 * rows - 4} of {4 * rows} cells" in text
+    assert f"{5 * rows - 1} of {5 * rows} cells" in text  # table3: one cell of 5 x rows
+    assert "No cell of this table in the data yet." in text  # table4
+    assert text.count("missing") > 10 and "nan" not in text.lower()
+    # the page from the stored cells alone is the same; --check agrees, then sees an edit
+    assert main(args) == 0 and page.read_text("utf-8") == text
+    assert main([*args, "--check"]) == 0
+    page.write_text(text + "edited\n")
+    assert main([*args, "--check"]) == 1
+    # a second --from with table3 only keeps table2's cells
+    (results / "table2").rename(tmp_path / "t2")
+    assert main([*args, "--from", str(results)]) == 0
+    assert len(load_data(data)["cells"]) == 5
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--from", "NOPE"], "no such folder"),
+        (["--from", "."], "holds no <table>/cells"),
+        (["--data", "NOPE.jsonl"], "no such file"),
+        (["--data", "pyproject.toml"], "not a `stagrl report` data file"),
+        (["--check", "--from", "."], "takes no --from"),
+    ],
+)
+def test_bad_input_is_one_line(extra, message, tmp_path: Path, capsys) -> None:
+    extra = [str(tmp_path / x) if x.startswith("NOPE") else x for x in extra]
+    extra = [str(ROOT / x) if x == "pyproject.toml" else x for x in extra]
+    rc = main(["report", "--page", str(tmp_path / "r.md"), *extra])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and len(err.strip().splitlines()) == 1
