@@ -1,9 +1,10 @@
 """The online-allocator ladder and the share of the online -> clairvoyant gap each closes:
-markdown tables on stdout, or (``--write``) docs/results.md's availability block.
+markdown tables on stdout, or (``--write``) the availability block of
+docs/studies/04-availability.md.
 
     stagrl --threads 1 reproduce table2 --policy ... --out results/availability
     python scripts/ladder.py results/availability      # markdown on stdout
-    python scripts/ladder.py results/availability --write   # into docs/results.md's block
+    python scripts/ladder.py results/availability --write   # into the study's block
 
 Prints four tables: TCR (mean ± 95 % CI) per allocator and cell; the share of the
 ``hungarian-dl`` -> clairvoyant gap each allocator closes; each cell's wall time (s, the
@@ -12,9 +13,10 @@ sum of its shards' own wall times, as `stagrl reproduce` records it); TCR, ART a
 
 Reads every cell of ``table2`` and ``table3`` under the results folder (per-episode
 metrics, as `stagrl reproduce` writes them). The clairvoyant reference is taken from the
-folder when it has that cell, else from the committed Table 2/3 block of docs/results.md
-(``stagrl reproduce all --offline-episodes 50``: its first 50 episodes; none when that
-block is not there). ``--docs DIR`` reads and writes DIR/results.md instead. The gap is
+folder when it has that cell, else from the Table 2/3 block of 2026-12-16 in
+docs/studies/03-reproduction-2026-12.md (``stagrl reproduce all --offline-episodes 50``:
+its first 50 episodes; none when that block is not there). ``--docs DIR`` reads and writes
+DIR/studies/ instead. The gap is
 measured on the episodes every allocator of the cell ran (the first K, K = the capped
 planners' count), so all shares compare the same episodes:
 ``closed = (TCR_X - TCR_hungarian-dl) / (TCR_clairvoyant - TCR_hungarian-dl)``.
@@ -42,6 +44,9 @@ LADDER = (
     "clairvoyant",
 )
 BASE = "hungarian-dl"
+# the pages under docs/: the reproduced tables read, and the one whose block --write rewrites
+REPRODUCED = "studies/03-reproduction-2026-12.md"
+STUDY = "studies/04-availability.md"
 
 
 def _cells(results: Path, table: str) -> dict[tuple[str, int, float], dict]:
@@ -57,9 +62,9 @@ def _cells(results: Path, table: str) -> dict[tuple[str, int, float], dict]:
 
 
 def _committed_clairvoyant(docs: Path) -> dict[tuple[int, float], tuple[float, int]]:
-    """TCR of the clairvoyant rows of docs/results.md's generated Tables 2 and 3 (none when
-    the page or its reproduced block is not there)."""
-    path = docs / "results.md"
+    """TCR of the clairvoyant rows of the reproduced Tables 2 and 3 in :data:`REPRODUCED`
+    (none when the page or its reproduced block is not there)."""
+    path = docs / REPRODUCED
     text = path.read_text() if path.is_file() else ""
     block = text.partition("<!-- reproduce:begin -->")[2].partition("<!-- reproduce:end -->")[0]
     t2, _, t3 = block.partition("## Table 3")
@@ -186,7 +191,7 @@ BEGIN, END = "<!-- availability:begin -->", "<!-- availability:end -->"
 
 
 def write_block(results: Path, docs: Path = DOCS) -> Path:
-    """Rewrite docs/results.md between the availability markers: the folder's Table 2 and
+    """Rewrite :data:`STUDY` between the availability markers: the folder's Table 2 and
     Table 3 (verbatim, headings demoted two levels) and the three ladder tables."""
     parts = [BEGIN, ""]
     for name in ("table2", "table3"):
@@ -199,14 +204,13 @@ def write_block(results: Path, docs: Path = DOCS) -> Path:
         "",
         END,
     ]
-    path = docs / "results.md"
-    return rewrite_block(path, BEGIN, END, parts)
+    return rewrite_block(docs / STUDY, BEGIN, END, parts)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = parser(__file__, __doc__)
     p.add_argument("results", type=Path, nargs="?", default=Path("results"))
-    p.add_argument("--write", action="store_true", help="rewrite docs/results.md's block")
+    p.add_argument("--write", action="store_true", help=f"rewrite docs/{STUDY}'s block")
     p.add_argument("--docs", type=Path, default=DOCS, help="the docs folder (default docs/)")
     args = p.parse_args(argv)
     if args.write:

@@ -77,7 +77,7 @@ def ckpts(tmp_path_factory) -> dict[str, Path]:
 
 def test_every_script_has_a_smoke_test():
     scripts = sorted(p.stem for p in SCRIPTS.glob("*.py") if not p.stem.startswith("_"))
-    assert len(scripts) >= 13
+    assert len(scripts) >= 12
     missing = [s for s in scripts if f"test_{s}" not in globals()]
     assert missing == []
     index = (SCRIPTS / "README.md").read_text()
@@ -218,37 +218,17 @@ def test_ladder(tmp_path, capsys):
     (results / "table2.md").write_text("# Table 2\n\n| a | b |\n| --- | --- |\n| 1 | 2 |\n")
     (results / "table3.md").write_text("# Table 3\n")
     page = "intro\n<!-- availability:begin -->\nold\n<!-- availability:end -->\nafter\n"
-    (docs / "results.md").write_text(page)
+    study = docs / script.STUDY
+    study.parent.mkdir(parents=True)
+    study.write_text(page)
     script.main([str(results), "--write", "--docs", str(docs)])
-    text = (docs / "results.md").read_text()
+    text = study.read_text()
     assert text.startswith("intro\n<!-- availability:begin -->\n\n### Table 2\n")
     assert text.endswith("<!-- availability:end -->\nafter\n") and "old" not in text
     assert "| 30 | 0.6 | 2 | 71.0 | 81.0 | 10.0 | -100 % |" in text
     # an empty folder: one line, exit 2
     assert script.run(script.main, [str(tmp_path / "none")]) == 2
     assert "holds no table2/cells" in capsys.readouterr().err
-
-
-def test_make_results(tmp_path, capsys):
-    results, docs = tmp_path / "results", tmp_path / "docs"
-    results.mkdir()
-    (docs / "figures").mkdir(parents=True)
-    (results / "manifest.json").write_text(json.dumps({"stagrl_version": "9.9"}))
-    for name in ("table2", "table3", "table4"):
-        (results / f"{name}.md").write_text(f"# {name}\n\n## sub\nrow of {name}\n")
-    for name in ("fig1", "fig1-seeds", "fig2"):
-        (results / f"{name}.png").write_bytes(name.encode())
-    (docs / "results.md").write_text(
-        "top\n<!-- reproduce:begin -->\nstale\n<!-- reproduce:end -->\nbottom\n"
-    )
-    load("make_results").main([str(results), "--docs", str(docs)])
-    assert capsys.readouterr().out.strip() == f"wrote {docs / 'results.md'}"
-    text = (docs / "results.md").read_text()
-    assert text.startswith("top\n<!-- reproduce:begin -->\n\n## table2\n\n### sub\nrow of table2")
-    assert text.endswith("<!-- reproduce:end -->\nbottom\n") and "stale" not in text
-    assert "stagrl 9.9" in text
-    for name in ("fig1", "fig1-seeds", "fig2"):
-        assert (docs / "figures" / f"{name}.png").read_bytes() == name.encode()
 
 
 def test_paired_diff(tmp_path, capsys):
