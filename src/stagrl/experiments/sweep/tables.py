@@ -162,7 +162,7 @@ def _offline_note(rows: Iterable[Row], episodes: int) -> list[str]:
     short = {r.label: r.cell.episodes for r in rows if r.cell and r.cell.episodes < episodes}
     return [
         f"{label}: OR-Tools planner, first {n} episodes of each cell only "
-        "(`--offline-episodes`; docs/results.md)."
+        "(`--offline-episodes`; docs/studies/14-paper-differences.md)."
         for label, n in short.items()
     ]
 
@@ -186,7 +186,7 @@ def _footer() -> list[str]:
         "",
         "ART: arrival -> service start; latency: arrival -> completion; our ACR is per "
         "agent-step and the paper's ACR corresponds to our conflict steps (see "
-        "docs/results.md, *Where we differ from the paper*).",
+        "docs/studies/14-paper-differences.md, *Where we differ from the paper*).",
     ]
 
 
