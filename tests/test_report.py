@@ -114,3 +114,18 @@ def test_bad_input_is_one_line(extra, message, tmp_path: Path, capsys) -> None:
     rc = main(["report", "--page", str(tmp_path / "r.md"), *extra])
     err = capsys.readouterr().err
     assert rc == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_one_line_per_study(tmp_path: Path) -> None:
+    from stagrl.experiments.report_page import studies
+
+    (tmp_path / "03-x.md").write_text(
+        "# 03 — X\n\n**Question.** Q?\n\n**Answer.** It is 81.5, by eq. 3 and\nnot more. "
+        "Second sentence.\n\nRest.\n"
+    )
+    (tmp_path / "04-y.md").write_text("# Y\n\nNo answer here.\n")
+    (tmp_path / "notes.md").write_text("# not a study\n")
+    assert studies(tmp_path) == [
+        "- [03 — X](studies/03-x.md): It is 81.5, by eq. 3 and not more.",
+        "- [Y](studies/04-y.md)",
+    ]

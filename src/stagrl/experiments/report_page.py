@@ -411,9 +411,11 @@ def studies(folder: Path) -> list[str]:
     for path in sorted(folder.glob("[0-9][0-9]-*.md")):
         lines = path.read_text("utf-8").splitlines()
         title = lines[0].lstrip("# ").strip() if lines else path.stem
-        text = " ".join(lines)
-        found = re.search(r"\*\*Answer\.\*\*\s*(.+?[.!?])(?=\s|$)", text)
-        tail = f": {found.group(1)}" if found else ""
+        text = "\n".join(lines)
+        para = re.search(r"^\*\*Answer\.\*\*\s*(.+?)(?:\n\s*\n|\Z)", text, re.M | re.S)
+        # its first sentence: up to a full stop before a capital letter or the end
+        first = para and re.match(r"(.+?[.!?])(?=\s+[A-Z]|\s*\Z)", " ".join(para[1].split()))
+        tail = f": {first[1]}" if first else ""
         out.append(f"- [{title}](studies/{path.name}){tail}")
     return out
 
