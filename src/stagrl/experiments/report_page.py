@@ -41,6 +41,7 @@ PRIMARY = (30, 0.6)  # the paper's primary cell: Table 2, N = 30, lambda = 0.6
 CEILING = "ceiling"  # an offline plan that knows the future (Policy.offline)
 WIDTH = 96  # wrap of the page's paragraphs
 FIGURES = ("fig1.png", "fig1-seeds.png", "fig2.png")
+PAPER_EPISODES = 500  # per cell, as in the paper (reproduce.DEFAULT_EPISODES)
 
 
 def _pm(mean: float | None, half: float | None, sign: bool = False) -> str:
@@ -153,10 +154,13 @@ def answer(cells: Sequence[CellData], meta: Mapping[str, Any]) -> list[str]:
         parts.append(f"The paper's STA-GRL: {paper:.1f} (ours, `stagrl`: {_mean(sta):.1f}).")
     command = meta.get("table2", {}).get("command") or "stagrl reproduce table2"
     parts.append(
-        f"Reproduce: `{command}`, then `stagrl report --from results` (this page, from "
-        "`docs/data/cells.jsonl`)."
+        f"Reproduce: `{command}`, then `stagrl report --from OUT` (OUT: its `--out`, "
+        "default results/) for this page."
     )
-    return _wrap("**The answer at N = 30, λ = 0.6.** " + " ".join(parts))
+    head = "**The answer at N = 30, λ = 0.6.** "
+    if (k := _usual(cells)) < PAPER_EPISODES:
+        head += f"From {k} episodes per cell (the paper's cells have {PAPER_EPISODES}): "
+    return _wrap(head + " ".join(parts))
 
 
 def _by(cells: Iterable[CellData], policy: str) -> CellData:
@@ -239,12 +243,9 @@ def _tcr(c: CellData, paper: Mapping[str, float]) -> str:
     return _with_paper(_pm(*c.summary["tcr"][:2]), paper.get("tcr"))
 
 
-def _completion(c: CellData, _paper: Mapping[str, float]) -> str:
-    return _pm(*c.summary["completion_rate"][:2])
-
-
-def _art_acr(c: CellData, paper: Mapping[str, float]) -> str:
-    text = f"{_pm(c.summary['art'][0], None)} / {_pm(c.summary['acr'][0], None)}"
+def _completion_art_acr(c: CellData, paper: Mapping[str, float]) -> str:
+    text = f"{_pm(*c.summary['completion_rate'][:2])} · {_pm(c.summary['art'][0], None)} / "
+    text += _pm(c.summary["acr"][0], None)
     if "art" in paper:
         text += f" ({paper['art']:.1f} / {paper['acr']:.1f})"
     return text
@@ -321,8 +322,11 @@ def table2(data: Mapping[str, Any]) -> list[str]:
     out = ["## Table 2: N = 30, λ = 0.4 … 1.0", "", *_table_head("table2", cells, data["tables"])]
     for title, fmt in (
         ("TCR (%), the paper's in parentheses", _tcr),
-        ("completed/arrived (%)", _completion),
-        ("ART (s) / ACR (%), means, the paper's in parentheses", _art_acr),
+        (
+            "completed/arrived (%) · ART (s) / ACR (%) (means), the paper's ART / ACR in "
+            "parentheses",
+            _completion_art_acr,
+        ),
     ):
         out += [f"{title}:", "", *_md_table(head, _grid(by_key, "table2", names, fmt, None)), ""]
     out += _grid_missing(by_key, "table2")
