@@ -1,5 +1,5 @@
 """CPU time of one decision-engine update with and without the eq. 24 cache, printed on
-stdout (docs/performance.md, *the propagation cache*).
+stdout (docs/studies/15-performance-history.md, *the propagation cache*).
 
     python scripts/propagation_cache.py [E]      # E envs in the rollout (default 64)
 
