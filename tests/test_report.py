@@ -35,9 +35,11 @@ def test_the_page_is_current() -> None:
     assert "Reproduce: `stagrl" in head
 
 
-def _write_cell(out: Path, table: str, key: str, policy: str, n: int, rate: float) -> dict:
+def _write_cell(
+    out: Path, table: str, key: str, policy: str, n: int, rate: float, **changes
+) -> dict:
     per = json.loads(QUICK.read_text("utf-8"))[f"{table}/{key}"]
-    cfg = ScenarioConfig(num_agents=n, arrival_rate=rate).to_dict()
+    cfg = ScenarioConfig(num_agents=n, arrival_rate=rate, **changes).to_dict()
     spec = {"policy": policy, "config": cfg, "seed": EVAL_SEED, "episodes": len(per["tcr"]),
             "options": {}, "checkpoint_sha256": None}  # fmt: skip
     path = out / table / "cells" / f"{key}.json"
@@ -53,7 +55,7 @@ def results(tmp_path: Path) -> Path:
     out = tmp_path / "results"
     for policy in ("greedy", "cbba", "hungarian", "hungarian-dl"):
         _write_cell(out, "table2", f"{policy}-n30-l0.6", policy, 30, 0.6)
-    _write_cell(out, "table3", "greedy-n20-l0.8", "greedy", 20, 0.8)
+    _write_cell(out, "table3", "greedy-n20-l0.8", "greedy", 20, 0.8, obs_radius=600.0)
     (out / "manifest.json").write_text(
         json.dumps({"artefacts": {"table2": {"run": "stagrl reproduce table2 --quick"}}})
     )
@@ -81,6 +83,8 @@ def test_report_from_cells(results: Path, tmp_path: Path, capsys) -> None:
     assert f"{mean:+.1f} ± {half:.2f}" in row and "`cbba`" in row
     assert "Command: `stagrl reproduce table2 --quick`" in text
     assert "Command: `not recorded" in text  # table3: no manifest entry
+    flat = " ".join(text.split())
+    assert "Cells off the paper's scenario: `greedy-n20-l0.8` (obs_radius=600.0)." in flat
     rows = len(TABLE_ROWS)
     assert f"Missing (planned, not in the data): {4 * rows - 4} of {4 * rows} cells" in text
     assert f"{5 * rows - 1} of {5 * rows} cells" in text  # table3: one cell of 5 x rows

@@ -32,9 +32,7 @@ import numpy as np
 from stagrl.config import ScenarioConfig
 from stagrl.env.metrics import mean_ci
 from stagrl.experiments.evaluate import TABLE_METRICS
-from stagrl.experiments.sweep.plan import (
-    TABLES,
-)
+from stagrl.experiments.sweep.plan import _OBSERVATION_ONLY, TABLES
 from stagrl.utils import atomic_write
 
 FORMAT = "stagrl-report-cells/1"
@@ -42,7 +40,6 @@ DEFAULT_DATA = Path("docs/data/cells.jsonl")
 DEFAULT_PAGE = Path("docs/results.md")
 COUNTS = ("completed", "expired", "arrived")
 METRICS = tuple(key for key, _ in TABLE_METRICS)
-_OBSERVATION_ONLY = ("service_intent", "relay_hops", "relay_claims")
 
 
 # ---------------------------------------------------------------------- the stored cells

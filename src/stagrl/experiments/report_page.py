@@ -300,6 +300,10 @@ def _table_head(table: str, cells: Sequence[CellData], meta: Mapping[str, Any]) 
         f"{', '.join(map(str, seeds))} unless the row says [K ep.] (the OR-Tools planners: "
         "the first K), mean ± 95 % Student-t CI."
     )
+    changed = [f"`{c.key}` ({', '.join(f'{k}={v}' for k, v in c.scenario_changes.items())})"
+               for c in cells if c.scenario_changes]  # fmt: skip
+    if changed:  # a cell off the paper's scenario: no paper number applies to it
+        text += " Cells off the paper's scenario: " + ", ".join(changed) + "."
     return [*_wrap(text), ""]
 
 
