@@ -133,3 +133,20 @@ def test_one_line_per_study(tmp_path: Path) -> None:
         "- [03 — X](studies/03-x.md): It is 81.5, by eq. 3 and not more.",
         "- [Y](studies/04-y.md)",
     ]
+
+
+def test_stored_values_kept_where_counts_do_not_give_them(tmp_path: Path) -> None:
+    from stagrl.experiments.report import cell_from_file, write_data
+
+    per = _write_cell(tmp_path, "table2", "greedy-n30-l0.6", "greedy", 30, 0.6)
+    path = tmp_path / "table2" / "cells" / "greedy-n30-l0.6.json"
+    payload = json.loads(path.read_text())
+    payload["per_episode"]["tcr"] = [*per["tcr"][:-1], None]  # not what the counts give
+    path.write_text(json.dumps(payload))
+    cell = cell_from_file("table2", path)
+    assert cell.per_episode == {"tcr": [*per["tcr"][:-1], None]}
+    write_data({"tables": {}, "cells": [cell]}, tmp_path / "d.jsonl")
+    back = load_data(tmp_path / "d.jsonl")["cells"][0]
+    got = back.metric("tcr")
+    assert np.array_equal(got[:-1], per["tcr"][:-1]) and np.isnan(got[-1])
+    assert back == cell
