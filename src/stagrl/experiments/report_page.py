@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import re
 import textwrap
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -163,10 +163,6 @@ def answer(cells: Sequence[CellData], meta: Mapping[str, Any]) -> list[str]:
     return _wrap(head + " ".join(parts))
 
 
-def _by(cells: Iterable[CellData], policy: str) -> CellData:
-    return next(c for c in cells if c.policy == policy)
-
-
 def _cfg(c: CellData) -> ScenarioConfig:
     return ScenarioConfig(num_agents=c.num_agents, arrival_rate=c.arrival_rate)
 
@@ -218,7 +214,7 @@ def _usual(cells: Sequence[CellData]) -> int:
 
 
 def _grid(
-    cells: Mapping[str, CellData], table: str, names: Sequence[str], fmt: Any, column: Any
+    cells: Mapping[str, CellData], table: str, names: Sequence[str], fmt: Any
 ) -> list[list[str]]:
     """One line per allocator: ``fmt(cell, paper)`` per scenario, "missing" where the
     cell is not in the data (planned rows) or "—" (other rows)."""
@@ -332,7 +328,7 @@ def table2(data: Mapping[str, Any]) -> list[str]:
             _completion_art_acr,
         ),
     ):
-        out += [f"{title}:", "", *_md_table(head, _grid(by_key, "table2", names, fmt, None)), ""]
+        out += [f"{title}:", "", *_md_table(head, _grid(by_key, "table2", names, fmt)), ""]
     out += _grid_missing(by_key, "table2")
     return out + _learned_note(cells)
 
@@ -344,7 +340,7 @@ def table3(data: Mapping[str, Any]) -> list[str]:
     head = ["allocator", *(f"N = {n}" for n, _ in GRIDS["table3"])]
     out = ["## Table 3: TCR (%), λ = 0.8, the paper's in parentheses", ""]
     out += _table_head("table3", cells, data["tables"])
-    out += [*_md_table(head, _grid(by_key, "table3", names, _tcr, None)), ""]
+    out += [*_md_table(head, _grid(by_key, "table3", names, _tcr)), ""]
     return out + _grid_missing(by_key, "table3")
 
 
