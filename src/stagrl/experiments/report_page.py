@@ -133,8 +133,10 @@ def answer(cells: Sequence[CellData], meta: Mapping[str, Any]) -> list[str]:
     ranked = sorted(cells, key=lambda c: -_mean(c))
     online = [c for c in ranked if _kind(c.policy) != CEILING]
     if not online:
-        return ["No cell of Table 2 at N = 30, λ = 0.6 in the data yet (`stagrl reproduce "
-                "table2`, then `stagrl report --from results`)."]  # fmt: skip
+        return _wrap(
+            "No cell of Table 2 at N = 30, λ = 0.6 in the data yet (`stagrl reproduce table2`, "
+            "then `stagrl report --from results`)."
+        )
     best = online[0]
     parts = [_sentence(best, ranked, "The best online allocator is")]
     other = [c for c in online if _class(c.policy) != _class(best.policy)]
