@@ -150,3 +150,10 @@ def test_stored_values_kept_where_counts_do_not_give_them(tmp_path: Path) -> Non
     got = back.metric("tcr")
     assert np.array_equal(got[:-1], per["tcr"][:-1]) and np.isnan(got[-1])
     assert back == cell
+
+
+def test_no_cells_is_a_page_of_missing_cells() -> None:
+    text = render({"tables": {}, "cells": []})
+    assert "No cell of Table 2 at N = 30, λ = 0.6 in the data yet" in " ".join(text.split())
+    assert text.count("No cell of this table in the data yet.") == 3
+    assert not [x for x in text.splitlines() if x.startswith("|") and "±" in x]  # none filled in
