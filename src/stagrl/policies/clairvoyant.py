@@ -8,34 +8,10 @@ problem with time windows (VRPTW) solved by Google OR-Tools' routing solver, the
 the plan in the simulator with the normal controller, so its TCR / ART / ACR come from the
 same metrics code as every other allocator.
 
-The model (:func:`plan_tasks`), in integer control steps (``dt``):
-
-- one vehicle per agent, starting at its start position at time 0; open routes (every
-  vehicle ends at one dummy node reached from anywhere at zero cost and zero time);
-- a time dimension with waiting allowed; node j's cumul is its service start, in the
-  window ``[arrival_j + dt, min(floor(deadline_j), T)]`` (the env starts service at the
-  step after the task appears at the earliest, at or before its deadline, within the
-  horizon); transit ``i -> j`` = ``ceil(tau_req_i)`` (the env's completion rule) +
-  travel time;
-- travel time :func:`min_travel_steps`: ``(d - r) / v_max + v_max / (2 a_max)`` (cruise
-  plus the acceleration ramp from rest; ``sqrt(2 (d - r) / a_max)`` for hops too short to
-  reach ``v_max``; ``r`` = arrival radius), rounded up to whole steps. It is a lower bound
-  on what the arrive controller of eq. 4-5 achieves (the controller also brakes), so the
-  plan is optimistic: measured, the controller needs 0 or 1 step more per hop (the
-  *kinematic slack*, docs/paper-notes.md);
-- arc cost: distance in metres; each task has a drop penalty larger than any route set's
-  total distance, so the solver maximises the number of served tasks first and minimises
-  distance second. Tasks that could neither complete within the horizon nor expire in it
-  (their deadline is past the horizon) cannot change TCR and are left out.
-
-Search: a first solution (``first_solution``, default parallel cheapest insertion), then
-local search (``metaheuristic``): by default greedy descent, which stops by itself at a
-local optimum (deterministic: the same plan on any machine and any worker count); or
-guided local search, which escapes local optima and needs ``solution_limit`` (solutions
-found; deterministic) to stop. ``time_limit`` seconds per episode is a wall-clock cap on
-either: when it binds the plan depends on the machine's speed, and
-:attr:`Plan.hit_time_limit` records it. This is a strong plan found by local search with
-optimistic travel, not a proven optimum.
+The model (a VRPTW in integer control steps), its OR-Tools search and the travel model live
+in :mod:`stagrl.policies.vrptw` (its docstring states them); this module re-exports their
+names (``PlanOptions``, ``Plan``, ``plan_tasks``, ``plan_episode``, ``schedule``,
+``feasible_routes``, ``min_travel_time``, ``min_travel_steps``, ``service_steps``).
 
 Execution (:meth:`ClairvoyantPolicy.act`, ``mode = "global"``): each agent walks its route.
 Its next task, once it has appeared, is its target (a column of ``obs["global_tasks"]``);
@@ -49,11 +25,8 @@ not modelled (with ``ground_when_empty`` an agent that runs dry drops out of its
 
 from __future__ import annotations
 
-import math
 import os
-import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -62,365 +35,38 @@ from stagrl.config import ScenarioConfig
 from stagrl.env.swarm_env import KEEP, RELEASE
 from stagrl.env.tasks import sample_episode
 from stagrl.policies.base import Policy
-
-METAHEURISTICS = ("GREEDY_DESCENT", "GUIDED_LOCAL_SEARCH")
-FIRST_SOLUTIONS = (
-    "PARALLEL_CHEAPEST_INSERTION",
-    "LOCAL_CHEAPEST_INSERTION",
-    "PATH_CHEAPEST_ARC",
-    "SAVINGS",
-    "AUTOMATIC",
+from stagrl.policies.vrptw import (  # noqa: F401 (_EPS: re-exported)
+    _EPS,
+    FIRST_SOLUTIONS,
+    METAHEURISTICS,
+    Plan,
+    PlanOptions,
+    _check_positive,
+    feasible_routes,
+    min_travel_steps,
+    min_travel_time,
+    plan_episode,
+    plan_tasks,
+    schedule,
+    service_steps,
 )
-_EPS = 1e-6
 
-
-def _check_positive(name: str, value, integer: bool) -> None:
-    kinds = (int,) if integer else (int, float)
-    ok = not isinstance(value, bool) and isinstance(value, kinds)
-    if not ok or not math.isfinite(value) or not value > 0:
-        kind = "integer" if integer else "number"
-        raise ValueError(f"{name} must be a positive {kind}, got {value!r}")
-
-
-@dataclass(frozen=True)
-class PlanOptions:
-    """Search options of :func:`plan_tasks` (validated here, one-line ``ValueError``)."""
-
-    time_limit: float = 5.0  # s per episode: wall-clock cap on the search
-    solution_limit: int | None = None  # stop after this many solutions (None: no limit)
-    first_solution: str = "PARALLEL_CHEAPEST_INSERTION"
-    metaheuristic: str = "GREEDY_DESCENT"
-    hop_margin: int = 0  # steps added to every hop of the travel model (ours; 0: the bound)
-    finish: bool = False  # ours: a service counts only if it ends within the horizon
-
-    def __post_init__(self) -> None:
-        _check_positive("time_limit", self.time_limit, integer=False)
-        ok = isinstance(self.hop_margin, int) and not isinstance(self.hop_margin, bool)
-        if not (ok and 0 <= self.hop_margin <= 100):
-            raise ValueError(f"hop_margin must be whole steps in [0, 100], got {self.hop_margin!r}")
-        if not isinstance(self.finish, bool):
-            raise ValueError(f"finish must be true or false, got {self.finish!r}")
-        if self.solution_limit is not None:
-            _check_positive("solution_limit", self.solution_limit, integer=True)
-        if self.metaheuristic not in METAHEURISTICS:
-            raise ValueError(
-                f"metaheuristic must be one of {', '.join(METAHEURISTICS)}, "
-                f"got {self.metaheuristic!r}"
-            )
-        if self.first_solution not in FIRST_SOLUTIONS:
-            raise ValueError(
-                f"first_solution must be one of {', '.join(FIRST_SOLUTIONS)}, "
-                f"got {self.first_solution!r}"
-            )
-
-
-@dataclass
-class Plan:
-    """One episode's offline plan. Times in seconds, task ids = env task slots."""
-
-    seed: int | None
-    routes: list[list[int]]  # per agent, the task ids it serves, in order
-    start: np.ndarray  # [M] planned service start (s); NaN for tasks not served
-    agent: np.ndarray  # [M] planned server (-1 none)
-    hops: np.ndarray  # [M] position of the task in its route (1 = first; 0 none)
-    completed: int  # planned tasks completed within the horizon
-    expired: int  # tasks the plan leaves to expire within the horizon
-    open: int  # neither (in service at the horizon, or deadline past it)
-    solve_seconds: float
-    hit_time_limit: bool
-    stats: dict = field(default_factory=dict)
-
-    @property
-    def predicted_tcr(self) -> float:
-        """TCR (%) the plan promises, by the env's metric rules (NaN if nothing resolved)."""
-        resolved = self.completed + self.expired
-        return 100.0 * self.completed / resolved if resolved else math.nan
-
-
-# ---------------------------------------------------------------------- travel model
-def min_travel_time(
-    dist: np.ndarray, v_max: float, a_max: float, arrival_radius: float
-) -> np.ndarray:
-    """Lower bound (s) on the time to get within ``arrival_radius`` of a point ``dist`` m
-    away, starting at rest, with ``|v| <= v_max`` and ``|u| <= a_max`` (eq. 4-5).
-
-    Cruise plus the acceleration ramp, with no braking (the env places an agent on its goal
-    once within the radius): ``x / v_max + v_max / (2 a_max)`` for ``x = d - r`` of at least
-    ``v_max^2 / (2 a_max)``, else ``sqrt(2 x / a_max)``. Optimistic: the arrive controller
-    also brakes, and eq. 4 integrates with the old velocity.
-    """
-    x = np.maximum(np.asarray(dist, dtype=np.float64) - arrival_radius, 0.0)
-    ramp = v_max * v_max / (2.0 * a_max)
-    return np.where(x >= ramp, x / v_max + v_max / (2.0 * a_max), np.sqrt(2.0 * x / a_max))
-
-
-def min_travel_steps(dist: np.ndarray, cfg: ScenarioConfig, margin: int = 0) -> np.ndarray:
-    """:func:`min_travel_time` in whole control steps, rounded up (still a lower bound:
-    the env's arrivals happen at whole steps), plus ``margin`` steps for every hop that
-    moves (beyond the arrival radius). ``int64``, same shape as ``dist``."""
-    t = min_travel_time(dist, cfg.v_max, cfg.a_max, cfg.arrival_radius) / cfg.dt
-    steps = np.ceil(t - _EPS).astype(np.int64)
-    if margin:
-        steps = steps + np.where(np.asarray(dist) > cfg.arrival_radius, margin, 0)
-    return steps
-
-
-def service_steps(service: np.ndarray, cfg: ScenarioConfig) -> np.ndarray:
-    """Steps an agent stays on site: the env completes a task at the first step with
-    ``time - start >= tau_req`` (to 1e-4 s)."""
-    return np.ceil((np.asarray(service, dtype=np.float64) - 1e-4) / cfg.dt - _EPS).astype(np.int64)
-
-
-# ---------------------------------------------------------------------- the VRPTW
-def plan_tasks(
-    home: np.ndarray,
-    pos: np.ndarray,
-    arrival: np.ndarray,
-    deadline: np.ndarray,
-    service: np.ndarray,
-    cfg: ScenarioConfig,
-    options: PlanOptions | None = None,
-    seed: int | None = None,
-    ready: np.ndarray | None = None,
-    initial: list[list[int]] | None = None,
-) -> Plan:
-    """Plan every agent's route for one episode's tasks (module docstring: the model).
-
-    ``home [N, 2]`` agents' start positions (m); ``pos [M, 2]``, ``arrival [M]``,
-    ``deadline [M]``, ``service [M]`` the tasks (m, s; ``arrival`` on the step grid, as the
-    env makes it). ``ready [N]`` (int steps, optional; the rolling planner's): the step at
-    which each agent leaves ``home``; without it every agent leaves at step 0 (the
-    clairvoyant plan, computed exactly as before). Returns the :class:`Plan`, its schedule
-    recomputed forward from the routes (each service starts as early as the windows and the
-    travel model allow).
-
-    ``initial`` (optional, ours): per agent the task ids of a first solution to start the
-    local search from (a warm start, e.g. an online allocator's executed routes; tasks the
-    model leaves out are dropped). When the solver rejects it the search starts cold;
-    ``Plan.stats["warm"]`` says which happened.
-    """
-    from ortools.constraint_solver import pywrapcp, routing_enums_pb2
-
-    options = options or PlanOptions()
-    home = np.asarray(home, dtype=np.float64).reshape(-1, 2)
-    pos = np.asarray(pos, dtype=np.float64).reshape(-1, 2)
-    arrival = np.asarray(arrival, dtype=np.float64).reshape(-1)
-    deadline = np.asarray(deadline, dtype=np.float64).reshape(-1)
-    service = np.asarray(service, dtype=np.float64).reshape(-1)
-    n, m = home.shape[0], pos.shape[0]
-    if not (arrival.shape == deadline.shape == service.shape == (m,)):
-        raise ValueError(
-            f"pos [M, 2], arrival, deadline, service [M] must agree, got {list(pos.shape)}, "
-            f"{list(arrival.shape)}, {list(deadline.shape)}, {list(service.shape)}"
-        )
-    horizon = cfg.horizon  # steps
-    first = np.rint(arrival / cfg.dt).astype(np.int64) + 1  # earliest start (steps)
-    last = np.minimum(np.floor(deadline / cfg.dt + _EPS).astype(np.int64), horizon)
-    stay = service_steps(service, cfg)  # [M]
-    if options.finish:  # only services that end by the horizon are worth planning
-        last = np.minimum(last, horizon - stay)
-    can_complete = first + stay <= horizon
-    can_expire = deadline < horizon * cfg.dt
-    keep = np.flatnonzero((can_complete | can_expire) & (first <= last))  # tasks modelled
-    k = keep.size
-
-    # nodes: 0..N-1 agents' starts, N..N+k-1 kept tasks, N+k the dummy end
-    pts = np.concatenate([home, pos[keep]])  # [N + k, 2]
-    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)  # [N + k, N + k] m
-    travel = min_travel_steps(dist, cfg, options.hop_margin)  # [N + k, N + k] steps
-    stay_node = np.concatenate([np.zeros(n, np.int64), stay[keep]])  # [N + k]
-    size = n + k + 1
-    transit = np.zeros((size, size), dtype=np.int64)
-    transit[: n + k, : n + k] = stay_node[:, None] + travel
-    cost = np.zeros((size, size), dtype=np.int64)
-    cost[: n + k, : n + k] = np.ceil(dist).astype(np.int64)
-    # a drop costs more than any set of arcs: serving one more task always pays
-    penalty = int(cost.max(initial=0)) * (n + k) + 1
-
-    manager = pywrapcp.RoutingIndexManager(size, n, list(range(n)), [size - 1] * n)
-    routing = pywrapcp.RoutingModel(manager)
-    cost_cb = routing.RegisterTransitMatrix(cost.tolist())
-    routing.SetArcCostEvaluatorOfAllVehicles(cost_cb)
-    time_cb = routing.RegisterTransitMatrix(transit.tolist())
-    routing.AddDimension(time_cb, horizon, horizon, ready is None, "time")
-    clock = routing.GetDimensionOrDie("time")
-    if ready is not None:  # each vehicle leaves its start at its own step (rolling plans)
-        ready = np.minimum(np.asarray(ready, dtype=np.int64).reshape(-1), horizon)
-        if ready.shape != (n,):
-            raise ValueError(f"ready must be [N] = [{n}], got {list(ready.shape)}")
-        for v in range(n):
-            clock.CumulVar(routing.Start(v)).SetRange(int(ready[v]), int(ready[v]))
-    for q, j in enumerate(keep):
-        index = manager.NodeToIndex(n + q)
-        clock.CumulVar(index).SetRange(int(first[j]), int(last[j]))
-        routing.AddDisjunction([index], penalty)
-
-    params = pywrapcp.DefaultRoutingSearchParameters()
-    params.first_solution_strategy = getattr(
-        routing_enums_pb2.FirstSolutionStrategy, options.first_solution
-    )
-    params.local_search_metaheuristic = getattr(
-        routing_enums_pb2.LocalSearchMetaheuristic, options.metaheuristic
-    )
-    if options.solution_limit is not None:
-        params.solution_limit = options.solution_limit
-    params.time_limit.FromMilliseconds(max(1, int(1000 * options.time_limit)))
-    # the per-neighbour completion search has its own wall-clock limit (100 ms by default);
-    # give it the whole budget so that only time_limit can make the search speed-dependent
-    params.lns_time_limit.FromMilliseconds(max(1, int(1000 * options.time_limit)))
-    t0 = time.perf_counter()
-    start = None
-    if initial is not None:
-        node = {int(j): n + q for q, j in enumerate(keep)}  # task id -> model node
-        if len(initial) != n:
-            raise ValueError(f"initial must hold {n} routes, got {len(initial)}")
-        modelled = [[int(j) for j in r if int(j) in node] for r in initial]
-        margin = options.hop_margin
-        modelled = feasible_routes(
-            modelled, home, pos, arrival, deadline, service, cfg, ready, margin, options.finish
-        )
-        first_routes = [[node[j] for j in r] for r in modelled]
-        routing.CloseModelWithParameters(params)
-        start = routing.ReadAssignmentFromRoutes(first_routes, True)
-    if start is not None:
-        solution = routing.SolveFromAssignmentWithParameters(start, params)
-    else:
-        solution = routing.SolveWithParameters(params)
-    seconds = time.perf_counter() - t0
-    status = routing.status()
-    hit_time_limit = seconds >= 0.98 * options.time_limit or status == 4  # ROUTING_FAIL_TIMEOUT
-
-    routes: list[list[int]] = [[] for _ in range(n)]
-    if solution is not None:
-        for v in range(n):
-            index = solution.Value(routing.NextVar(routing.Start(v)))
-            while not routing.IsEnd(index):
-                routes[v].append(int(keep[manager.IndexToNode(index) - n]))
-                index = solution.Value(routing.NextVar(index))
-    plan = schedule(routes, home, pos, arrival, deadline, service, cfg, ready, options.hop_margin)
-    plan.seed, plan.solve_seconds, plan.hit_time_limit = seed, seconds, hit_time_limit
-    plan.stats = {"modelled": int(k), "tasks": int(m), "status": int(status)}
-    plan.stats["warm"] = start is not None
-    return plan
-
-
-def schedule(
-    routes: list[list[int]],
-    home: np.ndarray,
-    pos: np.ndarray,
-    arrival: np.ndarray,
-    deadline: np.ndarray,
-    service: np.ndarray,
-    cfg: ScenarioConfig,
-    ready: np.ndarray | None = None,
-    margin: int = 0,
-) -> Plan:
-    """The earliest service starts of ``routes`` under the travel model (``margin``: its
-    :attr:`PlanOptions.hop_margin`), and the counts the env's metric rules would give
-    (``ValueError`` if a route breaks a window). ``ready [N]``: the step each agent leaves
-    its start (default 0)."""
-    m = pos.shape[0]
-    start = np.full(m, math.nan)
-    agent = np.full(m, -1, dtype=np.int64)
-    hops = np.zeros(m, dtype=np.int64)
-    first = np.rint(np.asarray(arrival) / cfg.dt).astype(np.int64) + 1
-    last = np.minimum(np.floor(np.asarray(deadline) / cfg.dt + _EPS), cfg.horizon)
-    stay = service_steps(service, cfg)
-    for v, route in enumerate(routes):
-        free_at = 0 if ready is None else int(ready[v])  # step the agent leaves its start
-        here = np.asarray(home[v], dtype=np.float64)
-        for h, j in enumerate(route, 1):
-            if agent[j] >= 0:
-                raise ValueError(f"task {j} is in two routes (agents {agent[j]} and {v})")
-            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
-            s = max(free_at + hop, int(first[j]))
-            if s > last[j]:
-                raise ValueError(f"route of agent {v} reaches task {j} at step {s} > {last[j]}")
-            start[j], agent[j], hops[j] = s * cfg.dt, v, h
-            here, free_at = np.asarray(pos[j], dtype=np.float64), s + int(stay[j])
-    served = agent >= 0
-    done = served & (np.rint(np.nan_to_num(start / cfg.dt)).astype(np.int64) + stay <= cfg.horizon)
-    expired = ~served & (np.asarray(deadline) < cfg.horizon * cfg.dt)
-    return Plan(
-        seed=None,
-        routes=[list(r) for r in routes],
-        start=start,
-        agent=agent,
-        hops=hops,
-        completed=int(done.sum()),
-        expired=int(expired.sum()),
-        open=int(m - done.sum() - expired.sum()),
-        solve_seconds=0.0,
-        hit_time_limit=False,
-    )
-
-
-def feasible_routes(
-    routes: list[list[int]],
-    home: np.ndarray,
-    pos: np.ndarray,
-    arrival: np.ndarray,
-    deadline: np.ndarray,
-    service: np.ndarray,
-    cfg: ScenarioConfig,
-    ready: np.ndarray | None = None,
-    margin: int = 0,
-    finish: bool = False,
-) -> list[list[int]]:
-    """``routes`` with every task the travel model cannot reach inside its window dropped,
-    walking each route forward as :func:`schedule` does: what an online allocator
-    executed under the real dynamics can be late in a model with ``margin`` > 0, and the
-    solver rejects a first solution that breaks a window (it would then start cold).
-    ``finish``: :attr:`PlanOptions.finish`'s windows."""
-    first = np.rint(np.asarray(arrival) / cfg.dt).astype(np.int64) + 1
-    last = np.minimum(np.floor(np.asarray(deadline) / cfg.dt + _EPS), cfg.horizon)
-    stay = service_steps(service, cfg)
-    if finish:
-        last = np.minimum(last, cfg.horizon - stay)
-    out: list[list[int]] = []
-    for v, route in enumerate(routes):
-        free_at = 0 if ready is None else int(ready[v])
-        here, kept = np.asarray(home[v], dtype=np.float64), []
-        for j in route:
-            j = int(j)
-            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
-            s = max(free_at + hop, int(first[j]))
-            if s > last[j]:
-                continue
-            kept.append(j)
-            here, free_at = np.asarray(pos[j], dtype=np.float64), s + int(stay[j])
-        out.append(kept)
-    return out
-
-
-def plan_episode(
-    cfg: ScenarioConfig,
-    seed: int,
-    options: PlanOptions | None = None,
-    initial: list[list[int]] | None = None,
-    refine: int = 0,
-) -> Plan:
-    """:func:`plan_tasks` for the episode the env draws from ``seed``, with the env's own
-    float32 task values (``TaskTable``); ``initial``: a warm start (:func:`plan_tasks`).
-    ``refine`` (ours): while the last search stopped at the time limit, up to ``refine``
-    more searches, each starting from the previous plan's routes (a search that stopped at
-    a local optimum is not repeated: greedy descent would return it unchanged); the plan's
-    ``stats["searches"]`` counts them."""
-    ep = sample_episode(cfg, seed)
-    f32 = np.float32
-    tasks = (ep.pos.astype(f32), ep.arrival.astype(f32), ep.deadline.astype(f32))
-    args = (ep.home.astype(f32), *tasks, ep.service.astype(f32), cfg, options)
-    plan = plan_tasks(*args, seed=seed, initial=initial)
-    searches, seconds = 1, plan.solve_seconds
-    while plan.hit_time_limit and searches <= refine:
-        again = plan_tasks(*args, seed=seed, initial=plan.routes)
-        searches, seconds = searches + 1, seconds + again.solve_seconds
-        # greedy descent from a solution never ends worse in the model's own objective
-        plan = again if again.completed >= plan.completed else plan
-        plan.hit_time_limit = again.hit_time_limit
-    plan.solve_seconds = seconds
-    plan.stats["searches"] = searches
-    return plan
+__all__ = [
+    "FIRST_SOLUTIONS",
+    "METAHEURISTICS",
+    "ClairvoyantFinishPolicy",
+    "ClairvoyantPolicy",
+    "Plan",
+    "PlanOptions",
+    "executed_routes",
+    "feasible_routes",
+    "min_travel_steps",
+    "min_travel_time",
+    "plan_episode",
+    "plan_tasks",
+    "schedule",
+    "service_steps",
+]
 
 
 def _plan_job(job: tuple) -> Plan:
