@@ -61,6 +61,15 @@ def add_parser(sub: Any) -> None:
     tr.add_argument("algo", metavar="ALGO", help=f"algorithm: one of {', '.join(ALGORITHMS)}")
     tr.add_argument("--out", required=True, type=out_dir, metavar="DIR", help="run folder")
     add_scenario_args(tr)
+    _add_budget_args(tr)
+    _add_variant_args(tr, ABLATIONS)
+    _add_override_args(tr, options)
+    _add_eval_args(tr)
+    _add_run_args(tr)
+
+
+def _add_budget_args(tr: argparse.ArgumentParser) -> None:
+    """--minutes | --iterations."""
     budget = tr.add_mutually_exclusive_group()
     budget.add_argument(
         "--minutes", type=float, default=None, metavar="M", help="train for M minutes in all"
@@ -68,11 +77,15 @@ def add_parser(sub: Any) -> None:
     budget.add_argument(
         "--iterations", type=int, default=None, metavar="K", help="train K iterations in all"
     )
+
+
+def _add_variant_args(tr: argparse.ArgumentParser, ablations) -> None:
+    """What is trained: --ablation, the generalist's ranges, --eval-cell, --recipe, --config."""
     tr.add_argument(
         "--ablation",
         default=None,
         metavar="NAME",
-        help=f"train an ablated model: one of {', '.join(ABLATIONS)}",
+        help=f"train an ablated model: one of {', '.join(ablations)}",
     )
     tr.add_argument(
         "--agents-range",
@@ -118,6 +131,10 @@ def add_parser(sub: Any) -> None:
         "ppo, actor, critic), instead of --recipe; --set SECTION.KEY=VALUE overrides one "
         "of its fields, and --set/--ppo/--actor/--critic still override it",
     )
+
+
+def _add_override_args(tr: argparse.ArgumentParser, options: list[tuple[str, type, str]]) -> None:
+    """--num-envs, --seed and the trainer and model configs' KEY=VALUE overrides."""
     tr.add_argument(
         "--num-envs", type=int, default=None, metavar="E", help="episodes per iteration (64)"
     )
@@ -139,6 +156,10 @@ def add_parser(sub: Any) -> None:
             help=f"override a field of the algorithm's {key} config (e.g. ActorConfig, "
             "CriticConfig: docs/models-notes.md; after --recipe and --ablation; repeatable)",
         )
+
+
+def _add_eval_args(tr: argparse.ArgumentParser) -> None:
+    """The evaluations during training and the --keep-best selection."""
     tr.add_argument(
         "--eval-every", type=int, default=10, metavar="K", help="evaluate every K iterations"
     )
@@ -165,6 +186,10 @@ def add_parser(sub: Any) -> None:
         default="tcr",
         help="the metric --keep-best maximises (completion_rate: completed/arrived; default tcr)",
     )
+
+
+def _add_run_args(tr: argparse.ArgumentParser) -> None:
+    """Checkpoints, --resume and the progress bar."""
     tr.add_argument(
         "--checkpoint-minutes",
         type=float,
@@ -213,31 +238,23 @@ def _chosen_recipe(args: argparse.Namespace) -> Recipe | None:
     return override(chosen, parse_set(dotted), args.algo) if dotted else chosen
 
 
-def run(args: argparse.Namespace) -> int:
-    from stagrl.algorithms import get_algorithm
-    from stagrl.experiments.train import apply_ablation, train
-    from stagrl.experiments.trainers import TRAINERS, trainer_for
+def _merge_recipe(args: argparse.Namespace, chosen: Recipe) -> None:
+    """Put the recipe's scenario and PPO settings in ``args.set`` / ``args.ppo``, except
+    those the user's --set / --ppo give."""
+    for flag, changes in (("set", chosen.scenario), ("ppo", chosen.ppo)):
+        given = getattr(args, flag) or []
+        mine = set(parse_set(given))
+        if flag == "ppo" and args.num_envs is not None:
+            mine.add("num_envs")  # --num-envs wins over the recipe's
+        extra = [f"{k}={v}" for k, v in changes.items() if k not in mine]
+        setattr(args, flag, extra + list(given))
 
-    key, config_cls = trainer_for(args.algo).config[1:]
-    check_out_dir(args.out)
-    check_positive(args, "--minutes", "--iterations", "--checkpoint-minutes", "--eval-episodes")
-    check_positive(args, "--eval-every", "--seed", zero=True)
-    if args.allow_empty_replay and key != "maddpg":
-        raise ValueError(f"--allow-empty-replay applies to maddpg, not {args.algo}")
-    chosen = _chosen_recipe(args)
-    if chosen is not None:
-        # the recipe's settings, except those the user's --set / --ppo give
-        for flag, changes in (("set", chosen.scenario), ("ppo", chosen.ppo)):
-            given = getattr(args, flag) or []
-            mine = set(parse_set(given))
-            if flag == "ppo" and args.num_envs is not None:
-                mine.add("num_envs")  # --num-envs wins over the recipe's
-            extra = [f"{k}={v}" for k, v in changes.items() if k not in mine]
-            setattr(args, flag, extra + list(given))
-    # on --resume, what is not given comes from the checkpoint (None)
-    scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
-    scenario = build_config(args) if scenario_given or not args.resume else None
-    # the trainer's own config: --ppo (PPO algorithms) or --maddpg (MADDPG)
+
+def _algo_config(args: argparse.Namespace, key: str, config_cls: type) -> Any:
+    """The trainer's own config: --ppo (PPO algorithms) or --maddpg (MADDPG); None on
+    --resume when nothing is given (it then comes from the checkpoint)."""
+    from stagrl.experiments.trainers import TRAINERS
+
     flag = f"--{key}"
     for cls in TRAINERS.values():
         other = cls.config[1]
@@ -248,7 +265,15 @@ def run(args: argparse.Namespace) -> int:
         if "num_envs" in changes and changes["num_envs"] != args.num_envs:
             raise ValueError(f"--num-envs {args.num_envs} conflicts with {flag} num_envs=...")
         changes["num_envs"] = args.num_envs
-    algo_config = config_cls.from_dict(changes) if changes or not args.resume else None
+    return config_cls.from_dict(changes) if changes or not args.resume else None
+
+
+def _model_configs(args: argparse.Namespace, chosen: Recipe | None) -> tuple[Any, Any]:
+    """Actor and critic configs: the algorithm's defaults, then the recipe, the ablation
+    and --actor / --critic; (None, None) on --resume when none is given."""
+    from stagrl.algorithms import get_algorithm
+    from stagrl.experiments.train import apply_ablation
+
     actor_cfg = critic_cfg = None
     model_changes = {key: parse_set(getattr(args, key)) for key in ("actor", "critic")}
     models_given = any(model_changes.values())
@@ -261,6 +286,27 @@ def run(args: argparse.Namespace) -> int:
         actor_cfg, critic_cfg = apply_ablation(args.algo, args.ablation, actor_cfg, critic_cfg)
         actor_cfg = actor_cfg.replace(**model_changes["actor"])
         critic_cfg = critic_cfg.replace(**model_changes["critic"])
+    return actor_cfg, critic_cfg
+
+
+def run(args: argparse.Namespace) -> int:
+    from stagrl.experiments.train import train
+    from stagrl.experiments.trainers import trainer_for
+
+    key, config_cls = trainer_for(args.algo).config[1:]
+    check_out_dir(args.out)
+    check_positive(args, "--minutes", "--iterations", "--checkpoint-minutes", "--eval-episodes")
+    check_positive(args, "--eval-every", "--seed", zero=True)
+    if args.allow_empty_replay and key != "maddpg":
+        raise ValueError(f"--allow-empty-replay applies to maddpg, not {args.algo}")
+    chosen = _chosen_recipe(args)
+    if chosen is not None:
+        _merge_recipe(args, chosen)
+    # on --resume, what is not given comes from the checkpoint (None)
+    scenario_given = args.num_agents is not None or args.arrival_rate is not None or args.set
+    scenario = build_config(args) if scenario_given or not args.resume else None
+    algo_config = _algo_config(args, key, config_cls)
+    actor_cfg, critic_cfg = _model_configs(args, chosen)
     if args.minutes is None and args.iterations is None:
         print(
             "stagrl: notice: neither --minutes nor --iterations: training runs until "
@@ -290,6 +336,11 @@ def run(args: argparse.Namespace) -> int:
         **({"rate_range": tuple(args.rate_range)} if args.rate_range else {}),
         allow_empty_replay=args.allow_empty_replay,
     )
+    _print_result(result)
+    return 0
+
+
+def _print_result(result: dict) -> None:
     last = result["last"]
     line = f"iteration {result['iteration']}, {result['env_steps']} env-steps, "
     line += f"{result['wall_s'] / 60:.1f} min"
@@ -299,4 +350,3 @@ def run(args: argparse.Namespace) -> int:
         line += f"; eval TCR {last['eval/tcr']:.1f}%"
     print(line)
     print(f"wrote {result['checkpoint']}")
-    return 0
