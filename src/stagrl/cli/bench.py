@@ -15,6 +15,13 @@ from stagrl.policies import POLICIES
 def add_parser(sub: Any) -> None:
     bn = sub.add_parser("bench", help="benchmarks")
     bsub = bn.add_subparsers(dest="target", required=True, metavar="TARGET")
+    _add_env_parser(bsub)
+    _add_policy_parser(bsub)
+    _add_evaluate_parser(bsub)
+    _add_train_parser(bsub)
+
+
+def _add_env_parser(bsub: Any) -> None:
     be = bsub.add_parser(
         "env",
         help="simulator agent-steps/s with greedy actions; with several --agents, the cost "
@@ -61,12 +68,18 @@ def add_parser(sub: Any) -> None:
         action="store_true",
         help="also time the batched TorchRL env on the same actions (needs stagrl[torchrl])",
     )
+
+
+def _add_policy_parser(bsub: Any) -> None:
     bp = bsub.add_parser("policy", help="decision latency of one act() for one env")
     bp.add_argument("--policy", default="stagrl", metavar="NAME", help="allocator (stagrl)")
     bp.add_argument("--agents", type=int, default=60, metavar="N", help="number of UAVs (60)")
     bp.add_argument("--rate", type=float, default=0.6, metavar="L", help="arrival rate")
     bp.add_argument("--repeats", type=int, default=200, metavar="K", help="timed calls")
     bp.add_argument("--checkpoint", default=None, metavar="PATH", help="learned checkpoint")
+
+
+def _add_evaluate_parser(bsub: Any) -> None:
     bv = bsub.add_parser(
         "evaluate",
         help="evaluation cost of allocators in us per agent-step, beside least-cost-reach's",
@@ -85,6 +98,9 @@ def add_parser(sub: Any) -> None:
         "--reference", action="store_true",
         help="also time each learned allocator with its reference forward (packed=False)",
     )  # fmt: skip
+
+
+def _add_train_parser(bsub: Any) -> None:
     bt = bsub.add_parser(
         "train", help="end-to-end training throughput and its split, beside the simulator's"
     )
