@@ -92,6 +92,13 @@ class ScenarioConfig(ConfigBase):
     )
 
     def __post_init__(self) -> None:
+        # in this order: the first failed check is the one reported
+        self._check_sizes()
+        self._check_numbers()
+        self._check_ranges()
+        self._check_options()
+
+    def _check_sizes(self) -> None:
         need = self.need
         need(
             is_int(self.num_agents) and self.num_agents > 0,
@@ -107,6 +114,9 @@ class ScenarioConfig(ConfigBase):
                 not is_int(value) or value <= MAX_INT,
                 f"{name} must be at most 2**53, got {value!r}",
             )
+
+    def _check_numbers(self) -> None:
+        need = self.need
         for name in (
             "arrival_rate",
             "world_size",
@@ -137,6 +147,9 @@ class ScenarioConfig(ConfigBase):
                 f"{name} must be at most {MAX_MAGNITUDE:g} in magnitude, "
                 f"got {getattr(self, name)!r}",
             )
+
+    def _check_ranges(self) -> None:
+        need = self.need
         need(self.arrival_rate >= 0, f"arrival_rate must be >= 0, got {self.arrival_rate}")
         need(
             self.rate_profile in RATE_PROFILES,
@@ -172,6 +185,9 @@ class ScenarioConfig(ConfigBase):
             f"service range [service_min, service_max] = [{self.service_min}, "
             f"{self.service_max}] is empty or not > 0",
         )
+
+    def _check_options(self) -> None:
+        need = self.need
         need(
             self.reward in REWARDS,
             f"reward must be one of {REWARDS}, got {self.reward!r}",
