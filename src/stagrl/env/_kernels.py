@@ -323,88 +323,127 @@ def advance_tasks(
     ``t_new`` are float32, as torch compares; ``first`` (all ``N``) and ``tally`` (all 0)
     are ``[M]`` int64 scratch, left as they came; ``counts[e]`` = [targeting, shared,
     completed, expired]."""
-    e_n, n_n = target.shape[0], target.shape[1]
+    e_n = target.shape[0]
     sink = status.shape[1] - 1
-    tol = np.float32(1e-4)
     for e in range(e_n):
-        # -- 2. travelling agents and shared targets (ACR)
-        n_trav = 0
-        for j in range(n_n):
-            trav = target[e, j] >= 0 and not in_service[e, j]
-            travelling[e, j] = trav
-            if trav:
-                tally[target[e, j]] += 1
-                n_trav += 1
-        n_shared = 0
-        for j in range(n_n):
-            shared[e, j] = travelling[e, j] and tally[target[e, j]] >= 2
-            n_shared += shared[e, j]
-        for j in range(n_n):
-            if travelling[e, j]:
-                tally[target[e, j]] = 0
-        # -- 4. service start: the lowest-index candidate per task
-        for j in range(n_n):
-            tj = target[e, j] if target[e, j] >= 0 else sink
-            t_deadline[e, j] = deadline[e, tj]
-            t_arrival[e, j] = arrival[e, tj]
-            t_service[e, j] = service[e, tj]
-            cand = (
-                travelling[e, j]
-                and arrived[e, j]
-                and status[e, tj] == 0
-                and deadline[e, tj] >= t_new
-            )
-            starts[e, j] = cand
-            if cand and j < first[tj]:
-                first[tj] = j
-        for j in range(n_n):
-            tj = target[e, j] if target[e, j] >= 0 else sink
-            if starts[e, j]:
-                starts[e, j] = first[tj] == j
-        for j in range(n_n):
-            if target[e, j] >= 0:
-                first[target[e, j]] = n_n
-        for j in range(n_n):
-            slot = target[e, j] if starts[e, j] else sink
-            status[e, slot] = 1
-            start_time[e, slot] = t_new
-            server[e, slot] = j
-            in_service[e, j] = in_service[e, j] or starts[e, j]
-        # -- 5. completion (eq. 8): on site for tau_req
-        n_done = 0
-        for j in range(n_n):
-            tj = target[e, j] if target[e, j] >= 0 else sink
-            t_start[e, j] = start_time[e, tj]
-            fin = (
-                in_service[e, j]
-                and not starts[e, j]
-                and t_new - t_start[e, j] >= t_service[e, j] - tol
-            )
-            done[e, j] = fin
-            n_done += fin
-        for j in range(n_n):
-            slot = target[e, j] if done[e, j] else sink
-            status[e, slot] = 2
-            end_time[e, slot] = t_new
-            in_service[e, j] = in_service[e, j] and not done[e, j]
-        # -- 6. expiry (eq. 6): arrived, unstarted tasks past their deadline
-        n_exp = 0
-        for c in range(sink + 1):
-            gone = (status[e, c] == 0) & (deadline[e, c] < t_new) & (arrival[e, c] <= t)
-            expired[e, c] = gone
-            if gone:
-                status[e, c] = 3
-                end_time[e, c] = t_new
-                n_exp += 1
-        # -- 7. targets that disappeared free their agents
-        for j in range(n_n):
-            tj = target[e, j]
-            if not in_service[e, j] and (tj < 0 or status[e, tj] != 0):
-                target[e, j] = -1
+        n_trav, n_shared = _travelling(e, target, in_service, tally, travelling, shared)
+        _start_services(
+            e, target, arrived, status, start_time, server, arrival, deadline, service,
+            t_new, first, travelling, starts, in_service, t_arrival, t_deadline, t_service,
+            sink,
+        )  # fmt: skip
+        n_done = _complete(
+            e, target, in_service, status, start_time, end_time, t_new, starts, done,
+            t_start, t_service, sink,
+        )  # fmt: skip
+        n_exp = _expire(e, status, end_time, arrival, deadline, t, t_new, expired, sink)
+        _free_targets(e, target, in_service, status)
         counts[e, 0] = n_trav
         counts[e, 1] = n_shared
         counts[e, 2] = n_done
         counts[e, 3] = n_exp
+
+
+@njit(cache=True)
+def _travelling(e, target, in_service, tally, travelling, shared):  # pragma: no cover - compiled
+    """Stage 2 of :func:`advance_tasks` in env ``e``: travelling agents, shared targets (ACR)."""
+    n_n = target.shape[1]
+    n_trav = 0
+    for j in range(n_n):
+        trav = target[e, j] >= 0 and not in_service[e, j]
+        travelling[e, j] = trav
+        if trav:
+            tally[target[e, j]] += 1
+            n_trav += 1
+    n_shared = 0
+    for j in range(n_n):
+        shared[e, j] = travelling[e, j] and tally[target[e, j]] >= 2
+        n_shared += shared[e, j]
+    for j in range(n_n):
+        if travelling[e, j]:
+            tally[target[e, j]] = 0
+    return n_trav, n_shared
+
+
+@njit(cache=True)
+def _start_services(
+    e, target, arrived, status, start_time, server, arrival, deadline, service, t_new, first,
+    travelling, starts, in_service, t_arrival, t_deadline, t_service, sink,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Stage 4 of :func:`advance_tasks` in env ``e``: the lowest-index candidate starts."""
+    n_n = target.shape[1]
+    for j in range(n_n):
+        tj = target[e, j] if target[e, j] >= 0 else sink
+        t_deadline[e, j] = deadline[e, tj]
+        t_arrival[e, j] = arrival[e, tj]
+        t_service[e, j] = service[e, tj]
+        cand = (
+            travelling[e, j] and arrived[e, j] and status[e, tj] == 0 and deadline[e, tj] >= t_new
+        )
+        starts[e, j] = cand
+        if cand and j < first[tj]:
+            first[tj] = j
+    for j in range(n_n):
+        tj = target[e, j] if target[e, j] >= 0 else sink
+        if starts[e, j]:
+            starts[e, j] = first[tj] == j
+    for j in range(n_n):
+        if target[e, j] >= 0:
+            first[target[e, j]] = n_n
+    for j in range(n_n):
+        slot = target[e, j] if starts[e, j] else sink
+        status[e, slot] = 1
+        start_time[e, slot] = t_new
+        server[e, slot] = j
+        in_service[e, j] = in_service[e, j] or starts[e, j]
+
+
+@njit(cache=True)
+def _complete(
+    e, target, in_service, status, start_time, end_time, t_new, starts, done, t_start,
+    t_service, sink,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Stage 5 of :func:`advance_tasks` in env ``e``: completion (eq. 8), on site for tau_req."""
+    n_n = target.shape[1]
+    tol = np.float32(1e-4)
+    n_done = 0
+    for j in range(n_n):
+        tj = target[e, j] if target[e, j] >= 0 else sink
+        t_start[e, j] = start_time[e, tj]
+        fin = (
+            in_service[e, j] and not starts[e, j] and t_new - t_start[e, j] >= t_service[e, j] - tol
+        )
+        done[e, j] = fin
+        n_done += fin
+    for j in range(n_n):
+        slot = target[e, j] if done[e, j] else sink
+        status[e, slot] = 2
+        end_time[e, slot] = t_new
+        in_service[e, j] = in_service[e, j] and not done[e, j]
+    return n_done
+
+
+@njit(cache=True)
+def _expire(e, status, end_time, arrival, deadline, t, t_new, expired, sink):  # pragma: no cover
+    """Stage 6 of :func:`advance_tasks` in env ``e``: expiry (eq. 6) past the deadline."""
+    n_exp = 0
+    for c in range(sink + 1):
+        gone = (status[e, c] == 0) & (deadline[e, c] < t_new) & (arrival[e, c] <= t)
+        expired[e, c] = gone
+        if gone:
+            status[e, c] = 3
+            end_time[e, c] = t_new
+            n_exp += 1
+    return n_exp
+
+
+@njit(cache=True)
+def _free_targets(e, target, in_service, status):  # pragma: no cover - compiled
+    """Stage 7 of :func:`advance_tasks` in env ``e``: targets that disappeared free agents."""
+    for j in range(target.shape[1]):
+        tj = target[e, j]
+        if not in_service[e, j] and (tj < 0 or status[e, tj] != 0):
+            target[e, j] = -1
 
 
 @njit(cache=True)
