@@ -65,6 +65,66 @@ EMPTY = np.zeros((0, 2))
 COLOURS = 255  # GIF palette size; one index stays free for "unchanged pixel" transparency
 
 
+def _legend_handles() -> list[Line2D]:
+    """The legend's entries: UAV states, heading, tasks, links and the sensing disc."""
+    return [
+        Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[0], label="UAV idle"),
+        Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[1], label="UAV to target"),
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker="^",
+            ms=8,
+            mec="white",
+            color=AGENT_COLOURS[2],
+            label="UAV serving",
+        ),
+        Line2D(
+            [],
+            [],
+            ls="-",
+            lw=1.2,
+            marker=">",
+            ms=4,
+            markevery=[-1],
+            color=AGENT_COLOURS[1],
+            label="heading (flying UAV)",
+        ),
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker="o",
+            ms=5,
+            mfc=(0.95, 0.55, 0.2),
+            mec="k",
+            mew=0.3,
+            label="open task",
+        ),
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker="s",
+            mfc=SERVED_FACE,
+            mec=AGENT_COLOURS[2],
+            label="task in service",
+        ),
+        Line2D([], [], color=(0.1, 0.1, 0.1, 0.45), label="UAV -> target"),
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker="o",
+            ms=11,
+            mfc=(0.25, 0.45, 0.9, 0.04),
+            mec=(0.25, 0.45, 0.9, 0.5),
+            label="sensing $R_{obs}$",
+        ),
+    ]
+
+
 class FrameRenderer:
     """One reusable figure for frames of envs built from ``config``.
 
@@ -86,7 +146,27 @@ class FrameRenderer:
         ax.set_xlabel("x (m)", fontsize=8)
         ax.set_ylabel("y (m)", fontsize=8)
         ax.tick_params(labelsize=7)
+        self._add_moving_artists()
+        self._add_key()
 
+        self._moving = (
+            self.sensing,
+            self.links,
+            self.open_tasks,
+            self.served_tasks,
+            self.agents,
+            self.headings,
+            self.title,
+        )
+        for artist in self._moving:
+            artist.set_animated(True)
+        self.canvas.draw()  # static parts only (moving artists are animated)
+        self._background = self.canvas.copy_from_bbox(self.fig.bbox)
+
+    def _add_moving_artists(self) -> None:
+        """The artists every frame redraws: sensing discs, links, tasks, UAVs, headings."""
+        config, ax = self.cfg, self.ax
+        side = config.world_size
         self.sensing = EllipseCollection(
             2 * config.obs_radius,
             2 * config.obs_radius,
@@ -143,66 +223,13 @@ class FrameRenderer:
         )
         self.title = ax.set_title("", fontsize=9)
 
+    def _add_key(self) -> None:
+        """The colour bar of open tasks' urgency and the legend, right of the map."""
         cax = self.fig.add_axes((0.79, 0.42, 0.025, 0.51))
         bar = self.fig.colorbar(self.open_tasks, cax=cax)
         bar.set_label("open task: $\\tau_{rem}$ (s)", fontsize=8)
         bar.ax.tick_params(labelsize=7)
-        handles = [
-            Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[0], label="UAV idle"),
-            Line2D([], [], ls="", marker="^", color=AGENT_COLOURS[1], label="UAV to target"),
-            Line2D(
-                [],
-                [],
-                ls="",
-                marker="^",
-                ms=8,
-                mec="white",
-                color=AGENT_COLOURS[2],
-                label="UAV serving",
-            ),
-            Line2D(
-                [],
-                [],
-                ls="-",
-                lw=1.2,
-                marker=">",
-                ms=4,
-                markevery=[-1],
-                color=AGENT_COLOURS[1],
-                label="heading (flying UAV)",
-            ),
-            Line2D(
-                [],
-                [],
-                ls="",
-                marker="o",
-                ms=5,
-                mfc=(0.95, 0.55, 0.2),
-                mec="k",
-                mew=0.3,
-                label="open task",
-            ),
-            Line2D(
-                [],
-                [],
-                ls="",
-                marker="s",
-                mfc=SERVED_FACE,
-                mec=AGENT_COLOURS[2],
-                label="task in service",
-            ),
-            Line2D([], [], color=(0.1, 0.1, 0.1, 0.45), label="UAV -> target"),
-            Line2D(
-                [],
-                [],
-                ls="",
-                marker="o",
-                ms=11,
-                mfc=(0.25, 0.45, 0.9, 0.04),
-                mec=(0.25, 0.45, 0.9, 0.5),
-                label="sensing $R_{obs}$",
-            ),
-        ]
+        handles = _legend_handles()
         self.fig.legend(
             handles=handles,
             loc="lower left",
@@ -212,20 +239,6 @@ class FrameRenderer:
             handletextpad=0.3,
             borderaxespad=0.0,
         )
-
-        self._moving = (
-            self.sensing,
-            self.links,
-            self.open_tasks,
-            self.served_tasks,
-            self.agents,
-            self.headings,
-            self.title,
-        )
-        for artist in self._moving:
-            artist.set_animated(True)
-        self.canvas.draw()  # static parts only (moving artists are animated)
-        self._background = self.canvas.copy_from_bbox(self.fig.bbox)
 
     def draw(self, env: SwarmEnv, index: int = 0) -> np.ndarray:
         """``[H, W, 3]`` uint8 RGB frame of env slot ``index`` at its current time."""
@@ -344,9 +357,24 @@ def render_episode(
     new one. Returns the episode metrics of :meth:`SwarmEnv.episode_metrics` as floats (NaN
     where undefined) over the steps run.
     """
-    import imageio.v3 as iio
-    from tqdm import tqdm
+    _check_render_args(config, policy, max_steps, fps, every)
+    steps = config.horizon if max_steps is None else min(max_steps, config.horizon)
+    out_path, tmp = _temp_beside(out_path)
+    try:
+        metrics = _write_gif(config, policy, seed, tmp, steps, fps, every, progress)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, out_path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return metrics
 
+
+def _check_render_args(config, policy, max_steps, fps, every) -> None:
+    """One-line ``ValueError`` for a bad argument of :func:`render_episode`."""
     if not isinstance(config, ScenarioConfig):
         raise ValueError(f"config must be a ScenarioConfig, got {type(config).__name__}")
     if isinstance(policy, str):
@@ -357,8 +385,10 @@ def render_episode(
         raise ValueError(f"fps must be a positive number, got {fps!r}")
     if not isinstance(every, int) or every <= 0:
         raise ValueError(f"every must be a positive integer, got {every!r}")
-    steps = config.horizon if max_steps is None else min(max_steps, config.horizon)
 
+
+def _temp_beside(out_path: str) -> tuple[str, str]:
+    """``out_path`` (links resolved, its folder made) and a new temporary file beside it."""
     out_path = os.fspath(out_path)
     if os.path.islink(out_path):  # written through, as stagrl.utils.atomic_write does
         out_path = os.path.realpath(out_path)
@@ -368,55 +398,54 @@ def render_episode(
     prefix = f".{os.path.basename(out_path)}.{os.getpid()}."
     fd, tmp = tempfile.mkstemp(dir=folder, prefix=prefix, suffix=".tmp")
     os.close(fd)
-    try:
-        env = SwarmEnv(policy.env_config(config), num_envs=1)  # + any key the policy reads
-        obs = env.reset(seed=seed)
-        policy.reset(1, [seed])
-        env_step = env.step_global if policy.mode == "global" else env.step
-        with (
-            FrameRenderer(config) as renderer,
-            iio.imopen(tmp, "w", extension=".gif") as gif,
-            tqdm(total=steps, desc="render", unit="step", disable=not progress) as bar,
-        ):
-            palette = None
+    return out_path, tmp
 
-            def emit() -> None:
-                nonlocal palette
-                rgb = renderer.draw(env, 0)
-                if palette is None:
-                    palette = renderer.palette(rgb)
-                index_img = np.asarray(
-                    Image.fromarray(rgb).quantize(palette=palette, dither=Image.Dither.NONE)
-                )
-                # palette-index frames with one fixed palette: Pillow then stores each frame
-                # as a transparent-where-unchanged delta (fast, small) instead of re-running
-                # an adaptive quantizer per frame
-                gif.write(
-                    index_img,
-                    mode="L",
-                    palette=palette.getpalette("RGB")[: 3 * COLOURS],
-                    optimize=True,
-                    duration=1000.0 / fps,
-                    loop=0,
-                )
 
-            emit()
-            for step in range(1, steps + 1):
-                actions = policy.act(obs)  # a planner may add waypoints: (assignment, waypoint)
-                obs = (env_step(*actions) if isinstance(actions, tuple) else env_step(actions))[0]
-                if step % every == 0:
-                    emit()
-                bar.update(1)
-        metrics = {k: float(v[0]) for k, v in env.episode_metrics().items()}
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, out_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return metrics
+def _write_gif(config, policy, seed, tmp, steps, fps, every, progress) -> dict[str, float]:
+    """Run the episode of :func:`render_episode` and write its GIF to ``tmp``; returns the
+    episode metrics."""
+    import imageio.v3 as iio
+    from tqdm import tqdm
+
+    env = SwarmEnv(policy.env_config(config), num_envs=1)  # + any key the policy reads
+    obs = env.reset(seed=seed)
+    policy.reset(1, [seed])
+    env_step = env.step_global if policy.mode == "global" else env.step
+    with (
+        FrameRenderer(config) as renderer,
+        iio.imopen(tmp, "w", extension=".gif") as gif,
+        tqdm(total=steps, desc="render", unit="step", disable=not progress) as bar,
+    ):
+        palette = None
+
+        def emit() -> None:
+            nonlocal palette
+            rgb = renderer.draw(env, 0)
+            if palette is None:
+                palette = renderer.palette(rgb)
+            index_img = np.asarray(
+                Image.fromarray(rgb).quantize(palette=palette, dither=Image.Dither.NONE)
+            )
+            # palette-index frames with one fixed palette: Pillow then stores each frame
+            # as a transparent-where-unchanged delta (fast, small) instead of re-running
+            # an adaptive quantizer per frame
+            gif.write(
+                index_img,
+                mode="L",
+                palette=palette.getpalette("RGB")[: 3 * COLOURS],
+                optimize=True,
+                duration=1000.0 / fps,
+                loop=0,
+            )
+
+        emit()
+        for step in range(1, steps + 1):
+            actions = policy.act(obs)  # a planner may add waypoints: (assignment, waypoint)
+            obs = (env_step(*actions) if isinstance(actions, tuple) else env_step(actions))[0]
+            if step % every == 0:
+                emit()
+            bar.update(1)
+    return {k: float(v[0]) for k, v in env.episode_metrics().items()}
 
 
 __all__ = ["Allocator", "FrameRenderer", "frame", "render_episode"]
