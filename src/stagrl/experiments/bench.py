@@ -342,32 +342,13 @@ def bench_train(
     from pathlib import Path
 
     from stagrl.experiments.train import train as run
-    from stagrl.experiments.trainers import config_class
 
     if not isinstance(iterations, int) or isinstance(iterations, bool) or iterations <= 0:
         raise ValueError(f"iterations must be a positive integer, got {iterations!r}")
-    config_cls = config_class(algo)
-    scenario = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
-    fields_: dict = {}
-    actor_cfg = critic_cfg = None
-    if recipe is not None:
-        from stagrl.experiments.train import recipe as get_recipe
-        from stagrl.models import ActorConfig, CriticConfig
-
-        if algo != "stagrl":
-            raise ValueError(f"recipe applies to stagrl, not {algo}")
-        chosen = get_recipe(recipe)
-        scenario = scenario.replace(**chosen.scenario)
-        fields_ = {k: v for k, v in chosen.ppo.items() if k != "bc_teacher"}
-        fields_["bc_iterations"] = 0
-        actor_cfg = ActorConfig.from_dict(chosen.actor)
-        critic_cfg = CriticConfig.from_dict(chosen.critic)
-    fields_.update(changes or {})
-    if num_envs is not None:
-        fields_["num_envs"] = num_envs
-    cfg = config_cls.from_dict(fields_)
+    scenario, cfg, actor_cfg, critic_cfg = _train_configs(
+        algo, num_envs, num_agents, arrival_rate, changes, recipe
+    )
     e = cfg.num_envs
-    say = print_fn if print_fn is not None else (lambda _line: None)
     with tempfile.TemporaryDirectory(prefix="stagrl-bench-") as tmp:
         cpu0, wall0 = time.process_time(), time.perf_counter()
         run(algo, scenario, cfg, actor_cfg, critic_cfg, Path(tmp), iterations=1 + iterations,
@@ -399,9 +380,47 @@ def bench_train(
         "iterations": iterations,
         "num_envs": e,
     }
+    if print_fn is not None:
+        head = f"train {algo}{f' --recipe {recipe}' if recipe else ''}: N={num_agents} "
+        _print_train_row(print_fn, row, head + f"lambda={arrival_rate:g} E={e}", wall)
+    return row
+
+
+def _train_configs(algo, num_envs, num_agents, arrival_rate, changes, recipe) -> tuple:
+    """(scenario, trainer config, actor config, critic config) of :func:`bench_train`."""
+    from stagrl.experiments.trainers import config_class
+
+    config_cls = config_class(algo)
+    scenario = ScenarioConfig(num_agents=num_agents, arrival_rate=arrival_rate)
+    fields_: dict = {}
+    actor_cfg = critic_cfg = None
+    if recipe is not None:
+        from stagrl.experiments.train import recipe as get_recipe
+        from stagrl.models import ActorConfig, CriticConfig
+
+        if algo != "stagrl":
+            raise ValueError(f"recipe applies to stagrl, not {algo}")
+        chosen = get_recipe(recipe)
+        scenario = scenario.replace(**chosen.scenario)
+        fields_ = {k: v for k, v in chosen.ppo.items() if k != "bc_teacher"}
+        fields_["bc_iterations"] = 0
+        actor_cfg = ActorConfig.from_dict(chosen.actor)
+        critic_cfg = CriticConfig.from_dict(chosen.critic)
+    fields_.update(changes or {})
+    if num_envs is not None:
+        fields_["num_envs"] = num_envs
+    cfg = config_cls.from_dict(fields_)
+    return scenario, cfg, actor_cfg, critic_cfg
+
+
+def _print_train_row(say: Callable[[str], None], row: dict, head: str, wall: float) -> None:
+    """The lines :func:`bench_train` prints for ``row`` (``head``: the run it timed;
+    ``wall``: its timed seconds)."""
+    iterations, e = row["iterations"], row["num_envs"]
+    rollout, update = row["rollout_s"], row["update_s"]
+    env_rate = row["env_agent_steps_per_s"]
     say(
-        f"train {algo}{f' --recipe {recipe}' if recipe else ''}: N={num_agents} "
-        f"lambda={arrival_rate:g} E={e}, {iterations} timed "
+        f"{head}, {iterations} timed "
         f"iterations after 1 warm-up, torch threads={torch.get_num_threads()}"
     )
     say(
@@ -417,7 +436,6 @@ def bench_train(
         f"  simulator    {env_rate:>12,.0f} agent-steps/s (bench env, E={e}, greedy): "
         f"{row['ratio']:.1f}x training"
     )
-    return row
 
 
 def peak_rss_bytes() -> int:
