@@ -200,7 +200,6 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
-    from matplotlib.lines import Line2D
 
     step = np.asarray(trace["step"])
     att, dist = np.asarray(trace["attention"]), np.asarray(trace["distance"])
@@ -216,11 +215,7 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
         k = np.asarray(trace["observed"], dtype=float)
         uniform = np.where(k > 0, 1.0 / np.maximum(k, 1.0), np.nan)
         top.plot(step, uniform, color="0.4", ls=(0, (1, 2)), lw=1.2, label="uniform 1/K")
-    events = []
-    for key, what, style in (("expiry_steps", "expires", "--"), ("service_steps", "reached", ":")):
-        for label, s in dict(trace.get(key, {})).items():  # type: ignore[arg-type]
-            if s is not None:
-                events.append((s, f"{label} {what} (step {s})", colors[label], style))
+    events = _attention_events(trace, colors)
     for ax in (top, bottom):
         for s, _text, color, style in events:
             ax.axvline(s, color=color, ls=style, lw=1.2)
@@ -232,6 +227,30 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
         lo, hi = min(lo, np.nanmin(uniform)), max(hi, np.nanmax(uniform))
     pad = max(0.02, 0.12 * (hi - lo))
     top.set_ylim(max(0.0, lo - pad), min(1.0, hi + 2.5 * pad))
+    _attention_key(top, bottom, trace, events)
+    top.set_ylabel("attention α (head mean)")
+    bottom.set_ylabel("distance to agent (m)")
+    bottom.set_xlabel("step")
+    top.set_title(title or "Figure 2: attention of one agent to three tasks", fontsize=9)
+    _attention_footer(fig, dict(trace.get("measure") or {}))  # type: ignore[call-overload]
+    return _save_png(fig, out)
+
+
+def _attention_events(trace: Mapping[str, object], colors: dict) -> list[tuple]:
+    """Figure 2's events: ``(step, legend text, colour, line style)`` per expiry and service
+    start of the three tasks."""
+    events = []
+    for key, what, style in (("expiry_steps", "expires", "--"), ("service_steps", "reached", ":")):
+        for label, s in dict(trace.get(key, {})).items():  # type: ignore[arg-type]
+            if s is not None:
+                events.append((s, f"{label} {what} (step {s})", colors[label], style))
+    return events
+
+
+def _attention_key(top, bottom, trace: Mapping[str, object], events: list[tuple]) -> None:
+    """Figure 2's target-change labels (staggered rows) and its legend."""
+    from matplotlib.lines import Line2D
+
     for i, (s, label) in enumerate(list(trace.get("switches", []))):  # type: ignore[arg-type]
         top.annotate(
             f"→ {label}", (s, 0.97 - 0.08 * (i % 3)), xycoords=("data", "axes fraction"),
@@ -246,11 +265,10 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
         names.append("agent commits to a task")
     # in the distance panel's lower part, which the curves leave empty (up close they end)
     bottom.legend(handles, names, fontsize=7, loc="lower left", ncol=2, framealpha=0.85)
-    top.set_ylabel("attention α (head mean)")
-    bottom.set_ylabel("distance to agent (m)")
-    bottom.set_xlabel("step")
-    top.set_title(title or "Figure 2: attention of one agent to three tasks", fontsize=9)
-    measure = dict(trace.get("measure") or {})  # type: ignore[call-overload]
+
+
+def _attention_footer(fig, measure: dict) -> None:
+    """Figure 2's whole-episode statistics under the axes (when given), then the layout."""
     if measure.get("agent_steps"):
         fig.text(
             0.01, 0.01,
@@ -265,7 +283,6 @@ def attention_figure(trace: Mapping[str, object], out: str | Path, title: str = 
         fig.tight_layout(rect=(0, 0.06, 1, 1))
     else:
         fig.tight_layout()
-    return _save_png(fig, out)
 
 
 _METRIC_NAMES = {"eval/tcr": "TCR", "eval/completion_rate": "completed/arrived"}
