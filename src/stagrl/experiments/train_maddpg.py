@@ -245,16 +245,8 @@ def collect(
             actions = explore(logits, amask, eps, learner.generator)  # [E, N]
             decides = decision_mask(free, amask)  # [E, N]
             if teacher is not None:  # label every decision; the teacher acts in some envs
-                # the teacher sees the actor's K_pad slots only (nearest first; the others
-                # are dropped by the actor's padding), so its actions are the actor's too
-                seen = obs["task_mask"] & (torch.arange(obs["task_mask"].shape[-1]) < k_pad)
-                label = teacher.act({**obs, "task_mask": seen})  # [E, N]
-                legal = amask.gather(-1, label.unsqueeze(-1)).squeeze(-1)  # [E, N]
-                illegal += int((decides & ~legal).sum())
-                keep = decides & legal
-                rows["local"].append(x[keep])
-                rows["amask"].append(amask[keep])
-                rows["action"].append(label[keep])
+                label, bad = _teacher_labels(teacher, obs, x, amask, decides, k_pad, rows)
+                illegal += bad
                 actions = torch.where(by_teacher, label, actions)
             sums["decisions"] += float(decides.sum())
             sums["agent_steps"] += free.numel()
@@ -289,6 +281,30 @@ def collect(
         return None, info["episode"], diag
     diag["bc/illegal_labels"] = float(illegal)
     return {k: torch.cat(v) for k, v in rows.items()}, info["episode"], diag
+
+
+def _teacher_labels(
+    teacher: Policy,
+    obs: dict[str, torch.Tensor],
+    x: torch.Tensor,
+    amask: torch.Tensor,
+    decides: torch.Tensor,
+    k_pad: int,
+    rows: dict[str, list[torch.Tensor]],
+) -> tuple[torch.Tensor, int]:
+    """The teacher's actions ``[E, N]`` for one step of :func:`collect`, with its legal
+    labels of the deciding agents appended to ``rows``; and the number of illegal ones."""
+    # the teacher sees the actor's K_pad slots only (nearest first; the others are dropped
+    # by the actor's padding), so its actions are the actor's too
+    seen = obs["task_mask"] & (torch.arange(obs["task_mask"].shape[-1]) < k_pad)
+    label = teacher.act({**obs, "task_mask": seen})  # [E, N]
+    legal = amask.gather(-1, label.unsqueeze(-1)).squeeze(-1)  # [E, N]
+    illegal = int((decides & ~legal).sum())
+    keep = decides & legal
+    rows["local"].append(x[keep])
+    rows["amask"].append(amask[keep])
+    rows["action"].append(label[keep])
+    return label, illegal
 
 
 def imitate(
