@@ -104,51 +104,69 @@ def ladder(results: Path, docs: Path = DOCS) -> str:
         "|---|---|---|---|---|---|" + "---|" * (len(LADDER) - 2),
     ]
     for n, rate in scenarios:
-        row, k = (
-            [],
-            min(
-                len(c["per_episode"]["tcr"])
-                for (p, nn, r), c in cells.items()
-                if (nn, r) == (n, rate)
-            ),
-        )
-        first_k = {}
-        for name in LADDER:
-            c = cells.get((name, n, rate))
-            if c is None and name == "clairvoyant" and (n, rate) in committed:
-                v, ke = committed[(n, rate)]
-                row.append(f"{v:.1f} (first {ke}, committed)")
-                first_k[name] = v
-                k = min(k, ke)
-                continue
-            if c is None:
-                row.append("—")
-                continue
-            s = c["summary"]["tcr"]
-            cnt = len(c["per_episode"]["tcr"])
-            note = "" if cnt >= 500 else f" (first {cnt})"
-            row.append(f"{s['mean']:.1f} ± {s['ci95']:.2f}{note}")
-        for name in LADDER:
-            c = cells.get((name, n, rate))
-            if c is not None:
-                first_k[name] = _mean(c["per_episode"]["tcr"][:k])
+        row, k, first_k = _ladder_row(cells, committed, n, rate)
         lines.append(f"| {n} | {rate:g} | " + " | ".join(row) + " |")
         if BASE in first_k and "clairvoyant" in first_k:
-            base, top = first_k[BASE], first_k["clairvoyant"]
-            gap = top - base
-            shares = []
-            for name in LADDER:
-                if name in ("clairvoyant", BASE):
-                    continue
-                if name in first_k:
-                    shares.append(f"{100 * (first_k[name] - base) / gap:+.0f} %")
-                else:
-                    shares.append("—")
-            gaps.append(
-                f"| {n} | {rate:g} | {k} | {base:.1f} | {top:.1f} | {gap:.1f} | "
-                + " | ".join(shares)
-                + " |"
-            )
+            gaps.append(_gap_row(first_k, n, rate, k))
+    parts = [lines, gaps, _wall_table(cells, scenarios), _metrics_table(cells, scenarios)]
+    return "\n\n".join("\n".join(p) for p in parts) + "\n"
+
+
+def _ladder_row(
+    cells: dict, committed: dict, n: int, rate: float
+) -> tuple[list[str], int, dict[str, float]]:
+    """The TCR cells of scenario (n, rate) in the ladder table, K (the episodes every
+    allocator of the cell ran) and each allocator's mean TCR over its first K episodes."""
+    row, k = (
+        [],
+        min(
+            len(c["per_episode"]["tcr"]) for (p, nn, r), c in cells.items() if (nn, r) == (n, rate)
+        ),
+    )
+    first_k = {}
+    for name in LADDER:
+        c = cells.get((name, n, rate))
+        if c is None and name == "clairvoyant" and (n, rate) in committed:
+            v, ke = committed[(n, rate)]
+            row.append(f"{v:.1f} (first {ke}, committed)")
+            first_k[name] = v
+            k = min(k, ke)
+            continue
+        if c is None:
+            row.append("—")
+            continue
+        s = c["summary"]["tcr"]
+        cnt = len(c["per_episode"]["tcr"])
+        note = "" if cnt >= 500 else f" (first {cnt})"
+        row.append(f"{s['mean']:.1f} ± {s['ci95']:.2f}{note}")
+    for name in LADDER:
+        c = cells.get((name, n, rate))
+        if c is not None:
+            first_k[name] = _mean(c["per_episode"]["tcr"][:k])
+    return row, k, first_k
+
+
+def _gap_row(first_k: dict[str, float], n: int, rate: float, k: int) -> str:
+    """The gap-closed table's row of scenario (n, rate)."""
+    base, top = first_k[BASE], first_k["clairvoyant"]
+    gap = top - base
+    shares = []
+    for name in LADDER:
+        if name in ("clairvoyant", BASE):
+            continue
+        if name in first_k:
+            shares.append(f"{100 * (first_k[name] - base) / gap:+.0f} %")
+        else:
+            shares.append("—")
+    return (
+        f"| {n} | {rate:g} | {k} | {base:.1f} | {top:.1f} | {gap:.1f} | "
+        + " | ".join(shares)
+        + " |"
+    )
+
+
+def _wall_table(cells: dict, scenarios: list) -> list[str]:
+    """Each cell's wall time (s) per online allocator."""
     timed = [n for n in LADDER if n != "clairvoyant"]
     walls = [
         "| N | λ | " + " | ".join(timed) + " |",
@@ -164,6 +182,11 @@ def ladder(results: Path, docs: Path = DOCS) -> str:
             cnt = len(c["per_episode"]["tcr"])
             row.append(f"{c['seconds']:.0f}" + ("" if cnt >= 500 else f" ({cnt} ep.)"))
         walls.append(f"| {n} | {rate:g} | " + " | ".join(row) + " |")
+    return walls
+
+
+def _metrics_table(cells: dict, scenarios: list) -> list[str]:
+    """TCR, ART and ACR (± 95 % CI) of the availability-aware allocators in every cell."""
     new = ("greedy-eta", "hungarian-eta", "rolling-vrptw")
     metrics = [
         "| N | λ | allocator | episodes | TCR (%) | ART (s) | ACR (%) |",
@@ -178,8 +201,7 @@ def ladder(results: Path, docs: Path = DOCS) -> str:
             vals = [f"{s[m]['mean']:.1f} ± {s[m]['ci95']:.2f}" for m in ("tcr", "art", "acr")]
             cnt = len(c["per_episode"]["tcr"])
             metrics.append(f"| {n} | {rate:g} | {name} | {cnt} | " + " | ".join(vals) + " |")
-    parts = [lines, gaps, walls, metrics]
-    return "\n\n".join("\n".join(p) for p in parts) + "\n"
+    return metrics
 
 
 BEGIN, END = "<!-- availability:begin -->", "<!-- availability:end -->"
