@@ -87,3 +87,17 @@ def test_logger_names_and_packages_are_checked() -> None:
     if "wandb" not in sys.modules:
         with pytest.raises(ValueError, match="pip install wandb"):
             run_log.check_loggers(["wandb"])
+
+
+def test_the_cli_refuses_an_unknown_or_missing_logger_in_one_line(tmp_path: Path, capsys) -> None:
+    from stagrl import cli
+
+    for names, message in (("neptune", "unknown logger 'neptune'"), ("mlflow,wandb", "pip")):
+        if names != "neptune" and {"mlflow", "wandb"} & set(sys.modules):
+            continue
+        out = tmp_path / "run"
+        rc = cli.main(["train", "stagrl", "--loggers", names, "--out", str(out), "--iterations",
+                       "1", "--agents", "3", "--set", "horizon=10"])  # fmt: skip
+        err = capsys.readouterr().err
+        assert rc == 2 and err.count("\n") == 1 and message in err, err
+        assert not out.exists()

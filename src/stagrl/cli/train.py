@@ -210,6 +210,14 @@ def _add_run_args(tr: argparse.ArgumentParser) -> None:
         "is missing or from another iteration (otherwise an error). replay.pt is "
         "buffer_size x ~51 kB at N = 30 (about 2.6 GB at the defaults; docs/training-notes.md)",
     )
+    tr.add_argument(
+        "--loggers",
+        default=None,
+        metavar="NAMES",
+        help="comma-separated loggers beside progress.csv: tensorboard, wandb (offline unless "
+        "WANDB_MODE says otherwise), mlflow; each must be installed (default: tensorboard "
+        "when installed; '' for none)",
+    )
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -335,9 +343,20 @@ def run(args: argparse.Namespace) -> int:
         **({"agents_range": tuple(args.agents_range)} if args.agents_range else {}),
         **({"rate_range": tuple(args.rate_range)} if args.rate_range else {}),
         allow_empty_replay=args.allow_empty_replay,
+        loggers=_loggers(args.loggers),
     )
     _print_result(result)
     return 0
+
+
+def _loggers(text: str | None) -> tuple[str, ...] | None:
+    """``--loggers``: names checked, and installed, before the run starts."""
+    if text is None:
+        return None
+    from stagrl.experiments.run_log import check_loggers
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    return tuple(check_loggers(names))
 
 
 def _print_result(result: dict) -> None:
