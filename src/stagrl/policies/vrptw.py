@@ -341,6 +341,37 @@ class _Model:
         return routes
 
 
+def _walk(
+    routes: list[list[int]], home: np.ndarray, pos: np.ndarray, windows: tuple,
+    cfg: ScenarioConfig, ready: np.ndarray | None, margin: int, skip_late: bool,
+    owner: np.ndarray | None = None,
+) -> list[list[tuple[int, int]]]:  # fmt: skip
+    """Each route walked forward under the travel model: per agent its ``(task, start
+    step)`` pairs, each service as early as the window and the hop allow. A task reached
+    after its window is dropped (``skip_late``) or a ``ValueError``; with ``owner`` ([M],
+    -1 = nobody), a task already owned is a ``ValueError`` and each task walked is owned."""
+    first, last, stay = windows
+    out = []
+    for v, route in enumerate(routes):
+        free_at = 0 if ready is None else int(ready[v])  # step the agent leaves its start
+        here, kept = np.asarray(home[v], dtype=np.float64), []
+        for j in map(int, route):
+            if owner is not None:
+                if owner[j] >= 0:
+                    raise ValueError(f"task {j} is in two routes (agents {owner[j]} and {v})")
+                owner[j] = v
+            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
+            s = max(free_at + hop, int(first[j]))
+            if s > last[j]:
+                if skip_late:
+                    continue
+                raise ValueError(f"route of agent {v} reaches task {j} at step {s} > {last[j]}")
+            kept.append((j, s))
+            here, free_at = np.asarray(pos[j], dtype=np.float64), s + int(stay[j])
+        out.append(kept)
+    return out
+
+
 def schedule(
     routes: list[list[int]],
     home: np.ndarray,
@@ -360,21 +391,12 @@ def schedule(
     start = np.full(m, math.nan)
     agent = np.full(m, -1, dtype=np.int64)
     hops = np.zeros(m, dtype=np.int64)
-    first = np.rint(np.asarray(arrival) / cfg.dt).astype(np.int64) + 1
-    last = np.minimum(np.floor(np.asarray(deadline) / cfg.dt + _EPS), cfg.horizon)
-    stay = service_steps(service, cfg)
-    for v, route in enumerate(routes):
-        free_at = 0 if ready is None else int(ready[v])  # step the agent leaves its start
-        here = np.asarray(home[v], dtype=np.float64)
-        for h, j in enumerate(route, 1):
-            if agent[j] >= 0:
-                raise ValueError(f"task {j} is in two routes (agents {agent[j]} and {v})")
-            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
-            s = max(free_at + hop, int(first[j]))
-            if s > last[j]:
-                raise ValueError(f"route of agent {v} reaches task {j} at step {s} > {last[j]}")
-            start[j], agent[j], hops[j] = s * cfg.dt, v, h
-            here, free_at = np.asarray(pos[j], dtype=np.float64), s + int(stay[j])
+    windows = _windows(np.asarray(arrival), np.asarray(deadline), service, cfg, False)[:3]
+    stay = windows[2]
+    walked = _walk(routes, home, pos, windows, cfg, ready, margin, False, owner=agent)
+    for route in walked:
+        for h, (j, s) in enumerate(route, 1):
+            start[j], hops[j] = s * cfg.dt, h
     served = agent >= 0
     done = served & (np.rint(np.nan_to_num(start / cfg.dt)).astype(np.int64) + stay <= cfg.horizon)
     expired = ~served & (np.asarray(deadline) < cfg.horizon * cfg.dt)
@@ -409,25 +431,9 @@ def feasible_routes(
     executed under the real dynamics can be late in a model with ``margin`` > 0, and the
     solver rejects a first solution that breaks a window (it would then start cold).
     ``finish``: :attr:`PlanOptions.finish`'s windows."""
-    first = np.rint(np.asarray(arrival) / cfg.dt).astype(np.int64) + 1
-    last = np.minimum(np.floor(np.asarray(deadline) / cfg.dt + _EPS), cfg.horizon)
-    stay = service_steps(service, cfg)
-    if finish:
-        last = np.minimum(last, cfg.horizon - stay)
-    out: list[list[int]] = []
-    for v, route in enumerate(routes):
-        free_at = 0 if ready is None else int(ready[v])
-        here, kept = np.asarray(home[v], dtype=np.float64), []
-        for j in route:
-            j = int(j)
-            hop = int(min_travel_steps(np.linalg.norm(pos[j] - here), cfg, margin))
-            s = max(free_at + hop, int(first[j]))
-            if s > last[j]:
-                continue
-            kept.append(j)
-            here, free_at = np.asarray(pos[j], dtype=np.float64), s + int(stay[j])
-        out.append(kept)
-    return out
+    windows = _windows(np.asarray(arrival), np.asarray(deadline), service, cfg, finish)[:3]
+    walked = _walk(routes, home, pos, windows, cfg, ready, margin, skip_late=True)
+    return [[j for j, _ in route] for route in walked]
 
 
 def plan_episode(
