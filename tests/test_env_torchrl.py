@@ -250,3 +250,67 @@ def test_torchrls_multi_sync_collector_across_episode_ends(monkeypatch) -> None:
     finally:
         collector.shutdown()
     assert done >= 4  # each worker's 2 envs ended at least one episode
+
+
+def reference_local_observation(obs: dict, k: int) -> torch.Tensor:
+    """The flat local observation as first written (zeros, then one copy per part)."""
+    seen = obs["task_mask"]
+    e, n, kk = seen.shape
+    out = torch.zeros(e, n, flat.obs_dim(k))
+    out[..., :6] = obs["agent"]
+    slots = torch.cat([obs["tasks"], obs["edges"], obs["claims"]], dim=-1)
+    out[..., 6 : 6 + kk * flat.SLOT_FEATURES] = slots.reshape(e, n, -1)
+    start = 6 + k * flat.SLOT_FEATURES
+    out[..., start : start + kk] = seen
+    return out
+
+
+def reference_output(env: SwarmTorchRLEnv, obs: dict, dropped_obs: torch.Tensor) -> TensorDict:
+    """The env's output TensorDict as first written (validated TensorDicts, one
+    nan_to_num per metric), without the reward and done entries."""
+    e, n, k, a = env.num_envs, env.num_agents, env.max_obs_tasks, env.max_global_tasks
+    state, dropped_global = flat.global_state(obs, a)
+    info = {"dropped_obs_tasks": dropped_obs, "dropped_global_tasks": dropped_global.float()}
+    for key, value in env.sim.episode_metrics().items():
+        info[f"episode_{key}"] = torch.nan_to_num(value, nan=UNDEFINED).float()
+    agent_info = TensorDict({"free": obs["free"], "in_service": obs["in_service"]}, (e, n))
+    agents = {
+        "observation": reference_local_observation(obs, k),
+        "action_mask": flat.action_mask(obs, k),
+        "info": agent_info,
+    }
+    return TensorDict(
+        {GROUP: TensorDict(agents, (e, n)), "state": state, "info": TensorDict(info, (e,))}, (e,)
+    )
+
+
+def assert_same(td, ref) -> None:
+    """Same keys in the same order, same dtypes and shapes, same values."""
+    keys = list(td.keys(True, True))
+    assert keys == list(ref.keys(True, True))
+    for key in keys:
+        got, want = td.get(key), ref.get(key)
+        assert got.dtype == want.dtype and got.shape == want.shape, key
+        assert torch.equal(got, want), key
+
+
+@pytest.mark.parametrize("config", [SMALL, DENSE], ids=["small", "dense"])
+def test_output_equals_the_reference_construction(config: ScenarioConfig) -> None:
+    # fixed seeds; DENSE drops tasks at both caps, SMALL pads
+    env = SwarmTorchRLEnv(config, num_envs=3, max_obs_tasks=4, max_global_tasks=8, seed=11)
+    td = env.reset()
+    ref = reference_output(env, env.sim._obs, env.sim.metrics.sums["dropped"].float())
+    assert_same(td.exclude("done", "terminated", "truncated"), ref)
+    assert list(td.keys())[-3:] == ["done", "terminated", "truncated"]
+    for step in range(config.horizon + 2):  # across the episode end and the reset
+        td.set((GROUP, "action"), first_allowed(td))
+        out, nxt = env.step_and_maybe_reset(td)
+        step_out = out.get("next")
+        ref = reference_output(env, env.sim._obs, env.sim._dropped.float())
+        if step != config.horizon - 1:  # at the horizon the reset replaced the sim's obs
+            got = step_out.exclude((GROUP, "reward"), "done", "terminated", "truncated")
+            assert_same(got, ref)
+        assert list(step_out.keys())[-3:] == ["done", "truncated", "terminated"]
+        assert list(step_out.get(GROUP).keys()) == ["observation", "action_mask", "info", "reward"]
+        assert step_out.get((GROUP, "reward")).dtype == torch.float32
+        td = nxt

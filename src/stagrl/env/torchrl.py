@@ -114,6 +114,7 @@ class SwarmTorchRLEnv(EnvBase):
         self.strict = bool(strict)
         self.group_map = {GROUP: [f"uav_{i}" for i in range(self.num_agents)]}
         self.sim = SwarmEnv(self.cfg, num_envs=num_envs, seed=seed)
+        self._agent_batch = torch.Size([num_envs, self.num_agents])
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -179,10 +180,11 @@ class SwarmTorchRLEnv(EnvBase):
                 )
         obs = self.sim.reset()
         dropped_obs = self.sim.metrics.sums["dropped"].float()  # drops of the reset obs
-        out = self._observation(obs, dropped_obs)
-        false = torch.zeros(self.num_envs, 1, dtype=torch.bool)
-        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
-        return out
+        flags = {
+            key: torch.zeros(self.num_envs, 1, dtype=torch.bool)
+            for key in ("done", "terminated", "truncated")
+        }
+        return self._observation(obs, dropped_obs, None, flags)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get((GROUP, "action"))  # [E, N]
@@ -211,41 +213,49 @@ class SwarmTorchRLEnv(EnvBase):
             # an empty slot becomes idle: both are the no-op 0 (eq. 3)
             actions = torch.where(allowed, actions, torch.zeros_like(actions))
         obs, reward, done, info = self.sim.step(actions)
-        out = self._observation(obs, info["dropped_obs_tasks"].float())
-        out.set((GROUP, "reward"), reward.unsqueeze(-1))  # [E, N, 1]
         done = done.unsqueeze(-1)  # [E, 1]
-        out.update({"done": done, "truncated": done.clone(), "terminated": torch.zeros_like(done)})
-        return out
+        flags = {"done": done, "truncated": done.clone(), "terminated": torch.zeros_like(done)}
+        return self._observation(obs, info["dropped_obs_tasks"].float(), reward, flags)
 
-    def _observation(self, obs: dict[str, torch.Tensor], dropped_obs: torch.Tensor):
-        e, n = self.num_envs, self.num_agents
+    def _observation(
+        self,
+        obs: dict[str, torch.Tensor],
+        dropped_obs: torch.Tensor,
+        reward: torch.Tensor | None,
+        flags: dict[str, torch.Tensor],
+    ) -> TensorDictBase:
+        """The output TensorDict of a reset (``reward`` None) or a step, keys in the order
+        of the specs' docstring table, then the done ``flags``.
+
+        Every tensor is fresh (a caller may keep the TensorDicts of earlier steps, as
+        ``rollout`` does); the TensorDicts are built without validation, as their shapes
+        are the specs' by construction (``check_env_specs`` in the tests)."""
         local = flat.local_observation(obs, self.max_obs_tasks)  # [E, N, D]
         mask = flat.action_mask(obs, self.max_obs_tasks)  # [E, N, K+1]
         state, dropped_global = flat.global_state(obs, self.max_global_tasks)  # [E, S], [E]
         self._mask = mask
-        self.action_spec[GROUP, "action"].update_mask(mask)
+        self.full_action_spec[GROUP, "action"].update_mask(mask)
+        # every episode metric in one [M, E] stack: one nan_to_num and one cast for all
         metrics = self.sim.episode_metrics()
+        values = torch.nan_to_num(torch.stack(list(metrics.values())), nan=UNDEFINED).float()
         info = {"dropped_obs_tasks": dropped_obs, "dropped_global_tasks": dropped_global.float()}
-        for key, value in metrics.items():
-            info[f"episode_{key}"] = torch.nan_to_num(value, nan=UNDEFINED).float()  # [E]
-        return TensorDict(
-            {
-                GROUP: TensorDict(
-                    {
-                        "observation": local,
-                        "action_mask": mask,
-                        "info": TensorDict(
-                            {"free": obs["free"], "in_service": obs["in_service"]},
-                            batch_size=(e, n),
-                            device=self.device,
-                        ),
-                    },
-                    batch_size=(e, n),
-                    device=self.device,
-                ),
-                "state": state,
-                "info": TensorDict(info, batch_size=(e,), device=self.device),
-            },
-            batch_size=(e,),
-            device=self.device,
-        )
+        info.update(zip((f"episode_{key}" for key in metrics), values.unbind(0), strict=True))
+        new, agent_batch = TensorDict._new_unsafe, self._agent_batch
+        agents = {
+            "observation": local,
+            "action_mask": mask,
+            "info": new(
+                {"free": obs["free"], "in_service": obs["in_service"]},
+                batch_size=agent_batch,
+                device=self.device,
+            ),
+        }
+        if reward is not None:
+            agents["reward"] = reward.unsqueeze(-1)  # [E, N, 1]
+        root = {
+            GROUP: new(agents, batch_size=agent_batch, device=self.device),
+            "state": state,
+            "info": new(info, batch_size=self.batch_size, device=self.device),
+            **flags,
+        }
+        return new(root, batch_size=self.batch_size, device=self.device)
