@@ -314,3 +314,34 @@ def test_output_equals_the_reference_construction(config: ScenarioConfig) -> Non
         assert list(step_out.get(GROUP).keys()) == ["observation", "action_mask", "info", "reward"]
         assert step_out.get((GROUP, "reward")).dtype == torch.float32
         td = nxt
+
+
+@pytest.mark.parametrize(("slots", "global_width"), [(0, 0), (2, 3), (4, 9)])
+def test_flat_views_kernel_equals_the_reference(slots: int, global_width: int) -> None:
+    # K' = slots of K = 4 observed slots, A' = global_width against A = 5 global slots:
+    # padding, an exact fit and a cut; global tasks a strided slice as SwarmEnv's are
+    e, n, k, a = 2, 3, 4, 5
+    g = torch.Generator().manual_seed(slots * 10 + global_width)
+    obs = {
+        "agent": torch.rand(e, n, 6, generator=g),
+        "tasks": torch.rand(e, n, slots, 5, generator=g),
+        "edges": torch.rand(e, n, slots, 3, generator=g),
+        "claims": torch.rand(e, n, slots, 3, generator=g),
+        "task_mask": torch.rand(e, n, slots, generator=g) < 0.7,
+        "free": torch.rand(e, n, generator=g) < 0.5,
+        "global_tasks": torch.rand(e, global_width + 2, 6, generator=g)[:, :global_width],
+        "global_task_mask": torch.rand(e, global_width, generator=g) < 0.8,
+    }
+    local, mask, state, dropped = flat.views(obs, k, a)
+    want_state, want_dropped = flat.global_state(obs, a)
+    for got, want in (
+        (local, reference_local_observation(obs, k)),
+        (local, flat.local_observation(obs, k)),
+        (mask, flat.action_mask(obs, k)),
+        (state, want_state),
+        (dropped, want_dropped),
+    ):
+        assert got.dtype == want.dtype and torch.equal(got, want)
+    if slots:
+        with pytest.raises(ValueError, match="more than max_obs_tasks"):
+            flat.views(obs, slots - 1, a)

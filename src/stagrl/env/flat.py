@@ -135,3 +135,30 @@ def global_state(
     dropped = gmask[:, keep:].sum(1)  # [E]
     state = torch.cat([agent.reshape(e, -1), tasks.reshape(e, -1), present], dim=-1)
     return state, dropped
+
+
+def views(
+    obs: dict[str, torch.Tensor], max_obs_tasks: int, max_global_tasks: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(local_observation, action_mask, global_state, dropped)`` of one observation, equal
+    to the three functions above, written in one compiled pass (every entry once, no zeroed
+    buffer or intermediate concatenation): what the batched TorchRL env returns each step."""
+    from stagrl.env._flat_kernels import fill_views
+
+    seen = obs["task_mask"]  # [E, N, K']
+    e, n, kk = seen.shape
+    k, a = max_obs_tasks, max_global_tasks
+    if kk > k:
+        raise ValueError(
+            f"observation has {kk} task slots, more than max_obs_tasks={k}: build the "
+            f"SwarmEnv with config.max_obs_tasks = {k}"
+        )
+    local = torch.empty(e, n, obs_dim(k))
+    mask = torch.empty(e, n, k + 1, dtype=torch.bool)
+    state = torch.empty(e, state_dim(n, a))
+    dropped = torch.empty(e, dtype=torch.long)
+    parts = ("agent", "tasks", "edges", "claims", "task_mask", "free")
+    inputs = [obs[key].numpy() for key in parts]
+    inputs += [obs["global_tasks"].numpy(), obs["global_task_mask"].numpy()]
+    fill_views(*inputs, local.numpy(), mask.numpy(), state.numpy(), dropped.numpy())
+    return local, mask, state, dropped

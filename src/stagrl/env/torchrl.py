@@ -230,9 +230,10 @@ class SwarmTorchRLEnv(EnvBase):
         Every tensor is fresh (a caller may keep the TensorDicts of earlier steps, as
         ``rollout`` does); the TensorDicts are built without validation, as their shapes
         are the specs' by construction (``check_env_specs`` in the tests)."""
-        local = flat.local_observation(obs, self.max_obs_tasks)  # [E, N, D]
-        mask = flat.action_mask(obs, self.max_obs_tasks)  # [E, N, K+1]
-        state, dropped_global = flat.global_state(obs, self.max_global_tasks)  # [E, S], [E]
+        # [E, N, D], [E, N, K+1], [E, S], [E]: one compiled pass from the observation
+        local, mask, state, dropped_global = flat.views(
+            obs, self.max_obs_tasks, self.max_global_tasks
+        )
         self._mask = mask
         self.full_action_spec[GROUP, "action"].update_mask(mask)
         # every episode metric in one [M, E] stack: one nan_to_num and one cast for all
