@@ -316,10 +316,15 @@ def test_output_equals_the_reference_construction(config: ScenarioConfig) -> Non
         td = nxt
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["numba", "torch"])
 @pytest.mark.parametrize(("slots", "global_width"), [(0, 0), (2, 3), (4, 9)])
-def test_flat_views_kernel_equals_the_reference(slots: int, global_width: int) -> None:
+def test_flat_views_kernel_equals_the_reference(
+    slots: int, global_width: int, compiled: bool, monkeypatch
+) -> None:
     # K' = slots of K = 4 observed slots, A' = global_width against A = 5 global slots:
     # padding, an exact fit and a cut; global tasks a strided slice as SwarmEnv's are
+    if not compiled:  # as without numba: the torch functions
+        monkeypatch.setattr(flat._backend, "_kernels", None)
     e, n, k, a = 2, 3, 4, 5
     g = torch.Generator().manual_seed(slots * 10 + global_width)
     obs = {

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from stagrl.config import ScenarioConfig
+from stagrl.env import _backend
 from stagrl.env.observation import (
     AGENT_FEATURES,
     CLAIM_FEATURES,
@@ -142,9 +143,8 @@ def views(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(local_observation, action_mask, global_state, dropped)`` of one observation, equal
     to the three functions above, written in one compiled pass (every entry once, no zeroed
-    buffer or intermediate concatenation): what the batched TorchRL env returns each step."""
-    from stagrl.env._flat_kernels import fill_views
-
+    buffer or intermediate concatenation): what the batched TorchRL env returns each step.
+    Without numba (or with ``STAGRL_NO_NUMBA``) it calls the three functions."""
     seen = obs["task_mask"]  # [E, N, K']
     e, n, kk = seen.shape
     k, a = max_obs_tasks, max_global_tasks
@@ -153,6 +153,11 @@ def views(
             f"observation has {kk} task slots, more than max_obs_tasks={k}: build the "
             f"SwarmEnv with config.max_obs_tasks = {k}"
         )
+    if _backend._kernels is None:  # the torch reference
+        state, dropped = global_state(obs, a)
+        return local_observation(obs, k), action_mask(obs, k), state, dropped
+    from stagrl.env._flat_kernels import fill_views
+
     local = torch.empty(e, n, obs_dim(k))
     mask = torch.empty(e, n, k + 1, dtype=torch.bool)
     state = torch.empty(e, state_dim(n, a))
