@@ -2,7 +2,10 @@
 
 One layout, written once here, serves the PettingZoo adapter (:mod:`stagrl.env.pettingzoo`)
 and the batched TorchRL env (:mod:`stagrl.env.torchrl`). K = ``max_obs_tasks`` observed-task
-slots per agent, A = ``max_global_tasks`` global task slots.
+slots per agent, A = ``max_global_tasks`` global task slots. :func:`local_observation`,
+:func:`action_mask` and :func:`global_state` are the readable definitions; :func:`views`
+writes all three in one compiled pass (``_flat_kernels``), what the TorchRL env does each
+step.
 
 Local observation of agent i, ``[6 + 12K]`` float32 (all entries normalised as in
 :mod:`stagrl.env.observation`)::
