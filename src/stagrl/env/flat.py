@@ -2,7 +2,10 @@
 
 One layout, written once here, serves the PettingZoo adapter (:mod:`stagrl.env.pettingzoo`)
 and the batched TorchRL env (:mod:`stagrl.env.torchrl`). K = ``max_obs_tasks`` observed-task
-slots per agent, A = ``max_global_tasks`` global task slots.
+slots per agent, A = ``max_global_tasks`` global task slots. :func:`local_observation`,
+:func:`action_mask` and :func:`global_state` are the readable definitions; :func:`views`
+writes all three in one compiled pass (``_flat_kernels``), what the TorchRL env does each
+step.
 
 Local observation of agent i, ``[6 + 12K]`` float32 (all entries normalised as in
 :mod:`stagrl.env.observation`)::
@@ -34,6 +37,7 @@ import numpy as np
 import torch
 
 from stagrl.config import ScenarioConfig
+from stagrl.env import _backend
 from stagrl.env.observation import (
     AGENT_FEATURES,
     CLAIM_FEATURES,
@@ -135,3 +139,34 @@ def global_state(
     dropped = gmask[:, keep:].sum(1)  # [E]
     state = torch.cat([agent.reshape(e, -1), tasks.reshape(e, -1), present], dim=-1)
     return state, dropped
+
+
+def views(
+    obs: dict[str, torch.Tensor], max_obs_tasks: int, max_global_tasks: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(local_observation, action_mask, global_state, dropped)`` of one observation, equal
+    to the three functions above, written in one compiled pass (every entry once, no zeroed
+    buffer or intermediate concatenation): what the batched TorchRL env returns each step.
+    Without numba (or with ``STAGRL_NO_NUMBA``) it calls the three functions."""
+    seen = obs["task_mask"]  # [E, N, K']
+    e, n, kk = seen.shape
+    k, a = max_obs_tasks, max_global_tasks
+    if kk > k:
+        raise ValueError(
+            f"observation has {kk} task slots, more than max_obs_tasks={k}: build the "
+            f"SwarmEnv with config.max_obs_tasks = {k}"
+        )
+    if _backend._kernels is None:  # the torch reference
+        state, dropped = global_state(obs, a)
+        return local_observation(obs, k), action_mask(obs, k), state, dropped
+    from stagrl.env._flat_kernels import fill_views
+
+    local = torch.empty(e, n, obs_dim(k))
+    mask = torch.empty(e, n, k + 1, dtype=torch.bool)
+    state = torch.empty(e, state_dim(n, a))
+    dropped = torch.empty(e, dtype=torch.long)
+    parts = ("agent", "tasks", "edges", "claims", "task_mask", "free")
+    inputs = [obs[key].numpy() for key in parts]
+    inputs += [obs["global_tasks"].numpy(), obs["global_task_mask"].numpy()]
+    fill_views(*inputs, local.numpy(), mask.numpy(), state.numpy(), dropped.numpy())
+    return local, mask, state, dropped
