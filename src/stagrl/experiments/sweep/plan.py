@@ -191,9 +191,9 @@ class Planner:
 # model (the arrive controller needs 0 or 1 more), and a search the time limit cut is
 # continued once from its own plan
 CEILINGS = ("clairvoyant", "clairvoyant-finish")
+CEILING_OPTIONS: dict[str, Any] = {"warm_start": "match-cover", "hop_margin": 1, "refine": 1}
 # --quick (a smoke run): the OR-Tools planners search briefly (their cells are not pinned)
 QUICK_OFFLINE_OPTIONS: dict[str, Any] = {"time_limit": 0.2}
-CEILING_OPTIONS: dict[str, Any] = {"warm_start": "match-cover", "hop_margin": 1, "refine": 1}
 
 
 def sweep_options(name: str, checkpoint: Path) -> dict[str, Any]:
