@@ -152,6 +152,85 @@ def cell_payload(cell: Cell, per: Mapping[str, np.ndarray], seconds: float) -> d
 
 
 # ---------------------------------------------------------------------- the sweep
+def _index(tables: Mapping[str, Sequence[Row]]) -> tuple[dict[str, Cell], dict[str, list]]:
+    """The distinct cells of ``tables`` by identity, and the (table, row) pairs using each."""
+    unique: dict[str, Cell] = {}
+    where: dict[str, list[tuple[str, Row]]] = {}
+    for table, rows in tables.items():
+        for row in rows:
+            if row.cell is not None:
+                ident = row.cell.ident()
+                unique.setdefault(ident, row.cell)
+                where.setdefault(ident, []).append((table, row))
+    return unique, where
+
+
+def _found(out: Path, unique: dict[str, Cell], where: dict[str, list]) -> dict[str, dict]:
+    """The cells already written under ``out`` (under any table that uses them)."""
+    results: dict[str, dict[str, Any]] = {}
+    for ident, cell in unique.items():
+        for table, row in where[ident]:
+            found = load_cell(cell_path(out, table, row.cell.key), cell.spec())
+            if found is not None:
+                results[ident] = found
+                break
+    return results
+
+
+class _Collector:
+    """Gathers each cell's shards as they finish; a cell whose shards are all in is
+    written at once (atomically) under every table that uses it, and logged."""
+
+    def __init__(self, out, todo, where, results, unique, shard_size, bar, progress) -> None:
+        self.out, self.todo, self.where, self.results = out, todo, where, results
+        self.unique, self.bar, self.progress = unique, bar, progress
+        self.idents = [c.ident() for c in todo]
+        self.expected = {i: len(range(0, c.episodes, shard_size)) for i, c in enumerate(todo)}
+        self.parts: dict[int, dict[int, ShardResult]] = {}
+        self.cpu: dict[int, float] = {}
+        self.total_eps, self.done_eps = sum(c.episodes for c in todo), 0
+        self.t_start = time.perf_counter()
+
+    def write(self, ident: str, payload: dict) -> None:
+        for table, row in self.where[ident]:
+            path = cell_path(self.out, table, row.cell.key)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            write_json(path, payload)
+
+    def done(self, job: Job, result: ShardResult) -> None:
+        s: Shard = job.tag
+        self.bar.update(s.count)
+        got = self.parts.setdefault(s.cell, {})
+        got[s.start] = result
+        cell = self.todo[s.cell]
+        if len(got) < self.expected[s.cell]:
+            return
+        ordered = [got[k] for k in sorted(got)]
+        per = {k: np.concatenate([p[0][k] for p in ordered]) for k in ordered[0][0]}
+        seconds = float(sum(p[1] for p in ordered))
+        self.cpu[s.cell] = float(sum(p[2] for p in ordered))
+        self.write(self.idents[s.cell], cell_payload(cell, per, seconds))  # atomic, per cell
+        self.results[self.idents[s.cell]] = {
+            "per_episode": per, "seconds": seconds, "resumed": False
+        }  # fmt: skip
+        del self.parts[s.cell]
+        self.done_eps += cell.episodes
+        if self.progress == "lines":
+            self._line(cell, per)
+
+    def _line(self, cell: Cell, per: dict[str, np.ndarray]) -> None:
+        elapsed = time.perf_counter() - self.t_start
+        eta = elapsed * (self.total_eps - self.done_eps) / self.done_eps
+        tcr = per.get("tcr", np.array([np.nan]))
+        mean = float(np.nanmean(tcr)) if np.isfinite(tcr).any() else float("nan")
+        print(
+            f"reproduce: cell {cell.key} done ({len(self.results)}/{len(self.unique)} cells, "
+            f"{self.done_eps}/{self.total_eps} episodes computed), {elapsed / 60:.1f} min, "
+            f"ETA {eta / 60:.1f} min; TCR {mean:.1f}%",
+            file=sys.stderr, flush=True,
+        )  # fmt: skip
+
+
 def run_cells(
     tables: Mapping[str, Sequence[Row]],
     out: Path,
@@ -166,27 +245,10 @@ def run_cells(
     bar; ``"lines"``, one line per finished cell on stderr (for logs); False, quiet."""
     for table in tables:  # temps of cells being written when a run was killed
         remove_stale_temps(out / table / "cells")
-    unique: dict[str, Cell] = {}
-    where: dict[str, list[tuple[str, Row]]] = {}
-    for table, rows in tables.items():
-        for row in rows:
-            if row.cell is not None:
-                ident = row.cell.ident()
-                unique.setdefault(ident, row.cell)
-                where.setdefault(ident, []).append((table, row))
-    results: dict[str, dict[str, Any]] = {}
-    for ident, cell in unique.items():
-        for table, row in where[ident]:
-            found = load_cell(cell_path(out, table, row.cell.key), cell.spec())
-            if found is not None:
-                results[ident] = found
-                break
+    unique, where = _index(tables)
+    results = _found(out, unique, where)
     todo = [c for i, c in unique.items() if i not in results]
-    idents = [c.ident() for c in todo]
     plan = shards(todo, shard_size)
-    parts: dict[int, dict[int, ShardResult]] = {}
-    expected = {i: len(range(0, c.episodes, shard_size)) for i, c in enumerate(todo)}
-    cpu: dict[int, float] = {}
     bar = tqdm(
         total=sum(c.episodes for c in todo),
         desc="reproduce",
@@ -194,55 +256,21 @@ def run_cells(
         disable=progress is not True,
         dynamic_ncols=True,
     )
-    total_eps, done_eps, t_start = sum(c.episodes for c in todo), [0], time.perf_counter()
-
-    def write(ident: str, payload: dict) -> None:
-        for table, row in where[ident]:
-            path = cell_path(out, table, row.cell.key)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            write_json(path, payload)
-
-    def done(job: Job, result: ShardResult) -> None:
-        s: Shard = job.tag
-        bar.update(s.count)
-        got = parts.setdefault(s.cell, {})
-        got[s.start] = result
-        cell = todo[s.cell]
-        if len(got) < expected[s.cell]:
-            return
-        ordered = [got[k] for k in sorted(got)]
-        per = {k: np.concatenate([p[0][k] for p in ordered]) for k in ordered[0][0]}
-        seconds = float(sum(p[1] for p in ordered))
-        cpu[s.cell] = float(sum(p[2] for p in ordered))
-        write(idents[s.cell], cell_payload(cell, per, seconds))  # atomic, per cell
-        results[idents[s.cell]] = {"per_episode": per, "seconds": seconds, "resumed": False}
-        del parts[s.cell]
-        done_eps[0] += cell.episodes
-        if progress == "lines":
-            elapsed = time.perf_counter() - t_start
-            eta = elapsed * (total_eps - done_eps[0]) / done_eps[0]
-            tcr = per.get("tcr", np.array([np.nan]))
-            mean = float(np.nanmean(tcr)) if np.isfinite(tcr).any() else float("nan")
-            print(
-                f"reproduce: cell {cell.key} done ({len(results)}/{len(unique)} cells, "
-                f"{done_eps[0]}/{total_eps} episodes computed), {elapsed / 60:.1f} min, ETA "
-                f"{eta / 60:.1f} min; TCR {mean:.1f}%",
-                file=sys.stderr, flush=True,
-            )  # fmt: skip
-
+    sink = _Collector(out, todo, where, results, unique, shard_size, bar, progress)
     t0 = time.perf_counter()
     with bar:
         if plan:
             executor = make_executor(workers, ray_address, threads, len(plan))
-            executor.run(run_shard, [_job(todo[s.cell], s, threads) for s in plan], done)
+            executor.run(run_shard, [_job(todo[s.cell], s, threads) for s in plan], sink.done)
     # cells found on disk for one table are copied to the others that need them
     for ident in unique:
         for table, row in where[ident]:
             path = cell_path(out, table, row.cell.key)
             if results[ident]["resumed"] and load_cell(path, row.cell.spec()) is None:
                 r = results[ident]
-                write(ident, cell_payload(row.cell, r["per_episode"], r["seconds"] or 0.0))
+                sink.write(ident, cell_payload(row.cell, r["per_episode"], r["seconds"] or 0.0))
             row.result = {**results[ident], "summary": summarize(results[ident]["per_episode"])}
+    idents, cpu = sink.idents, sink.cpu
     return {
         "cells": len(unique),
         "computed": len(todo),
