@@ -162,16 +162,8 @@ def reproduce(
     targets = expand_targets(targets)
     if episodes is None:
         episodes = QUICK_EPISODES if quick else DEFAULT_EPISODES
-    for name, value in (
-        ("episodes", episodes),
-        ("shard size", shard_size),
-        ("workers", workers),
-        ("threads", threads),
-    ):
-        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
-            raise ValueError(f"{name} must be a positive integer, got {value!r}")
-    if not isinstance(seed, int) or seed < EVAL_SEED:
-        raise ValueError(f"seed must be >= {EVAL_SEED} (training uses the seeds below), got {seed}")
+    _check_counts(episodes=episodes, shard_size=shard_size, workers=workers, threads=threads,
+                  seed=seed, offline_episodes=offline_episodes)  # fmt: skip
     if ray_address is not None:
         import_ray()
     out = Path(out)
@@ -181,8 +173,6 @@ def reproduce(
     ckpt_dir = _resolve_dir(checkpoint_dir)
     command = command or "stagrl reproduce " + " ".join(targets)
     notices: list[str] = []
-    if not isinstance(offline_episodes, int) or offline_episodes <= 0:
-        raise ValueError(f"offline episodes must be a positive integer, got {offline_episodes!r}")
     quick_opts = QUICK_OFFLINE_OPTIONS if quick else None
     planner = Planner(episodes, seed, notices, offline_episodes, quick_opts)
     tables = plan_tables(targets, planner, ckpt, ckpt_dir, policies)
@@ -193,49 +183,13 @@ def reproduce(
         log(f"stagrl: notice: {line}")
 
     artefacts: dict[str, Any] = {}
-    sweep = None
-    if tables:
-        restore = sigterm_as_interrupt()  # SIGTERM: finished cells kept, workers stopped
-        try:
-            sweep = run_cells(tables, out, shard_size, workers, ray_address, threads, progress)
-        finally:
-            restore()
+    sweep = _sweep(tables, out, shard_size, workers, ray_address, threads, progress)
     # made once the workers (or the Ray cluster) ran: a sweep that cannot start leaves none
     out.mkdir(parents=True, exist_ok=True)
     for table, rows in tables.items():
-        head, body = csv_rows(rows, table)
-        write_csv(out / f"{table}.csv", head, body)
-        md = MARKDOWN[table](rows, episodes, seed, command)
-        atomic_write(out / f"{table}.md", lambda fh, md=md: fh.write(md))
-        artefacts[table] = {
-            "csv": display(out / f"{table}.csv"),
-            "md": display(out / f"{table}.md"),
-            "cells": {
-                r.cell.key: {
-                    "policy": r.cell.policy,
-                    "num_agents": r.cell.config.num_agents,
-                    "arrival_rate": r.cell.config.arrival_rate,
-                    "checkpoint": display(r.cell.checkpoint),
-                    "checkpoint_sha256": r.cell.checkpoint_sha256,
-                    "seconds": r.result.get("seconds"),
-                    "resumed": r.result.get("resumed"),
-                }
-                for r in rows
-                if r.cell is not None and r.result is not None
-            },
-            "not_available": {r.label: r.reason for r in rows if r.reason is not None},
-        }
+        artefacts[table] = _write_table(out, table, rows, episodes, seed, command)
         log(f"wrote {out / f'{table}.csv'} and {out / f'{table}.md'}")
-    if "fig1" in targets:
-        t0 = time.perf_counter()
-        artefacts["fig1"] = figure1(out, ckpt, ckpt_dir, notices)
-        artefacts["fig1"]["wall_s"] = round(time.perf_counter() - t0, 2)
-        log(f"wrote {out / 'fig1.png'} and {out / 'fig1-seeds.png'}")
-    if "fig2" in targets:
-        t0 = time.perf_counter()
-        artefacts["fig2"] = figure2(out, ckpt, seed)
-        artefacts["fig2"]["wall_s"] = round(time.perf_counter() - t0, 2)
-        log(f"wrote {out / 'fig2.png'}")
+    artefacts.update(_write_figures(out, targets, ckpt, ckpt_dir, seed, notices, log))
     wall = time.perf_counter() - t_start
     run = {
         "command": command,
@@ -253,6 +207,76 @@ def reproduce(
     manifest = _write_manifest(out, run, artefacts, tables)
     log(f"wrote {out / 'manifest.json'} ({wall:.1f} s)")
     return manifest
+
+
+def _sweep(tables: Mapping, out: Path, *run_args: Any) -> dict[str, Any] | None:
+    """:func:`run_cells` over ``tables`` (None when there are none)."""
+    if not tables:
+        return None
+    restore = sigterm_as_interrupt()  # SIGTERM: finished cells kept, workers stopped
+    try:
+        return run_cells(tables, out, *run_args)
+    finally:
+        restore()
+
+
+def _write_figures(
+    out: Path, targets: Sequence[str], ckpt: Path, ckpt_dir: Path, seed: int,
+    notices: list[str], log: Callable[[str], None],
+) -> dict[str, Any]:  # fmt: skip
+    """Figures 1 and 2 where ``targets`` ask for them; their manifest entries."""
+    made: dict[str, Any] = {}
+    if "fig1" in targets:
+        t0 = time.perf_counter()
+        made["fig1"] = figure1(out, ckpt, ckpt_dir, notices)
+        made["fig1"]["wall_s"] = round(time.perf_counter() - t0, 2)
+        log(f"wrote {out / 'fig1.png'} and {out / 'fig1-seeds.png'}")
+    if "fig2" in targets:
+        t0 = time.perf_counter()
+        made["fig2"] = figure2(out, ckpt, seed)
+        made["fig2"]["wall_s"] = round(time.perf_counter() - t0, 2)
+        log(f"wrote {out / 'fig2.png'}")
+    return made
+
+
+def _check_counts(*, seed: int, offline_episodes: int, **counts: int) -> None:
+    """One-line ``ValueError`` unless every count is a positive integer and ``seed`` is a
+    test seed (training uses the seeds below :data:`EVAL_SEED`)."""
+    for name, value in counts.items():
+        if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
+            raise ValueError(f"{name.replace('_', ' ')} must be a positive integer, got {value!r}")
+    if not isinstance(seed, int) or seed < EVAL_SEED:
+        raise ValueError(f"seed must be >= {EVAL_SEED} (training uses the seeds below), got {seed}")
+    if not isinstance(offline_episodes, int) or offline_episodes <= 0:
+        raise ValueError(f"offline episodes must be a positive integer, got {offline_episodes!r}")
+
+
+def _write_table(
+    out: Path, table: str, rows: Sequence[Row], episodes: int, seed: int, command: str
+) -> dict[str, Any]:
+    """``OUT/<table>.csv`` and ``.md``; returns the table's manifest entry."""
+    head, body = csv_rows(rows, table)
+    write_csv(out / f"{table}.csv", head, body)
+    md = MARKDOWN[table](rows, episodes, seed, command)
+    atomic_write(out / f"{table}.md", lambda fh: fh.write(md))
+    return {
+        "csv": display(out / f"{table}.csv"),
+        "md": display(out / f"{table}.md"),
+        "cells": {
+            r.cell.key: {
+                "policy": r.cell.policy,
+                "num_agents": r.cell.config.num_agents,
+                "arrival_rate": r.cell.config.arrival_rate,
+                "checkpoint": display(r.cell.checkpoint),
+                "checkpoint_sha256": r.cell.checkpoint_sha256,
+                "seconds": r.result.get("seconds"),
+                "resumed": r.result.get("resumed"),
+            }
+            for r in rows
+            if r.cell is not None and r.result is not None
+        },
+        "not_available": {r.label: r.reason for r in rows if r.reason is not None},
+    }
 
 
 def _write_manifest(out: Path, run: dict, artefacts: dict, tables: Mapping) -> dict[str, Any]:
