@@ -39,6 +39,7 @@ from stagrl.models import (
     make_mlp_critic,
     make_q_critic,
 )
+from stagrl.models.stgga_scorer import ScorerConfig, make_scorer
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,15 @@ ALGORITHMS: dict[str, AlgoSpec] = {
         "MADDPG: zero-padded MLP actor (Gumbel-softmax), centralised Q critics (section 4.2)",
         trainer="maddpg",
         calibrate=calibrate_padding,
+    ),
+    "stagrl-auction": AlgoSpec(
+        make_scorer,
+        make_critic,
+        ScorerConfig,
+        CriticConfig,
+        "STA-GRL as an edge scorer over auction-cover's bids, decentralised by its auction; "
+        "trained by imitation of a centralised matching (ours)",
+        trainer="scorer",
     ),
 }
 

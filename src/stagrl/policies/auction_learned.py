@@ -1,0 +1,134 @@
+"""``stagrl-auction``: learned edge scores resolved by auction-cover's consensus auction (ours).
+
+Each agent's bid on each slot of its star graph is ``auction-cover``'s own bid plus a
+learned residual (:class:`~stagrl.models.stgga_scorer.STGGAScorer`, eq. 11-19, run on the
+agent's own observation only)::
+
+    bid_ij = -(slack_ij + flight_weight * ETA_ij) [- FINISH_PENALTY] + f_theta(i, j)
+
+and the bids go through the same bounded CBAA rounds over the agents within
+``comm_radius`` (:func:`~stagrl.policies.cbba.cbaa`), with the same rules as
+``auction-cover``: agents in service bid from their finish, a travelling agent keeps its
+target, slots ``auction-cover`` does not bid on get no bid, idle agents wait at their
+lattice station. The residual starts at exactly 0 (the scorer's gain), so an untrained
+scorer plays ``auction-cover``'s episodes. What crosses between agents is the auction's
+messages, as in ``auction-cover``; the scorer reads only the agent's observation and its
+own recurrent state.
+
+With ``compare`` the policy also runs the plain auction on the base bids each step and
+counts, over the agents that hold a task in either, those whose task differs
+(``departures`` / ``choices``): how often the learner leaves auction-cover.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from stagrl.config import ScenarioConfig
+from stagrl.models.stgga_scorer import STGGAScorer
+from stagrl.policies.auction import AuctionCoverPolicy
+from stagrl.policies.learned import build_actor, read_checkpoint, resolve_checkpoint
+
+DEFAULT_AUCTION_CHECKPOINT = "checkpoints/stagrl-auction-n30-l0.6.pt"
+
+
+class LearnedAuctionPolicy(AuctionCoverPolicy):
+    """auction-cover on learned bids (module docstring). Options: ``checkpoint`` (default
+    :data:`DEFAULT_AUCTION_CHECKPOINT`), ``deterministic`` (accepted for the learned
+    policies' interface; the auction is deterministic), ``compare`` (count departures from
+    auction-cover), and auction-cover's ``rounds``, ``comm_radius``, ``cover``. After each
+    :meth:`act`, ``residual [E, N, K]`` holds the learned part of the bids and
+    ``base_bids [E, N, K]`` auction-cover's (``-inf``: no bid)."""
+
+    name = "stagrl-auction"
+    learned = True
+    cost = 8.0
+    algo = "stagrl-auction"
+    default_checkpoint = DEFAULT_AUCTION_CHECKPOINT
+    description = "learned STGGA edge scores over auction-cover's bids, same consensus auction"
+
+    def __init__(
+        self,
+        config: ScenarioConfig,
+        checkpoint: str | Path | None = None,
+        deterministic: bool = True,
+        compare: bool = False,
+        rounds: int = 3,
+        comm_radius: float | None = None,
+        cover: str = "lattice",
+        scorer: STGGAScorer | None = None,
+    ) -> None:
+        super().__init__(config, rounds=rounds, comm_radius=comm_radius, cover=cover)
+        for key, flag in (("deterministic", deterministic), ("compare", compare)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"{self.name}: {key} must be true or false, got {flag!r}")
+        self.checkpoint: Path | None = None
+        if scorer is None:
+            path = resolve_checkpoint(checkpoint, self.default_checkpoint)
+            data = read_checkpoint(path, algo=self.algo)
+            scorer = build_actor(data, f"checkpoint {path}")
+            self.checkpoint = path
+        if not isinstance(scorer, STGGAScorer):
+            raise ValueError(f"{self.name}: scorer must be an STGGAScorer")
+        self.scorer = scorer
+        self.compare = compare
+        self._state: dict[str, torch.Tensor] | None = None
+        self._reset_rows: torch.Tensor | None = None
+        self.residual = torch.zeros(0)
+        self.base_bids = torch.zeros(0)
+        self.choices = self.departures = 0
+
+    @classmethod
+    def available(cls) -> bool:
+        return resolve_checkpoint(None, cls.default_checkpoint).is_file()
+
+    def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
+        super().reset(num_envs, seeds)
+        self._state = None
+
+    def scores(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[E, N, K]`` the residual of this step (advances the scorer's state)."""
+        e, n = obs["agent"].shape[:2]
+        if self._state is None or self._state["gru"].shape[:2] != (e, n):
+            self._state = self.scorer.initial_state(e, n)
+        self.state_before = self._state  # the state this step's scores read (training)
+        with torch.no_grad():
+            f, self._state = self.scorer(obs, self._state)  # [E, N, K]
+        return f
+
+    def bids(self, obs: dict[str, torch.Tensor], left) -> torch.Tensor:
+        base = super().bids(obs, left)  # [E, N, K]; -inf: no bid
+        self.base_bids = base
+        if self.compare:
+            self._base_held = self._auction(obs, base)
+        return torch.where(torch.isfinite(base), base + self.residual, base)
+
+    def _auction(self, obs: dict[str, torch.Tensor], slot_bid: torch.Tensor) -> torch.Tensor:
+        """``[E, N]`` the task ids CBAA gives on ``slot_bid`` (auction-cover's columns)."""
+        from stagrl.policies.cbba import KEEP_BID, cbaa
+
+        ids, mask, target = obs["task_id"], obs["task_mask"], obs["target"]
+        e, n, _k = ids.shape
+        travelling = (target >= 0) & ~obs["in_service"] & ~obs["free"]
+        width = int(max(int(ids.max()), int(target.max()))) + 2
+        col = torch.where(mask & torch.isfinite(slot_bid), ids, width - 1)
+        bids = torch.full((e, n, width), -torch.inf)
+        bids.scatter_(2, col, slot_bid)
+        keep = torch.where(travelling, target, width - 1).unsqueeze(-1)
+        bids.scatter_(2, keep, torch.full(keep.shape, KEEP_BID))
+        bids[..., width - 1] = -torch.inf
+        held, _ = cbaa(bids, self.adjacency(obs), self.rounds)
+        return held
+
+    def act(self, obs: dict[str, torch.Tensor]):
+        self.residual = self.scores(obs)  # [E, N, K], read by bids()
+        self._base_held = None
+        out = super().act(obs)
+        if self.compare and self._base_held is not None:
+            bidder = (obs["free"] | obs["in_service"]) & torch.isfinite(self.base_bids).any(-1)
+            chose = bidder & ((self.held >= 0) | (self._base_held >= 0))
+            self.choices += int(chose.sum())
+            self.departures += int((chose & (self.held != self._base_held)).sum())
+        return out
