@@ -18,8 +18,14 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SHIPPED = ("paper", "ours", "ours-relay-fcfs", "ours-relay-finish", "ours-relay-complete")
 
 
+# recipe files of other algorithms (no --recipe name): file stem -> algo
+OTHERS = {"auction-dagger": "stagrl-auction"}
+
+
 def test_the_shipped_recipes_are_files() -> None:
-    assert sorted(p.stem for p in CONFIGS.glob("*.toml")) == sorted(SHIPPED)
+    assert sorted(p.stem for p in CONFIGS.glob("*.toml")) == sorted((*SHIPPED, *OTHERS))
+    for name, algo in OTHERS.items():
+        assert load_config(CONFIGS / f"{name}.toml")[0] == algo, name
     for name in SHIPPED:
         assert load_config(CONFIGS / f"{name}.toml") == ("stagrl", RECIPES[name]), name
 

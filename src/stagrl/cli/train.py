@@ -30,12 +30,14 @@ def _trainer_options() -> list[tuple[str, type, str]]:
     """(checkpoint key = flag name, config class, which algorithms) per registered trainer."""
     from stagrl.experiments.trainers import TRAINERS
 
-    out = []
+    out: dict[str, tuple[str, type, str]] = {}
     for name, cls in TRAINERS.items():
         _label, key, config_cls = cls.config
-        algos = " or ".join(a for a, spec in ALGORITHMS.items() if spec.trainer == name)
-        out.append((key, config_cls, algos))
-    return out
+        algos = [a for a, spec in ALGORITHMS.items() if spec.trainer == name]
+        if key in out:  # trainers that share a config (PPOConfig) share its flag
+            algos = [out[key][2], *algos]
+        out[key] = (key, config_cls, " or ".join(algos))
+    return list(out.values())
 
 
 def add_parser(sub: Any) -> None:

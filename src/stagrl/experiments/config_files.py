@@ -27,7 +27,8 @@ from stagrl.experiments.train import Recipe
 
 SECTIONS = ("scenario", "ppo", "actor", "critic")
 _TOP = ("algo", "description", *SECTIONS)
-ALGOS = ("stagrl",)  # the algorithm whose recipes these are (``--recipe`` is stagrl's too)
+# the algorithms whose recipes these are (``--recipe`` is stagrl's); both train on PPOConfig
+ALGOS = ("stagrl", "stagrl-auction")
 
 
 def section_classes(algo: str = "stagrl") -> dict[str, type]:

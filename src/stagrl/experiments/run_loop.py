@@ -504,7 +504,13 @@ def evaluate_actor(
 ) -> dict[str, float]:
     """Greedy (argmax) episodes on seeds ``seed, seed + 1, ...``: mean tcr, art, acr,
     return and completion_rate."""
-    policy = LearnedPolicy.from_actor(scenario, actor, deterministic=True)
+    from stagrl.models.stgga_scorer import STGGAScorer
+    from stagrl.policies.auction_learned import LearnedAuctionPolicy
+
+    if isinstance(actor, STGGAScorer):  # an edge scorer acts through its auction
+        policy = LearnedAuctionPolicy(scenario, scorer=actor)
+    else:
+        policy = LearnedPolicy.from_actor(scenario, actor, deterministic=True)
     actor.eval()
     res = run_episodes(policy, scenario, episodes, seed, num_envs=episodes, progress=False)
     keys = ("tcr", "art", "acr", "return", "completion_rate")

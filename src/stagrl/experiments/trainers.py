@@ -16,8 +16,11 @@ from stagrl.algorithms import get_algorithm
 from stagrl.experiments.run_loop import Trainer
 from stagrl.experiments.train import PPOTrainer
 from stagrl.experiments.train_maddpg import MADDPGTrainer
+from stagrl.experiments.train_scorer import ScorerTrainer
 
-TRAINERS: dict[str, type[Trainer]] = {cls.trainer: cls for cls in (PPOTrainer, MADDPGTrainer)}
+TRAINERS: dict[str, type[Trainer]] = {
+    cls.trainer: cls for cls in (PPOTrainer, MADDPGTrainer, ScorerTrainer)
+}
 
 
 def trainer_for(algo: str) -> type[Trainer]:

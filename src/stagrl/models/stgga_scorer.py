@@ -87,7 +87,8 @@ class STGGAScorer(nn.Module):
         b, n, k = mask.shape
         every = dict(obs)
         # every observed slot is a choice of every agent: the pointer runs on all rows
-        every["action_mask"] = torch.cat([torch.ones_like(mask[..., :1]), mask], -1)
+        idle = torch.ones((b, n, 1), dtype=torch.bool, device=mask.device)
+        every["action_mask"] = torch.cat([idle, mask], -1)
         every["free"] = torch.ones((b, n), dtype=torch.bool, device=mask.device)
         logits, new_state, _ = self.actor(every, state, reset)  # [B, N, K+1]
         pointer = logits[..., 1:]  # [B, N, K]; eq. 19's pointer (idle score dropped)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from stagrl.config import ScenarioConfig
 from stagrl.policies.auction import AuctionCoverPolicy, LeastCostReachCoverPolicy
+from stagrl.policies.auction_learned import LearnedAuctionPolicy
 from stagrl.policies.base import Policy, apply
 from stagrl.policies.cbba import CBBAPolicy
 from stagrl.policies.clairvoyant import ClairvoyantPolicy
@@ -68,6 +69,7 @@ _CLASSES = (
     MatchCoverPolicy,
     LeastCostReachCoverPolicy,
     AuctionCoverPolicy,
+    LearnedAuctionPolicy,
 )
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 

@@ -124,6 +124,7 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
 
     def act(self, obs: dict[str, torch.Tensor]):
         self.residual = self.scores(obs)  # [E, N, K], read by bids()
+        self.base_bids = torch.full(obs["task_id"].shape, -torch.inf)  # bids() sets it
         self._base_held = None
         out = super().act(obs)
         if self.compare and self._base_held is not None:
