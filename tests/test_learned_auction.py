@@ -24,7 +24,8 @@ from stagrl.policies.auction_learned import LearnedAuctionPolicy
 SMALL = ScenarioConfig(num_agents=8, horizon=60)
 
 
-def _obs(seed: int = 3, steps: int = 25) -> dict[str, torch.Tensor]:
+def _obs(seed: int = 3, steps: int = 25) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """An observation 25 steps in, and auction-cover's bids on it (``[E, N, K]``)."""
     env = SwarmEnv(SMALL, num_envs=2)
     obs = env.reset(seeds=[seed, seed + 1])
     policy = AuctionCoverPolicy(SMALL)
@@ -32,25 +33,26 @@ def _obs(seed: int = 3, steps: int = 25) -> dict[str, torch.Tensor]:
     for _ in range(steps):
         obs = env.step(*policy.act(obs))[0]
     assert bool(obs["task_mask"].any())
-    return obs
+    return obs, policy.bids(obs, policy.clock.update(obs))
 
 
 def test_scorer_shapes_masks_and_zero_start() -> None:
     torch.manual_seed(0)
-    obs = _obs()
+    obs, base = _obs()
     scorer = make_scorer(None, SMALL)
     e, n, k = obs["task_mask"].shape
-    f, state = scorer(obs, scorer.initial_state(e, n))
+    ready = torch.zeros(e, n)
+    f, state = scorer(obs, scorer.initial_state(e, n), base, ready)
     assert f.shape == (e, n, k) and state["gru"].shape == (e, n, 64)
-    assert bool((f == 0).all())  # gain 0: exactly nothing added
+    assert bool((f == 0).all())  # the head's last layer starts at 0: exactly nothing added
     with torch.no_grad():
-        scorer.gain.fill_(1.0)
-    f, _ = scorer(obs, scorer.initial_state(e, n))
-    assert bool((f[~obs["task_mask"]] == 0).all()) and bool((f[obs["task_mask"]] != 0).any())
+        torch.nn.init.normal_(scorer.edge_head[-1].weight)
+    f, _ = scorer(obs, scorer.initial_state(e, n), base, ready)
+    live = torch.isfinite(base)
+    assert bool((f[~live] == 0).all()) and bool((f[live] != 0).all())
     # agents in service are scored too (the actor's head scores free agents only)
-    busy = obs["in_service"].unsqueeze(-1) & obs["task_mask"]
-    if bool(busy.any()):
-        assert bool((f[busy] != 0).any())
+    busy = obs["in_service"].unsqueeze(-1) & live
+    assert bool(busy.any()) and bool((f[busy] != 0).all())
     # two more padding slots change no score
     pad = {key: v.clone() for key, v in obs.items()}
     for key in ("tasks", "edges", "claims", "task_mask", "task_id", "relayed"):
@@ -60,13 +62,16 @@ def test_scorer_shapes_masks_and_zero_start() -> None:
             extra = v.new_full((e, n, 2, *v.shape[3:]), fill)
             pad[key] = torch.cat([v, extra], 2)
     pad["action_mask"] = torch.cat([obs["action_mask"], obs["action_mask"][..., :2] & False], -1)
-    f_pad, _ = scorer(pad, scorer.initial_state(e, n))
+    base_pad = torch.cat([base, base.new_full((e, n, 2), -torch.inf)], -1)
+    f_pad, _ = scorer(pad, scorer.initial_state(e, n), base_pad, ready)
     assert torch.allclose(f_pad[..., :k], f, atol=1e-5) and bool((f_pad[..., k:] == 0).all())
+    with pytest.raises(ValueError, match="base must be"):
+        scorer(obs, scorer.initial_state(e, n), base[..., :-1], ready)
 
 
 def test_scorer_config_refuses_the_policy_head_rule() -> None:
     with pytest.raises(ValueError, match="prior must be off"):
-        ScorerConfig(prior=1.0)
+        ScorerConfig(prior=1.0, intent=True)
     with pytest.raises(ValueError, match="temperature"):
         ScorerConfig(temperature=0.0)
 
@@ -107,7 +112,7 @@ def test_untrained_scorer_plays_auction_cover() -> None:
 
 
 def test_teacher_labels_are_task_ids_the_matching_gives() -> None:
-    obs = _obs()
+    obs, _ = _obs()
     teacher = make_policy("match-cover", SMALL)
     teacher.reset(2)
     labels = teacher_labels(teacher, obs)  # [E, N]
@@ -131,7 +136,7 @@ def test_dagger_run_writes_a_checkpoint_the_policy_loads(tmp_path) -> None:
     )  # fmt: skip
     assert out["iteration"] == 2
     policy = make_policy("stagrl-auction", SMALL, checkpoint=out["checkpoint"])
-    assert float(policy.scorer.gain.detach()) != 0.0  # the imitation moved it
+    assert bool(policy.scorer.edge_head[-1].weight.abs().sum() > 0)  # the imitation moved it
     res = run_episodes(policy, SMALL, 2, 40, num_envs=2, progress=False)
     assert res["arrived"].shape == (2,) and float(res["arrived"].sum()) > 0
     with pytest.raises(ValueError, match="bc_iterations"):

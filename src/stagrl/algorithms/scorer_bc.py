@@ -92,7 +92,8 @@ class ScorerData:
     """The bidding rows of a rollout's stored groups. Per row: ``group [R]`` and ``agent
     [R]`` (its place), ``obs`` (the scorer's inputs, ``[R, ...]``), ``state`` (the
     scorer's recurrent state before the step, ``[R, ...]``), ``base [R, K]`` the rule's
-    bids (``-inf``: none), ``labels [R]`` the teacher's task id; ``num_groups`` groups,
+    bids (``-inf``: none), ``labels [R]`` the teacher's task id, ``ready [R]`` the agent's
+    own service left (s); ``num_groups`` groups,
     ``num_agents`` agents per group."""
 
     group: Tensor
@@ -101,6 +102,7 @@ class ScorerData:
     state: dict[str, Tensor]
     base: Tensor
     labels: Tensor
+    ready: Tensor
     num_groups: int
     num_agents: int
 
@@ -124,8 +126,8 @@ class ScorerData:
         of :func:`scorer_loss` (agents that did not bid are padding)."""
         obs = {key: v[rows].unsqueeze(1) for key, v in self.obs.items()}  # [R, 1, ...]
         state = {key: v[rows].unsqueeze(1) for key, v in self.state.items()}
-        f, _ = scorer(obs, state)  # [R, 1, K]
         base = self.base[rows]  # [R, K]
+        f, _ = scorer(obs, state, base.unsqueeze(1), self.ready[rows].unsqueeze(1))  # [R, 1, K]
         bid = torch.where(torch.isfinite(base), base + f.squeeze(1), base)  # [R, K]
         groups, local = torch.unique(self.group[rows], return_inverse=True)
         g, n, k = groups.numel(), self.num_agents, base.shape[1]
@@ -161,4 +163,4 @@ def scorer_bc_update(
                 adam_step(scorer, optim, terms["loss_bc"], cfg.max_grad_norm, "in the update")
             means.add({k: v for k, v in terms.items() if k.startswith("loss")})
     scorer.eval()
-    return {**means.result(), **fresh.result(), "bc/gain": float(scorer.gain.detach())}
+    return {**means.result(), **fresh.result()}

@@ -32,7 +32,10 @@ from stagrl.policies.base import Policy
 STORE_EVERY = 2  # steps between stored groups (neighbouring steps are near duplicates)
 DEFAULT_TEACHER = "match-cover"
 # the scorer's inputs kept per row (the actor's local keys; action_mask and free are its own)
-SCORER_KEYS = ("agent", "tasks", "edges", "claims", "relayed", "task_mask", "task_id", "time_left")
+SCORER_KEYS = (
+    "agent", "tasks", "edges", "claims", "relayed", "task_mask", "task_id", "time_left",
+    "in_service",
+)  # fmt: skip
 
 
 def scorer_teacher(name: str, scenario: ScenarioConfig) -> Policy:
@@ -91,15 +94,17 @@ def collect_labels(
     """Play one batch of episodes with ``policy``, labelled by ``teacher``. Returns the
     stored rows, ``info["episode"]`` and rollout diagnostics (``bc/executed_agreement``:
     labelled agents whose auction result is the teacher's task; ``bc/departures``: the
-    share of choices that differ from auction-cover's)."""
+    share of choices that differ from auction-cover's; ``bc/residual_rms_s``: the root mean
+    square of the learned residual over the bids, in seconds)."""
     obs = env.reset(seeds=seeds)
     e, n = obs["agent"].shape[:2]
     policy.reset(e, seeds)
     teacher.reset(e, seeds)
     policy.choices = policy.departures = 0
     rows: dict[str, list[torch.Tensor]] = {}
-    group_of, agent_of, base_of, label_of = [], [], [], []
-    groups = labelled = agreed = 0
+    group_of, agent_of, base_of, label_of, ready_of = [], [], [], [], []
+    groups = labelled = agreed = bids = 0
+    residual_sq = 0.0
     info: dict[str, Any] = {}
     for t in range(env.cfg.horizon):
         out = policy.act(obs)
@@ -111,6 +116,9 @@ def collect_labels(
         has = labels >= 0
         labelled += int(has.sum())
         agreed += int((has & (policy.held == labels)).sum())
+        live = torch.isfinite(base)
+        residual_sq += float((policy.residual[live] ** 2).sum())
+        bids += int(live.sum())
         bidding = torch.isfinite(base).any(-1)  # [E, N]
         if t % STORE_EVERY == 0 and bool(has.any()):
             keep_env = has.any(1)  # [E] groups with a label
@@ -122,6 +130,7 @@ def collect_labels(
             agent_of.append(agent_idx)
             base_of.append(base[env_idx, agent_idx])
             label_of.append(labels[env_idx, agent_idx])
+            ready_of.append(policy.ready[env_idx, agent_idx])
             for key in SCORER_KEYS:
                 if key in obs:
                     rows.setdefault(key, []).append(obs[key][env_idx, agent_idx])
@@ -144,6 +153,7 @@ def collect_labels(
         state={k[6:]: v for k, v in cat.items() if k.startswith("state.")},
         base=base.masked_fill(~cat["task_mask"][:, : base.shape[1]], -torch.inf),
         labels=torch.cat(label_of),
+        ready=torch.cat(ready_of),
         num_groups=groups,
         num_agents=n,
     )
@@ -151,6 +161,7 @@ def collect_labels(
         "bc/executed_agreement": agreed / max(labelled, 1),
         "bc/departures": policy.departures / max(policy.choices, 1),
         "bc/rows": float(data.num_rows),
+        "bc/residual_rms_s": (residual_sq / max(bids, 1)) ** 0.5,
     }
     return data, info["episode"], diag
 

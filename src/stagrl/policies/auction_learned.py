@@ -78,6 +78,7 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
         self._reset_rows: torch.Tensor | None = None
         self.residual = torch.zeros(0)
         self.base_bids = torch.zeros(0)
+        self.ready = torch.zeros(0)
         self.choices = self.departures = 0
 
     @classmethod
@@ -88,14 +89,17 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
         super().reset(num_envs, seeds)
         self._state = None
 
-    def scores(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[E, N, K]`` the residual of this step (advances the scorer's state)."""
+    def scores(self, obs: dict[str, torch.Tensor], base: torch.Tensor, left) -> torch.Tensor:
+        """``[E, N, K]`` this step's residual on the bids ``base`` (advances the scorer's
+        state; ``left [E, N]``: each agent's own steps of service left)."""
         e, n = obs["agent"].shape[:2]
         if self._state is None or self._state["gru"].shape[:2] != (e, n):
             self._state = self.scorer.initial_state(e, n)
         self.state_before = self._state  # the state this step's scores read (training)
+        self.ready = torch.as_tensor(left, dtype=torch.float32) * self.cfg.dt  # [E, N] s
         with torch.no_grad():
-            f, self._state = self.scorer(obs, self._state)  # [E, N, K]
+            f, self._state = self.scorer(obs, self._state, base, self.ready)  # [E, N, K]
+        self.residual = f
         return f
 
     def bids(self, obs: dict[str, torch.Tensor], left) -> torch.Tensor:
@@ -103,7 +107,8 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
         self.base_bids = base
         if self.compare:
             self._base_held = self._auction(obs, base)
-        return torch.where(torch.isfinite(base), base + self.residual, base)
+        f = self.scores(obs, base, left)
+        return torch.where(torch.isfinite(base), base + f, base)
 
     def _auction(self, obs: dict[str, torch.Tensor], slot_bid: torch.Tensor) -> torch.Tensor:
         """``[E, N]`` the task ids CBAA gives on ``slot_bid`` (auction-cover's columns)."""
@@ -123,10 +128,13 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
         return held
 
     def act(self, obs: dict[str, torch.Tensor]):
-        self.residual = self.scores(obs)  # [E, N, K], read by bids()
         self.base_bids = torch.full(obs["task_id"].shape, -torch.inf)  # bids() sets it
         self._base_held = None
+        self._state_seen = self._state
         out = super().act(obs)
+        if self._state is self._state_seen or self._state is None:  # no bids this step
+            left = torch.zeros(obs["task_id"].shape[:2])
+            self.scores(obs, self.base_bids, left)  # the recurrent state still advances
         if self.compare and self._base_held is not None:
             bidder = (obs["free"] | obs["in_service"]) & torch.isfinite(self.base_bids).any(-1)
             chose = bidder & ((self.held >= 0) | (self._base_held >= 0))
