@@ -302,7 +302,7 @@ def _hops(adjacency: torch.Tensor, source: int) -> torch.Tensor:
     return hops
 
 
-@pytest.mark.parametrize("name", ["auction-cover", "least-cost-reach-cover"])
+@pytest.mark.parametrize("name", ["auction-cover", "least-cost-reach-cover", "stagrl-auction"])
 def test_decentralised_reads_only_its_own_observation(name: str) -> None:
     """Change everything an agent cannot observe (the global keys, and the observation of
     every agent more than ``rounds`` comm hops away): its action and point stay."""
@@ -344,7 +344,9 @@ def test_decentralised_reads_only_its_own_observation(name: str) -> None:
     assert checked > 0  # the episode had agents out of each other's reach
 
 
-@pytest.mark.parametrize("name", ["match-cover", "auction-cover", "least-cost-reach-cover"])
+@pytest.mark.parametrize(
+    "name", ["match-cover", "auction-cover", "least-cost-reach-cover", "stagrl-auction"]
+)
 def test_same_seed_same_episode_whatever_the_batch(name: str) -> None:
     from stagrl.experiments.evaluate import run_episodes
 
