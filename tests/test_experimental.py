@@ -53,4 +53,6 @@ def test_named_experimental_policy_runs_and_says_so(capsys: pytest.CaptureFixtur
     assert cli.main(["evaluate", "--help"]) == 0
     help_text = " ".join(capsys.readouterr().out.split())
     assert "experimental (probes and superseded allocators, run only when named):" in help_text
-    assert "least-cost-reach-retarget" in help_text.split("experimental (")[1]
+    # argparse may wrap a long name at a hyphen: compare without the white space
+    listed = "".join(help_text.split("experimental (")[1].split())
+    assert "least-cost-reach-retarget," in listed
