@@ -331,6 +331,21 @@ def train(
     return run(plugin, algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
 
 
+def make_ppo_learner(spec, scenario, cfg, actor_config, critic_config, seed: int) -> Learner:
+    """The actor and critic of ``spec`` with their Adam optimisers (one per network: eq. 29
+    and 30 are minimised apart), the value normaliser and the sampling generator."""
+    actor = spec.make_actor(actor_config, scenario)
+    critic = spec.make_critic(critic_config, scenario)
+    return Learner(
+        actor,
+        critic,
+        torch.optim.Adam(actor.parameters(), lr=cfg.lr, eps=cfg.adam_eps),
+        torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=cfg.adam_eps),
+        ValueNormalizer(cfg.value_norm),
+        torch.Generator().manual_seed(seed),
+    )
+
+
 class PPOTrainer:
     """PPO's collect and update for :func:`~stagrl.experiments.run_loop.run`."""
 
@@ -338,17 +353,7 @@ class PPOTrainer:
     config = ("PPO config", "ppo", PPOConfig)
 
     def make_learner(self, spec, scenario, cfg, actor_config, critic_config, seed, out, saved):
-        # Adam, one per network: eq. 29 and 30 are minimised apart
-        actor = spec.make_actor(actor_config, scenario)
-        critic = spec.make_critic(critic_config, scenario)
-        learner = Learner(
-            actor,
-            critic,
-            torch.optim.Adam(actor.parameters(), lr=cfg.lr, eps=cfg.adam_eps),
-            torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=cfg.adam_eps),
-            ValueNormalizer(cfg.value_norm),
-            torch.Generator().manual_seed(seed),
-        )
+        learner = make_ppo_learner(spec, scenario, cfg, actor_config, critic_config, seed)
         self.cfg = cfg
         self.imitating = False
         self.env_steps = 0

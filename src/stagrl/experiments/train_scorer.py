@@ -21,11 +21,11 @@ from typing import Any
 
 import torch
 
-from stagrl.algorithms.ppo import PPOConfig, ValueNormalizer
+from stagrl.algorithms.ppo import PPOConfig
 from stagrl.algorithms.scorer_bc import ScorerData, scorer_bc_update
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
-from stagrl.experiments.train import Learner
+from stagrl.experiments.train import make_ppo_learner
 from stagrl.policies.auction_learned import LearnedAuctionPolicy
 from stagrl.policies.base import Policy
 
@@ -175,16 +175,8 @@ class ScorerTrainer:
     config = ("PPO config", "ppo", PPOConfig)
 
     def make_learner(self, spec, scenario, cfg, actor_config, critic_config, seed, out, saved):
-        actor = spec.make_actor(actor_config, scenario)
-        critic = spec.make_critic(critic_config, scenario)  # kept for a PPO phase
-        learner = Learner(
-            actor,
-            critic,
-            torch.optim.Adam(actor.parameters(), lr=cfg.lr, eps=cfg.adam_eps),
-            torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr, eps=cfg.adam_eps),
-            ValueNormalizer(cfg.value_norm),
-            torch.Generator().manual_seed(seed),
-        )
+        # the critic is kept for a PPO phase
+        learner = make_ppo_learner(spec, scenario, cfg, actor_config, critic_config, seed)
         self.cfg = cfg
         self.teacher = scorer_teacher(cfg.bc_teacher, scenario)  # a bad name fails first
         if saved is not None:
