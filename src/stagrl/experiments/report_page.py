@@ -218,8 +218,9 @@ def _usual(cells: Sequence[CellData]) -> int:
 def _grid(
     cells: Mapping[str, CellData], table: str, names: Sequence[str], fmt: Any
 ) -> list[list[str]]:
-    """One line per allocator: ``fmt(cell, paper)`` per scenario, "missing" where the
-    cell is not in the data (planned rows) or "—" (other rows)."""
+    """One line per allocator with a cell in the data: ``fmt(cell, paper)`` per scenario,
+    "missing" where the cell is not in the data (an allocator with none is named in the
+    table's *Missing* line instead)."""
     usual = _usual(list(cells.values()))
     rows = []
     for name in names:
@@ -228,7 +229,7 @@ def _grid(
             c = cells.get(cell_key(name, n, rate))
             paper = paper_numbers(name, ScenarioConfig(num_agents=n, arrival_rate=rate))
             line.append(fmt(c, paper) if c is not None else "missing")
-        if any(x != "missing" for x in line[1:]) or name in TABLE_ROWS:
+        if any(x != "missing" for x in line[1:]):
             rows.append(line)
     return rows
 
@@ -263,13 +264,10 @@ def _missing(cells: Mapping[str, CellData], table: str) -> list[str]:
 
 
 def _missing_lines(clauses: Sequence[str], absent: int, planned: int) -> list[str]:
-    """The planned cells not in the data: named when few, else counted (the tables mark
-    each one "missing")."""
+    """The planned cells not in the data, by allocator ("(all)": not in the table above)."""
     if not clauses:
         return []
     head = f"Missing (planned, not in the data): {absent} of {planned} cells"
-    if len(clauses) > 8:
-        return [*_wrap(head + ", each marked missing above."), ""]
     return [*_wrap(head + ": " + ", ".join(clauses) + "."), ""]
 
 
