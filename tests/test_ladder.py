@@ -424,18 +424,34 @@ def test_hop_margin_and_finish_shape_the_plan_model() -> None:
         PlanOptions(finish="yes")
 
 
-def test_refine_continues_a_search_the_time_limit_cut() -> None:
+def test_refine_continues_a_search_the_time_limit_cut(monkeypatch: pytest.MonkeyPatch) -> None:
     pytest.importorskip("ortools")
+    from stagrl.policies import vrptw
     from stagrl.policies.clairvoyant import ClairvoyantPolicy, PlanOptions, plan_episode
 
     cfg = ScenarioConfig(num_agents=6, arrival_rate=0.3, horizon=120)
-    once = plan_episode(cfg, 1000000, PlanOptions(time_limit=1e-3), refine=0)
-    assert once.hit_time_limit and once.stats["searches"] == 1
-    more = plan_episode(cfg, 1000000, PlanOptions(time_limit=1e-3), refine=2)
-    assert more.stats["searches"] == 3 and more.completed >= once.completed
-    # a search that ends at a local optimum is not repeated
-    done = plan_episode(cfg, 1000000, PlanOptions(time_limit=5.0), refine=2)
-    assert not done.hit_time_limit and done.stats["searches"] == 1
+    real = vrptw.plan_tasks
+    starts: list = []
+
+    def cut(cuts: int):
+        # the real search, reported as cut by the time limit for its first ``cuts`` calls
+        # (whether a real limit binds depends on the machine's speed)
+        def plan_tasks(*args, initial=None, **kwargs):
+            starts.append(initial)
+            plan = real(*args, initial=initial, **kwargs)
+            plan.hit_time_limit = len(starts) <= cuts
+            return plan
+
+        return plan_tasks
+
+    monkeypatch.setattr(vrptw, "plan_tasks", cut(10))
+    more = plan_episode(cfg, 1000000, PlanOptions(time_limit=2.0), refine=2)
+    assert more.stats["searches"] == 3 and len(starts) == 3
+    assert starts[0] is None and all(s is not None for s in starts[1:])  # from its own plan
+    starts.clear()
+    monkeypatch.setattr(vrptw, "plan_tasks", cut(0))  # a local optimum is not repeated
+    done = plan_episode(cfg, 1000000, PlanOptions(time_limit=2.0), refine=2)
+    assert done.stats["searches"] == 1 and len(starts) == 1
     with pytest.raises(ValueError, match="refine"):
         ClairvoyantPolicy(cfg, refine=-1)
     assert ClairvoyantPolicy(cfg).options.finish is False
