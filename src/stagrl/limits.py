@@ -19,7 +19,7 @@ largest tensors a batch of E episodes holds at once, from the scenario's sizes:
 The limit is :func:`memory_limit`: 80% of the memory available when the command starts
 (``MemAvailable``), or ``STAGRL_MAX_MEMORY_GB`` when set. Time is bounded by the
 simulated work: agent-steps = episodes x horizon x N, refused above one week at the
-simulator's best measured rate, :data:`AGENT_STEPS_PER_S` (``docs/performance.md``), so
+simulator's best measured rate, :data:`AGENT_STEPS_PER_S` (docs/studies/15), so
 a refused run could not have finished in a week on any machine we measured.
 """
 
@@ -36,7 +36,7 @@ from stagrl.env.observation import OBS_SPEC
 GIB = 1024**3
 MEMORY_FRACTION = 0.8  # of MemAvailable: leave room for the interpreter, torch and the OS
 MEMORY_ENV = "STAGRL_MAX_MEMORY_GB"
-# simulator throughput with greedy actions at E = 256 (docs/performance.md: 1.5-1.6 M):
+# simulator throughput with greedy actions at E = 256 (docs/studies/15: 1.5-1.6 M):
 # the fastest any command simulates, so a time estimate from it is a lower bound
 AGENT_STEPS_PER_S = 1.5e6
 MAX_SECONDS = 7 * 24 * 3600.0  # one week

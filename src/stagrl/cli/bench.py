@@ -3,11 +3,21 @@
 from __future__ import annotations
 
 import argparse
+import time
+from pathlib import Path
 from typing import Any
+
+import torch
 
 from stagrl.algorithms import ALGORITHMS
 from stagrl.cli.common import check_policies, check_positive, parse_set
 from stagrl.config import ScenarioConfig
+from stagrl.experiments.bench_record import (
+    DEFAULT_BENCH_DATA,
+    append_record,
+    load_average,
+    make_record,
+)
 from stagrl.limits import check_memory, check_time, env_bytes
 from stagrl.policies import POLICIES
 
@@ -15,10 +25,17 @@ from stagrl.policies import POLICIES
 def add_parser(sub: Any) -> None:
     bn = sub.add_parser("bench", help="benchmarks")
     bsub = bn.add_subparsers(dest="target", required=True, metavar="TARGET")
-    _add_env_parser(bsub)
-    _add_policy_parser(bsub)
-    _add_evaluate_parser(bsub)
-    _add_train_parser(bsub)
+    for add in (_add_env_parser, _add_policy_parser, _add_evaluate_parser, _add_train_parser):
+        add(bsub)
+    for parser in bsub.choices.values():
+        parser.add_argument(
+            "--record",
+            type=Path,
+            default=None,
+            metavar="FILE",
+            help="append the result, with the command, time, commit and load average, to "
+            f"the JSON-lines FILE (docs/performance.md is made from {DEFAULT_BENCH_DATA})",
+        )
 
 
 def _add_env_parser(bsub: Any) -> None:
@@ -120,6 +137,23 @@ def _add_train_parser(bsub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    started, load = time.time(), load_average()
+    if args.record is not None and args.record.is_dir():
+        raise ValueError(f"--record {args.record}: is a folder, not a file")
+    bench, rows = _run(args)
+    if args.record is not None:
+        params = vars(args)
+        record = make_record(
+            bench, getattr(args, "argv", []), params, rows if isinstance(rows, list) else [rows],
+            load, started, torch.get_num_threads(),
+        )  # fmt: skip
+        append_record(args.record, record)
+        print(f"recorded in {args.record}")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> tuple[str, list | dict]:
+    """Run the benchmark ``args`` name: (its record name, its rows)."""
     from stagrl.experiments.bench import bench_env, bench_evaluate, bench_policy, bench_train
 
     if args.target == "evaluate":
@@ -129,21 +163,19 @@ def run(args: argparse.Namespace) -> int:
         config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
         batch = min(args.num_envs, args.episodes)
         check_memory({"--num-envs": env_bytes(batch, config)}, f"--num-envs {args.num_envs}")
-        bench_evaluate(
+        return "evaluate", bench_evaluate(
             policies, args.baseline, args.episodes, args.agents, args.rate, args.num_envs,
             args.reference,
         )  # fmt: skip
-        return 0
 
     if args.target == "train":
         if args.algo not in ALGORITHMS:
             raise ValueError(f"unknown algorithm {args.algo!r}; known: {', '.join(ALGORITHMS)}")
         check_positive(args, "--num-envs", "--iterations", "--agents")
-        bench_train(
+        return "train", bench_train(
             args.algo, args.num_envs, args.iterations, args.agents, args.rate,
             parse_set(args.changes), recipe=args.recipe,
         )  # fmt: skip
-        return 0
     if args.target == "policy":
         check_policies([args.policy])
         if args.checkpoint is not None and not POLICIES[args.policy].learned:
@@ -151,10 +183,9 @@ def run(args: argparse.Namespace) -> int:
         check_positive(args, "--repeats", "--agents")
         config = ScenarioConfig(num_agents=args.agents, arrival_rate=args.rate)
         check_memory({"--agents or --rate": env_bytes(1, config)}, "this benchmark")
-        bench_policy(
+        return "policy", bench_policy(
             args.policy, args.agents, args.rate, repeats=args.repeats, checkpoint=args.checkpoint
         )
-        return 0
     if args.torchrl:
         import importlib.util
 
@@ -174,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
         check_memory({"--num-envs": env_bytes(e, config)}, f"--num-envs {e}")
         work = float(e) * args.steps * config.num_agents
         check_time(work, f"--num-envs {e}", "--num-envs or --steps")
-    bench_env(
+    return "env", bench_env(
         num_envs=args.num_envs,
         steps=args.steps,
         num_agents=args.agents[0],
@@ -182,10 +213,9 @@ def run(args: argparse.Namespace) -> int:
         torchrl=args.torchrl,
         policy=policy,
     )
-    return 0
 
 
-def _run_scale(args: argparse.Namespace) -> int:
+def _run_scale(args: argparse.Namespace) -> tuple[str, list]:
     from stagrl.experiments.bench import bench_env_scale, scaled_config
 
     policy = args.policy or "least-cost-reach"
@@ -200,8 +230,7 @@ def _run_scale(args: argparse.Namespace) -> int:
         scaled_config(n, args.rate)  # a bad --rate fails here, with the field's message
         e = max(1, args.env_agents // n)
         check_time(float(e) * args.steps * n * 2, f"--agents {n}", "--env-agents or --steps")
-    bench_env_scale(
+    return "scale", bench_env_scale(
         args.agents, steps=args.steps, env_agents=args.env_agents, arrival_rate=args.rate,
         policy=policy,
     )  # fmt: skip
-    return 0

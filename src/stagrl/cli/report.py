@@ -1,4 +1,5 @@
-"""``stagrl report``: docs/results.md generated from the reproduction's cells."""
+"""``stagrl report``: docs/results.md generated from the reproduction's cells, and
+docs/performance.md from the benchmark records."""
 
 from __future__ import annotations
 
@@ -7,7 +8,10 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from stagrl.experiments.bench_record import DEFAULT_BENCH_DATA
+from stagrl.experiments.performance_page import DEFAULT_PERFORMANCE_PAGE, DEFAULT_TARGETS
 from stagrl.experiments.report import DEFAULT_DATA, DEFAULT_PAGE
+from stagrl.utils import atomic_write
 
 
 def add_parser(sub: Any) -> None:
@@ -17,8 +21,9 @@ def add_parser(sub: Any) -> None:
         description="With --from DIR: store what the page needs of DIR/<table>/cells/*.json "
         "(and the commands in DIR/manifest.json) in --data, replacing the tables DIR has "
         "and keeping the others, and copy DIR's figures beside the page. Then, always: "
-        "write the page from --data. --check writes nothing and exits 1 when the page "
-        "is not what --data gives.",
+        "write the page from --data, and docs/performance.md from --bench-data and "
+        "--targets. --check writes nothing and exits 1 when a page "
+        "is not what its data give.",
     )
     rp.add_argument(
         "--from",
@@ -44,6 +49,30 @@ def add_parser(sub: Any) -> None:
         help=f"the page to write (default {DEFAULT_PAGE}); its folder's studies/ and "
         "figures/ are read",
     )
+    rp.add_argument(
+        "--bench-data",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the benchmark records of `stagrl bench ... --record` (default: bench.jsonl "
+        f"beside --data, {DEFAULT_BENCH_DATA})",
+    )
+    rp.add_argument(
+        "--targets",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the performance targets (default: performance.toml beside --data, "
+        f"{DEFAULT_TARGETS}); when it exists, --performance-page is written too",
+    )
+    rp.add_argument(
+        "--performance-page",
+        type=Path,
+        default=None,
+        metavar="PATH",
+        help="the performance page (default: performance.md beside --page, "
+        f"{DEFAULT_PERFORMANCE_PAGE})",
+    )
     rp.add_argument("--check", action="store_true", help="compare only (exit 1 if stale)")
 
 
@@ -65,15 +94,24 @@ def run(args: argparse.Namespace) -> int:
                 shutil.copy(args.results / name, docs / "figures" / name)
     if not args.data.is_file():
         raise ValueError(f"--data {args.data}: no such file (make it with --from DIR)")
-    text = render(load_data(args.data), docs / "studies", docs / "figures")
-    if args.check:
-        current = args.page.read_text("utf-8") if args.page.is_file() else None
-        if current != text:
-            print(f"{args.page} is not current: run `stagrl report --data {args.data}`")
-            return 1
-        print(f"{args.page} is current ({len(text.splitlines())} lines)")
-        return 0
-    args.page.parent.mkdir(parents=True, exist_ok=True)
-    args.page.write_text(text, "utf-8")
-    print(f"wrote {args.page} ({len(text.splitlines())} lines)")
-    return 0
+    pages = [(args.page, render(load_data(args.data), docs / "studies", docs / "figures"))]
+    targets = args.targets or args.data.parent / DEFAULT_TARGETS.name
+    if targets.is_file():
+        from stagrl.experiments.performance_page import render_files
+
+        bench_data = args.bench_data or args.data.parent / DEFAULT_BENCH_DATA.name
+        perf_page = args.performance_page or docs / DEFAULT_PERFORMANCE_PAGE.name
+        pages.append((perf_page, render_files(bench_data, targets)))
+    stale = 0
+    for page, text in pages:
+        if args.check:
+            current = page.read_text("utf-8") if page.is_file() else None
+            if current != text:
+                print(f"{page} is not current: run `stagrl report`")
+                stale = 1
+            else:
+                print(f"{page} is current ({len(text.splitlines())} lines)")
+            continue
+        atomic_write(page, lambda fh, text=text: fh.write(text))
+        print(f"wrote {page} ({len(text.splitlines())} lines)")
+    return stale
