@@ -157,3 +157,23 @@ def test_no_cells_is_a_page_of_missing_cells() -> None:
     assert "No cell of Table 2 at N = 30, λ = 0.6 in the data yet" in " ".join(text.split())
     assert text.count("No cell of this table in the data yet.") == 3
     assert not [x for x in text.splitlines() if x.startswith("|") and "±" in x]  # none filled in
+
+
+def test_several_folders_make_one_table(tmp_path: Path, capsys) -> None:
+    a, b = tmp_path / "a", tmp_path / "b"
+    _write_cell(a, "table2", "greedy-n30-l0.6", "greedy", 30, 0.6)
+    _write_cell(b, "table2", "cbba-n30-l0.6", "cbba", 30, 0.6)
+    for folder, run in ((a, "stagrl reproduce table2 --policy greedy"),
+                        (b, "stagrl reproduce table2 --policy cbba")):  # fmt: skip
+        (folder / "manifest.json").write_text(json.dumps({"artefacts": {"table2": {"run": run}}}))
+    data, page = tmp_path / "cells.jsonl", tmp_path / "docs" / "results.md"
+    args = ["report", "--data", str(data), "--page", str(page), "--from", str(a), "--from", str(b)]
+    assert main(args) == 0
+    stored = load_data(data)
+    assert sorted(c.policy for c in stored["cells"]) == ["cbba", "greedy"]
+    command = stored["tables"]["table2"]["command"]
+    assert (
+        command == "stagrl reproduce table2 --policy greedy ; stagrl reproduce table2 --policy cbba"
+    )
+    assert f"Command: `{command}`" in " ".join(page.read_text("utf-8").split())
+    capsys.readouterr()

@@ -29,10 +29,12 @@ def add_parser(sub: Any) -> None:
         "--from",
         dest="results",
         type=Path,
+        action="append",
         default=None,
         metavar="DIR",
-        help="a `stagrl reproduce --out` folder to store the cells of (default: none, "
-        "the page from the stored cells only)",
+        help="a `stagrl reproduce --out` folder to store the cells of (repeatable: a table "
+        "in several folders gets all their cells and commands; default: none, the page "
+        "from the stored cells only)",
     )
     rp.add_argument(
         "--data",
@@ -77,21 +79,22 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stagrl.experiments.report import collect, load_data, merge, write_data
+    from stagrl.experiments.report import collect, combine, load_data, merge, write_data
     from stagrl.experiments.report_page import FIGURES, render
 
     if args.check and args.results is not None:
         raise ValueError("--check compares the page with --data; it takes no --from")
     docs = args.page.parent
     if args.results is not None:
-        new = collect(args.results)
+        new = combine([collect(folder) for folder in args.results])
         old = load_data(args.data) if args.data.is_file() else {}
         write_data(merge(old, new), args.data)
         print(f"wrote {args.data} ({len(new['cells'])} cells of {', '.join(new['tables'])})")
-        for name in FIGURES:
-            if (args.results / name).is_file():
-                (docs / "figures").mkdir(parents=True, exist_ok=True)
-                shutil.copy(args.results / name, docs / "figures" / name)
+        for folder in args.results:
+            for name in FIGURES:
+                if (folder / name).is_file():
+                    (docs / "figures").mkdir(parents=True, exist_ok=True)
+                    shutil.copy(folder / name, docs / "figures" / name)
     if not args.data.is_file():
         raise ValueError(f"--data {args.data}: no such file (make it with --from DIR)")
     pages = [(args.page, render(load_data(args.data), docs / "studies", docs / "figures"))]

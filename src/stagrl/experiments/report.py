@@ -165,6 +165,23 @@ def collect(results: Path, tables: Sequence[str] = TABLES) -> dict[str, Any]:
     return {"tables": meta, "cells": cells}
 
 
+def combine(collected: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Several :func:`collect` results as one: a table found in several folders gets the
+    cells of all of them (a later folder's cell replaces an earlier one of the same key)
+    and their commands, in order, joined by ``;`` (its latest ``created_utc``)."""
+    tables: dict[str, dict] = {}
+    cells: dict[tuple[str, str], CellData] = {}
+    for part in collected:
+        for table, meta in part["tables"].items():
+            have = tables.setdefault(table, {"command": None, "created_utc": None})
+            commands = [c for c in (have["command"], meta.get("command")) if c]
+            have["command"] = " ; ".join(dict.fromkeys(commands)) or None
+            stamps = [t for t in (have["created_utc"], meta.get("created_utc")) if t]
+            have["created_utc"] = max(stamps) if stamps else None
+        cells.update({(c.table, c.key): c for c in part["cells"]})
+    return {"tables": tables, "cells": [cells[k] for k in sorted(cells)]}
+
+
 def merge(old: Mapping[str, Any], new: Mapping[str, Any]) -> dict[str, Any]:
     """``old`` with every table that ``new`` has replaced by ``new``'s (a table's cells
     come from one results folder)."""
