@@ -293,8 +293,8 @@ def _table_head(table: str, cells: Sequence[CellData], meta: Mapping[str, Any]) 
     command = info.get("command") or "not recorded (no manifest.json beside the cells)"
     text = (
         f"Command: `{command}`{when}. {usual} episodes per cell from seed "
-        f"{', '.join(map(str, seeds))} unless the row says [K ep.] (the OR-Tools planners: "
-        "the first K), mean ± 95 % Student-t CI."
+        f"{', '.join(map(str, seeds))} unless the row says [K ep.] (its first K: the "
+        "OR-Tools planners, and rows run with fewer), mean ± 95 % Student-t CI."
     )
     changed = [f"`{c.key}` ({', '.join(f'{k}={v}' for k, v in c.scenario_changes.items())})"
                for c in cells if c.scenario_changes]  # fmt: skip
