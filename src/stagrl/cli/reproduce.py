@@ -61,6 +61,13 @@ def add_parser(sub: Any) -> None:
         metavar="DIR",
         help="output folder (default results/)",
     )
+    _add_execution(rp, DEFAULT_SHARD)
+    _add_inputs(rp)
+    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_execution(rp: argparse.ArgumentParser, default_shard: int) -> None:
+    """Where the cells run: Ray, local workers, shard size; the first seed."""
     rp.add_argument(
         "--ray",
         default=None,
@@ -78,9 +85,9 @@ def add_parser(sub: Any) -> None:
     rp.add_argument(
         "--shard-size",
         type=int,
-        default=DEFAULT_SHARD,
+        default=default_shard,
         metavar="S",
-        help=f"episodes per shard, run as one batch (default {DEFAULT_SHARD})",
+        help=f"episodes per shard, run as one batch (default {default_shard})",
     )
     rp.add_argument(
         "--seed",
@@ -89,6 +96,10 @@ def add_parser(sub: Any) -> None:
         metavar="S",
         help=f"first episode seed (default {EVAL_SEED}; must stay >= it)",
     )
+
+
+def _add_inputs(rp: argparse.ArgumentParser) -> None:
+    """Which checkpoints and allocators the tables read."""
     rp.add_argument(
         "--checkpoint",
         type=Path,
@@ -110,7 +121,6 @@ def add_parser(sub: Any) -> None:
         metavar="NAME",
         help="only these allocators in Tables 2 and 3 (repeatable; default: all of them)",
     )
-    rp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:

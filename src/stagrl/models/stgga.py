@@ -63,9 +63,9 @@ from stagrl.env.rules import (
     slot_flight_seconds,
 )
 from stagrl.models.actor_config import ActorConfig
+from stagrl.models.zero_padding import MASKED_LOGIT, pack_slots, unpack_slots
 from stagrl.utils import check_agent_obs, check_shape
 
-MASKED_LOGIT = -1e9  # exp() underflows to exactly 0 in float32; finite, so no NaN gradients
 # forward() runs batches of at least BUCKET_MIN_ROWS agent rows in buckets by observed-task
 # count: K <= 1, 2, 4, 8, 16, more
 BUCKET_MIN_ROWS = 256
@@ -258,7 +258,48 @@ class STGGAActor(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor], dict[str, Tensor]]:
         """:meth:`forward` on one padded batch (the reference)."""
         cfg = self.cfg
-        agent = obs["agent"]
+        b, n, k = self._check_obs(obs)
+        gru, gate, gate_ids = self._reset(state, reset, b, n)
+        bn, kp = b * n, gate_ids.shape[-1]
+        slots = self._slots(obs, bn, k)  # [BN, K, *]
+        # the zero-padding ablation packs the observed slots into pad_width slots, all attended
+        packed = slots if cfg.masking else pack_slots(slots, cfg.pad_width)  # [BN, S, *]
+        s = packed["ids"].shape[1]
+        a_emb = self.w_a(obs["agent"].reshape(bn, AGENT_FEATURES))  # [BN, d']
+        b_gate_prev = gate.reshape(bn, kp, cfg.hidden)
+        embs, e_hat, g, scale, alpha = self._attend(
+            a_emb, packed, b_gate_prev, gate_ids.reshape(bn, kp)
+        )
+
+        # eq. 17: z = ||_m sum_k alpha^m_k W^m (W_m h_k)
+        msg = self.w_msg(embs[0]).view(bn, s, cfg.heads, cfg.head_dim)  # [BN, S, heads, d'']
+        z = torch.einsum("bhs,bshd->bhd", alpha, msg).reshape(bn, -1)  # [BN, heads*d'']
+
+        # eq. 18-21: GRU on [z || W_a h_a]
+        h = self.gru(torch.cat([z, a_emb], -1), gru.reshape(bn, cfg.gru_hidden))  # [BN, H]
+        s_logits = self._head_rows(obs, h, packed, embs, e_hat)  # [BN, S+1]
+
+        if cfg.masking:
+            logits, attention, gate_out, scale_out = s_logits, alpha, g, scale
+        else:
+            logits, attention, gate_out, scale_out = unpack_slots(
+                packed["rank"], packed["kept"], s_logits, alpha, g, scale
+            )
+        if cfg.gate:
+            new_gate, new_ids = g.view(b, n, s, cfg.hidden), packed["ids"].view(b, n, s)
+        else:
+            new_gate, new_ids = gate[:, :, :0], gate_ids[:, :, :0]
+        new_state = {"gru": h.view(b, n, cfg.gru_hidden), "gate": new_gate, "gate_ids": new_ids}
+        extras = {
+            "attention": attention.view(b, n, cfg.heads, k),
+            "gate": gate_out.reshape(b, n, k, cfg.hidden),
+            "gate_scale": scale_out.reshape(b, n, cfg.heads, k),
+        }
+        return logits.view(b, n, k + 1), new_state, extras
+
+    def _check_obs(self, obs: dict[str, Tensor]) -> tuple[int, int, int]:
+        """Check the local observation's shapes where it enters; returns (B, N, K)."""
+        cfg = self.cfg
         b, n = check_agent_obs(obs, AGENT_FEATURES)
         mask = obs["task_mask"]
         k = mask.shape[-1] if mask.dim() == 3 else -1
@@ -273,75 +314,61 @@ class STGGAActor(nn.Module):
         check_shape("obs['action_mask']", obs["action_mask"], (b, n, k + 1))
         if cfg.finish:
             check_shape("obs['time_left']", obs["time_left"], (b, n))
-        gru, gate, gate_ids = self._reset(state, reset, b, n)
+        return b, n, k
 
-        bn, kp = b * n, gate_ids.shape[-1]
-        b_mask = mask.reshape(bn, k)  # [BN, K]
-        b_valid = b_mask.unsqueeze(-1)
-        b_tasks = obs["tasks"].reshape(bn, k, TASK_FEATURES).masked_fill(~b_valid, 0.0)
-        b_edges = obs["edges"].reshape(bn, k, EDGE_FEATURES)
-        if cfg.relay:  # ours: [unit(p_i - p_k), d/R_obs, relayed]
-            flag = obs["relayed"].reshape(bn, k, 1).to(b_edges.dtype)
-            b_edges = torch.cat([b_edges, flag], -1)
-        b_edges = b_edges.masked_fill(~b_valid, 0.0)  # [BN, K, 3 (+1)]
-        b_claims = (
-            obs["claims"].reshape(bn, k, CLAIM_FEATURES).masked_fill(~b_valid, 0.0)
-            if cfg.intent
-            else None
-        )
-        b_ids = obs["task_id"].reshape(bn, k).masked_fill(~b_mask, -1)  # [BN, K]
-        b_amask = obs["action_mask"].reshape(bn, k + 1).clone()  # [BN, K+1]
-        b_amask[:, 1:] &= b_mask
-        b_agent = agent.reshape(bn, AGENT_FEATURES)
+    def _slots(self, obs: dict[str, Tensor], bn: int, k: int) -> dict[str, Tensor | None]:
+        """The slot inputs as [BN, K, *] rows, zero (task id -1, action illegal) where no
+        task is observed: ``mask`` (the attended slots), ``tasks``, ``edges`` (with relay a
+        4th column, the relayed flag), ``claims`` (None without intent), ``ids``, ``amask``."""
+        mask = obs["task_mask"].reshape(bn, k)  # [BN, K]
+        valid = mask.unsqueeze(-1)
+        edges = obs["edges"].reshape(bn, k, EDGE_FEATURES)
+        if self.cfg.relay:  # ours: [unit(p_i - p_k), d/R_obs, relayed]
+            flag = obs["relayed"].reshape(bn, k, 1).to(edges.dtype)
+            edges = torch.cat([edges, flag], -1)
+        claims = None
+        if self.cfg.intent:
+            claims = obs["claims"].reshape(bn, k, CLAIM_FEATURES).masked_fill(~valid, 0.0)
+        amask = obs["action_mask"].reshape(bn, k + 1).clone()  # [BN, K+1]
+        amask[:, 1:] &= mask
+        return {
+            "mask": mask,
+            "tasks": obs["tasks"].reshape(bn, k, TASK_FEATURES).masked_fill(~valid, 0.0),
+            "edges": edges.masked_fill(~valid, 0.0),  # [BN, K, 3 (+1)]
+            "claims": claims,  # [BN, K, 3]
+            "ids": obs["task_id"].reshape(bn, k).masked_fill(~mask, -1),  # [BN, K]
+            "amask": amask,
+        }
 
-        if cfg.masking:
-            attn_mask = b_mask
-            s_tasks, s_edges, s_ids, s_amask = b_tasks, b_edges, b_ids, b_amask
-            s_claims = b_claims
-        else:
-            # zero-padding ablation: the first pad_width observed slots (nearest first by
-            # the env contract) are packed into pad_width zero-padded slots; the softmax
-            # sees every one of them
-            p = cfg.pad_width
-            rank = b_mask.long().cumsum(-1) - 1  # [BN, K] position among observed slots
-            kept = b_mask & (rank < p)  # [BN, K]
-            dest = torch.where(kept, rank, p)  # [BN, K]; p = sink column, dropped later
-
-            def pack(x: Tensor, fill: float | int | bool) -> Tensor:
-                out = x.new_full((bn, p + 1, *x.shape[2:]), fill)
-                index = dest.view(bn, k, *([1] * (x.dim() - 2))).expand_as(x)
-                return out.scatter(1, index, x)[:, :p]
-
-            s_tasks = pack(b_tasks, 0.0)  # [BN, P, 5]
-            s_edges = pack(b_edges, 0.0)  # [BN, P, 3]
-            s_claims = pack(b_claims, 0.0) if cfg.intent else None  # [BN, P, 2]
-            s_ids = pack(b_ids, -1)  # [BN, P]
-            s_amask = torch.cat([b_amask[:, :1], pack(b_amask[:, 1:] & kept, False)], -1)
-            attn_mask = torch.ones_like(s_ids, dtype=torch.bool)  # [BN, P]
-
-        s = s_ids.shape[1]
-        b_gru = gru.reshape(bn, cfg.gru_hidden)
-        b_gate_prev = gate.reshape(bn, kp, cfg.hidden)
-        b_ids_prev = gate_ids.reshape(bn, kp)
-
+    def _attend(
+        self, a_emb: Tensor, slots: dict[str, Tensor | None], gate_prev: Tensor, ids_prev: Tensor
+    ) -> tuple[list[Tensor], Tensor, Tensor, Tensor, Tensor]:
+        """Eq. 13-16 on [BN, S] slots (``mask`` = the attended ones): the slot embeddings
+        ``[W_m h_k, W_e E_ik, W_c claims]`` (those in use, [BN, S, d'] each), e_hat
+        [BN, heads, S], the gate g [BN, S, d'], its scale of e_spa [BN, heads, S] and alpha
+        [BN, heads, S]. ``gate_prev`` [BN, K', d'] and ``ids_prev`` [BN, K']: the previous
+        step's gates and their task ids."""
+        cfg = self.cfg
+        bn, s = slots["ids"].shape
         # eq. 13: spatial attention logits per head
-        a_emb = self.w_a(b_agent)  # [BN, d']
-        m_emb = self.w_m(s_tasks)  # [BN, S, d']
+        m_emb = self.w_m(slots["tasks"])  # [BN, S, d']
+        embs = [m_emb]
         score = self.att_a(a_emb).unsqueeze(1) + self.att_m(m_emb)  # [BN, S, heads]
         if cfg.edge_features:
-            e_emb = self.w_e(s_edges)  # [BN, S, d']
-            score = score + self.att_e(e_emb)
+            embs.append(self.w_e(slots["edges"]))  # [BN, S, d']
+            score = score + self.att_e(embs[-1])
         if cfg.intent:
-            c_emb = self.w_c(s_claims)  # [BN, S, d']
-            score = score + self.att_c(c_emb)
+            embs.append(self.w_c(slots["claims"]))  # [BN, S, d']
+            score = score + self.att_c(embs[-1])
         e_spa = F.leaky_relu(score, cfg.negative_slope).transpose(1, 2)  # [BN, heads, S]
 
         if cfg.gate:
             # eq. 14: previous gate of the same task id (new tasks / padding: zeros)
-            known = (s_ids >= 0).unsqueeze(-1)  # [BN, S, 1]
-            match = (s_ids.unsqueeze(-1) == b_ids_prev.unsqueeze(-2)) & known  # [BN, S, K']
-            g_prev = torch.bmm(match.to(m_emb.dtype), b_gate_prev)  # [BN, S, d']
-            g = torch.sigmoid(self.w_g(s_tasks) + self.u_g(g_prev))  # [BN, S, d']
+            ids = slots["ids"]
+            known = (ids >= 0).unsqueeze(-1)  # [BN, S, 1]
+            match = (ids.unsqueeze(-1) == ids_prev.unsqueeze(-2)) & known  # [BN, S, K']
+            g_prev = torch.bmm(match.to(m_emb.dtype), gate_prev)  # [BN, S, d']
+            g = torch.sigmoid(self.w_g(slots["tasks"]) + self.u_g(g_prev))  # [BN, S, d']
             g = g * known.to(g.dtype) if cfg.masking else g
             # eq. 15: scalar e_spa^m times the head's read-out of g
             scale = torch.einsum("bsd,hd->bhs", g, self.a_g)  # [BN, heads, S]
@@ -352,71 +379,44 @@ class STGGAActor(nn.Module):
             e_hat = e_spa
 
         # eq. 16: softmax over the attended slots; an agent that sees nothing gets alpha = 0
-        att = attn_mask.unsqueeze(1)  # [BN, 1, S]
+        att = slots["mask"].unsqueeze(1)  # [BN, 1, S]
         alpha = torch.softmax(e_hat.masked_fill(~att, MASKED_LOGIT), -1) * att  # [BN, heads, S]
+        return embs, e_hat, g, scale, alpha
 
-        # eq. 17: z = ||_m sum_k alpha^m_k W^m (W_m h_k)
-        msg = self.w_msg(m_emb).view(bn, s, cfg.heads, cfg.head_dim)  # [BN, S, heads, d'']
-        z = torch.einsum("bhs,bshd->bhd", alpha, msg).reshape(bn, -1)  # [BN, heads*d'']
-
-        # eq. 18-21: GRU on [z || W_a h_a]
-        h = self.gru(torch.cat([z, a_emb], -1), b_gru)  # [BN, H]
-
-        # policy head: idle score + scaled dot-product pointer over slots, computed only for
-        # the rows with a choice (free, more than one legal action; ours, exact): elsewhere
-        # idle is the one action that matters (probability 1 here; a committed agent's
-        # action is ignored by the env), and the head is most of the cost of a step
-        choice = s_amask.sum(-1) > 1  # [BN]
+    def _head_rows(
+        self, obs: dict[str, Tensor], h: Tensor, slots: dict[str, Tensor | None],
+        embs: list[Tensor], e_hat: Tensor,
+    ) -> Tensor:  # fmt: skip
+        """[BN, S+1] logits: idle score + scaled dot-product pointer over slots, computed
+        only for the rows with a choice (free, more than one legal action; ours, exact):
+        elsewhere idle is the one action that matters (probability 1 here; a committed
+        agent's action is ignored by the env), and the head is most of the cost of a step."""
+        bn, amask = h.shape[0], slots["amask"]
+        choice = amask.sum(-1) > 1  # [BN]
         if "free" in obs:
             choice &= obs["free"].reshape(bn).bool()
         rows = choice.nonzero().squeeze(-1)  # [R]
-        s_logits = s_amask.new_full(s_amask.shape, MASKED_LOGIT, dtype=h.dtype)  # [BN, S+1]
+        s_logits = amask.new_full(amask.shape, MASKED_LOGIT, dtype=h.dtype)  # [BN, S+1]
         s_logits[:, 0] = 0.0
-        if rows.numel():
+        if not rows.numel():
+            return s_logits
 
-            def pick(x: Tensor | None) -> Tensor | None:
-                return None if x is None else x.index_select(0, rows)
+        def pick(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x.index_select(0, rows)
 
-            left = obs["time_left"].reshape(bn) if cfg.finish else None
-            slot_parts = [pick(m_emb)] + ([pick(e_emb)] if cfg.edge_features else [])
-            slot_parts += [pick(c_emb)] if cfg.intent else []
-            slot_parts.append(e_hat.transpose(1, 2).index_select(0, rows))
-            head = self.policy_head(
-                h.index_select(0, rows),
-                slot_parts,
-                pick(s_tasks),
-                pick(s_edges),
-                pick(s_claims),
-                s_amask.index_select(0, rows),
-                pick(left),
-            )
-            s_logits = s_logits.index_copy(0, rows, head)
-
-        if cfg.masking:
-            logits, attention, gate_out, scale_out = s_logits, alpha, g, scale
-        else:
-            # map the packed slots back to the env's K slots; dropped slots are masked
-            src = rank.clamp(0, max(s - 1, 0))  # [BN, K]
-            slot_logits = s_logits[:, 1:].gather(1, src).masked_fill(~kept, MASKED_LOGIT)
-            logits = torch.cat([s_logits[:, :1], slot_logits], -1)  # [BN, K+1]
-            heads_src = src.unsqueeze(1).expand(bn, cfg.heads, k)  # [BN, heads, K]
-            kept_h = kept.unsqueeze(1)
-            attention = alpha.gather(2, heads_src) * kept_h
-            scale_out = scale.gather(2, heads_src) * kept_h
-            gate_src = src.unsqueeze(-1).expand(bn, k, cfg.hidden)
-            gate_out = g.gather(1, gate_src) * kept.unsqueeze(-1)  # [BN, K, d']
-
-        if cfg.gate:
-            new_gate, new_ids = g.view(b, n, s, cfg.hidden), s_ids.view(b, n, s)
-        else:
-            new_gate, new_ids = gate[:, :, :0], gate_ids[:, :, :0]
-        new_state = {"gru": h.view(b, n, cfg.gru_hidden), "gate": new_gate, "gate_ids": new_ids}
-        extras = {
-            "attention": attention.view(b, n, cfg.heads, k),
-            "gate": gate_out.reshape(b, n, k, cfg.hidden),
-            "gate_scale": scale_out.reshape(b, n, cfg.heads, k),
-        }
-        return logits.view(b, n, k + 1), new_state, extras
+        left = obs["time_left"].reshape(bn) if self.cfg.finish else None
+        slot_parts = [pick(e) for e in embs]
+        slot_parts.append(e_hat.transpose(1, 2).index_select(0, rows))
+        head = self.policy_head(
+            h.index_select(0, rows),
+            slot_parts,
+            pick(slots["tasks"]),
+            pick(slots["edges"]),
+            pick(slots["claims"]),
+            amask.index_select(0, rows),
+            pick(left),
+        )
+        return s_logits.index_copy(0, rows, head)
 
     def pointer(self, h: Tensor, parts: list[Tensor]) -> Tensor:
         """``[R, S]`` scaled dot-product pointer scores: the key MLP on the slot features

@@ -163,53 +163,12 @@ def attention_trace(
     window and three tasks that best show Figure 2's story: long co-observation, an expiry
     and a change of target. Tasks are labelled A, B, C by deadline (A most urgent)."""
     cfg = config or ScenarioConfig(num_agents=FIG2_AGENTS, arrival_rate=FIG2_RATE)
-    policy = make_policy("stagrl", cfg, checkpoint=checkpoint)
-    actor = policy.actor
-    env = SwarmEnv(cfg, num_envs=1)
-    obs = env.reset(seeds=[seed])
-    n, m = cfg.num_agents, env.num_task_slots
-    steps = cfg.horizon
-    att = np.full((steps, n, m), np.nan)  # [T, N, M] head-mean alpha, NaN = not observed
-    pos = np.zeros((steps, n, 2))
-    target = np.full((steps, n), -1)  # target after the step's decision
-    state = actor.initial_state(1, n)
-    with torch.inference_mode():
-        for t in range(steps):
-            logits, state, extras = actor(obs, state)
-            alpha = extras["attention"].mean(2)[0]  # [N, K]
-            ids = obs["task_id"][0]  # [N, K]
-            ai, ki = torch.nonzero(ids >= 0, as_tuple=True)
-            att[t, ai.numpy(), ids[ai, ki].numpy()] = alpha[ai, ki].double().numpy()
-            pos[t] = env.pos[0].double().numpy()
-            obs, _r, done, _info = env.step(logits.argmax(-1))
-            target[t] = obs["target"][0].numpy()
-            if bool(done.all()):
-                break
-    status = env.status[0].numpy()
-    end = env.end_time[0].double().numpy()
-    start = env.start_time[0].double().numpy()
-    deadline = env.tasks.deadline[0].double().numpy()
-    task_pos = env.tasks.pos[0].double().numpy()
+    ep = _record_episode(make_policy("stagrl", cfg, checkpoint=checkpoint).actor, cfg, seed)
+    att, pos, target, status = ep["att"], ep["pos"], ep["target"], ep["status"]
+    start, end, deadline, task_pos = ep["start"], ep["end"], ep["deadline"], ep["task_pos"]
     dt = cfg.dt
-    seen = np.isfinite(att)  # [T, N, M]
-    w = min(window, steps)
-    cum = np.concatenate([np.zeros((1, n, m)), seen.cumsum(0)])  # [T+1, N, M]
-    best = None
-    for s0 in range(0, steps - w + 1, 5):
-        counts = cum[s0 + w] - cum[s0]  # [N, M]
-        for i in range(n):
-            top = np.argsort(-counts[i], kind="stable")[:3]
-            if counts[i, top[-1]] < 5:
-                continue
-            score = float(counts[i, top].sum())
-            in_win = [(s0 * dt < end[j] <= (s0 + w) * dt) for j in top]
-            if any(status[j] == EXPIRED and in_win[k] for k, j in enumerate(top)):
-                score += 40
-            tgt = target[s0 : s0 + w, i]
-            if any((tgt == j).any() for j in top):
-                score += 40
-            if best is None or score > best[0]:
-                best = (score, s0, i, [int(j) for j in top])
+    w = min(window, cfg.horizon)
+    best = _pick_window(att, target, status, end, w, dt)
     if best is None:
         raise ValueError(f"no agent observed three tasks for 5 steps in episode {seed}")
     measure = attention_measure(att, pos, task_pos, deadline, dt)
@@ -252,6 +211,72 @@ def attention_trace(
         "observed": np.isfinite(att[sl, agent]).sum(-1),  # [W] tasks the agent observes
         "measure": measure,
     }
+
+
+def _record_episode(actor: Any, cfg: ScenarioConfig, seed: int) -> dict[str, np.ndarray]:
+    """One episode of ``actor`` (argmax actions): per step each agent's head-mean attention
+    to every task slot ``att`` [T, N, M] (NaN = not observed), its position ``pos``
+    [T, N, 2] and its target after the step's decision ``target`` [T, N]; then the tasks'
+    ``status``, ``start``, ``end``, ``deadline`` [M] and ``task_pos`` [M, 2]."""
+    env = SwarmEnv(cfg, num_envs=1)
+    obs = env.reset(seeds=[seed])
+    n, m = cfg.num_agents, env.num_task_slots
+    steps = cfg.horizon
+    att = np.full((steps, n, m), np.nan)  # [T, N, M] head-mean alpha, NaN = not observed
+    pos = np.zeros((steps, n, 2))
+    target = np.full((steps, n), -1)  # target after the step's decision
+    state = actor.initial_state(1, n)
+    with torch.inference_mode():
+        for t in range(steps):
+            logits, state, extras = actor(obs, state)
+            alpha = extras["attention"].mean(2)[0]  # [N, K]
+            ids = obs["task_id"][0]  # [N, K]
+            ai, ki = torch.nonzero(ids >= 0, as_tuple=True)
+            att[t, ai.numpy(), ids[ai, ki].numpy()] = alpha[ai, ki].double().numpy()
+            pos[t] = env.pos[0].double().numpy()
+            obs, _r, done, _info = env.step(logits.argmax(-1))
+            target[t] = obs["target"][0].numpy()
+            if bool(done.all()):
+                break
+    return {
+        "att": att,
+        "pos": pos,
+        "target": target,
+        "status": env.status[0].numpy(),
+        "end": env.end_time[0].double().numpy(),
+        "start": env.start_time[0].double().numpy(),
+        "deadline": env.tasks.deadline[0].double().numpy(),
+        "task_pos": env.tasks.pos[0].double().numpy(),
+    }
+
+
+def _pick_window(
+    att: np.ndarray, target: np.ndarray, status: np.ndarray, end: np.ndarray, w: int, dt: float
+) -> tuple[float, int, int, list[int]] | None:
+    """Figure 2's ``(score, first step, agent, three task ids)``: the window of ``w`` steps
+    (starting every 5 steps) and agent whose three most observed tasks score highest:
+    steps observed, + 40 for an expiry in the window, + 40 for a target among them; None
+    when no agent observes three tasks for 5 steps of a window."""
+    steps, n, m = att.shape
+    seen = np.isfinite(att)  # [T, N, M]
+    cum = np.concatenate([np.zeros((1, n, m)), seen.cumsum(0)])  # [T+1, N, M]
+    best = None
+    for s0 in range(0, steps - w + 1, 5):
+        counts = cum[s0 + w] - cum[s0]  # [N, M]
+        for i in range(n):
+            top = np.argsort(-counts[i], kind="stable")[:3]
+            if counts[i, top[-1]] < 5:
+                continue
+            score = float(counts[i, top].sum())
+            in_win = [(s0 * dt < end[j] <= (s0 + w) * dt) for j in top]
+            if any(status[j] == EXPIRED and in_win[k] for k, j in enumerate(top)):
+                score += 40
+            tgt = target[s0 : s0 + w, i]
+            if any((tgt == j).any() for j in top):
+                score += 40
+            if best is None or score > best[0]:
+                best = (score, s0, i, [int(j) for j in top])
+    return best
 
 
 def attention_measure(
