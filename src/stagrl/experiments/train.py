@@ -13,7 +13,6 @@ looked up in ``stagrl.algorithms.ALGORITHMS``; the PPO code is the same for all.
 from __future__ import annotations
 
 import functools
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,25 +32,24 @@ from stagrl.algorithms.ppo import (
 )
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
-from stagrl.experiments.evaluate import EVAL_SEED
+from stagrl.experiments.imitation import dagger_teacher_envs, imitation_teacher
 from stagrl.experiments.recipes import ABLATIONS, RECIPES, Recipe, apply_ablation, recipe
 from stagrl.experiments.run_loop import (
     CHECKPOINT,
     COLUMNS,
     PROGRESS,
-    RunConfig,
     checkpoint_payload,
     evaluate_actor,
     pop_counters,
     rng_state,
-    run,
     save_checkpoint,
     set_rng,
     train_seeds,
 )
+from stagrl.experiments.trainers import train
 from stagrl.limits import rollout_bytes
 from stagrl.models.stgga_packed import PackedSTGGA, packs
-from stagrl.policies.base import OwnSlotsPolicy, Policy
+from stagrl.policies.base import Policy
 
 __all__ = [
     "ABLATIONS",
@@ -75,58 +73,6 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------- the trainer
-def train(
-    algo: str = "stagrl",
-    scenario: ScenarioConfig | None = None,
-    ppo_config: PPOConfig | None = None,
-    actor_config: Any = None,
-    critic_config: Any = None,
-    out_dir: str | os.PathLike[str] = "runs/stagrl",
-    minutes: float | None = None,
-    iterations: int | None = None,
-    seed: int = 0,
-    resume: bool = False,
-    progress: bool | str = True,
-    *,
-    eval_every: int = 10,
-    eval_episodes: int = 16,
-    eval_seed: int = EVAL_SEED,
-    keep_best: bool = False,
-    select_on: str = "tcr",
-    eval_cells: tuple[tuple[int, float], ...] | None = None,
-    checkpoint_every_s: float = 300.0,
-    agents_range: tuple[int, int] | None = None,
-    rate_range: tuple[float, float] | None = None,
-    allow_empty_replay: bool = False,
-    loggers: tuple[str, ...] | None = None,
-) -> dict[str, Any]:
-    """Train ``algo`` with its registered trainer (PPO; MADDPG for ``"maddpg"``, whose
-    config then goes in ``ppo_config``) until ``iterations`` iterations or ``minutes`` of
-    training in all (both None: until interrupted); the run settings are those of
-    :class:`~stagrl.experiments.run_loop.RunConfig`. Returns ``{"iteration", "env_steps",
-    "wall_s", "checkpoint", "last": last CSV row}``. ``eval_every=0`` turns evaluation off.
-    ``agents_range`` / ``rate_range`` train a generalist: each iteration's N / lambda are
-    drawn from them (evaluation stays on ``scenario``, or on the ``eval_cells``).
-    ``allow_empty_replay`` (MADDPG): resume even when ``replay.pt`` is missing or belongs to
-    another iteration, with an empty replay buffer. ``loggers``: where metrics go beside
-    ``progress.csv`` (:data:`~stagrl.experiments.run_log.LOGGERS`; default TensorBoard when
-    installed)."""
-    from stagrl.experiments.trainers import trainer_for  # the registry imports this module
-
-    rc = RunConfig(
-        minutes=minutes, iterations=iterations, seed=seed, resume=resume, progress=progress,
-        eval_every=eval_every, eval_episodes=eval_episodes, eval_seed=eval_seed,
-        keep_best=keep_best, select_on=select_on, eval_cells=eval_cells,
-        checkpoint_every_s=checkpoint_every_s,
-        agents_range=agents_range, rate_range=rate_range, loggers=loggers,
-    )  # fmt: skip
-    cls = trainer_for(algo)
-    if allow_empty_replay and cls.trainer != "maddpg":
-        raise ValueError(f"--allow-empty-replay applies to maddpg, not {algo}")
-    plugin = cls(allow_empty_replay) if cls.trainer == "maddpg" else cls()
-    return run(plugin, algo, scenario, ppo_config, actor_config, critic_config, out_dir, rc)
-
-
 def make_ppo_learner(spec, scenario, cfg, actor_config, critic_config, seed: int) -> Learner:
     """The actor and critic of ``spec`` with their Adam optimisers (one per network: eq. 29
     and 30 are minimised apart), the value normaliser and the sampling generator."""
@@ -246,36 +192,6 @@ def collect(
     if "episode" not in info:
         raise RuntimeError("the rollout ended before the episodes did (no info['episode'])")
     return buffer.finish(last_values), info["episode"]
-
-
-def imitation_teacher(name: str, relayed: bool, scenario: ScenarioConfig) -> Policy:
-    """The imitation phase's teacher ``name``: a local allocator that reads only the
-    observation the env already builds (its labels are actions of eq. 3); with ``relayed``
-    False the relayed slots are hidden from it."""
-    from stagrl.policies import make_policy
-
-    teacher = make_policy(name, scenario)
-    if teacher.mode != "local" or teacher.learned:
-        raise ValueError(
-            f"bc_teacher {name!r} must be a local, fixed allocator (e.g. least-slack, "
-            "greedy-intent)"
-        )
-    if teacher.env_config(scenario) != scenario:
-        raise ValueError(
-            f"bc_teacher {name!r} reads an observation option the training scenario lacks; "
-            "turn it on with --set (see its description)"
-        )
-    return teacher if relayed else OwnSlotsPolicy(teacher)
-
-
-def dagger_teacher_envs(env: SwarmEnv, env_steps: int, bc_iterations: int) -> int | None:
-    """How many of the envs the teacher acts in at the iteration after ``env_steps``
-    (DAgger mixing: a share falling from 1 to 0 over the ``bc_iterations`` imitation
-    iterations); None once imitation is over."""
-    it = env_steps // (env.cfg.horizon * env.num_envs)
-    if it >= bc_iterations:
-        return None
-    return round((1.0 - it / bc_iterations) * env.num_envs)
 
 
 def collect_decisions(

@@ -45,8 +45,9 @@ from stagrl.algorithms.maddpg import (
 from stagrl.algorithms.ppo import Means, adam_step
 from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
+from stagrl.experiments.imitation import dagger_teacher_envs, imitation_teacher
 from stagrl.experiments.run_loop import rng_state, save_checkpoint, set_rng
-from stagrl.experiments.train import dagger_teacher_envs, imitation_teacher, train
+from stagrl.experiments.trainers import train
 from stagrl.limits import replay_bytes
 from stagrl.models.mlp import global_input, local_dim, state_dim
 from stagrl.policies.base import Policy
@@ -107,7 +108,7 @@ def train_maddpg(
     **run_options: Any,
 ) -> dict[str, Any]:
     """Train MADDPG until ``iterations`` iterations or ``minutes`` in all:
-    :func:`stagrl.experiments.train.train` (the same run options and return value) with
+    :func:`stagrl.experiments.trainers.train` (the same run options and return value) with
     ``maddpg_config`` as the trainer config. ``allow_empty_replay=True``: on resume, a
     missing or mismatched ``replay.pt`` starts an empty buffer instead of being an error."""
     return train(algo, scenario, maddpg_config, actor_config, critic_config, out_dir, **run_options)
