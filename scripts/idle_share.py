@@ -1,7 +1,7 @@
 """How often a learned MLP allocator stays idle when it could commit: one line per
 checkpoint and action mode on stdout.
 
-    python scripts/idle_share.py --episodes 20 checkpoints/maddpg-fcfs-n30-l0.6.pt
+    python scripts/idle_share.py --episodes 20 checkpoints/maddpg-n30-l0.6.pt
 
 For each checkpoint (MADDPG or MAPPO; the scenario, relay options included, comes from
 the checkpoint) runs the same held-out episodes (seeds 1,000,000 ...) in one batch, once
