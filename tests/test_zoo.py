@@ -12,7 +12,9 @@ import pytest
 import torch
 
 from stagrl import cli
-from stagrl.policies import POLICIES
+from stagrl.config import ScenarioConfig
+from stagrl.policies import POLICIES, make_policy
+from stagrl.policies.learned import LearnedPolicy, MAPPOPolicy, zoo_defaults
 from stagrl.zoo import check_zoo, load_zoo
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,6 +49,25 @@ def test_every_learned_default_is_a_zoo_model_of_its_allocator() -> None:
         if cls.learned:
             entry = by_file.get(Path(cls.default_checkpoint).name)
             assert entry is not None and entry.policy == name, name
+
+
+def test_the_registry_takes_each_learned_default_from_the_zoo(tmp_path: Path) -> None:
+    defaults = zoo_defaults(ZOO)  # the model named after each allocator
+    assert defaults["stagrl"] == "checkpoints/stagrl-n30-l0.6.pt"
+    assert set(defaults) <= set(POLICIES), sorted(set(defaults) - set(POLICIES))
+    learned = {n: c.default_checkpoint for n, c in POLICIES.items() if issubclass(c, LearnedPolicy)}
+    assert learned == {name: defaults.get(name) for name in learned}
+    assert zoo_defaults(tmp_path / "no-zoo.toml") == {}
+
+
+def test_a_learned_allocator_without_a_zoo_model_is_a_one_line_error(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(MAPPOPolicy, "default_checkpoint", None)
+    assert not MAPPOPolicy.available()
+    with pytest.raises(ValueError, match="mappo has no default checkpoint") as err:
+        make_policy("mappo", ScenarioConfig())
+    assert "\n" not in str(err.value)
 
 
 def _copy_zoo(tmp_path: Path, names: tuple[str, ...]) -> Path:

@@ -35,6 +35,7 @@ from stagrl.policies.learned import (
     STAGRLOursPolicy,
     STAGRLPaperPolicy,
     STAGRLRelayPolicy,
+    zoo_defaults,
 )
 from stagrl.policies.matching import JointMatchPolicy, MatchCoverPolicy
 from stagrl.policies.rolling import RollingVRPTWPolicy
@@ -73,6 +74,18 @@ _CLASSES = (
     LearnedAuctionPolicy,
 )
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
+
+
+def _learned_from_zoo() -> None:
+    """The learned entries' default checkpoints: each one's zoo model (the one named after
+    it in checkpoints/zoo.toml), None where the zoo has none."""
+    defaults = zoo_defaults()
+    for name, cls in POLICIES.items():
+        if issubclass(cls, LearnedPolicy):
+            cls.default_checkpoint = defaults.get(name)
+
+
+_learned_from_zoo()
 
 
 def default_policies(experimental: bool = False) -> list[str]:

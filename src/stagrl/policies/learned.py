@@ -29,6 +29,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env.observation import CLAIM_FEATURES, obs_layout
 from stagrl.models.stgga_packed import PackedSTGGA, packs
 from stagrl.policies.base import Policy
+from stagrl.zoo import DEFAULT_ZOO, load_zoo
 
 CHECKPOINT_FORMAT = "stagrl-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -42,6 +43,19 @@ def repo_root() -> Path:
     directory when this file is not inside a checkout."""
     root = Path(__file__).resolve().parents[3]
     return root if (root / "pyproject.toml").is_file() else Path.cwd()
+
+
+def zoo_defaults(zoo: Path | None = None) -> dict[str, str]:
+    """``{allocator: "checkpoints/FILE"}``: each allocator's default checkpoint, the model
+    of ``zoo`` (default ``checkpoints/zoo.toml`` under the repository root) named after it;
+    ``{}`` when there is no zoo (an install without the checkpoints)."""
+    path = zoo if zoo is not None else repo_root() / DEFAULT_ZOO
+    try:
+        entries = load_zoo(path)
+    except OSError:
+        return {}
+    folder = Path(DEFAULT_CHECKPOINT).parent.as_posix()
+    return {e.policy: f"{folder}/{e.file}" for e in entries if e.name == e.policy}
 
 
 def resolve_checkpoint(path: str | Path | None, default: str = DEFAULT_CHECKPOINT) -> Path:
@@ -215,15 +229,16 @@ class ActorPolicy(Policy):
 class LearnedPolicy(ActorPolicy):
     """Decentralised trained allocator: the :class:`ActorPolicy` of a checkpoint's actor.
 
-    ``checkpoint`` defaults to ``default_checkpoint`` (:data:`DEFAULT_CHECKPOINT`),
-    resolved against the repository root; ``paper_label``, ``cost`` and
-    ``default_checkpoint`` are the metadata tables and sweeps read."""
+    ``checkpoint`` defaults to ``default_checkpoint``, resolved against the repository
+    root: the zoo model named after the allocator (:func:`zoo_defaults`, set by the
+    registry in ``stagrl.policies``; None when the zoo lists none). ``paper_label``,
+    ``cost`` and ``default_checkpoint`` are the metadata tables and sweeps read."""
 
     name = "stagrl"
     paper_label = "STA-GRL"
     cost = 6.0
     algo = "stagrl"  # the checkpoint's algorithm (ALGORITHMS key)
-    default_checkpoint = DEFAULT_CHECKPOINT
+    default_checkpoint: str | None = DEFAULT_CHECKPOINT  # the registry's: from the zoo
     description = "STA-GRL: trained STGGA actor (decentralised, local observations)"
 
     def __init__(
@@ -233,6 +248,11 @@ class LearnedPolicy(ActorPolicy):
         deterministic: bool = True,
         packed: bool = True,
     ) -> None:
+        if checkpoint is None and self.default_checkpoint is None:
+            raise ValueError(
+                f"{self.name} has no default checkpoint (checkpoints/zoo.toml lists no model "
+                f"named {self.name!r}); pass one with --checkpoint"
+            )
         path = resolve_checkpoint(checkpoint, self.default_checkpoint)
         data = read_checkpoint(path, algo=self.algo)
         actor = build_actor(data, f"checkpoint {path}")
@@ -247,7 +267,8 @@ class LearnedPolicy(ActorPolicy):
     @classmethod
     def available(cls) -> bool:
         """True when the default checkpoint exists."""
-        return resolve_checkpoint(None, cls.default_checkpoint).is_file()
+        default = cls.default_checkpoint
+        return default is not None and resolve_checkpoint(None, default).is_file()
 
     @classmethod
     def from_actor(
@@ -264,7 +285,6 @@ class STAGRLOursPolicy(LearnedPolicy):
 
     name = "stagrl-ours"
     paper_label = None
-    default_checkpoint = "checkpoints/stagrl-ours-n30-l0.6.pt"
     description = "STA-GRL, our recipe (docs/training-notes.md, Recipes)"
     experimental = True  # superseded by stagrl-relay and stagrl-complete
 
@@ -278,7 +298,6 @@ class STAGRLRelayPolicy(LearnedPolicy):
     name = "stagrl-relay"
     paper_label = None
     table_label = "STA-GRL, ours, expiry-priced"
-    default_checkpoint = "checkpoints/stagrl-relay-n30-l0.6.pt"
     description = "STA-GRL, our recipe with tasks and intent relayed over one hop (ours)"
 
 
@@ -291,7 +310,6 @@ class STAGRLCompletePolicy(LearnedPolicy):
     name = "stagrl-complete"
     paper_label = None
     table_label = "STA-GRL, ours"
-    default_checkpoint = "checkpoints/stagrl-complete-n30-l0.6.pt"
     description = "STA-GRL, our recipe paid per completed task (ours-relay-complete; ours)"
 
 
@@ -303,7 +321,6 @@ class STAGRLFinishPolicy(LearnedPolicy):
     name = "stagrl-finish"
     paper_label = None
     table_label = "STA-GRL, ours, with the clock"
-    default_checkpoint = "checkpoints/stagrl-finish-n30-l0.6.pt"
     description = "STA-GRL, stagrl-relay's recipe with the time to the horizon (ours)"
     experimental = True  # superseded by stagrl-complete
 
@@ -316,7 +333,6 @@ class STAGRLGeneralistPolicy(LearnedPolicy):
     name = "stagrl-generalist"
     paper_label = None
     table_label = "STA-GRL, ours, generalist"
-    default_checkpoint = "checkpoints/stagrl-generalist.pt"
     description = "STA-GRL, one policy trained on N in [20, 60], lambda in [0.4, 1.0] (ours)"
 
 
@@ -327,7 +343,6 @@ class STAGRLPaperPolicy(LearnedPolicy):
     name = "stagrl-paper"
     paper_label = None
     table_label = "STA-GRL, paper's recipe"
-    default_checkpoint = "checkpoints/stagrl-paper-n30-l0.6.pt"
     description = "STA-GRL, the paper's recipe (observation, reward, training)"
 
 
@@ -338,7 +353,6 @@ class MAPPOPolicy(LearnedPolicy):
     paper_label = "MAPPO"
     cost = 4.0
     algo = "mappo"
-    default_checkpoint = "checkpoints/mappo-n30-l0.6.pt"
     description = "MAPPO: trained zero-padded MLP actor (decentralised, local observations)"
 
 
@@ -350,5 +364,4 @@ class MADDPGPolicy(LearnedPolicy):
     paper_label = "MADDPG"
     cost = 4.0
     algo = "maddpg"
-    default_checkpoint = "checkpoints/maddpg-n30-l0.6.pt"
     description = "MADDPG: trained zero-padded MLP actor, argmax over its output"
