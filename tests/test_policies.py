@@ -434,3 +434,25 @@ def test_least_slack_yield_never_takes_a_claimed_task():
             ids = env.target[e][travelling[e]]
             assert ids.unique().numel() == ids.numel()
     assert differ > 0
+
+
+def test_the_least_slack_family_and_the_actor_prior_share_one_rule():
+    # one SlackRule (env/rules.py): each fixed member's, and the one an actor's prior_*
+    # options give, which is the member the prior follows
+    from stagrl.env.rules import SlackRule
+    from stagrl.models.actor_config import ActorConfig
+
+    rules = {name: POLICIES[name].rule for name in POLICIES if name.startswith("least-")}
+    assert rules["least-slack"] == SlackRule()
+    assert rules["least-cost-reach"] == SlackRule(True, True, 600.0, 2.0)
+    prior = dict(prior=2.0, prior_yield=True, finish=True)
+    assert ActorConfig(**prior).slack_rule() == rules["least-slack-finish"]
+    relay = dict(prior, relay=True, prior_reach=600.0)
+    assert ActorConfig(**relay).slack_rule() == rules["least-slack-reach"]
+    cost = dict(relay, prior_flight_weight=2.0)
+    assert ActorConfig(**cost).slack_rule() == rules["least-cost-reach"]
+    # options replace the fields of an instance's rule, checked as before
+    chosen = make_policy("least-cost-reach", ScenarioConfig(), reach=0.0, flight_weight=1.0)
+    assert chosen.slack_rule == SlackRule(True, True, 0.0, 1.0)
+    with pytest.raises(ValueError, match="least-cost-reach: reach must be metres"):
+        make_policy("least-cost-reach", ScenarioConfig(), reach=-1.0)

@@ -1,7 +1,8 @@
 """What a local rule reads from one agent's observation (ours): flight time, slack, and
 the neighbour-intent test of ``greedy-intent``. Pure tensor functions on the observation
-slots, shared by the fixed rules (``policies/greedy.py``) and the actor's slack inputs
-and least-slack prior (``models/stgga.py``), so that both compute the same numbers."""
+slots, and :class:`SlackRule`, the least-slack family built from them: shared by the
+fixed rules (``policies/greedy.py``) and the actor's slack inputs and least-slack prior
+(``models/stgga.py``), so that both compute the same numbers and take the same slot."""
 
 from __future__ import annotations
 
@@ -109,3 +110,56 @@ def least_slack_slot(
         ok = torch.where(both.any(-1, keepdim=True), both, ok)
     best = (slack if cost is None else cost).masked_fill(~ok, float("inf")).argmin(-1)
     return torch.where(ok.any(-1), best + 1, 0)
+
+
+@dataclass(frozen=True)
+class SlackRule:
+    """The least-slack family (ours) as one rule, read by the fixed allocators
+    (``policies/greedy.py``: ``least-slack`` ... ``least-cost-reach``) and by the actor's
+    least-slack prior (``ActorConfig.prior_*``, ``models/stgga.py``), so both take the
+    same slot.
+
+    Of the observed slots greedy-intent allows (:func:`intent_lost`) and the agent can
+    still reach before the deadline, the one with the least slack (tau_rem minus the
+    shortest flight time); idle when there is none. Options: ``yield_claimed`` (the
+    ``-yield`` rules: leave every slot a heard agent flies to), ``finish`` (prefer the
+    slots whose service ends before the horizon), ``reach`` (with relay: relayed slots
+    taken only within this many metres, 0 = none of them; None = relayed slots are taken
+    as the agent's own) and ``flight_weight`` (rank by :func:`slot_cost` instead of the
+    slack alone)."""
+
+    yield_claimed: bool = False
+    finish: bool = False
+    reach: float | None = None
+    flight_weight: float = 0.0
+
+    def estimates(
+        self, tasks: Tensor, edges: Tensor, kin: Kinematics, time_left: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """``[..., K]`` per slot: the flight time (s), the slack (s) and, with ``finish``,
+        whether the service can end before the horizon (else None). ``tasks``, ``edges``
+        and ``time_left`` as in :func:`slack_seconds` and :func:`finishes_in_time`."""
+        eta = slot_flight_seconds(edges, kin)
+        slack = slack_seconds(tasks, edges, kin, eta)
+        prefer = finishes_in_time(tasks, edges, time_left, kin, eta) if self.finish else None
+        return eta, slack, prefer
+
+    def allowed(
+        self, slots: Tensor, claims: Tensor, relayed: Tensor | None, edges: Tensor, kin: Kinematics
+    ) -> Tensor:
+        """``[..., K]`` the slots the rule may take: of ``slots`` (observed, or legal),
+        those no heard neighbour takes and, with ``reach`` and ``relayed`` (``[..., K]``
+        bool, None without relay), not relayed from beyond reach."""
+        ok = slots & ~intent_lost(claims, self.yield_claimed)
+        if self.reach is not None and relayed is not None:
+            far = relayed_beyond(relayed, edges, self.reach, kin) if self.reach else relayed
+            ok = ok & ~far
+        return ok
+
+    def pick(
+        self, allowed: Tensor, slack: Tensor, eta: Tensor, prefer: Tensor | None = None
+    ) -> Tensor:
+        """``[...]`` the rule's action on the :meth:`estimates`: 1 + the slot taken, 0 =
+        idle (:func:`least_slack_slot` with :func:`slot_cost`)."""
+        cost = slot_cost(slack, eta, self.flight_weight)
+        return least_slack_slot(allowed, slack, prefer, cost)

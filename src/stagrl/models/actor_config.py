@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from stagrl.env.rules import SlackRule
 from stagrl.utils import ConfigBase, doc_field, is_num
 
 
@@ -139,3 +140,9 @@ class ActorConfig(ConfigBase):
             isinstance(slope, int | float) and not isinstance(slope, bool) and 0 <= slope < 1,
             f"negative_slope must be a number in [0, 1), got {slope!r}",
         )
+
+    def slack_rule(self) -> SlackRule:
+        """The rule of the prior and of the ``slack``/``finish`` inputs: least-slack with
+        the ``prior_*`` options (relayed slots, with relay, only within ``prior_reach``)."""
+        reach = self.prior_reach if self.relay else None
+        return SlackRule(self.prior_yield, self.finish, reach, self.prior_flight_weight)

@@ -52,16 +52,7 @@ from stagrl.env.observation import (
     SLOT_KEYS,
     TASK_FEATURES,
 )
-from stagrl.env.rules import (
-    Kinematics,
-    finishes_in_time,
-    intent_lost,
-    least_slack_slot,
-    relayed_beyond,
-    slack_seconds,
-    slot_cost,
-    slot_flight_seconds,
-)
+from stagrl.env.rules import Kinematics
 from stagrl.models.actor_config import ActorConfig
 from stagrl.models.zero_padding import MASKED_LOGIT, pack_slots, unpack_slots
 from stagrl.utils import check_agent_obs, check_shape
@@ -85,6 +76,7 @@ class STGGAActor(nn.Module):
         self.cfg = cfg
         # the scenario constants the slack inputs and the prior read (not parameters)
         self.kinematics = kinematics if kinematics is not None else Kinematics.of(ScenarioConfig())
+        self.slack_rule = cfg.slack_rule()  # the prior's rule (policies/greedy.py has it too)
         d, heads = cfg.hidden, cfg.heads
         # eq. 13: W_a, W_m, W_e and a_spa = [a_a || a_m || a_e] per head (a linear score
         # of a concatenation is the sum of the three partial scores)
@@ -438,32 +430,26 @@ class STGGAActor(nn.Module):
         ``edges``, ``claims`` [R, S, F] (zero at padding); ``legal`` [R, S+1] (the action
         mask and task mask); ``time_left`` [R]; ``pointer``: the scores' function
         (:meth:`pointer`, or an exact refactoring of it). Returns [R, S+1]."""
-        cfg = self.cfg
+        cfg, rule = self.cfg, self.slack_rule
         parts = list(slot_parts)
         fin = None
-        if cfg.slack or cfg.prior or cfg.finish:
-            eta = slot_flight_seconds(edges, self.kinematics)  # [R, S]
-            slack = slack_seconds(tasks, edges, self.kinematics, eta)
+        if cfg.slack or cfg.prior or cfg.finish:  # [R, S] each; fin only with finish
+            eta, slack, fin = rule.estimates(tasks, edges, self.kinematics, time_left)
         if cfg.slack:  # ours: [slack / time scale, reachable], [R, S, 2]
             rel = (slack / self.kinematics.time_scale).clamp(-1.0, 1.0)
             parts.append(torch.stack([rel, (slack >= 0).to(rel.dtype)], -1))
         if cfg.finish:  # ours: [finishes before the horizon], [R, S, 1]
-            fin = finishes_in_time(tasks, edges, time_left, self.kinematics, eta)  # [R, S]
             parts.append(fin.to(h.dtype).unsqueeze(-1))
         scores = (pointer or self.pointer)(h, parts)  # [R, S]
         head = torch.cat([self.idle(h), scores], -1)  # [R, S+1]
         if cfg.yield_claimed:  # ours: claimed slots are not actions
             claimed = claims[..., 0] > 0  # [R, S]
             legal = torch.cat([legal[:, :1], legal[:, 1:] & ~claimed], -1)
-        if cfg.prior:  # ours: residual over least-slack (policies/greedy.py)
-            allowed = legal[:, 1:] & ~intent_lost(claims, cfg.prior_yield)
-            if cfg.relay:  # the rule on the agent's own slots: relayed ones get no bonus
-                far = edges[..., EDGE_FEATURES] > 0  # [R, S] relayed
-                if cfg.prior_reach:  # ... unless within prior_reach (least-slack-reach)
-                    far = relayed_beyond(far, edges, cfg.prior_reach, self.kinematics)
-                allowed &= ~far
-            cost = slot_cost(slack, eta, cfg.prior_flight_weight)  # least-cost-reach
-            teacher = least_slack_slot(allowed, slack, fin, cost)  # [R]
+        if cfg.prior:  # ours: residual over the least-slack family's rule (SlackRule)
+            # with relay, relayed slots get no bonus unless within prior_reach
+            relayed = edges[..., EDGE_FEATURES] > 0 if cfg.relay else None  # [R, S]
+            allowed = rule.allowed(legal[:, 1:], claims, relayed, edges, self.kinematics)
+            teacher = rule.pick(allowed, slack, eta, fin)  # [R]
             head = head.scatter_add(
                 1, teacher.unsqueeze(-1), head.new_full((h.shape[0], 1), cfg.prior)
             )

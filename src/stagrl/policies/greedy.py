@@ -3,21 +3,13 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import torch
 
 from stagrl.config import ScenarioConfig
 from stagrl.env import KEEP, RELEASE
-from stagrl.env.rules import (
-    Kinematics,
-    finishes_in_time,
-    intent_lost,
-    least_slack_slot,
-    relayed_beyond,
-    slack_seconds,
-    slot_cost,
-    slot_flight_seconds,
-)
+from stagrl.env.rules import Kinematics, SlackRule, intent_lost, least_slack_slot, slot_cost
 from stagrl.policies.base import Policy
 from stagrl.utils import is_num
 
@@ -101,37 +93,71 @@ class GreedyETAPolicy(GreedyIntentPolicy):
         return ok & ~(obs["service_intent"][..., 0] > 0)  # [E, N, K]
 
 
-class LeastSlackPolicy(GreedyIntentPolicy):
+class LeastSlackPolicy(Policy):
     """Least slack first (ours): of the observed tasks that ``greedy-intent`` allows and
     that the agent can still reach before their deadline, the one with the least slack
     (``tau_rem`` minus the flight time); idle when none is reachable. Urgent tasks are
     served while they can be, nearer ones wait: an earliest-deadline rule on the same
-    local observation and neighbour intent the learned actors get (no service intent)."""
+    local observation and neighbour intent the learned actors get (no service intent).
+
+    The family's members differ only in their :class:`~stagrl.env.rules.SlackRule`
+    (``rule``, the one the actor's least-slack prior follows too); options that a member
+    takes (``reach``, ``flight_weight``) replace its fields."""
 
     name = "least-slack"
     mode = "local"
     description = "greedy-intent's tasks, least slack first among the reachable"
     experimental = True  # a step towards least-cost-reach, which the tables list
-    finish = False  # True: prefer the tasks it can finish before the horizon (env/rules.py)
-    flight_weight = 0.0  # > 0: rank by slack + weight x flight time (least-cost-reach)
+    rule = SlackRule()  # this member's rule; an instance's is ``slack_rule``
+
+    def __init__(self, config: ScenarioConfig, **options: float) -> None:
+        super().__init__(config)
+        if "reach" in options:
+            reach = options["reach"]
+            if not isinstance(reach, int | float) or isinstance(reach, bool) or not reach >= 0:
+                raise ValueError(f"{self.name}: reach must be metres >= 0, got {reach!r}")
+            options["reach"] = float(reach)
+        if "flight_weight" in options:
+            w = options["flight_weight"]
+            if not (is_num(w) and 0 <= w < 1e3):
+                raise ValueError(f"{self.name}: flight_weight must be in [0, 1000), got {w!r}")
+            options["flight_weight"] = float(w)
+        self.slack_rule = replace(self.rule, **options)
+
+    @property
+    def reach(self) -> float | None:
+        return self.slack_rule.reach
+
+    @property
+    def flight_weight(self) -> float:
+        return self.slack_rule.flight_weight
+
+    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
+        """With a ``reach``, one hop of relay (with the relayers' claims) where the scenario
+        has none: that adds slots to the observation and changes nothing else."""
+        if self.slack_rule.reach is None or config.relay_hops:
+            return config
+        return config.replace(relay_hops=1, relay_claims=True)
 
     def estimates(
         self, obs: dict[str, torch.Tensor]
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """``[E, N, K]`` per slot: the flight time (s), the slack (s) and, with ``finish``,
         whether the service can end before the horizon (else None)."""
+        time_left = obs["time_left"] if self.slack_rule.finish else None
+        return self.slack_rule.estimates(
+            obs["tasks"], obs["edges"], Kinematics.of(self.cfg), time_left
+        )
+
+    def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[E, N, K]`` the observed slots the rule may take."""
         kin = Kinematics.of(self.cfg)
-        eta = slot_flight_seconds(obs["edges"], kin)
-        slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)
-        prefer = None
-        if self.finish:
-            prefer = finishes_in_time(obs["tasks"], obs["edges"], obs["time_left"], kin, eta)
-        return eta, slack, prefer
+        mask, relayed = obs["task_mask"], obs.get("relayed")
+        return self.slack_rule.allowed(mask, obs["claims"], relayed, obs["edges"], kin)
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         eta, slack, prefer = self.estimates(obs)
-        cost = slot_cost(slack, eta, self.flight_weight)
-        return least_slack_slot(self.allowed(obs), slack, prefer, cost)  # [E, N]; 0 = idle
+        return self.slack_rule.pick(self.allowed(obs), slack, eta, prefer)  # [E, N]; 0 = idle
 
 
 class LeastSlackYieldPolicy(LeastSlackPolicy):
@@ -144,10 +170,10 @@ class LeastSlackYieldPolicy(LeastSlackPolicy):
     mode = "local"
     description = "least-slack that leaves every task a heard neighbour is flying to"
     experimental = True  # a step towards least-cost-reach (and stagrl-relay's teacher)
-    yield_claimed = True
+    rule = SlackRule(yield_claimed=True)
 
 
-class LeastSlackFinishPolicy(LeastSlackYieldPolicy):
+class LeastSlackFinishPolicy(LeastSlackPolicy):
     """``least-slack-yield`` that, of the tasks it may take, prefers those whose service it
     can finish before the horizon (``obs["time_left"]``, ours); the least-slack one of
     those, else of all. Only the last minutes differ: a task still in service at the
@@ -158,10 +184,10 @@ class LeastSlackFinishPolicy(LeastSlackYieldPolicy):
     mode = "local"
     description = "least-slack-yield that prefers tasks it can finish before the horizon"
     experimental = True  # a step towards least-cost-reach
-    finish = True
+    rule = SlackRule(yield_claimed=True, finish=True)
 
 
-class LeastSlackReachPolicy(LeastSlackFinishPolicy):
+class LeastSlackReachPolicy(LeastSlackPolicy):
     """``least-slack-finish`` that also takes relayed tasks (``obs["relayed"]``,
     ScenarioConfig.relay_hops) within ``reach`` metres of the agent (ours). The agent's own
     slots lie within R_obs; relayed ones reach as far as a heard neighbour's R_obs, and
@@ -177,28 +203,13 @@ class LeastSlackReachPolicy(LeastSlackFinishPolicy):
     mode = "local"
     description = "least-slack-finish that also takes relayed tasks within reach (600 m)"
     experimental = True  # a step towards least-cost-reach
+    rule = SlackRule(yield_claimed=True, finish=True, reach=600.0)
 
     def __init__(self, config: ScenarioConfig, reach: float = 600.0) -> None:
-        super().__init__(config)
-        if not isinstance(reach, int | float) or isinstance(reach, bool) or not reach >= 0:
-            raise ValueError(f"least-slack-reach: reach must be metres >= 0, got {reach!r}")
-        self.reach = float(reach)
-
-    def env_config(self, config: ScenarioConfig) -> ScenarioConfig:
-        if config.relay_hops:
-            return config
-        return config.replace(relay_hops=1, relay_claims=True)
-
-    def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """least-slack-finish's slots less the relayed ones beyond ``reach``."""
-        ok = super().allowed(obs)  # [E, N, K]
-        if "relayed" not in obs or ok.shape[-1] == 0:
-            return ok
-        kin = Kinematics.of(self.cfg)
-        return ok & ~relayed_beyond(obs["relayed"], obs["edges"], self.reach, kin)
+        super().__init__(config, reach=reach)
 
 
-class LeastCostReachPolicy(LeastSlackReachPolicy):
+class LeastCostReachPolicy(LeastSlackPolicy):
     """``least-slack-reach`` that ranks the reachable tasks by their slack plus
     ``flight_weight`` times the flight time (ours; :func:`~stagrl.env.rules.slot_cost`)
     instead of the slack alone: of two tasks, the farther is taken first only when it is
@@ -213,15 +224,12 @@ class LeastCostReachPolicy(LeastSlackReachPolicy):
     name = "least-cost-reach"
     mode = "local"
     description = "least-slack-reach ranked by slack + 2 x flight time"
+    rule = SlackRule(yield_claimed=True, finish=True, reach=600.0, flight_weight=2.0)
 
     def __init__(
         self, config: ScenarioConfig, reach: float = 600.0, flight_weight: float = 2.0
     ) -> None:
-        super().__init__(config, reach)
-        w = flight_weight
-        if not (is_num(w) and 0 <= w < 1e3):
-            raise ValueError(f"least-cost-reach: flight_weight must be in [0, 1000), got {w!r}")
-        self.flight_weight = float(w)
+        super().__init__(config, reach=reach, flight_weight=flight_weight)
 
 
 class LeastCostReachRetargetPolicy(LeastCostReachPolicy):
