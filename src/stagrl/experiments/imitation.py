@@ -1,5 +1,6 @@
-"""The imitation phase every trainer shares (``bc_teacher``, ``bc_iterations``): which fixed
-allocator teaches, and in how many of an iteration's envs it acts (DAgger mixing)."""
+"""The imitation phase the PPO and MADDPG trainers share (``bc_teacher``,
+``bc_iterations``): which fixed allocator teaches, and in how many of an iteration's envs
+it acts (DAgger mixing)."""
 
 from __future__ import annotations
 
