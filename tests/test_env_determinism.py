@@ -64,7 +64,10 @@ def test_observation_matches_its_spec() -> None:
     for _ in range(25):
         obs, _, _, _ = env.step(greedy.act(obs))
     assert set(obs) == {key.name for key in OBS_SPEC if not key.optional}
-    obs_opt = SwarmEnv(cfg.replace(service_intent=True), num_envs=3, seed=2).reset()
+    every = cfg.replace(
+        service_intent=True, num_task_types=2, speed_classes=[[0.5, 25.0, 5.0], [0.5, 20.0, 4.0]]
+    )  # every optional key on
+    obs_opt = SwarmEnv(every, num_envs=3, seed=2).reset()
     assert set(obs_opt) == {key.name for key in OBS_SPEC}
     e, n = 3, cfg.num_agents
     k, a = obs["task_mask"].shape[-1], obs["global_task_mask"].shape[-1]
@@ -74,7 +77,9 @@ def test_observation_matches_its_spec() -> None:
     for key in OBS_SPEC:
         x = obs[key.name] if not key.optional else obs_opt[key.name]
         if key.optional:
-            assert x.dtype == key.dtype and x.shape[-1] == key.width, key.name
+            k_opt, a_opt = obs_opt["task_mask"].shape[-1], obs_opt["global_task_mask"].shape[-1]
+            assert x.dtype == key.dtype, key.name
+            assert tuple(x.shape) == key.shape(e, n, k_opt, a_opt), key.name
             continue
         assert x.dtype == key.dtype, key.name
         assert tuple(x.shape) == key.shape(e, n, k, a), key.name

@@ -19,6 +19,9 @@ SHARED_FLIGHT = ("coop", "coop-done")  # the presets that share the distance ter
 MAX_MAGNITUDE = 1e9  # any float field: far below float32's overflow once squared
 MIN_POSITIVE = 1e-6  # a field that must be > 0: far above float32's underflow
 MAX_INT = 2**53  # any integer field: exact as a float (the estimates of stagrl.limits)
+# the scenario features beyond the paper (docs/scenario.md), each off by default; an
+# allocator declares those it handles (Policy.supports) and refuses the others
+FEATURES = ("speed_classes", "task_types", "radio_loss", "radio_latency")
 MIN_DT = 1e-3  # s: u = (v_des - v) / dt and a_max * dt**2 stay finite in float32
 
 
@@ -90,6 +93,27 @@ class ScenarioConfig(ConfigBase):
         "cap on observed tasks per agent (nearest kept, drops counted); None = no cap",
         default=None,
     )
+    speed_classes: tuple = doc_field(
+        "heterogeneous fleet (ours, docs/scenario.md): [[fraction, v_max, a_max], ...], the "
+        "share of the fleet in each speed class (fractions sum to 1, each class's v_max at "
+        "most the scenario's); empty = every agent flies with v_max, a_max",
+        default=(),
+    )
+    num_task_types: int = doc_field(
+        "capability types (ours, docs/scenario.md): each agent has one of this many types and "
+        "each task requires one; only an agent of the required type can serve it; 0 = off",
+        default=0,
+    )
+    radio_loss: float = doc_field(
+        "lossy radio (ours, docs/scenario.md): probability that a message (intent or relay) "
+        "from one agent to another is lost, drawn per step and link from the episode's seed",
+        default=0.0,
+    )
+    radio_latency: int = doc_field(
+        "lossy radio (ours): intent messages (obs['claims']) arrive this many steps after "
+        "they are sent; 0 = the same step",
+        default=0,
+    )
 
     def __post_init__(self) -> None:
         # in this order: the first failed check is the one reported
@@ -97,6 +121,7 @@ class ScenarioConfig(ConfigBase):
         self._check_numbers()
         self._check_ranges()
         self._check_options()
+        self._check_features()
 
     def _check_sizes(self) -> None:
         need = self.need
@@ -108,7 +133,10 @@ class ScenarioConfig(ConfigBase):
             is_int(self.horizon) and self.horizon > 0,
             f"horizon must be a positive integer, got {self.horizon!r}",
         )
-        for name in ("num_agents", "horizon", "relay_hops", "max_obs_tasks"):
+        for name in (
+            "num_agents", "horizon", "relay_hops", "max_obs_tasks", "num_task_types",
+            "radio_latency",
+        ):  # fmt: skip
             value = getattr(self, name)
             need(
                 not is_int(value) or value <= MAX_INT,
@@ -216,6 +244,67 @@ class ScenarioConfig(ConfigBase):
             self.max_obs_tasks is None or (is_int(self.max_obs_tasks) and self.max_obs_tasks > 0),
             f"max_obs_tasks must be None or a positive integer, got {self.max_obs_tasks!r}",
         )
+
+    def _check_features(self) -> None:
+        need = self.need
+        classes = self.speed_classes
+        if isinstance(classes, list):  # TOML and JSON give lists: store tuples (hashable)
+            classes = tuple(tuple(c) if isinstance(c, list) else c for c in classes)
+            object.__setattr__(self, "speed_classes", classes)
+        need(
+            isinstance(classes, tuple)
+            and all(isinstance(c, tuple) and len(c) == 3 and all(is_num(x) for x in c)
+                    for c in classes),
+            f"speed_classes must be a list of [fraction, v_max, a_max] numbers, got {classes!r}",
+        )  # fmt: skip
+        for frac, v, a in classes:
+            need(0 < frac <= 1, f"speed_classes: fraction must be in (0, 1], got {frac!r}")
+            need(
+                MIN_POSITIVE <= v <= self.v_max,
+                f"speed_classes: v_max must be in [{MIN_POSITIVE:g}, {self.v_max}] (the "
+                f"scenario's v_max, which normalises velocities), got {v!r}",
+            )
+            need(
+                MIN_POSITIVE <= a <= MAX_MAGNITUDE,
+                f"speed_classes: a_max must be in [{MIN_POSITIVE:g}, {MAX_MAGNITUDE:g}], got {a!r}",
+            )
+        total = sum(c[0] for c in classes)
+        need(
+            not classes or abs(total - 1.0) <= 1e-6,
+            f"speed_classes: fractions must sum to 1, got {total!r}",
+        )
+        need(
+            is_int(self.num_task_types) and self.num_task_types >= 0,
+            f"num_task_types must be an integer >= 0, got {self.num_task_types!r}",
+        )
+        need(
+            is_num(self.radio_loss) and 0 <= self.radio_loss < 1,
+            f"radio_loss must be a probability in [0, 1), got {self.radio_loss!r}",
+        )
+        need(
+            is_int(self.radio_latency) and 0 <= self.radio_latency < self.horizon,
+            f"radio_latency must be an integer in [0, horizon), got {self.radio_latency!r}",
+        )
+        need(
+            not (self.service_intent and self.radio),
+            "service_intent with a lossy radio (radio_loss or radio_latency) is not supported",
+        )
+
+    @property
+    def radio(self) -> bool:
+        """Whether the lossy radio is on (``radio_loss > 0`` or ``radio_latency > 0``)."""
+        return bool(self.radio_loss) or bool(self.radio_latency)
+
+    def features(self) -> frozenset[str]:
+        """The scenario features of ours that are on (:data:`FEATURES`): what an allocator
+        must declare it handles (``Policy.supports``)."""
+        on = {
+            "speed_classes": bool(self.speed_classes),
+            "task_types": bool(self.num_task_types),
+            "radio_loss": bool(self.radio_loss),
+            "radio_latency": bool(self.radio_latency),
+        }
+        return frozenset(name for name, flag in on.items() if flag)
 
     # -- derived quantities -------------------------------------------------------------
     def rate_at(self, t: float) -> float:

@@ -114,13 +114,23 @@ def relayed_claims(
     return torch.where(relayed.unsqueeze(-1), far, claim)
 
 
-def _claims_torch(pos, target, target_dist, task_id, task_pos, slot_dist, heard, obs_radius):
-    """The torch form of :func:`claims` over a given ``heard [E, N, N]`` relation."""
+def _claims_torch(
+    pos, target, target_dist, task_id, task_pos, slot_dist, heard, obs_radius, sender=None,
+    serve=None,
+):  # fmt: skip
+    """The torch form of :func:`claims` over a given ``heard [E, N, N]`` relation.
+
+    ``sender`` (ours, the lossy radio): ``(pos, target, target_dist)`` of the heard agents
+    as their messages state them (sent ``radio_latency`` steps ago) instead of the current
+    ones; ``serve [E, N, K, N]`` (ours, capability types): heard agent j counts for slot s
+    of agent i only where it can serve that slot's task."""
+    s_pos, s_target, s_dist = (pos, target, target_dist) if sender is None else sender
     e, n, k = task_id.shape
     valid = (task_id >= 0).unsqueeze(-1)  # [E, N, K, 1]
-    has = (target >= 0)[:, None, None, :]  # [E, 1, 1, N]
-    match = (task_id.unsqueeze(-1) == target[:, None, None, :]) & heard.unsqueeze(2) & valid
-    best = torch.where(match, target_dist[:, None, None, :], math.inf).amin(-1)  # [E, N, K]
+    has = (s_target >= 0)[:, None, None, :]  # [E, 1, 1, N]
+    link = heard.unsqueeze(2) if serve is None else heard.unsqueeze(2) & serve  # [E, N, *, N]
+    match = (task_id.unsqueeze(-1) == s_target[:, None, None, :]) & link & valid
+    best = torch.where(match, s_dist[:, None, None, :], math.inf).amin(-1)  # [E, N, K]
     claimed = match.any(-1)
     lead = ((slot_dist - best) / obs_radius).clamp(-1.0, 1.0)
     slot_pos = task_pos[torch.arange(e)[:, None], task_id.clamp_min(0).view(e, -1)]
@@ -128,12 +138,12 @@ def _claims_torch(pos, target, target_dist, task_id, task_pos, slot_dist, heard,
     kx = pos[:, :, None, 0] - slot_pos[..., 0]  # [E, N, K]
     ky = pos[:, :, None, 1] - slot_pos[..., 1]
     mine = kx * kx + ky * ky
-    jx = pos[:, None, None, :, 0] - slot_pos[..., 0].unsqueeze(-1)  # [E, N, K, N]
-    jy = pos[:, None, None, :, 1] - slot_pos[..., 1].unsqueeze(-1)
+    jx = s_pos[:, None, None, :, 0] - slot_pos[..., 0].unsqueeze(-1)  # [E, N, K, N]
+    jy = s_pos[:, None, None, :, 1] - slot_pos[..., 1].unsqueeze(-1)
     theirs = jx * jx + jy * jy
     lower = torch.arange(n).view(1, 1, 1, n) < torch.arange(n).view(1, n, 1, 1)
     closer = (theirs < mine.unsqueeze(-1)) | ((theirs == mine.unsqueeze(-1)) & lower)
-    nearer = (heard.unsqueeze(2) & ~has & valid & closer).any(-1)
+    nearer = (link & ~has & valid & closer).any(-1)
     out = torch.zeros(e, n, k, CLAIM_FEATURES)
     out[..., 0] = claimed.to(out.dtype)
     out[..., 1] = torch.where(claimed, lead, 0.0)

@@ -118,6 +118,15 @@ OBS_SPEC: tuple[ObsKey, ...] = (
     ObsKey("time", "env", torch.float32, None, 0.0, False, "simulation time t (s)"),
     ObsKey("service_intent", "slot", torch.float32, SERVICE_INTENT_FEATURES, 0.0, True,
            "heard busy agents' next tasks (ours; ScenarioConfig.service_intent)", optional=True),
+    ObsKey("agent_type", "agent", torch.long, None, -1, True,
+           "capability type (ours; ScenarioConfig.num_task_types)", optional=True),
+    ObsKey("task_type", "slot", torch.long, None, -1, True,
+           "type a slot's task requires (ours; -1 in padding)", optional=True),
+    ObsKey("global_task_type", "task", torch.long, None, -1, False,
+           "type a column's task requires (ours; -1 in padding)", optional=True),
+    ObsKey("agent_kin", "agent", torch.float32, 2, 0.0, True,
+           "own speed class [v_max, a_max] / the scenario's (ours; speed_classes)",
+           optional=True),
 )  # fmt: skip
 OBS_KEYS = {key.name: key for key in OBS_SPEC}
 _ALWAYS = tuple(key for key in OBS_SPEC if not key.optional)

@@ -30,8 +30,24 @@ class Kinematics:
     a_max: float
 
     @classmethod
-    def of(cls, cfg: ScenarioConfig) -> Kinematics:
-        return cls(max(cfg.deadline_max, cfg.service_max), cfg.obs_radius, cfg.v_max, cfg.a_max)
+    def of(cls, cfg: ScenarioConfig, obs: dict[str, Tensor] | None = None) -> Kinematics:
+        """The scenario's constants; with ``obs`` that holds ``agent_kin`` (speed classes,
+        ours), each agent's own ``v_max`` and ``a_max`` as ``[E, N, 1]`` tensors, which
+        broadcast against the slots ``[E, N, K]``."""
+        v_max, a_max = cfg.v_max, cfg.a_max
+        if obs is not None and "agent_kin" in obs:
+            kin = obs["agent_kin"]  # [E, N, 2] normalised by the scenario's v_max, a_max
+            v_max, a_max = kin[..., :1] * cfg.v_max, kin[..., 1:] * cfg.a_max
+        return cls(max(cfg.deadline_max, cfg.service_max), cfg.obs_radius, v_max, a_max)
+
+
+def servable(obs: dict[str, Tensor]) -> Tensor:
+    """``[E, N, K]`` the slots the agent may serve: every observed one, and with capability
+    types (``obs["task_type"]``, ours) only the tasks of its own type."""
+    mask = obs["task_mask"]
+    if "task_type" not in obs:
+        return mask
+    return mask & (obs["task_type"] == obs["agent_type"].unsqueeze(-1))
 
 
 def slot_flight_seconds(edges: Tensor, kin: Kinematics) -> Tensor:

@@ -26,6 +26,7 @@ def local_graphs(
     comm_radius: float = 0.0,
     relay_hops: int = 0,
     graph: tuple | None = None,
+    heard: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, ...]:
     """Each agent's star graph (eq. 2): the unserved open tasks within R_obs, nearest first,
     then (``relay_hops > 0``, ours) the relayed ones, nearest first.
@@ -45,9 +46,13 @@ def local_graphs(
     i has not; ``relayed`` flags those slots. They are farther from i than R_obs, so the
     own tasks come first and the whole list is nearest first; their eq. 12 edge features
     are from i itself, with ``d / R_obs > 1``. ``graph``: :func:`comm_graph` of ``pos``
-    (numba backend; built here when None).
+    (numba backend; built here when None). ``heard [E, N, N]`` (ours, the lossy radio):
+    who relays to whom over ``relay_hops`` hops, given (``radio.reach_over``); the torch
+    form computes the lists then, in every backend.
     """
     args = (pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops)
+    if heard is not None:
+        return _local_graphs_torch(*args, heard)
     if _use_kernels(backend):
         return _local_graphs_numba(*args, graph)
     return _local_graphs_torch(*args)
@@ -96,15 +101,17 @@ def _reach(pos: torch.Tensor, comm_radius: float, hops: int, backend: str = "tor
 
 
 def _local_graphs_torch(
-    pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops
-):
+    pos, upos, uvalid, ucol, gfeat, gpos, gid, obs_radius, cap, comm_radius, relay_hops,
+    heard=None,
+):  # fmt: skip
     e, n = pos.shape[:2]
     width = gfeat.shape[1] - 1  # row A is padding
     upos = upos.masked_fill(~uvalid.unsqueeze(-1), FAR)
     dist = torch.cdist(pos, upos, compute_mode="donot_use_mm_for_euclid_dist")  # [E, N, U]
     own = dist <= obs_radius  # [E, N, U]
     if relay_hops:
-        heard = _reach(pos, comm_radius, relay_hops)  # [E, N, N]
+        if heard is None:
+            heard = _reach(pos, comm_radius, relay_hops)  # [E, N, N]
         relay = (torch.bmm(heard.float(), own.float()) > 0) & ~own  # [E, N, U]
         seen = own | relay
         dist = dist.masked_fill(~seen, math.inf)

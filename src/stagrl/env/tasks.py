@@ -34,6 +34,18 @@ class Episode:
     pos: np.ndarray  # [M, 2]
     deadline: np.ndarray  # [M] absolute time by which service must have started
     service: np.ndarray  # [M] tau_req
+    # heterogeneous fleet (ours; None when the feature is off, docs/scenario.md)
+    agent_type: np.ndarray | None = None  # [N] int64 capability type
+    task_type: np.ndarray | None = None  # [M] int64 required type
+    agent_v_max: np.ndarray | None = None  # [N] m/s of each agent's speed class
+    agent_a_max: np.ndarray | None = None  # [N] m/s^2
+
+
+# the features' own streams: PCG64 of [seed, tag], so a feature's draws leave the paper's
+# draws (and each other's) as they are
+TYPES_STREAM = 1
+SPEED_STREAM = 2
+RADIO_STREAM = 3
 
 
 def arrival_times(cfg: ScenarioConfig, rng: np.random.Generator) -> np.ndarray:
@@ -63,7 +75,44 @@ def sample_episode(cfg: ScenarioConfig, seed: int) -> Episode:
     pos = rng.random((m, 2)) * cfg.world_size
     deadline = arrival + rng.uniform(cfg.deadline_min, cfg.deadline_max, m)
     service = rng.uniform(cfg.service_min, cfg.service_max, m)
-    return Episode(seed, home, arrival, pos, deadline, service)
+    episode = Episode(seed, home, arrival, pos, deadline, service)
+    if cfg.num_task_types:
+        episode.agent_type, episode.task_type = draw_types(cfg, seed, m)
+    if cfg.speed_classes:
+        episode.agent_v_max, episode.agent_a_max = draw_speed_classes(cfg, seed)
+    return episode
+
+
+def class_counts(fractions: list[float], n: int) -> np.ndarray:
+    """Agents per class: ``fraction * n`` rounded by largest remainder (ties to the earlier
+    class), so the counts sum to ``n``."""
+    share = np.asarray(fractions, dtype=np.float64) * n
+    counts = np.floor(share).astype(np.int64)
+    order = np.argsort(-(share - counts), kind="stable")
+    counts[order[: n - int(counts.sum())]] += 1
+    return counts
+
+
+def draw_types(cfg: ScenarioConfig, seed: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Capability types (ours): agent types ``[N]`` a random permutation of ``i mod K``
+    (every type as evenly manned as N allows), task types ``[M]`` uniform on ``0..K-1``;
+    from the episode's types stream."""
+    rng = np.random.Generator(np.random.PCG64([seed, TYPES_STREAM]))
+    k = cfg.num_task_types
+    agent_type = rng.permutation(np.arange(cfg.num_agents) % k).astype(np.int64)
+    task_type = rng.integers(0, k, size=m).astype(np.int64)
+    return agent_type, task_type
+
+
+def draw_speed_classes(cfg: ScenarioConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Speed classes (ours): ``class_counts`` agents of each class, in a random order
+    from the episode's speed stream; returns each agent's ``(v_max [N], a_max [N])``."""
+    rng = np.random.Generator(np.random.PCG64([seed, SPEED_STREAM]))
+    counts = class_counts([c[0] for c in cfg.speed_classes], cfg.num_agents)
+    cls = rng.permutation(np.repeat(np.arange(len(counts)), counts))
+    v = np.array([c[1] for c in cfg.speed_classes], dtype=np.float64)
+    a = np.array([c[2] for c in cfg.speed_classes], dtype=np.float64)
+    return v[cls], a[cls]
 
 
 @dataclass
@@ -77,6 +126,7 @@ class TaskTable:
     deadline: torch.Tensor  # [E, M] float32 (s)
     service: torch.Tensor  # [E, M] float32 (s)
     count: torch.Tensor  # [E] long, real tasks per env
+    type: torch.Tensor | None = None  # [E, M] long required type (-1 padding), task_types
 
     @staticmethod
     def from_episodes(episodes: list[Episode]) -> TaskTable:
@@ -93,12 +143,18 @@ class TaskTable:
             deadline[i, :k] = ep.deadline
             service[i, :k] = ep.service
         count = torch.tensor([len(ep.arrival) for ep in episodes], dtype=torch.long)
+        types = None
+        if episodes[0].task_type is not None:
+            types = torch.full((e, m), -1, dtype=torch.long)
+            for i, ep in enumerate(episodes):
+                types[i, : len(ep.task_type)] = torch.from_numpy(ep.task_type)
         return TaskTable(
             torch.from_numpy(arrival),
             torch.from_numpy(pos),
             torch.from_numpy(deadline),
             torch.from_numpy(service),
             count,
+            types,
         )
 
 

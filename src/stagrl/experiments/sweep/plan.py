@@ -59,6 +59,8 @@ GRIDS: dict[str, tuple[tuple[int, float], ...]] = {
 # scenario options that only add an observation key: left out of a cell's spec while off,
 # so cells cached before the option existed stay valid (they change no metric)
 _OBSERVATION_ONLY = ("service_intent", "relay_hops", "relay_claims")
+# the scenario features (ours), off by default: a cell without them keeps its identity
+_FEATURE_FIELDS = ("speed_classes", "num_task_types", "radio_loss", "radio_latency")
 
 
 def paper_label(name: str) -> str | None:
@@ -87,7 +89,7 @@ class Cell:
         """What a cell file must match to be reused (the checkpoint by hash, not path)."""
         opts = {k: v for k, v in self.kwargs.items() if k != "checkpoint"}
         config = self.config.to_dict()
-        for key in _OBSERVATION_ONLY:
+        for key in _OBSERVATION_ONLY + _FEATURE_FIELDS:
             if not config.get(key, True):
                 del config[key]
         return {
