@@ -32,6 +32,7 @@ from stagrl.experiments.leaderboard import format_leaderboard
 from stagrl.limits import check_evaluation
 from stagrl.outputs import lock_file
 from stagrl.policies import POLICIES, default_policies
+from stagrl.policies.base import check_supports, unsupported
 
 
 def add_parser(sub: Any) -> None:
@@ -115,6 +116,14 @@ def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     names = args.policy if args.policy else default_policies()
     check_policies(names)
+    skipped = []
+    if not args.policy:  # the default comparison: those that handle the scenario's features
+        skipped = [n for n in names if unsupported(POLICIES[n], config)]
+        names = [n for n in names if n not in skipped]
+    for name in names:  # a named allocator that does not handle a feature: one line, exit 2
+        check_supports(POLICIES[name], config)
+    if skipped:
+        print(f"not run (scenario features they do not handle): {', '.join(skipped)}")
     if args.paired is not None and args.paired not in names:
         raise ValueError(f"--paired {args.paired!r} is not among the evaluated allocators")
     check_positive(args, "--episodes", "--num-envs", "--offline-episodes")

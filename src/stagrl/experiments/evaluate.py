@@ -36,6 +36,7 @@ from stagrl.config import ScenarioConfig
 from stagrl.env import SwarmEnv
 from stagrl.env.metrics import summarize
 from stagrl.policies import POLICIES, Policy, apply, make_policy
+from stagrl.policies.base import check_supports
 from stagrl.utils import atomic_write
 
 # Evaluation episodes use seeds EVAL_SEED, EVAL_SEED + 1, ...; training uses seeds below
@@ -95,7 +96,10 @@ def run_episodes(
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if isinstance(policy, str):
+        if policy in POLICIES:  # refused before a checkpoint is loaded
+            check_supports(POLICIES[policy], config)
         policy = make_policy(policy, config)
+    check_supports(policy, config)  # a feature it does not handle: refused, one line
 
     chunks: dict[str, list[np.ndarray]] = {}
     bar = tqdm(
@@ -184,6 +188,8 @@ def evaluate(
         raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
     if offline_episodes is not None:
         _check_count("offline_episodes", offline_episodes)
+    for name in names:  # before any is built: a scenario feature it does not handle
+        check_supports(POLICIES[name], config)
     kwargs = policy_kwargs or {}
     policies = {name: make_policy(name, config, **kwargs.get(name, {})) for name in names}
     out: dict[str, dict[str, Any]] = {}

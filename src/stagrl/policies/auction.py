@@ -58,6 +58,7 @@ class LeastCostReachCoverPolicy(LeastCostReachPolicy):
     name = "least-cost-reach-cover"
     mode = "local"
     description = "least-cost-reach + idle agents at their lattice station"
+    supports = LeastCostReachPolicy.supports
 
     def __init__(
         self,
@@ -145,6 +146,8 @@ class AuctionCoverPolicy(LeastCostReachPolicy):
     mode = "local"
     cost = 3.0
     description = "consensus auction of free and in-service agents, least-cost bids + lattice"
+    # its auction's messages assume a perfect channel within comm_radius: no lossy radio
+    supports = frozenset({"speed_classes", "task_types"})
 
     def __init__(
         self,
@@ -177,7 +180,7 @@ class AuctionCoverPolicy(LeastCostReachPolicy):
     def bids(self, obs: dict[str, torch.Tensor], left: np.ndarray) -> torch.Tensor:
         """``[E, N, K]`` each agent's bid on each of its slots (``-inf``: no bid), from its
         own observation and ``left [E, N]`` (its own steps of service left)."""
-        kin = Kinematics.of(self.cfg)
+        kin = Kinematics.of(self.cfg, obs)  # each agent's own speed class, when any
         ready = torch.from_numpy(left.astype(np.float32) * self.cfg.dt)  # [E, N] s
         eta = slot_flight_seconds(obs["edges"], kin) + ready.unsqueeze(-1)  # [E, N, K] s
         slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)  # [E, N, K]

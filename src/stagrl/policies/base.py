@@ -15,7 +15,7 @@ from typing import ClassVar
 
 import torch
 
-from stagrl.config import ScenarioConfig
+from stagrl.config import FEATURES, ScenarioConfig
 
 
 class Policy:
@@ -38,11 +38,17 @@ class Policy:
     # of the default comparison (``default_policies``), the tables and ``make demo``. Not
     # inherited: each class that is one says so in its own body.
     experimental: ClassVar[bool] = False
+    # the scenario features beyond the paper (stagrl.config.FEATURES) it handles; a scenario
+    # with any other feature on is refused (check_supports). Not inherited either: each
+    # class declares its own (empty: the paper's scenario only).
+    supports: ClassVar[frozenset[str]] = frozenset()
 
     def __init_subclass__(cls, **kwargs: object) -> None:
         super().__init_subclass__(**kwargs)
         if "experimental" not in vars(cls):
             cls.experimental = False
+        if "supports" not in vars(cls):
+            cls.supports = frozenset()
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.cfg = config
@@ -92,6 +98,26 @@ class OwnSlotsPolicy(Policy):
         if "relayed" in obs:
             obs = {**obs, "task_mask": obs["task_mask"] & ~obs["relayed"]}
         return self.rule.act(obs)
+
+
+def unsupported(policy: Policy | type[Policy], config: ScenarioConfig) -> list[str]:
+    """The features on in ``config`` that ``policy`` (an instance or a class) does not
+    handle, in :data:`~stagrl.config.FEATURES` order."""
+    on = config.features()
+    return [f for f in FEATURES if f in on and f not in policy.supports]
+
+
+def check_supports(policy: Policy | type[Policy], config: ScenarioConfig) -> None:
+    """One-line ``ValueError`` naming the first feature of ``config`` that ``policy`` does
+    not handle (docs/scenario.md); what ``stagrl evaluate`` and ``run_episodes`` call before
+    running, and what ``make_env`` users call to check an allocator."""
+    missing = unsupported(policy, config)
+    if missing:
+        handles = ", ".join(sorted(policy.supports)) or "none"
+        raise ValueError(
+            f"{policy.name} does not support the scenario feature {missing[0]} "
+            f"(it handles: {handles})"
+        )
 
 
 def apply(env, policy: Policy, obs: dict[str, torch.Tensor]):

@@ -14,6 +14,7 @@ from stagrl.env.rules import (
     intent_lost,
     least_slack_slot,
     relayed_beyond,
+    servable,
     slack_seconds,
     slot_cost,
     slot_flight_seconds,
@@ -33,10 +34,13 @@ class GreedyPolicy(Policy):
     paper_label = "GD"
     mode = "local"
     description = "GD: nearest observed task, no coordination"
+    # nearest first needs no flight time; with types it keeps to its own type's tasks
+    supports = frozenset({"speed_classes", "task_types", "radio_loss", "radio_latency"})
 
     def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[E, N, K]`` the slots this rule may take: every observed one."""
-        return obs["task_mask"]
+        """``[E, N, K]`` the slots this rule may take: every observed one (of its own type,
+        with capability types)."""
+        return servable(obs)
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         ok = self.allowed(obs)  # [E, N, K]
@@ -62,10 +66,11 @@ class GreedyIntentPolicy(GreedyPolicy):
     mode = "local"
     description = "GD + neighbour intent: nearest task no nearer neighbour takes"
     yield_claimed = False  # True: leave every task a heard agent flies to (env/rules.py)
+    supports = GreedyPolicy.supports  # claims carry the radio's drops and the types
 
     def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Observed slots no nearer neighbour takes."""
-        mask = obs["task_mask"]  # [E, N, K]
+        """Observed slots (of its own type) no nearer neighbour takes."""
+        mask = servable(obs)  # [E, N, K]
         if mask.shape[-1] == 0:
             return mask
         return mask & ~intent_lost(obs["claims"], self.yield_claimed)  # claims [E, N, K, 3]
@@ -110,6 +115,7 @@ class LeastSlackPolicy(GreedyIntentPolicy):
 
     name = "least-slack"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "greedy-intent's tasks, least slack first among the reachable"
     experimental = True  # a step towards least-cost-reach, which the tables list
     finish = False  # True: prefer the tasks it can finish before the horizon (env/rules.py)
@@ -120,7 +126,7 @@ class LeastSlackPolicy(GreedyIntentPolicy):
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """``[E, N, K]`` per slot: the flight time (s), the slack (s) and, with ``finish``,
         whether the service can end before the horizon (else None)."""
-        kin = Kinematics.of(self.cfg)
+        kin = Kinematics.of(self.cfg, obs)  # each agent's own speed class, when any
         eta = slot_flight_seconds(obs["edges"], kin)
         slack = slack_seconds(obs["tasks"], obs["edges"], kin, eta)
         prefer = None
@@ -142,6 +148,7 @@ class LeastSlackYieldPolicy(LeastSlackPolicy):
 
     name = "least-slack-yield"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack that leaves every task a heard neighbour is flying to"
     experimental = True  # a step towards least-cost-reach (and stagrl-relay's teacher)
     yield_claimed = True
@@ -156,6 +163,7 @@ class LeastSlackFinishPolicy(LeastSlackYieldPolicy):
 
     name = "least-slack-finish"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack-yield that prefers tasks it can finish before the horizon"
     experimental = True  # a step towards least-cost-reach
     finish = True
@@ -175,6 +183,7 @@ class LeastSlackReachPolicy(LeastSlackFinishPolicy):
 
     name = "least-slack-reach"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack-finish that also takes relayed tasks within reach (600 m)"
     experimental = True  # a step towards least-cost-reach
 
@@ -212,6 +221,7 @@ class LeastCostReachPolicy(LeastSlackReachPolicy):
 
     name = "least-cost-reach"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack-reach ranked by slack + 2 x flight time"
 
     def __init__(
@@ -245,6 +255,7 @@ class LeastCostReachRetargetPolicy(LeastCostReachPolicy):
 
     name = "least-cost-reach-retarget"
     mode = "global"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-cost-reach whose travelling agents switch to the rule's pick"
     experimental = True  # a probe: what re-targeting is worth to a decentralised rule
 

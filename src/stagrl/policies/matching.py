@@ -86,15 +86,17 @@ def match_costs(
         d_site = np.sqrt(((site[:, :, None] - feats[:, None, :, :2]) ** 2).sum(-1)) * scale
         dist = np.where(flying[..., None], d_site, dist)  # [E, N, A] m
         req = np.take_along_axis(feats[..., 2], col[..., 0], axis=1) * time_scale  # [E, N]
-        trip = flight_time(torch.from_numpy(there), config.v_max, config.a_max).numpy()
+        trip = flight_time(torch.from_numpy(there), *_limits(obs, config, 0)).numpy()
         trip = trip + service_steps(req, config) * config.dt
         ready = np.where(flying, trip, ready)
-    fly = flight_time(torch.from_numpy(dist), config.v_max, config.a_max).numpy()
+    fly = flight_time(torch.from_numpy(dist), *_limits(obs, config, 1)).numpy()
     eta = ready[:, :, None] + fly  # [E, N, A] s
     remaining = feats[..., 3] * time_scale  # [E, A] tau_rem (s)
     slack = remaining[:, None] - eta  # [E, N, A]
     cost = slack + flight_weight * eta  # least-cost-reach's slot_cost with the ETA
     allowed = agents[:, :, None] & tasks[:, None] & (slack >= 0)
+    if "global_task_type" in obs:  # capability types (ours): only pairs of the same type
+        allowed &= (obs["agent_type"][:, :, None] == obs["global_task_type"][:, None]).numpy()
     if reach is not None:
         allowed &= dist <= reach
     if finish:
@@ -102,6 +104,17 @@ def match_costs(
         late = eta + feats[:, None, :, 2] * time_scale > time_left  # [E, N, A]
         cost = cost + np.where(late, FINISH_PENALTY, 0.0)
     return np.where(allowed, cost, np.inf), agents & free, agents & busy
+
+
+def _limits(obs: dict[str, torch.Tensor], config: ScenarioConfig, axes: int) -> tuple:
+    """``(v_max, a_max)`` for :func:`flight_time`: the scenario's, or with speed classes
+    (``obs["agent_kin"]``, ours) each agent's own as float64 ``[E, N]`` tensors with
+    ``axes`` trailing axes (1: against the task columns ``[E, N, A]``)."""
+    if "agent_kin" not in obs:
+        return config.v_max, config.a_max
+    kin = obs["agent_kin"].double()  # [E, N, 2]
+    v, a = kin[..., 0] * config.v_max, kin[..., 1] * config.a_max
+    return v.reshape(*v.shape, *(1,) * axes), a.reshape(*a.shape, *(1,) * axes)
 
 
 class JointMatchPolicy(Policy):
@@ -117,6 +130,8 @@ class JointMatchPolicy(Policy):
     name = "match"
     mode = "global"
     description = "joint least-cost matching of free and in-service agents (no re-targeting)"
+    # a central dispatcher: no agent-to-agent radio in its model
+    supports = frozenset({"speed_classes", "task_types"})
     cover_default = "home"
 
     def __init__(
@@ -175,4 +190,5 @@ class MatchCoverPolicy(JointMatchPolicy):
 
     name = "match-cover"
     description = "match + idle agents on a lattice of stations"
+    supports = JointMatchPolicy.supports
     cover_default = "lattice"
