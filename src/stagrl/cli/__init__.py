@@ -48,6 +48,7 @@ from stagrl.cli import (
     render,
     report,
     reproduce,
+    suite,
     sweep,
     train,
     zoo,
@@ -66,6 +67,7 @@ from stagrl.cli.common import (
 # command name -> its module (add_parser, run), in the order of ``stagrl --help``
 COMMANDS: dict[str, ModuleType] = {
     "evaluate": evaluate,
+    "suite": suite,
     "render": render,
     "plot": plot,
     "bench": bench,
