@@ -24,7 +24,8 @@ PRESETS = {
 def test_shipped_suite_presets() -> None:
     presets = load_presets()
     names = [k for k in presets if k.startswith("suite/")]
-    assert names == ["suite/hetero", "suite/radio-lossy", "suite/all", "suite/all-n100"]
+    assert names == ["suite/speed-classes", "suite/task-types", "suite/hetero",
+                     "suite/radio-lossy", "suite/all", "suite/all-n100"]  # fmt: skip
     assert presets["suite/hetero"].features() == {"speed_classes", "task_types"}
     assert presets["suite/radio-lossy"].features() == {"radio_loss", "radio_latency"}
     every = presets["suite/all"].features()
@@ -73,3 +74,15 @@ def test_cli_bad_input_is_one_line(argv, needle, capsys) -> None:
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0]
+
+
+def test_bench_env_features_times_plain_then_on(capsys) -> None:
+    from stagrl.experiments.bench_features import bench_env_features, without_features
+
+    assert without_features(PRESETS["hetero"]) == TINY
+    rows = bench_env_features(PRESETS["hetero"], (2,), 5, print_fn=None)
+    assert [r["features"] for r in rows] == [False, True] and rows[1]["ratio"] > 0
+    argv = ["bench", "env", "--scenario", "suite/all", "--num-envs", "2", "--steps", "3"]
+    assert cli.main(argv) == 0
+    assert "E=2: features on keep" in capsys.readouterr().out
+    assert cli.main(["bench", "env", "--scenario", "suite/all", "--policy", "cbba"]) == 2

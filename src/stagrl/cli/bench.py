@@ -64,6 +64,14 @@ def _add_env_parser(bsub: Any) -> None:
         help="with several --agents: envs x agents per row (7680: E = 256 at N = 30)",
     )
     be.add_argument(
+        "--scenario",
+        default=None,
+        metavar="NAME|FILE",
+        help="a scenario preset or TOML file with features of ours (e.g. suite/all): time it "
+        "without its features, then with them, in the same run, and print the ratio "
+        "(one --agents; --agents and --rate are the scenario's)",
+    )
+    be.add_argument(
         "--torchrl",
         action="store_true",
         help="also time the batched TorchRL env on the same actions (needs stagrl[torchrl])",
@@ -163,6 +171,8 @@ def run(args: argparse.Namespace) -> int:
     if any(n <= 0 for n in args.agents):
         raise ValueError(f"--agents must be positive integers, got {args.agents}")
     check_positive(args, "--steps")
+    if args.scenario is not None:
+        return _run_features(args)
     if len(args.agents) > 1:
         return _run_scale(args)
     policy = args.policy or "greedy"
@@ -182,6 +192,26 @@ def run(args: argparse.Namespace) -> int:
         torchrl=args.torchrl,
         policy=policy,
     )
+    return 0
+
+
+def _run_features(args: argparse.Namespace) -> int:
+    from stagrl.cli.common import _scenario_fields
+    from stagrl.experiments.bench_features import bench_env_features
+    from stagrl.policies.base import check_supports
+
+    if len(args.agents) > 1 or args.torchrl:
+        raise ValueError("--scenario times one scenario: no several --agents, no --torchrl")
+    config = ScenarioConfig.from_dict(_scenario_fields(args.scenario))
+    policy = args.policy or "greedy"
+    check_policies([policy])
+    check_supports(POLICIES[policy], config)
+    for e in args.num_envs:
+        if e <= 0:
+            raise ValueError(f"--num-envs must be positive integers, got {e}")
+        check_memory({"--num-envs": env_bytes(e, config)}, f"--num-envs {e}")
+        check_time(2.0 * e * args.steps * config.num_agents, f"--num-envs {e}", "--steps")
+    bench_env_features(config, args.num_envs, args.steps, policy=policy)
     return 0
 
 
