@@ -50,6 +50,10 @@ FIELD_BAD: dict[str, list[str]] = {
     "ground_when_empty": ["1", "abc", "none"],
     "rate_profile": ["nope", "1", "true", "none"],
     "reward": ["nope", "1", "true", "none"],
+    "speed_classes": ["abc", "none", "1", "true", "[1]"],
+    "num_task_types": ["-1", "1.5", "abc", "none", "true", str(2**60)],
+    "radio_loss": ["-0.1", "1", "abc", "nan", "inf", "true"],
+    "radio_latency": ["-1", "1.5", "abc", "true", "300", str(2**60)],
 }
 for _f in fields(ScenarioConfig):
     if _f.name not in FIELD_BAD:  # the float fields
