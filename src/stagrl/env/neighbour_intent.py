@@ -151,6 +151,47 @@ def _claims_torch(
     return out
 
 
+def heard_claims(
+    pos: torch.Tensor,
+    target: torch.Tensor,
+    target_dist: torch.Tensor,
+    task_id: torch.Tensor,
+    task_pos: torch.Tensor,
+    slot_dist: torch.Tensor,
+    heard: torch.Tensor,
+    obs_radius: float,
+    sender: tuple | None = None,
+    types: tuple | None = None,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """:func:`claims` over a given ``heard [E, N, N]`` relation (receiver, sender), the
+    form the scenario features of ours use (docs/scenario.md): ``sender`` = ``(pos,
+    target, target_dist)`` as the heard agents' messages state them (default: the current
+    ones); ``types`` = ``(slot_type [E, N, K], agent_type [E, N])``: a heard agent counts for
+    a slot only when it is of the slot's type. A numba kernel (``_fleet_kernels``) or the
+    torch form (:func:`_claims_torch`), the same bits."""
+    s_pos, s_target, s_dist = (pos, target, target_dist) if sender is None else sender
+    if _use_kernels(backend):
+        from stagrl.env import _fleet_kernels
+
+        e, n, k = task_id.shape
+        out = torch.empty(e, n, k, CLAIM_FEATURES)  # the kernel writes every entry
+        use = types is not None
+        slot_type, s_type = types if use else (task_id, target)  # unread without types
+        _fleet_kernels.heard_claims(
+            *_arrays(pos, task_id, task_pos, slot_dist, s_pos, s_target, s_dist, heard),
+            use, *_arrays(slot_type, s_type), float(obs_radius), out.numpy(),
+        )  # fmt: skip
+        return out
+    serve = None
+    if types is not None:
+        serve = types[0].unsqueeze(-1) == types[1][:, None, None, :]  # [E, N, K, N]
+    return _claims_torch(
+        pos, target, target_dist, task_id, task_pos, slot_dist, heard, obs_radius,
+        (s_pos, s_target, s_dist), serve,
+    )  # fmt: skip
+
+
 def service_intent(
     pos: torch.Tensor,
     in_service: torch.Tensor,

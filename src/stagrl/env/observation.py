@@ -41,6 +41,7 @@ from stagrl.env.features import (  # noqa: F401  (re-exported: models, buffers, 
 from stagrl.env.neighbour_intent import (  # noqa: F401  (re-exported: SwarmEnv, tests)
     _claims_torch,
     claims,
+    heard_claims,
     relayed_claims,
     service_intent,
 )

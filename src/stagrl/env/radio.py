@@ -21,6 +21,8 @@ from collections import deque
 import numpy as np
 import torch
 
+from stagrl.env._backend import _use_kernels
+
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
 _M2 = np.uint64(0x94D049BB133111EB)
@@ -35,15 +37,25 @@ def _mix(x: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
+def _step_hash(seeds: list[int], step: int) -> np.ndarray:
+    """``[E]`` uint64: the hash of each episode's seed and the step."""
+    with np.errstate(over="ignore"):
+        s = np.asarray(seeds, dtype=np.int64).astype(np.uint64)  # [E]
+        return _mix(_mix(s * _GAMMA + _GAMMA) ^ np.uint64(step))
+
+
+def _pair_hash(n: int) -> np.ndarray:
+    """``[N, N]`` uint64: the hash of each ordered pair (receiver, sender)."""
+    with np.errstate(over="ignore"):
+        idx = np.arange(n, dtype=np.uint64)
+        return _mix(((idx[:, None] << np.uint64(32)) | idx[None, :]) + _GAMMA)
+
+
 def uniforms(seeds: list[int], step: int, n: int) -> np.ndarray:
     """``[E, N, N]`` float64 in [0, 1): the draw of the message that receiver i gets from
     sender j at ``step`` in the episode of each seed (a pure function of the four)."""
     with np.errstate(over="ignore"):
-        s = np.asarray(seeds, dtype=np.int64).astype(np.uint64)  # [E]
-        h = _mix(_mix(s * _GAMMA + _GAMMA) ^ np.uint64(step))  # [E]
-        idx = np.arange(n, dtype=np.uint64)
-        link = (idx[:, None] << np.uint64(32)) | idx[None, :]  # [N, N] receiver, sender
-        h = _mix(h[:, None, None] ^ _mix(link + _GAMMA)[None])  # [E, N, N]
+        h = _mix(_step_hash(seeds, step)[:, None, None] ^ _pair_hash(n)[None])  # [E, N, N]
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 2.0**53)
 
 
@@ -72,9 +84,13 @@ class Radio:
     intent messages in flight. ``push`` the state at each step, then read ``intent`` (what
     arrives now) and ``link`` (this step's delivered links, for the relay)."""
 
-    def __init__(self, loss: float, latency: int, comm_radius: float) -> None:
+    def __init__(
+        self, loss: float, latency: int, comm_radius: float, backend: str = "auto"
+    ) -> None:
         self.loss, self.latency, self.comm_radius = float(loss), int(latency), comm_radius
+        self.backend = backend  # numba: one kernel for the links; torch: the forms below
         self.seeds: list[int] = []
+        self._pairs = np.zeros((0, 0), dtype=np.uint64)
         self.sent: deque = deque(maxlen=self.latency + 1)
         self.link = torch.zeros(0, 0, 0, dtype=torch.bool)
 
@@ -91,8 +107,20 @@ class Radio:
     def push(self, step: int, pos, target, target_dist) -> None:
         """Broadcast the agents' intent of ``step`` (positions ``[E, N, 2]`` m, targets
         ``[E, N]``, distances to them ``[E, N]`` m)."""
-        n = pos.shape[1]
-        self.link = in_range(pos, self.comm_radius) & self.delivered(step, n)  # [E, N, N]
+        e, n = pos.shape[:2]
+        if _use_kernels(self.backend):
+            from stagrl.env import _fleet_kernels
+
+            if self._pairs.shape[0] != n:
+                self._pairs = _pair_hash(n)
+            self.link = torch.empty(e, n, n, dtype=torch.bool)
+            r2 = np.float32(self.comm_radius * self.comm_radius)  # torch compares in float32
+            _fleet_kernels.radio_links(
+                pos.contiguous().numpy(), _step_hash(self.seeds, step), self._pairs, r2,
+                self.loss, self.link.numpy(),
+            )  # fmt: skip
+        else:
+            self.link = in_range(pos, self.comm_radius) & self.delivered(step, n)  # [E, N, N]
         self.sent.append((pos.clone(), target.clone(), target_dist.clone(), self.link))
 
     def intent(self) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:

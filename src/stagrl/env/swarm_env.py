@@ -169,7 +169,7 @@ class SwarmEnv:
                 np.stack([ep.agent_a_max for ep in episodes]).astype(np.float32)
             )
         if cfg.radio:
-            self.radio = Radio(cfg.radio_loss, cfg.radio_latency, cfg.comm_radius)
+            self.radio = Radio(cfg.radio_loss, cfg.radio_latency, cfg.comm_radius, self.backend)
             self.radio.reset(self.seeds)
 
     # ------------------------------------------------------------------ actions
@@ -535,16 +535,17 @@ class SwarmEnv:
             sender, link = self.radio.intent()  # [E, N, N] receiver, sender
         else:
             link = in_range(self.pos, cfg.comm_radius)
-        serve = None
+        types = None
         if self.agent_type is not None:
             e, n, k = lid.shape
             slot = self.tasks.type.gather(1, lid.clamp_min(0).reshape(e, n * k)).reshape(e, n, k)
-            serve = slot.unsqueeze(-1) == self.agent_type[:, None, None, :]  # [E, N, K, N]
+            types = (slot, self.agent_type)  # [E, N, K], [E, N]
         who = (self.pos, self.target, tdist, lid, self.tasks.pos, edges[..., 2] * cfg.obs_radius)
-        claim = ob._claims_torch(*who, link, cfg.obs_radius, sender, serve)
+        opts = {"sender": sender, "types": types, "backend": self.backend}
+        claim = ob.heard_claims(*who, link, cfg.obs_radius, **opts)
         if cfg.relay_claims and bool(relayed.any()):  # the relayers pass on who they hear
             reach = reach_over(link, cfg.relay_hops + 1)
-            far = ob._claims_torch(*who, reach, cfg.obs_radius, sender, serve)
+            far = ob.heard_claims(*who, reach, cfg.obs_radius, **opts)
             claim = torch.where(relayed.unsqueeze(-1), far, claim)
         return claim
 

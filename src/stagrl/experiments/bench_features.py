@@ -28,7 +28,7 @@ def bench_env_features(
     run; prints per E the ratio of agent-steps/s (features on / plain). Returns the rows of
     both, each with ``features`` (False, True) and, on the second, ``ratio``."""
     say = print_fn if print_fn is not None else (lambda _line: None)
-    say(f"plain: {scenario.to_dict() | {'features': 'off'}}")
+    say("plain: the scenario without its features")
     plain = bench_env(num_envs, steps, seed=seed, print_fn=print_fn, policy=policy,
                       scenario=without_features(scenario))  # fmt: skip
     say(f"features on: {', '.join(sorted(scenario.features())) or 'none'}")
