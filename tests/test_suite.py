@@ -36,15 +36,16 @@ def test_shipped_suite_presets() -> None:
 def test_run_suite_runs_or_refuses_each_cell() -> None:
     rows = suite.run_suite(["greedy", "hungarian", "match"], 2, 5, 2, presets=PRESETS)
     cells = {(r.scenario, r.policy): r for r in rows}
-    assert len(rows) == 9
-    assert all(cells[("plain", p)].refused is None for p in ("greedy", "hungarian", "match"))
+    assert len(rows) == 8  # the reference runs only allocators that handle some feature
+    assert all(cells[("plain", p)].refused is None for p in ("greedy", "match"))
+    assert ("plain", "hungarian") not in cells
     assert cells[("hetero", "hungarian")].refused == "speed_classes"
     assert cells[("radio", "match")].refused == "radio_loss"
     assert cells[("radio", "greedy")].refused is None and cells[("radio", "greedy")].episodes == 2
     md = suite.format_markdown(rows, 2, 5)
     assert "| hetero   | match" in md and "- hetero: hungarian (speed_classes)" in md
     table = list(csv.DictReader(io.StringIO(suite.format_csv(rows))))
-    assert len(table) == 9 and table[0]["scenario"] == "plain"
+    assert len(table) == 8 and table[0]["scenario"] == "plain"
     ran = [r for r in table if r["status"] == "ran"]
     assert all(0 <= float(r["completion_rate_mean"]) <= 100 for r in ran)
     assert {r["status"] for r in table} == {"ran", "refused: speed_classes", "refused: radio_loss"}

@@ -71,16 +71,19 @@ def run_suite(
 ) -> list[SuiteRow]:
     """Every allocator of ``policies`` (default :func:`suite_policies`) on every preset of
     ``presets`` (default :func:`suite_presets`): one :class:`SuiteRow` each, preset by
-    preset, in the order given."""
+    preset, in the order given. A preset without features (the reference) runs only the
+    allocators that handle some feature: the others have nothing to compare it with."""
     names = list(dict.fromkeys(policies or suite_policies()))
     unknown = [n for n in names if n not in POLICIES]
     if unknown:
         raise ValueError(f"unknown policy {unknown[0]!r}; known: {', '.join(POLICIES)}")
     rows: list[SuiteRow] = []
     for scenario, config in (presets or suite_presets()).items():
-        runs = [n for n in names if not unsupported(POLICIES[n], config)]
+        # a preset without features (the reference): the allocators that handle some feature
+        here = names if config.features() else [n for n in names if POLICIES[n].supports]
+        runs = [n for n in here if not unsupported(POLICIES[n], config)]
         results = evaluate(runs, config, episodes, seed, num_envs, progress) if runs else {}
-        for name in names:
+        for name in here:
             if name in results:
                 r = results[name]
                 rows.append(SuiteRow(scenario, name, None, r["summary"], r["episodes"]))
