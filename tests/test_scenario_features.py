@@ -53,9 +53,9 @@ def _hand_env(cfg, agents, tasks, backend="auto", seed=0):
     env.home = torch.tensor([[[x, y] for x, y, _ in agents]])
     env.pos = env.home.clone()
     if cfg.num_task_types:
-        env.agent_type = torch.tensor([[k for *_, k in agents]])
-    if env.radio is not None:
-        env.radio.sent.clear()
+        env.fleet.agent_type = torch.tensor([[k for *_, k in agents]])
+    if env.fleet.radio is not None:
+        env.fleet.radio.sent.clear()
     env._obs = env._observe()
     return env
 
@@ -97,7 +97,7 @@ def test_type_blind_actions_never_get_a_wrong_server() -> None:
         obs, *_ = env.step(nearest)
         who = env.server  # [E, M] agent that started each task (-1 none)
         started = (who >= 0) & real  # (the padding column is a scatter sink)
-        types = env.agent_type.gather(1, who.clamp_min(0))  # [E, M]
+        types = env.fleet.agent_type.gather(1, who.clamp_min(0))  # [E, M]
         assert bool((types[started] == env.tasks.type[started]).all())
         served = int(started.sum())
     assert served > 10
@@ -135,9 +135,9 @@ def test_draws() -> None:
     env = SwarmEnv(ALL_ON, num_envs=2, seed=5)
     env.reset()
     for e in range(2):  # types as evenly manned as N allows, classes by their fractions
-        assert np.bincount(env.agent_type[e].numpy()).tolist() == [4, 4]
-        assert sorted(env.agent_v_max[e].tolist()) == [12.0] * 4 + [25.0] * 4
-    assert not torch.equal(env.agent_type[0], env.agent_type[1])
+        assert np.bincount(env.fleet.agent_type[e].numpy()).tolist() == [4, 4]
+        assert sorted(env.fleet.agent_v_max[e].tolist()) == [12.0] * 4 + [25.0] * 4
+    assert not torch.equal(env.fleet.agent_type[0], env.fleet.agent_type[1])
 
 
 # ---------------------------------------------------------------------- speed classes
@@ -147,7 +147,7 @@ def test_each_agent_keeps_to_its_own_speed_limit() -> None:
     )
     env = SwarmEnv(cfg, num_envs=2, seed=1)
     obs = env.reset()
-    vmax = env.agent_v_max
+    vmax = env.fleet.agent_v_max
     assert torch.equal(obs["agent_kin"][..., 0], vmax / 25.0)
     top = torch.zeros_like(vmax)
     for _ in range(30):  # everyone flies home and back: send them to the far corner
@@ -156,7 +156,7 @@ def test_each_agent_keeps_to_its_own_speed_limit() -> None:
         speed = torch.linalg.vector_norm(env.vel, dim=-1)
         dv = torch.linalg.vector_norm(env.vel - prev, dim=-1)
         assert bool((speed <= vmax + 1e-4).all())
-        assert bool((dv <= env.agent_a_max * cfg.dt + 1e-4).all())
+        assert bool((dv <= env.fleet.agent_a_max * cfg.dt + 1e-4).all())
         top = torch.maximum(top, speed)
     assert bool((top > vmax - 0.5).all())  # each reaches its own limit, no more
 

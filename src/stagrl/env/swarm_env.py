@@ -80,8 +80,8 @@ from stagrl.env.actions import (  # KEEP, RELEASE re-exported
 )
 from stagrl.env.dynamics import integrate
 from stagrl.env.events import step_events
+from stagrl.env.fleet import Fleet
 from stagrl.env.metrics import MetricAccumulator
-from stagrl.env.radio import Radio, in_range, reach_over
 from stagrl.env.tasks import ACTIVE, COMPLETED, IN_SERVICE, TaskTable, sample_episode
 
 
@@ -145,7 +145,8 @@ class SwarmEnv:
         self.start_time = torch.full((e, m), math.nan)  # [E, M]
         self.end_time = torch.full((e, m), math.nan)  # [E, M] completion or expiry
         self.server = torch.full((e, m), -1, dtype=torch.long)  # [E, M]
-        self._reset_fleet(episodes)
+        # the scenario features (ours, docs/scenario.md): types, speed classes, the radio
+        self.fleet = Fleet.of(cfg, episodes, self.seeds, self.backend)
         self._ones = torch.ones(e)
         self.t = 0.0
         self.steps = 0
@@ -153,24 +154,6 @@ class SwarmEnv:
         self.events = []
         self._obs = self._observe()
         return self._obs
-
-    def _reset_fleet(self, episodes) -> None:
-        """The scenario features' state (ours, docs/scenario.md; None when off): agent
-        types, speed classes and the radio."""
-        cfg = self.cfg
-        self.agent_type = self.agent_v_max = self.agent_a_max = self.radio = None
-        if cfg.num_task_types:  # [E, N] long
-            self.agent_type = torch.from_numpy(np.stack([ep.agent_type for ep in episodes]))
-        if cfg.speed_classes:  # [E, N] float32 m/s, m/s^2
-            self.agent_v_max = torch.from_numpy(
-                np.stack([ep.agent_v_max for ep in episodes]).astype(np.float32)
-            )
-            self.agent_a_max = torch.from_numpy(
-                np.stack([ep.agent_a_max for ep in episodes]).astype(np.float32)
-            )
-        if cfg.radio:
-            self.radio = Radio(cfg.radio_loss, cfg.radio_latency, cfg.comm_radius, self.backend)
-            self.radio.reset(self.seeds)
 
     # ------------------------------------------------------------------ actions
     def step(self, actions: torch.Tensor, waypoint: torch.Tensor | None = None):
@@ -243,8 +226,7 @@ class SwarmEnv:
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         flown, arrived = self._move(target, waypoint, point, grounded)  # [E, N] m, [E, N]
 
-        if self.agent_type is not None:  # ours: only an agent of the task's type serves it
-            arrived = arrived & (self.tasks.type.gather(1, target.clamp_min(0)) == self.agent_type)
+        arrived = self.fleet.may_start(self.tasks, target, arrived)  # ours: the task's type
 
         # -- 2, 4-7: conflicts (on the targets that drove this motion), service starts,
         # completions (eq. 8), expiry (eq. 6), freed targets; the task table in place
@@ -292,9 +274,7 @@ class SwarmEnv:
         if cfg.ground_when_empty:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
         old_pos = self.pos
-        v_max, a_max = cfg.v_max, cfg.a_max
-        if self.agent_v_max is not None:  # speed classes (ours): each agent's own limits
-            v_max, a_max = self.agent_v_max, self.agent_a_max
+        v_max, a_max = self.fleet.limits(cfg)  # speed classes (ours): each agent's own
         self.pos, self.vel, arrived = integrate(
             self.pos,
             self.vel,
@@ -399,13 +379,16 @@ class SwarmEnv:
         graph = ob.comm_graph(self.pos, cfg.comm_radius, self.backend) if cfg.relay_hops else None
         tpos = self.task_positions(self.target)  # [E, N, 2]
         tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
-        if self.radio is not None:  # ours: this step's messages
-            self.radio.push(self.steps, self.pos, self.target, tdist)
+        if self.fleet.radio is not None:  # ours: this step's messages
+            self.fleet.radio.push(self.steps, self.pos, self.target, tdist)
         lfeat, edges, mask, lid, relayed = self._star_graphs(gl, graph)
-        if self.radio is None and self.agent_type is None:
+        if self.fleet.plain_claims:
             claim = self._claims(lid, relayed, edges, graph, tdist)
-        else:
-            claim = self._claims_fleet(lid, relayed, edges, tdist)
+        else:  # ours: over the radio's messages, of the slots' types
+            claim = self.fleet.claims(
+                cfg, self.pos, self.target, tdist, lid, relayed, edges[..., 2] * cfg.obs_radius,
+                self.tasks, self.backend,
+            )  # fmt: skip
 
         free = self.target < 0
         if cfg.ground_when_empty:
@@ -457,26 +440,8 @@ class SwarmEnv:
             "service_left": left / self.time_scale,
             "time": torch.full((e,), self.t),
             **extra,
-            **self._fleet_obs(lid, gid_p[:, :width]),
+            **self.fleet.observation(cfg, self.tasks, lid, gid_p[:, :width]),
         }
-
-    def _fleet_obs(self, lid: torch.Tensor, gid: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The features' observation keys (ours; only when the feature is on):
-        ``agent_type``, ``task_type``, ``global_task_type`` (capability types) and
-        ``agent_kin`` (speed classes)."""
-        out = {}
-        if self.agent_type is not None:
-            e, n, k = lid.shape
-            types = self.tasks.type  # [E, M] (-1 in padding)
-            slot = types.gather(1, lid.clamp_min(0).reshape(e, n * k)).reshape(e, n, k)
-            out["agent_type"] = self.agent_type.clone()  # [E, N]
-            out["task_type"] = torch.where(lid >= 0, slot, -1)  # [E, N, K]
-            out["global_task_type"] = torch.where(gid >= 0, types.gather(1, gid.clamp_min(0)), -1)
-        if self.agent_v_max is not None:  # [E, N, 2]
-            out["agent_kin"] = torch.stack(
-                [self.agent_v_max / self.cfg.v_max, self.agent_a_max / self.cfg.a_max], -1
-            )
-        return out
 
     def _star_graphs(self, gl: dict[str, torch.Tensor], graph: tuple | None):
         """Local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
@@ -484,9 +449,7 @@ class SwarmEnv:
         Counts the slots (the valid actions) and what the cap drops; returns ``(tasks,
         edges, mask, task_id, relayed)``."""
         cfg = self.cfg
-        heard = None
-        if self.radio is not None and cfg.relay_hops:  # ours: relay over delivered links
-            heard = reach_over(self.radio.link, cfg.relay_hops)  # [E, N, N]
+        heard = self.fleet.relay_heard(cfg.relay_hops)  # ours: relay over delivered links
         lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
             self.pos,
             gl["upos"],
@@ -522,31 +485,6 @@ class SwarmEnv:
                 claim, relayed, *who, *radii, cfg.relay_hops, self.num_task_slots, self.backend,
                 graph,
             )  # fmt: skip
-        return claim
-
-    def _claims_fleet(self, lid, relayed, edges, tdist) -> torch.Tensor:
-        """:meth:`_claims` with the features (ours, docs/scenario.md), by the torch form:
-        over the radio's delivered intent messages (their stated positions and targets,
-        ``radio_latency`` steps old) and, with capability types, only over the heard
-        agents that can serve each slot's task."""
-        cfg = self.cfg
-        sender = (self.pos, self.target, tdist)
-        if self.radio is not None:
-            sender, link = self.radio.intent()  # [E, N, N] receiver, sender
-        else:
-            link = in_range(self.pos, cfg.comm_radius)
-        types = None
-        if self.agent_type is not None:
-            e, n, k = lid.shape
-            slot = self.tasks.type.gather(1, lid.clamp_min(0).reshape(e, n * k)).reshape(e, n, k)
-            types = (slot, self.agent_type)  # [E, N, K], [E, N]
-        who = (self.pos, self.target, tdist, lid, self.tasks.pos, edges[..., 2] * cfg.obs_radius)
-        opts = {"sender": sender, "types": types, "backend": self.backend}
-        claim = ob.heard_claims(*who, link, cfg.obs_radius, **opts)
-        if cfg.relay_claims and bool(relayed.any()):  # the relayers pass on who they hear
-            reach = reach_over(link, cfg.relay_hops + 1)
-            far = ob.heard_claims(*who, reach, cfg.obs_radius, **opts)
-            claim = torch.where(relayed.unsqueeze(-1), far, claim)
         return claim
 
     # ------------------------------------------------------------------ raw state
