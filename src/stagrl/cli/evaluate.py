@@ -130,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
     check_positive(args, "--seed", zero=True)
     # decentralised allocators only: the local kernels' memory, not [E, N, N] / [E, N, A]
     dense = any(POLICIES[n].mode != "local" for n in names)
+    dense |= config.radio or bool(config.num_task_types)  # their claims: [E, N, N] links
     check_evaluation(config, args.episodes, args.num_envs, len(set(names)), dense=dense)
     if args.json is None:
         return _evaluate(args, config, names)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from stagrl.config import ScenarioConfig
 from stagrl.policies.auction import AuctionCoverPolicy, LeastCostReachCoverPolicy
 from stagrl.policies.auction_learned import LearnedAuctionPolicy
-from stagrl.policies.base import Policy, apply
+from stagrl.policies.base import Policy, apply, check_supports
 from stagrl.policies.cbba import CBBAPolicy
 from stagrl.policies.clairvoyant import ClairvoyantFinishPolicy, ClairvoyantPolicy
 from stagrl.policies.eta import HungarianETAPolicy
@@ -92,4 +92,4 @@ def make_policy(name: str, config: ScenarioConfig, **kwargs) -> Policy:
     return POLICIES[name](config, **kwargs)
 
 
-__all__ = ["POLICIES", "Policy", "apply", "default_policies", "make_policy"]
+__all__ = ["POLICIES", "Policy", "apply", "check_supports", "default_policies", "make_policy"]
