@@ -69,6 +69,8 @@ def test_cli_suite(tmp_path: Path, monkeypatch, capsys) -> None:
         (["suite", "--policy", "nope"], "nope"),
         (["evaluate", "--scenario", "suite/hetero", "--policy", "hungarian", "--episodes", "1"],
          "hungarian does not support the scenario feature speed_classes"),
+        (["render", "--scenario", "suite/radio-lossy", "--policy", "match", "--out", "/tmp/x.gif"],
+         "match does not support the scenario feature radio_loss"),
     ],
 )  # fmt: skip
 def test_cli_bad_input_is_one_line(argv, needle, capsys) -> None:

@@ -19,7 +19,7 @@ from stagrl.cli.common import (
 )
 from stagrl.experiments.evaluate import EVAL_SEED
 from stagrl.limits import check_evaluation
-from stagrl.policies import POLICIES, make_policy
+from stagrl.policies import POLICIES, check_supports, make_policy
 
 
 def add_parser(sub: Any) -> None:
@@ -57,6 +57,7 @@ def add_parser(sub: Any) -> None:
 def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     check_policies([args.policy])
+    check_supports(POLICIES[args.policy], config)  # a scenario feature it does not handle
     check_evaluation(config, 1, 1, what="this episode")
     policy = make_policy(
         args.policy, config, **learned_kwargs(args, [args.policy]).get(args.policy, {})
