@@ -30,6 +30,11 @@ key                           shape            meaning
 ``time``                      [E] f32          simulation time t (s)
 ``service_intent``            [E, N, K, 2] f32 only with ``ScenarioConfig.service_intent``:
                                                heard busy agents' next tasks (ours)
+``agent_type``                [E, N] long      only with ``num_task_types``: capability type
+``task_type``                 [E, N, K] long   type a slot's task requires (-1 in padding)
+``global_task_type``          [E, A] long      type a column's task requires (-1 in padding)
+``agent_kin``                 [E, N, 2] f32    only with ``speed_classes``: own [v_max,
+                                               a_max] / the scenario's (ours)
 ============================  ===============  ==============================================
 
 The table is ``stagrl.env.observation.OBS_SPEC`` (which buffers, models and checkpoints
@@ -75,6 +80,7 @@ from stagrl.env.actions import (  # KEEP, RELEASE re-exported
 )
 from stagrl.env.dynamics import integrate
 from stagrl.env.events import step_events
+from stagrl.env.fleet import Fleet
 from stagrl.env.metrics import MetricAccumulator
 from stagrl.env.tasks import ACTIVE, COMPLETED, IN_SERVICE, TaskTable, sample_episode
 
@@ -139,6 +145,8 @@ class SwarmEnv:
         self.start_time = torch.full((e, m), math.nan)  # [E, M]
         self.end_time = torch.full((e, m), math.nan)  # [E, M] completion or expiry
         self.server = torch.full((e, m), -1, dtype=torch.long)  # [E, M]
+        # the scenario features (ours, docs/scenario.md): types, speed classes, the radio
+        self.fleet = Fleet.of(cfg, episodes, self.seeds, self.backend)
         self._ones = torch.ones(e)
         self.t = 0.0
         self.steps = 0
@@ -218,6 +226,8 @@ class SwarmEnv:
         # -- 3. motion (eq. 4-5) toward the target task, or home when idle
         flown, arrived = self._move(target, waypoint, point, grounded)  # [E, N] m, [E, N]
 
+        arrived = self.fleet.may_start(self.tasks, target, arrived)  # ours: the task's type
+
         # -- 2, 4-7: conflicts (on the targets that drove this motion), service starts,
         # completions (eq. 8), expiry (eq. 6), freed targets; the task table in place
         st = self._serve(target, arrived, t_new)
@@ -264,12 +274,13 @@ class SwarmEnv:
         if cfg.ground_when_empty:
             goal = torch.where(grounded.unsqueeze(-1), self.pos, goal)
         old_pos = self.pos
+        v_max, a_max = self.fleet.limits(cfg)  # speed classes (ours): each agent's own
         self.pos, self.vel, arrived = integrate(
             self.pos,
             self.vel,
             goal,
-            cfg.v_max,
-            cfg.a_max,
+            v_max,
+            a_max,
             cfg.dt,
             cfg.arrival_radius,
             cfg.world_size,
@@ -366,8 +377,18 @@ class SwarmEnv:
         # the comm graph's neighbour lists, shared by the relay and the claims (numba; without
         # relay the claims need only the free agents and find them themselves)
         graph = ob.comm_graph(self.pos, cfg.comm_radius, self.backend) if cfg.relay_hops else None
+        tpos = self.task_positions(self.target)  # [E, N, 2]
+        tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
+        if self.fleet.radio is not None:  # ours: this step's messages
+            self.fleet.radio.push(self.steps, self.pos, self.target, tdist)
         lfeat, edges, mask, lid, relayed = self._star_graphs(gl, graph)
-        claim = self._claims(lid, relayed, edges, graph)
+        if self.fleet.plain_claims:
+            claim = self._claims(lid, relayed, edges, graph, tdist)
+        else:  # ours: over the radio's messages, of the slots' types
+            claim = self.fleet.claims(
+                cfg, self.pos, self.target, tdist, lid, relayed, edges[..., 2] * cfg.obs_radius,
+                self.tasks, self.backend,
+            )  # fmt: skip
 
         free = self.target < 0
         if cfg.ground_when_empty:
@@ -377,20 +398,7 @@ class SwarmEnv:
         ends = self.start_time.gather(1, tslot) + self.tasks.service.gather(1, tslot)  # [E, N]
         left = torch.where(self.in_service, (ends - self.t).clamp_min(0.0), 0.0)  # [E, N] s
         if cfg.service_intent:  # optional (ours): what heard agents in service do next
-            extra["service_intent"] = ob.service_intent(
-                self.pos,
-                self.in_service,
-                left,
-                lid,
-                edges[..., 2] * cfg.obs_radius,
-                lfeat[..., 3] * self.time_scale,
-                cfg.comm_radius,
-                cfg.v_max,
-                cfg.a_max,
-                self.time_scale,
-                self.num_task_slots,
-                self.backend,
-            )
+            extra["service_intent"] = self._service_intent(left, lid, edges, lfeat)
         return {
             "agent": ob.agent_features(
                 self.pos,
@@ -419,7 +427,17 @@ class SwarmEnv:
             "service_left": left / self.time_scale,
             "time": torch.full((e,), self.t),
             **extra,
+            **self.fleet.observation(cfg, self.tasks, lid, gid_p[:, :width]),
         }
+
+    def _service_intent(self, left, lid, edges, lfeat) -> torch.Tensor:
+        """``obs["service_intent"]`` (ours): per slot, what heard agents in service do next."""
+        cfg = self.cfg
+        return ob.service_intent(
+            self.pos, self.in_service, left, lid, edges[..., 2] * cfg.obs_radius,
+            lfeat[..., 3] * self.time_scale, cfg.comm_radius, cfg.v_max, cfg.a_max,
+            self.time_scale, self.num_task_slots, self.backend,
+        )  # fmt: skip
 
     def _star_graphs(self, gl: dict[str, torch.Tensor], graph: tuple | None):
         """Local star graphs (eq. 2): open tasks nobody serves within R_obs, nearest first;
@@ -427,6 +445,7 @@ class SwarmEnv:
         Counts the slots (the valid actions) and what the cap drops; returns ``(tasks,
         edges, mask, task_id, relayed)``."""
         cfg = self.cfg
+        heard = self.fleet.relay_heard(cfg.relay_hops)  # ours: relay over delivered links
         lfeat, edges, mask, lid, relayed, counts = ob.local_graphs(
             self.pos,
             gl["upos"],
@@ -441,6 +460,7 @@ class SwarmEnv:
             cfg.comm_radius,
             cfg.relay_hops,
             graph,
+            heard,
         )
         k = mask.shape[-1]
         self._slots = counts.clamp_max(k)  # [E, N] observed slots, the valid actions 1..
@@ -448,12 +468,11 @@ class SwarmEnv:
         self.metrics.add("dropped", self._dropped)
         return lfeat, edges, mask, lid, relayed
 
-    def _claims(self, lid, relayed, edges, graph) -> torch.Tensor:
+    def _claims(self, lid, relayed, edges, graph, tdist) -> torch.Tensor:
         """Neighbour intent (ours) ``[E, N, K, 3]``: who of the agents i hears flies to each
-        of its tasks (with relay_claims, over the relay's reach for relayed slots)."""
+        of its tasks (with relay_claims, over the relay's reach for relayed slots).
+        ``tdist [E, N]``: each agent's distance to its target (m)."""
         cfg = self.cfg
-        tpos = self.task_positions(self.target)  # [E, N, 2]
-        tdist = torch.linalg.vector_norm(self.pos - tpos, dim=-1)  # [E, N]
         who = (self.pos, self.target, tdist, lid, self.tasks.pos, edges[..., 2] * cfg.obs_radius)
         radii = (cfg.comm_radius, cfg.obs_radius)
         claim = ob.claims(*who, *radii, self.num_task_slots, self.backend, graph)

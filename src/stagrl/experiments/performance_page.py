@@ -52,6 +52,11 @@ COLUMNS: dict[str, tuple[tuple[str, str, str], ...]] = {
         ("env_agent_steps_per_s", "simulator", ",.0f"), ("ratio", "simulator ×", ".1f"),
     ),
     "policy": (("p50_ms", "p50 ms", ".2f"), ("p90_ms", "p90 ms", ".2f"), ("observed_k", "K", "d")),
+    "features": (
+        ("features", "features", "onoff"), ("num_envs", "E", "d"),
+        ("agent_steps_per_s", "agent-steps/s", ",.0f"),
+        ("agent_steps_per_cpu_s", "per CPU-s", ",.0f"), ("ratio", "on / plain", ".2f"),
+    ),
 }  # fmt: skip
 
 

@@ -96,7 +96,7 @@ def _count(x: Any) -> int | float:
 
 def _scenario_changes(config: Mapping[str, Any]) -> dict[str, Any]:
     base = ScenarioConfig(num_agents=config["num_agents"], arrival_rate=config["arrival_rate"])
-    ref = base.to_dict()
+    ref = json.loads(json.dumps(base.to_dict()))  # as a cell file stores it (tuples as lists)
     return {
         k: v
         for k, v in config.items()

@@ -9,7 +9,14 @@ import torch
 
 from stagrl.config import ScenarioConfig
 from stagrl.env import KEEP, RELEASE
-from stagrl.env.rules import Kinematics, SlackRule, intent_lost, least_slack_slot, slot_cost
+from stagrl.env.rules import (
+    Kinematics,
+    SlackRule,
+    intent_lost,
+    least_slack_slot,
+    servable,
+    slot_cost,
+)
 from stagrl.policies.base import Policy
 from stagrl.utils import is_num
 
@@ -25,10 +32,13 @@ class GreedyPolicy(Policy):
     paper_label = "GD"
     mode = "local"
     description = "GD: nearest observed task, no coordination"
+    # nearest first needs no flight time; with types it keeps to its own type's tasks
+    supports = frozenset({"speed_classes", "task_types", "radio_loss", "radio_latency"})
 
     def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[E, N, K]`` the slots this rule may take: every observed one."""
-        return obs["task_mask"]
+        """``[E, N, K]`` the slots this rule may take: every observed one (of its own type,
+        with capability types)."""
+        return servable(obs)
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         ok = self.allowed(obs)  # [E, N, K]
@@ -54,10 +64,11 @@ class GreedyIntentPolicy(GreedyPolicy):
     mode = "local"
     description = "GD + neighbour intent: nearest task no nearer neighbour takes"
     yield_claimed = False  # True: leave every task a heard agent flies to (env/rules.py)
+    supports = GreedyPolicy.supports  # claims carry the radio's drops and the types
 
     def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Observed slots no nearer neighbour takes."""
-        mask = obs["task_mask"]  # [E, N, K]
+        """Observed slots (of its own type) no nearer neighbour takes."""
+        mask = servable(obs)  # [E, N, K]
         if mask.shape[-1] == 0:
             return mask
         return mask & ~intent_lost(obs["claims"], self.yield_claimed)  # claims [E, N, K, 3]
@@ -106,6 +117,7 @@ class LeastSlackPolicy(Policy):
 
     name = "least-slack"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "greedy-intent's tasks, least slack first among the reachable"
     experimental = True  # a step towards least-cost-reach, which the tables list
     rule = SlackRule()  # this member's rule; an instance's is ``slack_rule``
@@ -145,14 +157,14 @@ class LeastSlackPolicy(Policy):
         """``[E, N, K]`` per slot: the flight time (s), the slack (s) and, with ``finish``,
         whether the service can end before the horizon (else None)."""
         time_left = obs["time_left"] if self.slack_rule.finish else None
-        return self.slack_rule.estimates(
-            obs["tasks"], obs["edges"], Kinematics.of(self.cfg), time_left
-        )
+        kin = Kinematics.of(self.cfg, obs)  # each agent's own speed class, when any
+        return self.slack_rule.estimates(obs["tasks"], obs["edges"], kin, time_left)
 
     def allowed(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[E, N, K]`` the observed slots the rule may take."""
-        kin = Kinematics.of(self.cfg)
-        mask, relayed = obs["task_mask"], obs.get("relayed")
+        """``[E, N, K]`` the observed slots (of its own type, with capability types) the
+        rule may take."""
+        kin = Kinematics.of(self.cfg, obs)
+        mask, relayed = servable(obs), obs.get("relayed")
         return self.slack_rule.allowed(mask, obs["claims"], relayed, obs["edges"], kin)
 
     def act(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -168,6 +180,7 @@ class LeastSlackYieldPolicy(LeastSlackPolicy):
 
     name = "least-slack-yield"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack that leaves every task a heard neighbour is flying to"
     experimental = True  # a step towards least-cost-reach (and stagrl-relay's teacher)
     rule = SlackRule(yield_claimed=True)
@@ -182,6 +195,7 @@ class LeastSlackFinishPolicy(LeastSlackPolicy):
 
     name = "least-slack-finish"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack-yield that prefers tasks it can finish before the horizon"
     experimental = True  # a step towards least-cost-reach
     rule = SlackRule(yield_claimed=True, finish=True)
@@ -201,6 +215,7 @@ class LeastSlackReachPolicy(LeastSlackPolicy):
 
     name = "least-slack-reach"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack-finish that also takes relayed tasks within reach (600 m)"
     experimental = True  # a step towards least-cost-reach
     rule = SlackRule(yield_claimed=True, finish=True, reach=600.0)
@@ -223,6 +238,7 @@ class LeastCostReachPolicy(LeastSlackPolicy):
 
     name = "least-cost-reach"
     mode = "local"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-slack-reach ranked by slack + 2 x flight time"
     rule = SlackRule(yield_claimed=True, finish=True, reach=600.0, flight_weight=2.0)
 
@@ -253,6 +269,7 @@ class LeastCostReachRetargetPolicy(LeastCostReachPolicy):
 
     name = "least-cost-reach-retarget"
     mode = "global"
+    supports = GreedyPolicy.supports  # own flight times, types, the claims
     description = "least-cost-reach whose travelling agents switch to the rule's pick"
     experimental = True  # a probe: what re-targeting is worth to a decentralised rule
 
