@@ -115,3 +115,12 @@ def test_rendering_imports_nothing_above_the_env() -> None:
     names = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
     names += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     assert not [m for m in names if m.startswith(("stagrl.policies", "stagrl.experiments"))]
+
+
+def test_gif_of_a_rule_that_changes_the_scenario(tmp_path) -> None:
+    # least-cost-reach asks for one relay hop (its env_config): the frames follow that env
+    out = tmp_path / "lcr.gif"
+    policy = make_policy("least-cost-reach", TINY)
+    assert policy.env_config(TINY) != TINY
+    render_episode(TINY, policy, seed=0, out_path=str(out), max_steps=5, progress=False)
+    assert iio.imread(out, index=None).shape[0] == 6

@@ -412,7 +412,7 @@ def _write_gif(config, policy, seed, tmp, steps, fps, every, progress) -> dict[s
     policy.reset(1, [seed])
     env_step = env.step_global if policy.mode == "global" else env.step
     with (
-        FrameRenderer(config) as renderer,
+        FrameRenderer(env.cfg) as renderer,
         iio.imopen(tmp, "w", extension=".gif") as gif,
         tqdm(total=steps, desc="render", unit="step", disable=not progress) as bar,
     ):
