@@ -279,8 +279,10 @@ def test_greedy_eta_turns_its_observation_on_and_defers_to_busy_agents() -> None
 
 # ----------------------------------------------------------------- registry and CLI
 def test_registered_and_in_the_default_comparison() -> None:
-    for name in ("hungarian-eta", "rolling-vrptw", "greedy-eta"):
+    for name in ("hungarian-eta", "greedy-eta"):
         assert name in POLICIES and name in default_policies()
+    assert "rolling-vrptw" in default_policies(experimental=True)
+    assert "rolling-vrptw" not in default_policies()  # superseded by match-cover
     assert POLICIES["rolling-vrptw"].slow and POLICIES["clairvoyant"].slow
     assert not POLICIES["hungarian-eta"].slow
 
@@ -304,9 +306,10 @@ def test_release_for_agents_without_a_feasible_task() -> None:
     assert HungarianETAPolicy(CFG).act(obs).tolist() == [[RELEASE]]
 
 
-def test_default_comparison_caps_both_planners(capsys: pytest.CaptureFixture[str]) -> None:
+def test_comparison_caps_both_planners(capsys: pytest.CaptureFixture[str]) -> None:
     args = ["evaluate", "--agents", "3", "--episodes", "3", "--offline-episodes", "1"]
-    assert main([*args, "--set", "horizon=5", "--no-progress"]) == 0
+    assert main([*args, "--set", "horizon=5", "--no-progress", "--policy", "rolling-vrptw",
+                 "--policy", "clairvoyant", "--policy", "hungarian-eta"]) == 0  # fmt: skip
     out = capsys.readouterr().out
     for name in ("rolling-vrptw", "clairvoyant"):
         assert f"{name}: first 1 episodes only (OR-Tools planner" in out

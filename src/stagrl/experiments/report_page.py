@@ -145,19 +145,22 @@ def answer(cells: Sequence[CellData], meta: Mapping[str, Any]) -> list[str]:
     learned = [c for c in online if _kind(c.policy) == "learned"]
     if learned and learned[0] not in (best, *other[:1]):
         parts.append(_sentence(learned[0], ranked, "The best learned one is"))
-    for c in ranked:
-        if _kind(c.policy) == CEILING:
-            parts.append(
-                f"The ceiling `{c.policy}` reaches {_pm(*c.summary['tcr'][:2])} % on the "
-                f"first {c.episodes} episodes."
-            )
+    ceilings = [c for c in ranked if _kind(c.policy) == CEILING]
+    if ceilings:
+        names = " and ".join(f"`{c.policy}`" for c in ceilings)
+        tcrs = " and ".join(f"{_pm(*c.summary['tcr'][:2])} %" for c in ceilings)
+        eps = "/".join(dict.fromkeys(str(c.episodes) for c in ceilings))
+        one = len(ceilings) == 1
+        parts.append(
+            f"The ceiling{'' if one else 's'} {names} reach{'es' if one else ''} {tcrs} on "
+            f"the first {eps} episodes."
+        )
     sta = next((c for c in ranked if c.policy == "stagrl"), None)
     if sta is not None and (paper := paper_numbers("stagrl", _cfg(sta)).get("tcr")) is not None:
         parts.append(f"The paper's STA-GRL: {paper:.1f} (ours, `stagrl`: {_mean(sta):.1f}).")
-    command = meta.get("table2", {}).get("command") or "stagrl reproduce table2"
     parts.append(
-        f"Reproduce: `{command}`, then `stagrl report --from OUT` (OUT: its `--out`, "
-        "default results/) for this page."
+        "Reproduce: `stagrl reproduce table2 --out OUT` (the command that made these cells "
+        "is under Table 2), then `stagrl report --from OUT` for this page."
     )
     head = "**The answer at N = 30, λ = 0.6.** "
     if (k := _usual(cells)) < PAPER_EPISODES:
@@ -401,8 +404,7 @@ def table4(data: Mapping[str, Any]) -> list[str]:
         *_table_head("table4", cells, data["tables"]),
     ]
     out += _wrap(
-        "Rows over several training seeds: mean ± 95 % CI over the seeds' means (the CI "
-        "carries the training noise); one seed: over its episodes."
+        "Several training seeds: mean ± 95 % CI over the seeds' means; one: over its episodes."
     )
     out += ["", *_md_table(head, rows), ""]
     return out + _missing_lines(missing, len(missing), sum(len(k) for *_, k in _table4_plan()))
@@ -460,16 +462,11 @@ def render(
     figures = [f for f in FIGURES if figures_dir is not None and (figures_dir / f).is_file()]
     out += ["", "## How this page is made", ""]
     out += _wrap(
-        "`stagrl reproduce all` writes the cells under results/; `stagrl report --from "
-        f"results` stores what this page needs in `{DEFAULT_DATA}` (committed) and writes "
-        "this page from it; `stagrl report` alone rewrites the page from the stored cells, "
-        "and tests/test_report.py checks that the page is current. Definitions: "
-        "docs/scenario.md."
-        + (
-            " Figures: " + ", ".join(f"[{f}](figures/{f})" for f in figures) + "."
-            if figures
-            else ""
-        )
+        "`stagrl reproduce … --out OUT` writes the cells; `stagrl report --from OUT` stores "
+        f"them in `{DEFAULT_DATA}` and writes this page (tests/test_report.py checks that it "
+        "is current). Definitions: docs/scenario.md."
+        + (" Figures: " + ", ".join(f"[{f}](figures/{f})" for f in figures) + ".")
+        * bool(figures)
     )
     text = "\n".join(out)
     return re.sub(r"\n{3,}", "\n\n", text).rstrip("\n") + "\n"

@@ -60,6 +60,9 @@ class RollingVRPTWPolicy(Policy):
     mode = "global"
     slow = True
     description = "re-plan a VRPTW over the arrived tasks every few steps (OR-Tools)"
+    # superseded by match-cover (78.4 against 85.6 TCR at N = 30, lambda = 0.6; studies 01
+    # and 03) at many times its cost: run it by name, the tables and demo leave it out
+    experimental = True
 
     def __init__(
         self,

@@ -44,7 +44,6 @@ TABLE_ROWS = (
     "match",
     "match-cover",
     "cbba",
-    "rolling-vrptw",
     "clairvoyant",
     "clairvoyant-finish",
 )
