@@ -189,7 +189,9 @@ class ScorerTrainer:
                 f"stagrl-auction trains by imitation only: more iterations than "
                 f"bc_iterations={self.cfg.bc_iterations} need the PPO phase, not implemented"
             )
-        policy = LearnedAuctionPolicy(env.cfg, scorer=learner.actor, compare=True)
+        policy = LearnedAuctionPolicy(
+            env.cfg, scorer=learner.actor, compare=True, packed=False
+        )  # the reference forward: its state is what the update replays from
         teacher = scorer_teacher(self.cfg.bc_teacher, env.cfg)
         learner.actor.eval()
         return collect_labels(env, policy, teacher, seeds)

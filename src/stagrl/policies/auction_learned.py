@@ -15,6 +15,11 @@ scorer plays ``auction-cover``'s episodes. What crosses between agents is the au
 messages, as in ``auction-cover``; the scorer reads only the agent's observation and its
 own recurrent state.
 
+With ``packed`` (default) the scorer runs on packed edges, its edge head only where a bid
+carries its output (:class:`~stagrl.models.stgga_scorer_packed.PackedScorer`: the same
+scores to float32 rounding); ``packed=False`` runs the reference forward, whose recurrent
+state (``state_before``, in the reference's layout) the DAgger trainer stores.
+
 With ``compare`` the policy also runs the plain auction on the base bids each step and
 counts, over the agents that hold a task in either, those whose task differs
 (``departures`` / ``choices``): how often the learner leaves auction-cover.
@@ -28,6 +33,7 @@ import torch
 
 from stagrl.config import ScenarioConfig
 from stagrl.models.stgga_scorer import STGGAScorer
+from stagrl.models.stgga_scorer_packed import PackedScorer
 from stagrl.policies.auction import AuctionCoverPolicy
 from stagrl.policies.learned import build_actor, read_checkpoint, resolve_checkpoint
 
@@ -38,9 +44,10 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
     """auction-cover on learned bids (module docstring). Options: ``checkpoint`` (default
     :data:`DEFAULT_AUCTION_CHECKPOINT`), ``deterministic`` (accepted for the learned
     policies' interface; the auction is deterministic), ``compare`` (count departures from
-    auction-cover), and auction-cover's ``rounds``, ``comm_radius``, ``cover``. After each
-    :meth:`act`, ``residual [E, N, K]`` holds the learned part of the bids and
-    ``base_bids [E, N, K]`` auction-cover's (``-inf``: no bid)."""
+    auction-cover), ``packed`` (default True: the packed scorer, module docstring), and
+    auction-cover's ``rounds``, ``comm_radius``, ``cover``. After each :meth:`act`,
+    ``residual [E, N, K]`` holds the learned part of the bids and ``base_bids [E, N, K]``
+    auction-cover's (``-inf``: no bid)."""
 
     name = "stagrl-auction"
     learned = True
@@ -55,13 +62,15 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
         checkpoint: str | Path | None = None,
         deterministic: bool = True,
         compare: bool = False,
+        packed: bool = True,
         rounds: int = 3,
         comm_radius: float | None = None,
         cover: str = "lattice",
         scorer: STGGAScorer | None = None,
     ) -> None:
         super().__init__(config, rounds=rounds, comm_radius=comm_radius, cover=cover)
-        for key, flag in (("deterministic", deterministic), ("compare", compare)):
+        flags = (("deterministic", deterministic), ("compare", compare), ("packed", packed))
+        for key, flag in flags:
             if not isinstance(flag, bool):
                 raise ValueError(f"{self.name}: {key} must be true or false, got {flag!r}")
         self.checkpoint: Path | None = None
@@ -74,6 +83,8 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
             raise ValueError(f"{self.name}: scorer must be an STGGAScorer")
         self.scorer = scorer
         self.compare = compare
+        self.packed = packed
+        self._fast: PackedScorer | None = None
         self._state: dict[str, torch.Tensor] | None = None
         self._reset_rows: torch.Tensor | None = None
         self.residual = torch.zeros(0)
@@ -88,17 +99,25 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
     def reset(self, num_envs: int, seeds: list[int] | None = None) -> None:
         super().reset(num_envs, seeds)
         self._state = None
+        # the folds are taken from the scorer's current weights (a trainer updates them)
+        self._fast = PackedScorer(self.scorer) if self.packed else None
 
     def scores(self, obs: dict[str, torch.Tensor], base: torch.Tensor, left) -> torch.Tensor:
         """``[E, N, K]`` this step's residual on the bids ``base`` (advances the scorer's
         state; ``left [E, N]``: each agent's own steps of service left)."""
         e, n = obs["agent"].shape[:2]
+        if self.packed and self._fast is None:
+            self._fast = PackedScorer(self.scorer)
+        model = self._fast if self.packed else self.scorer
         if self._state is None or self._state["gru"].shape[:2] != (e, n):
-            self._state = self.scorer.initial_state(e, n)
+            self._state = model.initial_state(e, n)
         self.state_before = self._state  # the state this step's scores read (training)
         self.ready = torch.as_tensor(left, dtype=torch.float32) * self.cfg.dt  # [E, N] s
         with torch.no_grad():
-            f, self._state = self.scorer(obs, self._state, base, self.ready)  # [E, N, K]
+            if self.packed:
+                f, self._state = self._fast.step(obs, self._state, base, self.ready)
+            else:
+                f, self._state = self.scorer(obs, self._state, base, self.ready)  # [E, N, K]
         self.residual = f
         return f
 
