@@ -36,6 +36,7 @@ from stagrl.policies.learned import (
     STAGRLPaperPolicy,
     STAGRLRelayPolicy,
 )
+from stagrl.policies.match_learned import LearnedMatchPolicy
 from stagrl.policies.matching import JointMatchPolicy, MatchCoverPolicy
 from stagrl.policies.rolling import RollingVRPTWPolicy
 
@@ -71,6 +72,7 @@ _CLASSES = (
     LeastCostReachCoverPolicy,
     AuctionCoverPolicy,
     LearnedAuctionPolicy,
+    LearnedMatchPolicy,
 )
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 
