@@ -81,3 +81,45 @@ def test_packed_scorer_checks_its_inputs() -> None:
     n, k = obs["task_mask"].shape[1:]
     with pytest.raises(ValueError, match="base must be"):
         scorer.step(obs, scorer.initial_state(1, n), torch.zeros(1, n, k + 1), torch.zeros(1, n))
+
+
+def _gates_by_id(state: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """``((row, task id) [G, 2], gate [G, d'])`` of a stored state, sorted by row and id."""
+    ids = state["gate_ids"]  # [R, K']
+    row, col = (ids >= 0).nonzero(as_tuple=True)
+    key = torch.stack([row, ids[row, col]], 1)
+    order = torch.argsort(key[:, 0] * (1 << 30) + key[:, 1])
+    return key[order], state["gate"][row, col][order]
+
+
+def test_dagger_rows_stored_from_the_packed_state_replay_the_same() -> None:
+    from stagrl.experiments.train_scorer import collect_labels
+    from stagrl.policies import make_policy
+
+    scenario = ScenarioConfig(num_agents=10, horizon=60, arrival_rate=1.0)
+    torch.manual_seed(2)
+    scorer = make_scorer(ScorerConfig(hidden=16, gru_hidden=16), scenario)
+    with torch.no_grad():
+        torch.nn.init.normal_(scorer.edge_head[-1].weight, std=0.5)
+    data = {}
+    for packed in (False, True):
+        policy = LearnedAuctionPolicy(scenario, scorer=scorer, compare=True, packed=packed)
+        env = SwarmEnv(policy.env_config(scenario), num_envs=2)
+        teacher = make_policy("match-cover", scenario)
+        data[packed], _episode, _diag = collect_labels(env, policy, teacher, [3, 4])
+    ref, fast = data[False], data[True]
+    assert ref.num_rows > 40 and ref.num_groups == fast.num_groups
+    for key in ("group", "agent", "labels"):
+        assert torch.equal(getattr(ref, key), getattr(fast, key)), key
+    assert torch.allclose(ref.state["gru"], fast.state["gru"], atol=1e-5)
+    # the same remembered gates (eq. 14's g_prev) per row and task id, whatever the width
+    ref_gates, fast_gates = _gates_by_id(ref.state), _gates_by_id(fast.state)
+    assert torch.equal(ref_gates[0], fast_gates[0]) and ref_gates[0].shape[0] > 100
+    assert torch.allclose(ref_gates[1], fast_gates[1], atol=1e-5)
+    rows = torch.arange(ref.num_rows)
+    with torch.no_grad():
+        s_ref, ids_ref, _ = ref.scores(scorer, rows)
+        s_fast, ids_fast, _ = fast.scores(scorer, rows)
+    live = torch.isfinite(s_ref)
+    assert torch.equal(live, torch.isfinite(s_fast)) and torch.equal(ids_ref, ids_fast)
+    assert torch.allclose(s_ref[live], s_fast[live], atol=1e-4)

@@ -134,8 +134,8 @@ def collect_labels(
             for key in SCORER_KEYS:
                 if key in obs:
                     rows.setdefault(key, []).append(obs[key][env_idx, agent_idx])
-            for key, v in policy.state_before.items():
-                rows.setdefault("state." + key, []).append(v[env_idx, agent_idx])
+            for key, v in policy.stored_state(env_idx, agent_idx).items():
+                rows.setdefault("state." + key, []).append(v)
         step = env.step(*out) if isinstance(out, tuple) else env.step(out)
         obs, _reward, done, info = step
         if bool(done.all()):
@@ -189,9 +189,7 @@ class ScorerTrainer:
                 f"stagrl-auction trains by imitation only: more iterations than "
                 f"bc_iterations={self.cfg.bc_iterations} need the PPO phase, not implemented"
             )
-        policy = LearnedAuctionPolicy(
-            env.cfg, scorer=learner.actor, compare=True, packed=False
-        )  # the reference forward: its state is what the update replays from
+        policy = LearnedAuctionPolicy(env.cfg, scorer=learner.actor, compare=True)
         teacher = scorer_teacher(self.cfg.bc_teacher, env.cfg)
         learner.actor.eval()
         return collect_labels(env, policy, teacher, seeds)

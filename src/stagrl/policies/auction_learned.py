@@ -17,8 +17,9 @@ own recurrent state.
 
 With ``packed`` (default) the scorer runs on packed edges, its edge head only where a bid
 carries its output (:class:`~stagrl.models.stgga_scorer_packed.PackedScorer`: the same
-scores to float32 rounding); ``packed=False`` runs the reference forward, whose recurrent
-state (``state_before``, in the reference's layout) the DAgger trainer stores.
+scores to float32 rounding); ``packed=False`` runs the reference forward.
+:meth:`~LearnedAuctionPolicy.stored_state` gives the recurrent state the DAgger trainer
+stores in the reference's layout either way.
 
 With ``compare`` the policy also runs the plain auction on the base bids each step and
 counts, over the agents that hold a task in either, those whose task differs
@@ -120,6 +121,16 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
                 f, self._state = self.scorer(obs, self._state, base, self.ready)  # [E, N, K]
         self.residual = f
         return f
+
+    def stored_state(self, env: torch.Tensor, agent: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The scorer state before this step's scores of the agents ``(env, agent)`` [D]
+        each, in the reference's layout (:meth:`STGGAActor.initial_state`) with the agent
+        dimension dropped: ``gru [D, H]``, ``gate [D, K', d']``, ``gate_ids [D, K']``."""
+        if not self.packed:
+            return {key: v[env, agent] for key, v in self.state_before.items()}
+        n = self.state_before["gru"].shape[1]
+        state = self._fast.encoder.reference_state(self.state_before, env * n + agent)
+        return {key: v.squeeze(1) for key, v in state.items()}
 
     def bids(self, obs: dict[str, torch.Tensor], left) -> torch.Tensor:
         base = super().bids(obs, left)  # [E, N, K]; -inf: no bid
