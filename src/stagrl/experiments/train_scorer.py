@@ -134,8 +134,8 @@ def collect_labels(
             for key in SCORER_KEYS:
                 if key in obs:
                     rows.setdefault(key, []).append(obs[key][env_idx, agent_idx])
-            for key, v in policy.state_before.items():
-                rows.setdefault("state." + key, []).append(v[env_idx, agent_idx])
+            for key, v in policy.stored_state(env_idx, agent_idx).items():
+                rows.setdefault("state." + key, []).append(v)
         step = env.step(*out) if isinstance(out, tuple) else env.step(out)
         obs, _reward, done, info = step
         if bool(done.all()):

@@ -37,6 +37,7 @@ from stagrl.policies.learned import (
     STAGRLRelayPolicy,
     zoo_defaults,
 )
+from stagrl.policies.match_learned import LearnedMatchPolicy
 from stagrl.policies.matching import JointMatchPolicy, MatchCoverPolicy
 from stagrl.policies.rolling import RollingVRPTWPolicy
 
@@ -72,6 +73,7 @@ _CLASSES = (
     LeastCostReachCoverPolicy,
     AuctionCoverPolicy,
     LearnedAuctionPolicy,
+    LearnedMatchPolicy,
 )
 POLICIES: dict[str, type[Policy]] = {cls.name: cls for cls in _CLASSES}
 
