@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import re
 import textwrap
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -172,16 +173,25 @@ def _cfg(c: CellData) -> ScenarioConfig:
     return ScenarioConfig(num_agents=c.num_agents, arrival_rate=c.arrival_rate)
 
 
+LEADERS = 2  # the leaderboard's rows per (class, kind), beside the ceilings and paper rows
+
+
 def leaderboard(cells: Sequence[CellData]) -> list[str]:
-    """Every cell of the primary scenario, ranked by TCR, with paired Δ vs the best rule
-    of the same information class (for that rule: vs its class's runner-up)."""
+    """The primary scenario's cells ranked by TCR: the best :data:`LEADERS` of each
+    (information class, kind), the ceilings and every allocator the paper reports, with
+    paired Δ vs the best rule of the same information class (for that rule: vs its
+    class's runner-up)."""
     ranked = sorted(cells, key=lambda c: -_mean(c))
     header = ["#", "allocator", "class", "kind", "TCR (%)", "paper", "Δ TCR",
               "completed/arrived (%)", "Δ c/a", "vs", "episodes"]  # fmt: skip
-    rows = []
+    rows, seen = [], Counter()
     for rank, c in enumerate(ranked, 1):
         ref = _reference(c, ranked)
         paper = paper_numbers(c.policy, _cfg(c)).get("tcr")
+        group = (_class(c.policy), _kind(c.policy))
+        seen[group] += 1
+        if seen[group] > LEADERS and group[1] != CEILING and paper is None:
+            continue
         rows.append([
             str(rank), f"`{c.policy}`", _class(c.policy), _kind(c.policy),
             _pm(*c.summary["tcr"][:2]), "—" if paper is None else f"{paper:.1f}",
@@ -445,8 +455,9 @@ def render(
         "## Leaderboard: N = 30, λ = 0.6",
         "",
         *_wrap(
-            "Δ: paired difference (same episodes, mean ± 95 % CI) from the best rule of the "
-            "same information class (`vs`; for that rule, its class's runner-up)."
+            f"The best {LEADERS} of each class and kind, the ceilings and the paper's rows (all "
+            "rows: Table 2). Δ: paired difference (same episodes, mean ± 95 % CI) from the best "
+            "rule of the same information class (`vs`; for that rule, its class's runner-up)."
         ),
         "",
         *leaderboard(primary),

@@ -56,6 +56,7 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
     algo = "stagrl-auction"
     default_checkpoint = DEFAULT_AUCTION_CHECKPOINT
     description = "learned STGGA edge scores over auction-cover's bids, same consensus auction"
+    table_label = "STA-GRL scorer, auction (ours)"
 
     def __init__(
         self,

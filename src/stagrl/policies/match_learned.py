@@ -78,6 +78,7 @@ class LearnedMatchPolicy(MatchCoverPolicy):
     algo = "stagrl-auction"  # the scorer checkpoints it loads
     default_checkpoint = DEFAULT_MATCH_CHECKPOINT
     description = "learned STGGA edge scores in match-cover's joint matching (centralised)"
+    table_label = "STA-GRL scorer, matching (ours)"
 
     def __init__(
         self,

@@ -34,6 +34,8 @@ TABLE_ROWS = (
     "stagrl-complete",
     "stagrl-relay",
     "stagrl-generalist",
+    "stagrl-auction",
+    "stagrl-match",
     "greedy-intent",
     "greedy-eta",
     "hungarian-dl",
