@@ -46,7 +46,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     start = time.process_time()
     rollout, _ = collect_decisions(SwarmEnv(cfg, num_envs=e), learner(), list(range(e)))
     cache = rollout.propagation
-    shape = None if cache is None else tuple(cache.shape)
+    shape = None if cache is None else tuple(cache[0].shape)  # (3, nonzeros)
     print(f"collect {time.process_time() - start:.2f} CPU s; cache {shape}")
     with torch.no_grad():
         start = time.process_time()

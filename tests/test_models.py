@@ -21,6 +21,7 @@ from stagrl.models import (
     make_actor,
     make_critic,
 )
+from stagrl.models.tac_critic import propagation_entries
 
 SMALL_ACTOR = ActorConfig(hidden=16, heads=2, head_dim=8, gru_hidden=16)
 
@@ -530,11 +531,63 @@ def test_critic_base_adjacency_uses_radius_and_target():
     assert adj[1, 3] == 1 and adj[3, 1] == 1  # the target edge (0.57 normalised away)
 
 
+@pytest.mark.parametrize(
+    "config",
+    [
+        CriticConfig(hidden=16),
+        CriticConfig(hidden=16, beta=2.5, layers=3, choice=True, time_to_go=True),
+        CriticConfig(hidden=8, beta=0.0, global_pool=False, layers=1),
+    ],
+)
+def test_sparse_critic_equals_dense_on_random_graphs(config):
+    # message passing over the nonzeros of eq. 24 (folded input projections, the head's
+    # pool half once per graph) against the dense product: values, and gradients of a loss
+    # with the gradient penalty's double backward, at any padding, with shared targets
+    net = critic(config)
+    gen = torch.Generator().manual_seed(3)
+    obs = global_obs(5, 7, 6, seed=3)
+    obs["agent"][..., :2] = 0.5 + 0.1 * torch.randn(5, 7, 2, generator=gen)  # some in range
+    obs["global_tasks"][..., :2] = 0.5 + 0.1 * torch.randn(5, 6, 2, generator=gen)
+    obs["global_target"] = torch.randint(-1, 4, (5, 7), generator=gen)  # conflicts
+    obs["global_task_mask"][0, 4:] = False  # padded columns inside the width
+    obs["global_task_mask"][1] = False  # a graph without tasks
+    obs["in_service"] = torch.rand(5, 7, generator=gen) < 0.3
+    obs["service_left"] = torch.rand(5, 7, generator=gen)
+    obs["time"] = torch.rand(5, generator=gen) * 50
+    conflicts = net.adjacency(net._clean(obs)[0])[:, :7, :7]
+    assert bool(conflicts.any()) == (config.beta > 0)  # the conflict block is used
+
+    def run(sparse: bool, given: dict) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        net.sparse = sparse
+        net.zero_grad(set_to_none=True)
+        values = net(given)
+        grads = torch.autograd.grad(values.mean(), list(net.parameters()), create_graph=True)
+        penalty = sum(g.pow(2).sum() for g in grads)
+        (values.pow(2).mean() + penalty).backward()
+        return values.detach(), [p.grad.clone() for p in net.parameters()]
+
+    dense_values, dense_grads = run(False, obs)
+    entries = propagation_entries(net.propagation(obs))
+    given = {**obs, "propagation_index": entries[0], "propagation_values": entries[1]}
+    for sparse, inputs in ((True, obs), (True, given), (False, given)):
+        values, grads = run(sparse, inputs)
+        assert_close(values, dense_values, atol=1e-5, rtol=0)
+        for a, b in zip(grads, dense_grads, strict=True):
+            assert_close(a, b, atol=1e-4, rtol=1e-4)
+    net.sparse = True
+    with pytest.raises(ValueError, match="propagation_index"):
+        net({**given, "propagation_index": entries[0] + 7})
+    with pytest.raises(ValueError, match="propagation_values"):
+        net({**given, "propagation_values": entries[1][:1]})
+
+
 def test_critic_no_tasks_works():
     net = critic()
     obs = global_obs(2, 3, 0)
     values = net(obs)
     assert values.shape == (2, 3) and torch.isfinite(values).all()
+    net.sparse = False
+    assert_close(net(obs), values)
 
 
 # ----------------------------------------------------------------------------- benchmark

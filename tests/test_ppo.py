@@ -28,6 +28,7 @@ from stagrl.algorithms.ppo import (
 )
 from stagrl.experiments.train import Learner, collect, collect_decisions
 from stagrl.models import MASKED_LOGIT, make_actor, make_critic
+from stagrl.models.tac_critic import dense_propagation
 
 BUSY = ScenarioConfig(
     num_agents=4, arrival_rate=1.0, horizon=23, service_min=3.0, service_max=6.0,
@@ -315,22 +316,63 @@ def test_decision_update_changes_policy_and_keeps_kl_small() -> None:
 
 
 def test_cached_propagation_gives_the_same_critic_values_bit_for_bit() -> None:
-    # collect_decisions caches every graph's eq. 24 matrix once; the critic's minibatch
-    # values with the cache equal those that rebuild the matrix, in any chunking
+    # collect_decisions caches the nonzeros of every graph's eq. 24 matrix once; the
+    # critic's minibatch values with the cache equal those that rebuild the matrix, in any
+    # chunking, with either forward
     learner, dec, _ = _decisions()
     assert dec.propagation is not None
-    g = dec.graph_decides.shape[0]
+    g, n = dec.graph_decides.shape
     cached = dec.propagation
-    dec.propagation = None
     chunks_of = [torch.arange(g), torch.randperm(g, generator=torch.Generator().manual_seed(2))]
-    with torch.no_grad():
-        fresh = [learner.critic(dec.graph_obs_at(idx)) for idx in chunks_of]
-        matrices = learner.critic.propagation(dec.graph_obs_at(torch.arange(g)))
-        dec.propagation = cached
-        again = [learner.critic(dec.graph_obs_at(idx)) for idx in chunks_of]
-        assert torch.equal(dec.graph_obs_at(torch.arange(g))["propagation"], matrices)
-    for a, b in zip(fresh, again, strict=True):
-        assert torch.equal(a, b)
+    for sparse in (True, False):
+        learner.critic.sparse = sparse
+        dec.propagation = None
+        with torch.no_grad():
+            fresh = [learner.critic(dec.graph_obs_at(idx)) for idx in chunks_of]
+            obs = dec.graph_obs_at(torch.arange(g))
+            matrices = learner.critic.propagation(obs)
+            dec.propagation = cached
+            again = [learner.critic(dec.graph_obs_at(idx)) for idx in chunks_of]
+        for a, b in zip(fresh, again, strict=True):
+            assert torch.equal(a, b)
+    # the cached entries are the matrices' between real nodes, renumbered per minibatch
+    got = dec.graph_obs_at(torch.arange(g))
+    w = matrices.shape[-1]
+    rebuilt = dense_propagation(got["propagation_index"], got["propagation_values"], g, w)
+    real = torch.cat([torch.ones(g, n, dtype=torch.bool), obs["global_task_mask"]], 1)
+    both = real.unsqueeze(2) & real.unsqueeze(1)  # [G, W, W]
+    assert torch.equal(rebuilt[both], matrices[both]) and bool(rebuilt[both].any())
+    assert torch.equal(got["propagation_values"][1], rebuilt.transpose(1, 2)[
+        tuple(got["propagation_index"])])  # fmt: skip
+    part = torch.tensor([g - 1, 0])
+    some = dec.graph_obs_at(part)["propagation_index"]
+    assert set(some[0].tolist()) == {0, 1}  # graph numbers of the minibatch
     # too large for the budget: not cached, and the values are rebuilt as before
     assert not dec.cache_propagation(learner.critic.propagation, max_bytes=1)
     assert dec.propagation is cached
+
+
+def test_sparse_critic_equals_dense_on_recorded_graphs() -> None:
+    # the message-passing forward and eq. 24's dense product: the same values and the same
+    # gradients of the eq. 30 loss (the gradient penalty differentiated through as well)
+    learner, dec, _ = _decisions()
+    critic = learner.critic
+    idx = dec.by_size(torch.arange(dec.graph_decides.shape[0]))
+    decides = dec.graph_decides[idx]
+
+    def loss_and_grads(sparse: bool, obs: dict) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        critic.sparse = sparse
+        critic.zero_grad(set_to_none=True)
+        values = critic(obs)
+        penalty = gradient_penalty(masked_mean(values, decides), critic.parameters(), 1.0)
+        (masked_mean(values**2, decides) + penalty).backward()
+        return values.detach(), [p.grad.clone() for p in critic.parameters()]
+
+    for cache in (dec.propagation, None):  # the cached entries, and matrices built anew
+        dec.propagation = cache
+        obs = dec.graph_obs_at(idx)
+        dense_values, dense_grads = loss_and_grads(False, obs)
+        sparse_values, sparse_grads = loss_and_grads(True, obs)
+        torch.testing.assert_close(sparse_values, dense_values, atol=1e-5, rtol=0)
+        for a, b in zip(sparse_grads, dense_grads, strict=True):
+            torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)

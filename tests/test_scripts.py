@@ -260,7 +260,7 @@ def test_private_credit(capsys):
 def test_propagation_cache(capsys):
     load("propagation_cache").main(["2", "--set", "num_agents=3", "--set", "horizon=6"])
     lines = capsys.readouterr().out.splitlines()
-    assert re.fullmatch(r"collect [\d.]+ CPU s; cache \(\d+, \d+, \d+\)", lines[0])
+    assert re.fullmatch(r"collect [\d.]+ CPU s; cache \(3, \d+\)", lines[0])
     assert lines[1].startswith("building the cache ")
     labels = [re.match(r"update (\w+) the cache [\d.]+ CPU s", s).group(1) for s in lines[2:]]
     assert labels == ["without", "with", "without", "with"]

@@ -29,8 +29,9 @@ from torch import Tensor
 from stagrl.algorithms.buffers import pad_value
 from stagrl.env.observation import GLOBAL_SLOT_KEYS, LOCAL_KEYS, SLOT_KEYS
 
-# DecisionRollout.cache_propagation keeps every graph's eq. 24 matrix when they fit in this
-# many bytes (about 0.6 GB at E = 64, N = 30, lambda = 0.6); otherwise each pass rebuilds them
+# DecisionRollout.cache_propagation keeps the nonzeros of every graph's eq. 24 matrix when
+# they fit in this many bytes (a few hundred per graph at N = 30: about 10 kB); otherwise
+# each pass rebuilds them
 PROPAGATION_CACHE_BYTES = 1 << 30
 
 
@@ -91,7 +92,9 @@ class DecisionRollout:
     advantages: Tensor | None = None  # [D], set by prepare
     returns: Tensor | None = None  # [D]
     graph_returns: Tensor | None = None  # [G, N], returns at the deciding agents
-    propagation: Tensor | None = None  # [G, N+A, N+A] eq. 24 per graph (cache_propagation)
+    # eq. 24's nonzeros per graph (cache_propagation): index [3, nnz] (graph, row, column),
+    # values [2, nnz] (the entry and its transpose's), the graphs' first entries [G + 1]
+    propagation: tuple[Tensor, Tensor, Tensor] | None = None
 
     @property
     def num_decisions(self) -> int:
@@ -118,12 +121,20 @@ class DecisionRollout:
             yield obs, states, self.resets[idx], idx
 
     def graph_obs_at(self, idx: Tensor) -> dict[str, Tensor]:
-        """The critic observation of graphs ``idx``, trimmed to their largest A."""
+        """The critic observation of graphs ``idx``, trimmed to their largest A (with the
+        cached propagation entries of these graphs, renumbered 0 .. len(idx) - 1)."""
         obs = {k: v.index_select(0, idx) for k, v in self.graph_obs.items()}
         _trim(obs, "global_task_mask", GLOBAL_SLOT_KEYS, 1)
-        if self.propagation is not None:  # the cached matrices, cut to the same width
-            w = obs["agent"].shape[1] + obs["global_task_mask"].shape[1]
-            obs["propagation"] = self.propagation[:, :w, :w].index_select(0, idx)
+        if self.propagation is not None:
+            index, values, first = self.propagation
+            counts = first[1:][idx] - first[:-1][idx]  # [B]
+            starts = first[:-1][idx] - (counts.cumsum(0) - counts)  # [B]
+            total = int(counts.sum())
+            at = torch.repeat_interleave(starts, counts, output_size=total)
+            at += torch.arange(total)  # [nnz] positions of the graphs' entries, in idx order
+            rows = torch.repeat_interleave(torch.arange(idx.numel()), counts, output_size=total)
+            obs["propagation_index"] = torch.cat([rows.unsqueeze(0), index[1:, at]])
+            obs["propagation_values"] = values[:, at]
         return obs
 
     def cache_propagation(
@@ -132,24 +143,36 @@ class DecisionRollout:
     ) -> bool:  # fmt: skip
         """Build every graph's parameter-free propagation matrix once (``build``, e.g.
         ``TopologyAwareCritic.propagation``: eq. 24, ``[B, N+A, N+A]``, each entry
-        independent of the padding width, padded task nodes 1 on the diagonal and 0
-        elsewhere) and hand it to the critic in every later :meth:`graph_obs_at`, so the
-        epochs do not rebuild it: the same values bit for bit. Skipped (False) when the
-        matrices would take more than ``max_bytes``."""
+        independent of the padding width) and keep its nonzeros between real nodes
+        (:func:`~stagrl.models.tac_critic.propagation_entries`), handed to the critic in
+        every later :meth:`graph_obs_at`, so the epochs do not rebuild them: the same
+        values bit for bit. Skipped (False) when the entries would take more than
+        ``max_bytes``."""
+        from stagrl.models.tac_critic import propagation_entries
+
+        before, self.propagation = self.propagation, None
         g, n = self.graph_decides.shape
-        w = n + self.graph_obs["global_task_mask"].shape[1]
-        dtype = self.graph_obs["agent"].dtype
-        if g * w * w * dtype.itemsize > max_bytes:
-            return False
-        self.propagation = None
-        cache = torch.zeros(g, w, w, dtype=dtype)
-        cache.diagonal(dim1=1, dim2=2).fill_(1.0)  # padded task nodes
+        indices, values = [], []
         idx = self.by_size(torch.arange(g))
         for part in idx.split(chunk):
-            matrices = build(self.graph_obs_at(part))  # [c, n + a, n + a], a of the chunk
-            width = matrices.shape[-1]
-            cache[part, :width, :width] = matrices
-        self.propagation = cache
+            obs = self.graph_obs_at(part)
+            index, vals = propagation_entries(build(obs))  # [3, nnz], [2, nnz]
+            real = torch.cat([obs["agent"].new_ones(part.numel(), n, dtype=torch.bool),
+                              obs["global_task_mask"].bool()], 1)  # fmt: skip
+            keep = real[index[0], index[1]] & real[index[0], index[2]]  # [nnz]
+            index, vals = index[:, keep], vals[:, keep]
+            index[0] = part[index[0]]  # graph numbers of the rollout
+            indices.append(index)
+            values.append(vals)
+        index, vals = torch.cat(indices, 1), torch.cat(values, 1)
+        if index.numel() * index.element_size() + vals.numel() * vals.element_size() > max_bytes:
+            self.propagation = before
+            return False
+        w = n + self.graph_obs["global_task_mask"].shape[1]
+        order = torch.argsort((index[0] * w + index[1]) * w + index[2])  # graph, row, column
+        first = torch.zeros(g + 1, dtype=torch.long)
+        first[1:] = torch.bincount(index[0], minlength=g).cumsum(0)
+        self.propagation = (index[:, order], vals[:, order], first)
         return True
 
     def critic_minibatches(

@@ -17,13 +17,23 @@ key                     shape             use
 ======================  ================  =============================================
 
 Output: per-agent values V_i [B, N]. Design choices are in docs/models-notes.md.
+
+Two forwards compute the same values (within float reassociation, ``tests/test_models.py``):
+the sparse one (``TopologyAwareCritic.sparse = True``, the default) passes messages over the
+nonzeros of the propagation matrix only (a block-diagonal CSR product over the batch's
+graphs; a few entries per node where the dense product has N+A), folds the input
+projections into the first GCN layer and applies the head's mean-pool half once per graph;
+the dense one (``sparse = False``) is eq. 24 as written, ``torch.bmm`` of the [N+A, N+A]
+matrix. Both read the same parameters, so checkpoints load into either.
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from stagrl.config import ScenarioConfig
@@ -82,13 +92,70 @@ class CriticConfig(ConfigBase):
         self.need_bools("global_pool", "choice", "time_to_go")
 
 
+class _BlockSpMM(torch.autograd.Function):
+    """``s @ y`` for a sparse CSR ``s`` [V, V] and a dense ``y`` [V, d]; the gradient is
+    ``s^T @ g`` (``st``, given in CSR too), itself differentiable, so that the eq. 30
+    gradient penalty (``create_graph``) can be minimised through it."""
+
+    @staticmethod
+    def forward(ctx, s: Tensor, st: Tensor, y: Tensor) -> Tensor:  # type: ignore[override]
+        ctx.s, ctx.st = s, st
+        return s @ y
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[None, None, Tensor]:  # type: ignore[override]
+        return None, None, _BlockSpMM.apply(ctx.st, ctx.s, grad.contiguous())
+
+
+def propagation_entries(norm: Tensor) -> tuple[Tensor, Tensor]:
+    """The nonzeros of the propagation matrices ``norm`` [B, W, W] (eq. 24): ``index``
+    [3, nnz] long (graph b, row, column; in row-major order) and ``values`` [2, nnz]
+    (``norm[b, row, col]`` and, for the gradient, ``norm[b, col, row]``). The pattern is
+    made symmetric (the matrix of eq. 24 is), so both value rows share it."""
+    pattern = norm != 0
+    pattern = pattern | pattern.transpose(1, 2)  # [B, W, W]
+    gb, row, col = pattern.nonzero(as_tuple=True)  # [nnz] each
+    return torch.stack([gb, row, col]), torch.stack([norm[gb, row, col], norm[gb, col, row]])
+
+
+def block_csr(index: Tensor, values: Tensor, b: int, w: int) -> tuple[Tensor, Tensor]:
+    """One block-diagonal sparse CSR matrix [B W, B W] over the nodes ``b * W + k`` from
+    :func:`propagation_entries` (sorted by graph, then row, then column), and its
+    transpose. 32-bit indices: the CPU's fast sparse product needs them."""
+    gb, row, col = index
+    dst = gb * w + row  # [nnz], sorted
+    crow = torch.zeros(b * w + 1, dtype=torch.int32, device=index.device)
+    crow[1:] = torch.bincount(dst, minlength=b * w).cumsum(0)
+    src = (gb * w + col).to(torch.int32)  # [nnz]
+    size = (b * w, b * w)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        s = torch.sparse_csr_tensor(crow, src, values[0], size, check_invariants=False)
+        st = torch.sparse_csr_tensor(crow, src, values[1], size, check_invariants=False)
+    return s, st
+
+
+def dense_propagation(index: Tensor, values: Tensor, b: int, w: int) -> Tensor:
+    """The propagation matrices [B, W, W] of :func:`propagation_entries` (padded task nodes
+    without entries get 1 on the diagonal, as :meth:`TopologyAwareCritic.propagation`)."""
+    norm = values.new_zeros(b, w, w)
+    norm.diagonal(dim1=1, dim2=2).fill_(1.0)
+    norm[index[0], index[1], index[2]] = values[0]
+    return norm
+
+
 class TopologyAwareCritic(nn.Module):
-    """Centralised per-agent value V_i(S_t) (paper section 3.4). See the module docstring."""
+    """Centralised per-agent value V_i(S_t) (paper section 3.4). See the module docstring.
+    ``sparse`` (attribute, default True) picks the forward; both give the same values."""
 
     def __init__(
-        self, config: CriticConfig | None = None, scenario: ScenarioConfig | None = None
+        self,
+        config: CriticConfig | None = None,
+        scenario: ScenarioConfig | None = None,
+        sparse: bool = True,
     ) -> None:
         super().__init__()
+        self.sparse = bool(sparse)
         cfg = config if config is not None else CriticConfig()
         scn = scenario if scenario is not None else ScenarioConfig()
         if not isinstance(cfg, CriticConfig):
@@ -196,15 +263,12 @@ class TopologyAwareCritic(nn.Module):
         left = obs["service_left"].to(agent.dtype).unsqueeze(-1)  # [B, N, 1]
         return torch.cat([chosen, dist, left], -1)
 
-    def forward(self, obs: dict[str, Tensor]) -> Tensor:
-        """Per-agent values ``[B, N]``. ``obs["propagation"]``, when given, is
-        :meth:`propagation` of the same observation (not recomputed)."""
-        agent = obs["agent"]
-        norm = obs.get("propagation")
-        obs, b, n, a = self._clean(obs)
-        tasks, tmask, target = obs["global_tasks"], obs["global_task_mask"], obs["global_target"]
-
-        # node features, projected to a common width
+    def node_features(self, obs: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
+        """Agent node inputs ``[B, N, width]`` and task node inputs ``[B, A, 6]`` (padded
+        task nodes zero) of a cleaned observation (:meth:`_clean`)."""
+        agent, tasks = obs["agent"], obs["global_tasks"]
+        tmask, target = obs["global_task_mask"], obs["global_target"]
+        b, n = agent.shape[:2]
         has_target = (target >= 0).to(agent.dtype).unsqueeze(-1)
         busy = obs["in_service"].to(agent.dtype).unsqueeze(-1)
         parts = [agent, has_target, busy]
@@ -213,25 +277,92 @@ class TopologyAwareCritic(nn.Module):
         if self.cfg.time_to_go:
             left = 1.0 - obs["time"].to(agent.dtype) / self.episode_s  # [B]
             parts.append(left.view(b, 1, 1).expand(b, n, 1))
-        x_agent = self.agent_in(torch.cat(parts, -1))  # [B, N, d]
-        x_task = self.task_in(tasks.masked_fill(~tmask.unsqueeze(-1), 0.0))  # [B, A, d]
-        h = torch.cat([x_agent, x_task], 1)  # [B, N+A, d]
+        return torch.cat(parts, -1), tasks.masked_fill(~tmask.unsqueeze(-1), 0.0)
 
-        # eq. 24: symmetric normalisation of (A_hat + I), then the GCN layers
-        if norm is None:
-            norm = self.propagation(obs)
+    def forward(self, obs: dict[str, Tensor]) -> Tensor:
+        """Per-agent values ``[B, N]``. The propagation matrix of the same observation may
+        come precomputed (not rebuilt): ``obs["propagation"]`` (:meth:`propagation`) or
+        its nonzeros ``obs["propagation_index"]`` and ``obs["propagation_values"]``
+        (:func:`propagation_entries`, where entries of padded task nodes may be left out)."""
+        norm = obs.get("propagation")
+        entries = (obs.get("propagation_index"), obs.get("propagation_values"))
+        obs, b, n, a = self._clean(obs)
+        w = n + a
+        if entries[0] is not None and entries[1] is not None:
+            index, values = entries
+            check_shape("obs['propagation_values']", values, (2, index.shape[-1]))
+            if index.dim() != 2 or index.shape[0] != 3:
+                raise ValueError(f"obs['propagation_index']: expected shape [3, nnz], got "
+                                 f"{list(index.shape)}")  # fmt: skip
+            if index.numel() and (int(index[0].max()) >= b or int(index[1:].max()) >= w):
+                raise ValueError(f"obs['propagation_index'] points outside {b} graphs of "
+                                 f"{w} nodes")  # fmt: skip
+            norm = None if self.sparse else dense_propagation(index, values, b, w)
         else:
-            check_shape("obs['propagation']", norm, (b, n + a, n + a))
+            if norm is None:
+                norm = self.propagation(obs)
+            else:
+                check_shape("obs['propagation']", norm, (b, w, w))
+            if self.sparse:
+                index, values = propagation_entries(norm)
+        x_agent, x_task = self.node_features(obs)  # [B, N, width], [B, A, 6]
+        node_mask = torch.cat([obs["global_task_mask"].new_ones(b, n), obs["global_task_mask"]], 1)
+        if self.sparse:
+            s, st = block_csr(index, values, b, w)
+            return self._sparse_values(x_agent, x_task, (s, st), node_mask.unsqueeze(-1))
+        return self._dense_values(x_agent, x_task, norm, node_mask.unsqueeze(-1))
+
+    def _dense_values(
+        self, x_agent: Tensor, x_task: Tensor, norm: Tensor, node_mask: Tensor
+    ) -> Tensor:
+        """Eq. 24 as written: node projections, then ``relu(norm @ (H W))`` per layer."""
+        n = x_agent.shape[1]
+        h = torch.cat([self.agent_in(x_agent), self.task_in(x_task)], 1)  # [B, N+A, d]
         for layer in self.gcn:
             h = torch.relu(torch.bmm(norm, layer(h)))  # [B, N+A, d]
-
         # per-agent value from the agent nodes (+ masked mean-pool of all real nodes)
         h_agent = h[:, :n]  # [B, N, d]
         if self.cfg.global_pool:
-            node_mask = torch.cat([tmask.new_ones(b, n), tmask], 1).unsqueeze(-1)  # [B, N+A, 1]
             pooled = (h * node_mask).sum(1) / node_mask.sum(1)  # [B, d]
-            h_agent = torch.cat([h_agent, pooled.unsqueeze(1).expand(b, n, -1)], -1)
+            h_agent = torch.cat([h_agent, pooled.unsqueeze(1).expand_as(h_agent)], -1)
         return self.head(h_agent).squeeze(-1)  # [B, N]
+
+    def _sparse_values(
+        self, x_agent: Tensor, x_task: Tensor, csr: tuple[Tensor, Tensor], node_mask: Tensor
+    ) -> Tensor:
+        """:meth:`_dense_values` reorganised, the same maths: the products run over the
+        nonzeros of ``norm`` only, the input projections fold into the first GCN layer
+        (W_1 (W_in x + b) = (W_1 W_in) x + W_1 b) and the head's first layer applies its
+        mean-pool columns once per graph."""
+        b, n, _ = x_agent.shape
+        w = node_mask.shape[1]
+        s, st = csr  # [B W, B W] block-diagonal
+
+        def propagate(y: Tensor) -> Tensor:  # eq. 24: relu(D^-1/2 (A_hat + I) D^-1/2 Y)
+            out = _BlockSpMM.apply(s, st, y.reshape(b * w, -1).contiguous())  # [B W, d]
+            return torch.relu(out).view(b, w, -1)  # [B, N+A, d]
+
+        first = self.gcn[0].weight  # [d, d]
+        y = torch.cat(
+            [
+                F.linear(x_agent, first @ self.agent_in.weight, first @ self.agent_in.bias),
+                F.linear(x_task, first @ self.task_in.weight, first @ self.task_in.bias),
+            ],
+            1,
+        )  # [B, N+A, d] = gcn[0](cat(agent_in(x_agent), task_in(x_task)))
+        h = propagate(y)
+        for layer in self.gcn[1:]:
+            h = propagate(layer(h))  # [B, N+A, d]
+        h_agent = h[:, :n]  # [B, N, d]
+        lin, out = self.head[0], self.head[2]
+        d = h.shape[-1]
+        if self.cfg.global_pool:  # head(cat(h_i, pool)) with the pool's columns once
+            pooled = (h * node_mask).sum(1) / node_mask.sum(1)  # [B, d]
+            per_graph = F.linear(pooled, lin.weight[:, d:], lin.bias)  # [B, d]
+            z = F.linear(h_agent, lin.weight[:, :d]) + per_graph.unsqueeze(1)  # [B, N, d]
+        else:
+            z = lin(h_agent)  # [B, N, d]
+        return out(torch.relu(z)).squeeze(-1)  # [B, N]
 
 
 def make_critic(
