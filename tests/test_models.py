@@ -574,6 +574,13 @@ def test_sparse_critic_equals_dense_on_random_graphs(config):
         assert_close(values, dense_values, atol=1e-5, rtol=0)
         for a, b in zip(grads, dense_grads, strict=True):
             assert_close(a, b, atol=1e-4, rtol=1e-4)
+    rows = torch.rand(5, 7, generator=gen) < 0.4  # values_at: the head on some agents only
+    for sparse in (True, False):
+        net.sparse = sparse
+        with torch.no_grad():
+            assert_close(net.values_at(given, rows), dense_values[rows], atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="rows"):
+        net.values_at(obs, rows[:, :3])
     net.sparse = True
     with pytest.raises(ValueError, match="propagation_index"):
         net({**given, "propagation_index": entries[0] + 7})

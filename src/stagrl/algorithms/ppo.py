@@ -414,6 +414,14 @@ def prepare_decisions(
     return {"explained_variance": ev, "decision_fraction": rollout.num_decisions / (t * e * n)}
 
 
+def values_at(critic: nn.Module, obs: dict[str, Tensor], rows: Tensor) -> Tensor:
+    """``critic(obs)[rows]`` (``rows`` [B, N] bool): the values ``[R]`` of those agents, from
+    the critic's ``values_at`` where it has one (it then runs its head on them only)."""
+    if hasattr(critic, "values_at"):
+        return critic.values_at(obs, rows)
+    return critic(obs)[rows]
+
+
 def adam_step(
     net: nn.Module, optim: torch.optim.Optimizer, loss: Tensor, max_grad_norm: float, where: str
 ) -> Tensor | None:
@@ -475,20 +483,26 @@ def decision_update(
         if epoch >= critic_epochs(cfg):
             continue
         for chunks, idx in rollout.critic_minibatches(cfg.num_minibatches, generator):
-            values = torch.cat([critic(obs) for obs in chunks])  # [B, N], rows as idx
             decides = rollout.graph_decides[idx]  # [B, N]
-            terms = value_loss(values, value_norm.normalize(rollout.graph_returns[idx]), decides)
+            # the deciding agents' values [D'], graph by graph in idx order
+            parts = decides.split([len(obs["agent"]) for obs in chunks])
+            values = torch.cat(
+                [values_at(critic, o, m) for o, m in zip(chunks, parts, strict=True)]
+            )
+            returns = value_norm.normalize(rollout.graph_returns[idx][decides])  # [D']
+            every = torch.ones_like(values, dtype=torch.bool)
+            terms = value_loss(values, returns, every)
             sub = cfg.grad_penalty_graphs
             if cfg.grad_penalty_coef > 0 and 0 < sub < idx.numel():
                 # a random subset of the part (idx is in size order: draw positions)
                 pick = torch.randperm(idx.numel(), generator=generator)[:sub]
                 few = rollout.graph_obs_at(idx[pick])
-                penalty_values, penalty_mask = critic(few), decides[pick]
+                penalty_values = values_at(critic, few, decides[pick])
             else:
-                penalty_values, penalty_mask = values, decides
+                penalty_values = values
             terms["loss_grad_penalty"] = gradient_penalty(
-                masked_mean(penalty_values, penalty_mask), critic.parameters(),
-                cfg.grad_penalty_coef,
+                masked_mean(penalty_values, torch.ones_like(penalty_values, dtype=torch.bool)),
+                critic.parameters(), cfg.grad_penalty_coef,
             )  # fmt: skip
             _check_finite(terms, f"in epoch {epoch + 1}")
             step(critic, critic_optim, terms["loss_value"] + terms["loss_grad_penalty"], "critic",

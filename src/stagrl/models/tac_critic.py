@@ -284,6 +284,11 @@ class TopologyAwareCritic(nn.Module):
         come precomputed (not rebuilt): ``obs["propagation"]`` (:meth:`propagation`) or
         its nonzeros ``obs["propagation_index"]`` and ``obs["propagation_values"]``
         (:func:`propagation_entries`, where entries of padded task nodes may be left out)."""
+        return self.values_at(obs, None)
+
+    def values_at(self, obs: dict[str, Tensor], rows: Tensor | None) -> Tensor:
+        """``forward(obs)[rows]`` (``rows`` [B, N] bool; None: all, ``[B, N]``), with the
+        value head run on those agents only."""
         norm = obs.get("propagation")
         entries = (obs.get("propagation_index"), obs.get("propagation_values"))
         obs, b, n, a = self._clean(obs)
@@ -292,11 +297,11 @@ class TopologyAwareCritic(nn.Module):
             index, values = entries
             check_shape("obs['propagation_values']", values, (2, index.shape[-1]))
             if index.dim() != 2 or index.shape[0] != 3:
-                raise ValueError(f"obs['propagation_index']: expected shape [3, nnz], got "
-                                 f"{list(index.shape)}")  # fmt: skip
+                raise ValueError(
+                    f"obs['propagation_index']: expected shape [3, nnz], got {list(index.shape)}"
+                )
             if index.numel() and (int(index[0].max()) >= b or int(index[1:].max()) >= w):
-                raise ValueError(f"obs['propagation_index'] points outside {b} graphs of "
-                                 f"{w} nodes")  # fmt: skip
+                raise ValueError(f"obs['propagation_index'] points outside {b} graphs of {w} nodes")
             norm = None if self.sparse else dense_propagation(index, values, b, w)
         else:
             if norm is None:
@@ -307,10 +312,13 @@ class TopologyAwareCritic(nn.Module):
                 index, values = propagation_entries(norm)
         x_agent, x_task = self.node_features(obs)  # [B, N, width], [B, A, 6]
         node_mask = torch.cat([obs["global_task_mask"].new_ones(b, n), obs["global_task_mask"]], 1)
+        if rows is not None:
+            check_shape("rows", rows, (b, n))
         if self.sparse:
             s, st = block_csr(index, values, b, w)
-            return self._sparse_values(x_agent, x_task, (s, st), node_mask.unsqueeze(-1))
-        return self._dense_values(x_agent, x_task, norm, node_mask.unsqueeze(-1))
+            return self._sparse_values(x_agent, x_task, (s, st), node_mask.unsqueeze(-1), rows)
+        out = self._dense_values(x_agent, x_task, norm, node_mask.unsqueeze(-1))
+        return out if rows is None else out[rows]
 
     def _dense_values(
         self, x_agent: Tensor, x_task: Tensor, norm: Tensor, node_mask: Tensor
@@ -328,12 +336,17 @@ class TopologyAwareCritic(nn.Module):
         return self.head(h_agent).squeeze(-1)  # [B, N]
 
     def _sparse_values(
-        self, x_agent: Tensor, x_task: Tensor, csr: tuple[Tensor, Tensor], node_mask: Tensor
+        self,
+        x_agent: Tensor,
+        x_task: Tensor,
+        csr: tuple[Tensor, Tensor],
+        node_mask: Tensor,
+        rows: Tensor | None,
     ) -> Tensor:
         """:meth:`_dense_values` reorganised, the same maths: the products run over the
         nonzeros of ``norm`` only, the input projections fold into the first GCN layer
-        (W_1 (W_in x + b) = (W_1 W_in) x + W_1 b) and the head's first layer applies its
-        mean-pool columns once per graph."""
+        (W_1 (W_in x + b) = (W_1 W_in) x + W_1 b), the head's first layer applies its
+        mean-pool columns once per graph, and the head runs on ``rows`` only."""
         b, n, _ = x_agent.shape
         w = node_mask.shape[1]
         s, st = csr  # [B W, B W] block-diagonal
@@ -359,10 +372,14 @@ class TopologyAwareCritic(nn.Module):
         if self.cfg.global_pool:  # head(cat(h_i, pool)) with the pool's columns once
             pooled = (h * node_mask).sum(1) / node_mask.sum(1)  # [B, d]
             per_graph = F.linear(pooled, lin.weight[:, d:], lin.bias)  # [B, d]
-            z = F.linear(h_agent, lin.weight[:, :d]) + per_graph.unsqueeze(1)  # [B, N, d]
+            if rows is None:
+                z = F.linear(h_agent, lin.weight[:, :d]) + per_graph.unsqueeze(1)  # [B, N, d]
+            else:
+                graph_of = rows.nonzero(as_tuple=True)[0]  # [R]
+                z = F.linear(h_agent[rows], lin.weight[:, :d]) + per_graph[graph_of]  # [R, d]
         else:
-            z = lin(h_agent)  # [B, N, d]
-        return out(torch.relu(z)).squeeze(-1)  # [B, N]
+            z = lin(h_agent if rows is None else h_agent[rows])  # [B, N, d] or [R, d]
+        return out(torch.relu(z)).squeeze(-1)  # [B, N] or [R]
 
 
 def make_critic(
