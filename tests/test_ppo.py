@@ -344,6 +344,9 @@ def test_cached_propagation_gives_the_same_critic_values_bit_for_bit() -> None:
     assert torch.equal(rebuilt[both], matrices[both]) and bool(rebuilt[both].any())
     assert torch.equal(got["propagation_values"][1], rebuilt.transpose(1, 2)[
         tuple(got["propagation_index"])])  # fmt: skip
+    b, row, col = got["propagation_index"]
+    key = (b * w + row) * w + col
+    assert bool((key[1:] > key[:-1]).all())  # graph, row, column order (the CSR layout)
     part = torch.tensor([g - 1, 0])
     some = dec.graph_obs_at(part)["propagation_index"]
     assert set(some[0].tolist()) == {0, 1}  # graph numbers of the minibatch

@@ -168,11 +168,17 @@ class DecisionRollout:
         if index.numel() * index.element_size() + vals.numel() * vals.element_size() > max_bytes:
             self.propagation = before
             return False
-        w = n + self.graph_obs["global_task_mask"].shape[1]
-        order = torch.argsort((index[0] * w + index[1]) * w + index[2])  # graph, row, column
+        # in graph order: a graph's entries are one run, in row-major order; move each run
         first = torch.zeros(g + 1, dtype=torch.long)
         first[1:] = torch.bincount(index[0], minlength=g).cumsum(0)
-        self.propagation = (index[:, order], vals[:, order], first)
+        at = torch.arange(index.shape[1])  # [nnz]
+        starts = torch.ones_like(index[0], dtype=torch.bool)
+        starts[1:] = index[0, 1:] != index[0, :-1]
+        run_start = torch.cummax(torch.where(starts, at, 0), 0).values  # [nnz]
+        dest = first[index[0]] + at - run_start  # [nnz]
+        ordered, ordered_vals = torch.empty_like(index), torch.empty_like(vals)
+        ordered[:, dest], ordered_vals[:, dest] = index, vals
+        self.propagation = (ordered, ordered_vals, first)
         return True
 
     def critic_minibatches(
