@@ -14,6 +14,8 @@ key                     shape             use
 ``service_left``        [B, N]  f32       with ``choice``: service time left (scaled)
 ``time``                [B]     f32       with ``time_to_go``: simulation time t (s)
 ``propagation``         [B, N+A, N+A]     optional: ``propagation(obs)``, precomputed
+``propagation_index``   [3, nnz] long     optional, with ``propagation_values`` [2, nnz]:
+                                          its nonzeros (``propagation_entries``)
 ======================  ================  =============================================
 
 Output: per-agent values V_i [B, N]. Design choices are in docs/models-notes.md.
