@@ -156,11 +156,11 @@ class DecisionRollout:
         idx = self.by_size(torch.arange(g))
         for part in idx.split(chunk):
             obs = self.graph_obs_at(part)
-            index, vals = propagation_entries(build(obs))  # [3, nnz], [2, nnz]
-            real = torch.cat([obs["agent"].new_ones(part.numel(), n, dtype=torch.bool),
-                              obs["global_task_mask"].bool()], 1)  # fmt: skip
-            keep = real[index[0], index[1]] & real[index[0], index[2]]  # [nnz]
-            index, vals = index[:, keep], vals[:, keep]
+            matrices = build(obs)  # [c, n + a, n + a], a of the chunk
+            # a padded task node's only entry is its diagonal 1: leave it out
+            tmask = obs["global_task_mask"].to(matrices.dtype)  # [c, a]
+            matrices.diagonal(dim1=1, dim2=2)[:, n:].mul_(tmask)
+            index, vals = propagation_entries(matrices)  # [3, nnz], [2, nnz]
             index[0] = part[index[0]]  # graph numbers of the rollout
             indices.append(index)
             values.append(vals)
