@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from stagrl import cli
-from stagrl.experiments.bench import bench_env_scale, scaled_config
+from stagrl.benchmarks.bench import bench_env_scale, scaled_config
 from stagrl.presets import preset
 
 

@@ -10,8 +10,9 @@ from pathlib import Path
 import pytest
 
 from stagrl.cli import main
-from stagrl.experiments.bench_record import DEFAULT_BENCH_DATA, FORMAT, load_records
-from stagrl.experiments.performance_page import (
+from stagrl.policies.learned import repo_root
+from stagrl.reports.bench_record import DEFAULT_BENCH_DATA, FORMAT, load_records
+from stagrl.reports.performance_page import (
     DEFAULT_PERFORMANCE_PAGE,
     DEFAULT_TARGETS,
     load_targets,
@@ -19,7 +20,6 @@ from stagrl.experiments.performance_page import (
     render,
     render_files,
 )
-from stagrl.policies.learned import repo_root
 
 ROOT = repo_root()
 

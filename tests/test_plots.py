@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from stagrl.cli import main
-from stagrl.experiments.plots import read_progress, smooth
+from stagrl.reports.plots import read_progress, smooth
 
 CSV = (
     "iteration,env_steps,wall_s,tcr,eval/tcr\n"
@@ -47,7 +47,7 @@ def test_plot_errors(argv: list[str], capsys: pytest.CaptureFixture[str], tmp_pa
 def test_seed_bands_draws_groups_of_runs(tmp_path) -> None:
     import csv
 
-    from stagrl.experiments.plots import seed_bands
+    from stagrl.reports.plots import seed_bands
 
     runs = []
     for seed in range(3):

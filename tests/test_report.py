@@ -14,10 +14,10 @@ from stagrl.cli import main
 from stagrl.config import ScenarioConfig
 from stagrl.env.metrics import mean_ci
 from stagrl.experiments.evaluate import EVAL_SEED
-from stagrl.experiments.report import DEFAULT_DATA, DEFAULT_PAGE, load_data
-from stagrl.experiments.report_page import render
 from stagrl.experiments.sweep.plan import TABLE_ROWS
 from stagrl.policies.learned import repo_root
+from stagrl.reports.report import DEFAULT_DATA, DEFAULT_PAGE, load_data
+from stagrl.reports.report_page import render
 
 ROOT = repo_root()
 QUICK = Path(__file__).parent / "data" / "reproduce_quick_cells.json"
@@ -121,7 +121,7 @@ def test_bad_input_is_one_line(extra, message, tmp_path: Path, capsys) -> None:
 
 
 def test_one_line_per_study(tmp_path: Path) -> None:
-    from stagrl.experiments.report_page import studies
+    from stagrl.reports.report_page import studies
 
     (tmp_path / "03-x.md").write_text(
         "# 03 — X\n\n**Question.** Q?\n\n**Answer.** It is 81.5, by eq. 3 and\nnot more. "
@@ -136,7 +136,7 @@ def test_one_line_per_study(tmp_path: Path) -> None:
 
 
 def test_stored_values_kept_where_counts_do_not_give_them(tmp_path: Path) -> None:
-    from stagrl.experiments.report import cell_from_file, write_data
+    from stagrl.reports.report import cell_from_file, write_data
 
     per = _write_cell(tmp_path, "table2", "greedy-n30-l0.6", "greedy", 30, 0.6)
     path = tmp_path / "table2" / "cells" / "greedy-n30-l0.6.json"

@@ -80,7 +80,7 @@ def test_cli_bad_input_is_one_line(argv, needle, capsys) -> None:
 
 
 def test_bench_env_features_times_plain_then_on(capsys) -> None:
-    from stagrl.experiments.bench_features import bench_env_features, without_features
+    from stagrl.benchmarks.bench_features import bench_env_features, without_features
 
     assert without_features(PRESETS["hetero"]) == TINY
     rows = bench_env_features(PRESETS["hetero"], (2,), 5, print_fn=None)

@@ -12,14 +12,14 @@ import torch
 from stagrl.algorithms import ALGORITHMS
 from stagrl.cli.common import check_policies, check_positive, parse_set
 from stagrl.config import ScenarioConfig
-from stagrl.experiments.bench_record import (
+from stagrl.limits import check_memory, check_time, env_bytes
+from stagrl.policies import POLICIES
+from stagrl.reports.bench_record import (
     DEFAULT_BENCH_DATA,
     append_record,
     load_average,
     make_record,
 )
-from stagrl.limits import check_memory, check_time, env_bytes
-from stagrl.policies import POLICIES
 
 
 def add_parser(sub: Any) -> None:
@@ -162,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> tuple[str, list | dict]:
     """Run the benchmark ``args`` name: (its record name, its rows)."""
-    from stagrl.experiments.bench import bench_env, bench_evaluate, bench_policy, bench_train
+    from stagrl.benchmarks.bench import bench_env, bench_evaluate, bench_policy, bench_train
 
     if args.target == "evaluate":
         policies = args.policies or ["stagrl-complete"]
@@ -226,8 +226,8 @@ def _run(args: argparse.Namespace) -> tuple[str, list | dict]:
 
 
 def _run_features(args: argparse.Namespace) -> tuple[str, list]:
+    from stagrl.benchmarks.bench_features import bench_env_features
     from stagrl.cli.common import _scenario_fields
-    from stagrl.experiments.bench_features import bench_env_features
     from stagrl.policies.base import check_supports
 
     if len(args.agents) > 1 or args.torchrl:
@@ -245,7 +245,7 @@ def _run_features(args: argparse.Namespace) -> tuple[str, list]:
 
 
 def _run_scale(args: argparse.Namespace) -> tuple[str, list]:
-    from stagrl.experiments.bench import bench_env_scale, scaled_config
+    from stagrl.benchmarks.bench import bench_env_scale, scaled_config
 
     policy = args.policy or "least-cost-reach"
     check_policies([policy])

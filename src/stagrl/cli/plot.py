@@ -69,7 +69,7 @@ def _references(items) -> dict[str, float]:
 
 def run(args: argparse.Namespace) -> int:
     if args.figure == "seeds":
-        from stagrl.experiments.plots import seed_bands
+        from stagrl.reports.plots import seed_bands
 
         groups = {}
         for item in args.group:
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         path = seed_bands(groups, args.out, references=refs, metric=SEED_METRICS[args.metric])
         print(f"wrote {path}")
         return 0
-    from stagrl.experiments.plots import training_curve
+    from stagrl.reports.plots import training_curve
 
     refs = _references(args.reference)
     check_out_path(args.out, "--out")

@@ -8,9 +8,9 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from stagrl.experiments.bench_record import DEFAULT_BENCH_DATA
-from stagrl.experiments.performance_page import DEFAULT_PERFORMANCE_PAGE, DEFAULT_TARGETS
-from stagrl.experiments.report import DEFAULT_DATA, DEFAULT_PAGE
+from stagrl.reports.bench_record import DEFAULT_BENCH_DATA
+from stagrl.reports.performance_page import DEFAULT_PERFORMANCE_PAGE, DEFAULT_TARGETS
+from stagrl.reports.report import DEFAULT_DATA, DEFAULT_PAGE
 from stagrl.utils import atomic_write
 
 
@@ -79,8 +79,8 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from stagrl.experiments.report import collect, combine, load_data, merge, write_data
-    from stagrl.experiments.report_page import FIGURES, render
+    from stagrl.reports.report import collect, combine, load_data, merge, write_data
+    from stagrl.reports.report_page import FIGURES, render
 
     if args.check and args.results is not None:
         raise ValueError("--check compares the page with --data; it takes no --from")
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     pages = [(args.page, render(load_data(args.data), docs / "studies", docs / "figures"))]
     targets = args.targets or args.data.parent / DEFAULT_TARGETS.name
     if targets.is_file():
-        from stagrl.experiments.performance_page import render_files
+        from stagrl.reports.performance_page import render_files
 
         bench_data = args.bench_data or args.data.parent / DEFAULT_BENCH_DATA.name
         perf_page = args.performance_page or docs / DEFAULT_PERFORMANCE_PAGE.name

@@ -77,14 +77,14 @@ def _log_mismatch(checkpoint: Path, log: Path) -> str | None:
 
 
 def read_progress_iterations(log: Path) -> np.ndarray:
-    from stagrl.experiments.plots import read_progress
+    from stagrl.reports.plots import read_progress
 
     return read_progress(log)["iteration"]
 
 
 def figure1(out: Path, ckpt: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, Any]:
     """Figure 1: smoothed episodic training return of MADDPG, MAPPO and STA-GRL."""
-    from stagrl.experiments.plots import return_curves
+    from stagrl.reports.plots import return_curves
 
     logs: dict[str, Path] = {}
     missing: dict[str, str] = {}
@@ -122,7 +122,7 @@ def figure1_seeds(out: Path, ckpt_dir: Path, notices: list[str]) -> dict[str, An
     episodes from the group's first seed) of each group of :data:`FIG1_SEED_GROUPS`, mean
     and band over the training seeds whose logs are in ``ckpt_dir``; a reference line per
     set of episodes drawn (:data:`FIG1_REFERENCE` on the same episodes)."""
-    from stagrl.experiments.plots import seed_bands
+    from stagrl.reports.plots import seed_bands
 
     groups: dict[str, list[Path]] = {}
     missing: dict[str, str] = {}
@@ -316,7 +316,7 @@ def attention_measure(
 
 def figure2(out: Path, ckpt: Path, seed: int) -> dict[str, Any]:
     """Figure 2: attention of one agent to three tasks over an execution window."""
-    from stagrl.experiments.plots import attention_figure
+    from stagrl.reports.plots import attention_figure
 
     trace = attention_trace(ckpt, seed)
     title = (

@@ -1,7 +1,7 @@
 """docs/performance.md, rendered from benchmark records and the list of targets.
 
 The records are what ``stagrl bench ... --record docs/data/bench.jsonl`` appended
-(:mod:`stagrl.experiments.bench_record`); the targets, with what bounds each, are
+(:mod:`stagrl.reports.bench_record`); the targets, with what bounds each, are
 ``docs/data/performance.toml``. :func:`render` is a pure function of the two, so the page
 is current when ``render(...)`` equals it byte for byte (``tests/test_report.py``).
 
@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from stagrl.experiments.bench_record import load_records
+from stagrl.reports.bench_record import load_records
 
 DEFAULT_TARGETS = Path("docs/data/performance.toml")
 DEFAULT_PERFORMANCE_PAGE = Path("docs/performance.md")

@@ -6,8 +6,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+from stagrl.benchmarks.bench import bench_env
 from stagrl.config import ScenarioConfig
-from stagrl.experiments.bench import bench_env
 
 
 def without_features(config: ScenarioConfig) -> ScenarioConfig:

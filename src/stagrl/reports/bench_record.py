@@ -3,7 +3,7 @@
 A record holds the command as typed, when and where it ran (UTC time, commit, CPUs, the
 load average before and after: whether the machine was idle), the arguments that chose
 the work (``params``) and the benchmark's rows as it printed them. docs/performance.md is
-rendered from these records (:mod:`stagrl.experiments.performance_page`), never typed.
+rendered from these records (:mod:`stagrl.reports.performance_page`), never typed.
 """
 
 from __future__ import annotations

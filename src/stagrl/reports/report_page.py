@@ -1,4 +1,4 @@
-"""docs/results.md from the stored cells (:mod:`stagrl.experiments.report`).
+"""docs/results.md from the stored cells (:mod:`stagrl.reports.report`).
 
 :func:`render` is a pure function of the stored cells, the tables' plan
 (:mod:`stagrl.experiments.sweep.plan`: which cells each table should have), the paper's
@@ -20,7 +20,6 @@ from typing import Any
 from stagrl.config import ScenarioConfig
 from stagrl.env.metrics import mean_ci
 from stagrl.experiments.evaluate import paper_numbers
-from stagrl.experiments.report import DEFAULT_DATA, CellData, paired
 from stagrl.experiments.sweep.plan import (
     GRIDS,
     OURS_ABLATIONS,
@@ -37,6 +36,7 @@ from stagrl.experiments.sweep.plan import (
 )
 from stagrl.policies import POLICIES
 from stagrl.policies.learned import DEFAULT_CHECKPOINT
+from stagrl.reports.report import DEFAULT_DATA, CellData, paired
 
 PRIMARY = (30, 0.6)  # the paper's primary cell: Table 2, N = 30, lambda = 0.6
 CEILING = "ceiling"  # an offline plan that knows the future (Policy.offline)
@@ -441,7 +441,7 @@ def render(
     studies_dir: Path | None = None,
     figures_dir: Path | None = None,
 ) -> str:
-    """The results page (markdown text) from :func:`~stagrl.experiments.report.load_data`'s
+    """The results page (markdown text) from :func:`~stagrl.reports.report.load_data`'s
     data, the study files in ``studies_dir`` and the figures present in ``figures_dir``."""
     primary = [c for c in data["cells"] if c.table == "table2"
                and (c.num_agents, c.arrival_rate) == PRIMARY]  # fmt: skip

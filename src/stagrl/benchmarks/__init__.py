@@ -1,0 +1,1 @@
+"""Benchmarks: `stagrl bench` (simulator, decision latency, evaluation, training)."""

@@ -1,0 +1,1 @@
+"""Reports: docs/results.md and docs/performance.md from their data, and the figures."""
