@@ -36,9 +36,28 @@ from stagrl.config import ScenarioConfig
 from stagrl.models.stgga_scorer import STGGAScorer
 from stagrl.models.stgga_scorer_packed import PackedScorer
 from stagrl.policies.auction import AuctionCoverPolicy
+from stagrl.policies.base import Policy
 from stagrl.policies.learned import build_actor, read_checkpoint, resolve_checkpoint
 
 DEFAULT_AUCTION_CHECKPOINT = "checkpoints/stagrl-auction-n30-l0.6.pt"
+
+
+def load_scorer(
+    policy: Policy, checkpoint: str | Path | None, scorer: STGGAScorer | None, flags
+) -> tuple[STGGAScorer, Path | None]:
+    """The learned scorer policies' common setup: ``flags`` ((name, value) pairs) checked
+    to be booleans, and the scorer: ``scorer`` as given, else read from ``checkpoint`` (or
+    the policy's default); returns it with the file it came from (None when given)."""
+    for key, flag in flags:
+        if not isinstance(flag, bool):
+            raise ValueError(f"{policy.name}: {key} must be true or false, got {flag!r}")
+    path = None
+    if scorer is None:
+        path = resolve_checkpoint(checkpoint, policy.default_checkpoint)
+        scorer = build_actor(read_checkpoint(path, algo=policy.algo), f"checkpoint {path}")
+    if not isinstance(scorer, STGGAScorer):
+        raise ValueError(f"{policy.name}: scorer must be an STGGAScorer")
+    return scorer, path
 
 
 class LearnedAuctionPolicy(AuctionCoverPolicy):
@@ -72,18 +91,7 @@ class LearnedAuctionPolicy(AuctionCoverPolicy):
     ) -> None:
         super().__init__(config, rounds=rounds, comm_radius=comm_radius, cover=cover)
         flags = (("deterministic", deterministic), ("compare", compare), ("packed", packed))
-        for key, flag in flags:
-            if not isinstance(flag, bool):
-                raise ValueError(f"{self.name}: {key} must be true or false, got {flag!r}")
-        self.checkpoint: Path | None = None
-        if scorer is None:
-            path = resolve_checkpoint(checkpoint, self.default_checkpoint)
-            data = read_checkpoint(path, algo=self.algo)
-            scorer = build_actor(data, f"checkpoint {path}")
-            self.checkpoint = path
-        if not isinstance(scorer, STGGAScorer):
-            raise ValueError(f"{self.name}: scorer must be an STGGAScorer")
-        self.scorer = scorer
+        self.scorer, self.checkpoint = load_scorer(self, checkpoint, scorer, flags)
         self.compare = compare
         self.packed = packed
         self._fast: PackedScorer | None = None

@@ -35,8 +35,9 @@ from stagrl.env import KEEP, RELEASE
 from stagrl.models.stgga_scorer import STGGAScorer
 from stagrl.models.stgga_scorer_packed import PackedScorer
 from stagrl.policies.auction import AuctionCoverPolicy
+from stagrl.policies.auction_learned import load_scorer
 from stagrl.policies.hungarian import assign_batch
-from stagrl.policies.learned import build_actor, read_checkpoint, resolve_checkpoint
+from stagrl.policies.learned import resolve_checkpoint
 from stagrl.policies.matching import MatchCoverPolicy, match_costs
 from stagrl.utils import is_num
 
@@ -97,20 +98,9 @@ class LearnedMatchPolicy(MatchCoverPolicy):
     ) -> None:
         super().__init__(config, reach, flight_weight, finish, cover, travelling)
         flags = (("deterministic", deterministic), ("compare", compare), ("packed", packed))
-        for key, flag in flags:
-            if not isinstance(flag, bool):
-                raise ValueError(f"{self.name}: {key} must be true or false, got {flag!r}")
         if not (is_num(scale) and 0 <= scale <= 100):
             raise ValueError(f"{self.name}: scale must be a number in [0, 100], got {scale!r}")
-        self.checkpoint: Path | None = None
-        if scorer is None:
-            path = resolve_checkpoint(checkpoint, self.default_checkpoint)
-            data = read_checkpoint(path, algo=self.algo)
-            scorer = build_actor(data, f"checkpoint {path}")
-            self.checkpoint = path
-        if not isinstance(scorer, STGGAScorer):
-            raise ValueError(f"{self.name}: scorer must be an STGGAScorer")
-        self.scorer = scorer
+        self.scorer, self.checkpoint = load_scorer(self, checkpoint, scorer, flags)
         self.scale = float(scale)
         self.compare = compare
         self.packed = packed
