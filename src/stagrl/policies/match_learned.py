@@ -31,7 +31,6 @@ import numpy as np
 import torch
 
 from stagrl.config import ScenarioConfig
-from stagrl.env import KEEP, RELEASE
 from stagrl.models.stgga_scorer import STGGAScorer
 from stagrl.models.stgga_scorer_packed import PackedScorer
 from stagrl.policies.auction import AuctionCoverPolicy
@@ -169,9 +168,4 @@ class LearnedMatchPolicy(MatchCoverPolicy):
             self.choices += int(rows.sum())
             self.departures += int((rows & (pick != plain)).sum())
         self.pick = pick
-        out = np.where(free, np.where(pick >= 0, pick, RELEASE), KEEP)  # [E, N]
-        self.reserved = np.where(busy, pick, -1)
-        assignment = torch.from_numpy(out.astype(np.int64))
-        if self.cover.scheme == "home":
-            return assignment
-        return assignment, self.cover.points(obs, free & (pick < 0))  # [E, N], [E, N, 2]
+        return self.assignment(obs, pick, free, busy)

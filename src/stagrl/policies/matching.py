@@ -176,6 +176,12 @@ class JointMatchPolicy(Policy):
             obs, self.cfg, left, self.flight_weight, self.reach, self.finish, self.travelling
         )
         pick = assign_batch(cost)  # [E, N] column or -1
+        return self.assignment(obs, pick, free, busy)
+
+    def assignment(self, obs: dict[str, torch.Tensor], pick: np.ndarray, free, busy):
+        """The env's actions for the matched columns ``pick [E, N]`` (-1: none): a free
+        agent's task or release, a busy agent's reservation kept; idle agents' cover points
+        unless ``cover = "home"``."""
         out = np.where(free, np.where(pick >= 0, pick, RELEASE), KEEP)  # [E, N]
         self.reserved = np.where(busy, pick, -1)
         assignment = torch.from_numpy(out.astype(np.int64))
