@@ -92,12 +92,12 @@ def _best_rule(cell: CellData, ranked: Sequence[CellData]) -> CellData | None:
 
 
 def _reference(cell: CellData, ranked: Sequence[CellData]) -> CellData | None:
-    """The best rule of ``cell``'s class; for that rule itself, the runner-up of its class."""
+    """The best rule of ``cell``'s class; for that rule itself, the next rule of its class."""
     best = _best_rule(cell, ranked)
     if best is not cell:
         return best
     same = [c for c in ranked if _class(c.policy) == _class(cell.policy)]
-    rest = [c for c in same if c is not cell and _kind(c.policy) != CEILING]
+    rest = [c for c in same if c is not cell and _kind(c.policy) == "rule"]
     return rest[0] if rest else None
 
 
@@ -117,7 +117,7 @@ def _sentence(c: CellData, ranked: Sequence[CellData], what: str) -> str:
     )
     if ref is not None:
         role = (
-            "the runner-up of its class"
+            "the next rule of its class"
             if _best_rule(c, ranked) is c
             else ("the best rule of its class")
         )
@@ -173,14 +173,14 @@ def _cfg(c: CellData) -> ScenarioConfig:
     return ScenarioConfig(num_agents=c.num_agents, arrival_rate=c.arrival_rate)
 
 
-LEADERS = 2  # the leaderboard's rows per (class, kind), beside the ceilings and paper rows
+LEADERS = 1  # the leaderboard's rows per (class, kind), beside the ceilings and paper rows
 
 
 def leaderboard(cells: Sequence[CellData]) -> list[str]:
     """The primary scenario's cells ranked by TCR: the best :data:`LEADERS` of each
     (information class, kind), the ceilings and every allocator the paper reports, with
-    paired Δ vs the best rule of the same information class (for that rule: vs its
-    class's runner-up)."""
+    paired Δ vs the best rule of the same information class (for that rule: vs the next
+    rule of its class)."""
     ranked = sorted(cells, key=lambda c: -_mean(c))
     header = ["#", "allocator", "class", "kind", "TCR (%)", "paper", "Δ TCR",
               "completed/arrived (%)", "Δ c/a", "vs", "episodes"]  # fmt: skip
@@ -323,7 +323,7 @@ def _learned_note(cells: Sequence[CellData]) -> list[str]:
             ck.setdefault(c.policy, c)
     if not ck:
         return []
-    items = ", ".join(f"`{p}` {c.checkpoint_sha256[:12]}" for p, c in sorted(ck.items()))
+    items = ", ".join(f"`{p}` {c.checkpoint_sha256[:8]}" for p, c in sorted(ck.items()))
     return ["", *_wrap(f"Learned rows: argmax actions, checkpoints by sha256: {items}.")]
 
 
@@ -455,9 +455,10 @@ def render(
         "## Leaderboard: N = 30, λ = 0.6",
         "",
         *_wrap(
-            f"The best {LEADERS} of each class and kind, the ceilings and the paper's rows (all "
-            "rows: Table 2). Δ: paired difference (same episodes, mean ± 95 % CI) from the best "
-            "rule of the same information class (`vs`; for that rule, its class's runner-up)."
+            "The best of each class and kind, the ceilings and the paper's rows (all rows: "
+            "Table 2; a learned row is its shipped checkpoint, one training seed). Δ: paired "
+            "difference (same episodes, mean ± 95 % CI) from the best rule of the same "
+            "information class (`vs`; for that rule, the next rule of its class)."
         ),
         "",
         *leaderboard(primary),
