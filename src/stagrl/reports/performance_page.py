@@ -175,7 +175,8 @@ def _target_lines(records: Sequence[Mapping], targets: Sequence[Mapping]) -> lis
         else:
             rec, value = found[-1]
             pick = min if target["op"] == "<=" else max
-            best_rec, best = pick(found, key=lambda rv: rv[1])
+            idle = [(r, v) for r, v in found if not _loaded(r)]  # a loaded best is noise
+            best_rec, best = pick(idle or found, key=lambda rv: rv[1])
             status = "**met**" if _met(value, target) else "not met"
             if _loaded(rec):
                 status += ", loaded"
@@ -220,8 +221,8 @@ def render(records: Sequence[Mapping], settings: Mapping[str, Any]) -> str:
         "Each figure is the latest record of the benchmark that measures it, with when it "
         "ran and the machine's 1-minute load average before→after; *loaded*: above 3/4 of "
         "the CPUs, other work shared the machine, so its absolute speeds are low and its "
-        "ratios noisy (a status there is not a verdict). *Best* is the best record. A ratio "
-        "is between rows of the same run.",
+        "ratios noisy (a status there is not a verdict). *Best* is the best record, of the "
+        "unloaded ones where there are any. A ratio is between rows of the same run.",
         "",
     ]
     lines += _target_lines(records, settings.get("target", []))
