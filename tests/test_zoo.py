@@ -44,11 +44,11 @@ def test_entries_agree_with_the_checkpoints_and_the_registry() -> None:
 
 
 def test_every_learned_default_is_a_zoo_model_of_its_allocator() -> None:
-    by_file = {e.file: e for e in load_zoo(ZOO)}
+    entries = load_zoo(ZOO)
     for name, cls in POLICIES.items():
-        if cls.learned:
-            entry = by_file.get(Path(cls.default_checkpoint).name)
-            assert entry is not None and entry.policy == name, name
+        if cls.learned:  # a file may back several allocators: one entry of it is this one's
+            file = Path(cls.default_checkpoint).name
+            assert any(e.file == file and e.policy == name for e in entries), name
 
 
 def test_the_registry_takes_each_learned_default_from_the_zoo(tmp_path: Path) -> None:

@@ -99,13 +99,14 @@ def load_zoo(path: Path | str = DEFAULT_ZOO) -> list[ZooEntry]:
     if not isinstance(models, list) or not models:
         raise ValueError(f"{path}: no [[model]] entries")
     entries = [_entry(m, f"{path} model {i + 1}", path.parent) for i, m in enumerate(models)]
-    for key in ("name", "file"):
-        seen: set[str] = set()
-        for e in entries:
-            value = getattr(e, key)
-            if value in seen:
-                raise ValueError(f"{path}: {key} {value!r} appears twice")
-            seen.add(value)
+    names: set[str] = set()
+    files: dict[str, str] = {}  # one file may back several allocators (stagrl-match's scorer)
+    for e in entries:
+        if e.name in names:
+            raise ValueError(f"{path}: name {e.name!r} appears twice")
+        names.add(e.name)
+        if files.setdefault(e.file, e.sha256) != e.sha256:
+            raise ValueError(f"{path}: file {e.file!r} appears twice with different sha256")
     return entries
 
 

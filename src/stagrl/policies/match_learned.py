@@ -41,7 +41,7 @@ from stagrl.policies.matching import MatchCoverPolicy, match_costs
 from stagrl.utils import is_num
 
 # stagrl-auction's seed-0 scorer (the same file under this allocator's name)
-DEFAULT_MATCH_CHECKPOINT = "checkpoints/stagrl-match-n30-l0.6.pt"
+DEFAULT_MATCH_CHECKPOINT = "checkpoints/stagrl-auction-n30-l0.6.pt"  # the same scorer
 
 
 def slot_columns(obs: dict[str, torch.Tensor]) -> torch.Tensor:
