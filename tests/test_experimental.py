@@ -20,6 +20,7 @@ EXPERIMENTAL = {
     "hungarian-dl-commit",
     "stagrl-ours",
     "stagrl-finish",
+    "rolling-vrptw",  # superseded by match-cover
 }
 
 
