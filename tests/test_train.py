@@ -443,8 +443,11 @@ def test_sigterm_writes_the_last_iteration_and_resume_matches_a_straight_run(tmp
                             text=True)  # fmt: skip
     progress = killed / "progress.csv"
     deadline = time.monotonic() + 120
+    # three rows: the row of iteration k is written before its snapshot is taken, so a
+    # signal between the two saves k - 1 (resume drops the row past the checkpoint); the
+    # third row means iteration 2's snapshot exists
     while time.monotonic() < deadline and (
-        not progress.exists() or len(progress.read_text().splitlines()) < 3
+        not progress.exists() or len(progress.read_text().splitlines()) < 4
     ):
         time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
